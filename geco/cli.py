@@ -1,0 +1,202 @@
+"""The ``geco`` command: train, finetune, calibrate, infer, toy-data."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+from pydantic import ValidationError
+
+from geco.config import EncoderConfig, ObjectiveConfig
+from geco.data import EpisodeDataset
+from geco.errors import GeCOError
+from geco.recipe import NETWORK_DEFAULTS
+from geco.training import TrainConfig
+
+
+def _train_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset folder (see geco.data)")
+    parser.add_argument("--output", required=True, help="checkpoint folder to write")
+    parser.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
+    parser.add_argument("--batch-size", type=int, default=256, help="global batch (default 256)")
+    parser.add_argument("--lr", type=float, default=3e-4, help="peak learning rate")
+    parser.add_argument("--warmup-steps", type=int, default=100)
+    parser.add_argument("--weight-decay", type=float, default=1e-4)
+    parser.add_argument("--ema-decay", type=float, default=0.999)
+    parser.add_argument("--grad-clip", type=float, default=1.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--save-every", type=int, default=500, help="checkpoint period in steps")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--resume", action="store_true", help="continue from OUTPUT/train_state")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.add_argument("--scale", type=float, default=4.0, help="λ of c(γ) (default 4)")
+    parser.add_argument("--alpha", type=float, default=0.8, help="truncation onset α (default 0.8)")
+
+
+def _train_config(args: argparse.Namespace) -> TrainConfig:
+    return TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        warmup_steps=args.warmup_steps,
+        weight_decay=args.weight_decay,
+        ema_decay=args.ema_decay,
+        grad_clip=args.grad_clip,
+        seed=args.seed,
+        save_every=args.save_every,
+        device=args.device,
+        progress=not args.no_progress,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="geco", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    train = sub.add_parser("train", help="train a GeCO (or rectified-flow) policy on a dataset")
+    _train_arguments(train)
+    train.add_argument("--network", choices=sorted(NETWORK_DEFAULTS), default="mlp")
+    train.add_argument(
+        "--network-config",
+        default="{}",
+        help="JSON overrides of the network config, e.g. '{\"hidden_dim\": 256}'",
+    )
+    train.add_argument("--objective", choices=["geco", "rf"], default="geco")
+    train.add_argument("--horizon", type=int, default=16, help="T_a, actions per chunk")
+    train.add_argument("--steps-per-call", type=int, default=8, help="actions executed per call")
+    train.add_argument("--embed-dim", type=int, default=128, help="condition token width E")
+    train.add_argument("--prompt-dropout", type=float, default=0.1)
+    train.add_argument("--name", default="geco-policy", help="model name in config.json")
+
+    finetune = sub.add_parser(
+        "finetune", help="plug-and-play: turn a rectified-flow checkpoint into a GeCO field"
+    )
+    finetune.add_argument("--from", dest="source", required=True, help="rectified-flow checkpoint")
+    _train_arguments(finetune)
+
+    calibrate = sub.add_parser(
+        "calibrate", help="set OOD thresholds from held-out in-distribution episodes"
+    )
+    calibrate.add_argument("checkpoint")
+    calibrate.add_argument("--data", required=True, help="held-out in-distribution dataset")
+    calibrate.add_argument("--quantile", type=float, default=0.9, help="ID quantile (default 0.9)")
+    calibrate.add_argument("--max-calls", type=int, default=512)
+    calibrate.add_argument("--seed", type=int, default=0)
+
+    infer = sub.add_parser("infer", help="plan on observations drawn from a dataset and report")
+    infer.add_argument("checkpoint")
+    infer.add_argument("--data", required=True, help="dataset to draw observations from")
+    infer.add_argument("--calls", type=int, default=16)
+    infer.add_argument("--max-steps", type=int, default=None, help="K_max override")
+    infer.add_argument("--tolerance", type=float, default=None, help="τ override")
+    infer.add_argument("--seed", type=int, default=0)
+
+    toy = sub.add_parser("toy-data", help="write the toy multimodal dataset (for demos, tests)")
+    toy.add_argument("--output", required=True)
+    toy.add_argument("--episodes-per-label", type=int, default=64)
+    toy.add_argument("--prompt", action="store_true", help="add a prompt feature")
+    toy.add_argument("--image", action="store_true", help="add a 16x16 image feature")
+    toy.add_argument("--seed", type=int, default=0)
+    return parser
+
+
+def _run_train(args: argparse.Namespace) -> None:
+    from geco.recipe import config_for_dataset
+    from geco.training import Trainer
+
+    dataset = EpisodeDataset(args.data)
+    objective = ObjectiveConfig(kind=args.objective, scale=args.scale, alpha=args.alpha)
+    overrides = json.loads(args.network_config)
+    if not isinstance(overrides, dict):
+        raise ValueError("--network-config must be a JSON object")
+    network = NETWORK_DEFAULTS[args.network](time_conditioning=args.objective == "rf", **overrides)
+    cfg = config_for_dataset(
+        dataset,
+        network=network,
+        objective=objective,
+        encoder=EncoderConfig(embed_dim=args.embed_dim, prompt_dropout=args.prompt_dropout),
+        horizon=args.horizon,
+        steps_per_call=args.steps_per_call,
+        name=args.name,
+    )
+    out = Trainer(cfg, _train_config(args), dataset, args.output).run(resume=args.resume)
+    print(f"checkpoint written to {out}")
+
+
+def _run_finetune(args: argparse.Namespace) -> None:
+    from geco.finetune import finetune
+
+    dataset = EpisodeDataset(args.data)
+    out = finetune(
+        args.source, dataset, args.output, _train_config(args), args.scale, args.alpha, args.resume
+    )
+    print(f"GeCO checkpoint written to {out}")
+
+
+def _run_calibrate(args: argparse.Namespace) -> None:
+    from geco.calibration import calibrate_checkpoint
+
+    summary = calibrate_checkpoint(
+        args.checkpoint, EpisodeDataset(args.data), args.quantile, args.max_calls, seed=args.seed
+    )
+    print(json.dumps(summary, indent=2))
+
+
+def _run_infer(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from geco.calibration import dataset_requests
+    from geco.policy import GeCOPolicy
+
+    policy = GeCOPolicy.from_checkpoint(args.checkpoint)
+    requests = [
+        replace(r, max_steps=args.max_steps, tolerance=args.tolerance)
+        for r in dataset_requests(EpisodeDataset(args.data), args.calls, args.seed)
+    ]
+    outputs = policy.infer(requests)
+    print(f"{'call':>4} {'nfe':>4} {'converged':>9} {'ood_score':>9} {'ood':>5}  first action")
+    for i, out in enumerate(outputs):
+        first = np.array2string(out.actions[0], precision=3, suppress_small=True)
+        flags = f"{out.converged!s:>9} {out.ood_score:>9.3f} {out.ood!s:>5}"
+        print(f"{i:>4} {out.nfe:>4} {flags}  {first}")
+    nfe = np.array([o.nfe for o in outputs])
+    print(f"mean NFE {nfe.mean():.2f} (K_max {args.max_steps or policy.cfg.sampler.max_steps})")
+
+
+def _run_toy(args: argparse.Namespace) -> None:
+    from geco.toy import make_toy_dataset
+
+    out = make_toy_dataset(
+        args.output,
+        episodes_per_label=args.episodes_per_label,
+        with_prompt=args.prompt,
+        with_image=args.image,
+        seed=args.seed,
+    )
+    print(f"toy dataset written to {out}")
+
+
+COMMANDS = {
+    "train": _run_train,
+    "finetune": _run_finetune,
+    "calibrate": _run_calibrate,
+    "infer": _run_infer,
+    "toy-data": _run_toy,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        COMMANDS[args.command](args)
+    except (GeCOError, ValueError, ValidationError) as exc:
+        print(f"geco {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

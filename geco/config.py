@@ -1,0 +1,306 @@
+"""Typed, validated checkpoint configuration (the schema of a checkpoint's ``config.json``).
+
+Every model field the network, objective, sampler, observation and action contracts need lives
+here, so a checkpoint folder is self-describing. Unknown fields are refused (a typo must not be
+silently ignored), and cross-field rules raise errors that quote the offending value.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+FORMAT_NAME = "geco-checkpoint"
+FORMAT_VERSION = 1
+
+#: The appendix schedule of the paper: η₁=0.1, η₂..₄=0.05, η₅..₁₆=0.02, η₁₇..₃₀=0.01.
+PAPER_STEP_SIZES: tuple[float, ...] = (0.1,) + (0.05,) * 3 + (0.02,) * 12 + (0.01,) * 14
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --- networks ---------------------------------------------------------------------------------
+
+
+class _NetworkBase(_Strict):
+    time_conditioning: bool = Field(
+        False,
+        description="Whether the network takes a time input t in [0, 1]. GeCO fields have "
+        "none; the rectified-flow baseline and the plug-and-play path (t fixed at 0) do.",
+    )
+    dropout: float = Field(0.0, ge=0.0, lt=1.0)
+
+
+class MLPConfig(_NetworkBase):
+    """Flattened action chunk + condition tokens through residual MLP blocks (CPU default)."""
+
+    kind: Literal["mlp"] = "mlp"
+    hidden_dim: int = Field(512, gt=0)
+    depth: int = Field(3, gt=0, description="Number of residual blocks.")
+
+
+class UNet1dConfig(_NetworkBase):
+    """Temporal convolution over the chunk with FiLM conditioning (diffusion-policy style)."""
+
+    kind: Literal["unet1d"] = "unet1d"
+    channels: tuple[int, ...] = Field((64, 128), min_length=1)
+    kernel_size: int = Field(3, gt=0)
+
+    @field_validator("kernel_size")
+    @classmethod
+    def _odd_kernel(cls, value: int) -> int:
+        if value % 2 == 0:
+            raise ValueError(f"kernel_size must be odd to keep the chunk length, got {value}")
+        return value
+
+
+class DiT1dConfig(_NetworkBase):
+    """1-D transformer over the chunk with cross-attention to condition tokens (appendix A.2)."""
+
+    kind: Literal["dit1d"] = "dit1d"
+    d_model: int = Field(128, gt=0)
+    n_heads: int = Field(4, gt=0)
+    depth: int = Field(2, gt=0)
+
+    @model_validator(mode="after")
+    def _heads_divide(self) -> DiT1dConfig:
+        if self.d_model % self.n_heads:
+            raise ValueError(
+                f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})"
+            )
+        return self
+
+
+NetworkConfig = Annotated[MLPConfig | UNet1dConfig | DiT1dConfig, Field(discriminator="kind")]
+
+
+# --- observation and action contracts ---------------------------------------------------------
+
+
+class ObservationFeature(_Strict):
+    """One observation key the policy consumes.
+
+    ``state``: float vector ``[dim]``; ``image``: uint8 ``[H, W, 3]`` (openpi's HWC layout);
+    ``prompt``: a string (its shape is ``[]``).
+    """
+
+    key: str = Field(min_length=1)
+    kind: Literal["state", "image", "prompt"]
+    dtype: Literal["float32", "uint8", "string"]
+    shape: tuple[int, ...]
+
+    @model_validator(mode="after")
+    def _kind_matches(self) -> ObservationFeature:
+        expected = {"state": "float32", "image": "uint8", "prompt": "string"}[self.kind]
+        if self.dtype != expected:
+            raise ValueError(f"feature {self.key!r}: kind {self.kind!r} needs dtype {expected!r}")
+        if self.kind == "state" and (len(self.shape) != 1 or self.shape[0] <= 0):
+            raise ValueError(f"feature {self.key!r}: a state needs shape [dim], got {self.shape}")
+        if self.kind == "image" and (
+            len(self.shape) != 3 or self.shape[2] != 3 or min(self.shape) <= 0
+        ):
+            raise ValueError(
+                f"feature {self.key!r}: an image needs shape [H, W, 3], got {self.shape}"
+            )
+        if self.kind == "prompt" and self.shape != ():
+            raise ValueError(f"feature {self.key!r}: a prompt has shape [], got {self.shape}")
+        return self
+
+
+class ObservationSpec(_Strict):
+    features: tuple[ObservationFeature, ...] = Field(min_length=1)
+    prompts: tuple[str, ...] = Field(
+        (), description="Known instructions; index i+1 of the prompt embedding (0 is null)."
+    )
+
+    @model_validator(mode="after")
+    def _unique_keys(self) -> ObservationSpec:
+        keys = [f.key for f in self.features]
+        duplicated = sorted({k for k in keys if keys.count(k) > 1})
+        if duplicated:
+            raise ValueError(f"observation keys must be unique, repeated: {duplicated}")
+        if sum(f.kind == "prompt" for f in self.features) > 1:
+            raise ValueError("at most one prompt feature is supported")
+        return self
+
+    def of_kind(self, kind: str) -> tuple[ObservationFeature, ...]:
+        return tuple(f for f in self.features if f.kind == kind)
+
+
+class ActionSpec(_Strict):
+    key: str = "actions"
+    horizon: int = Field(16, gt=0, description="T_a, actions per predicted chunk.")
+    dim: int = Field(gt=0, description="d_a, the action dimension.")
+    steps_per_call: int = Field(8, gt=0, description="Actions executed before replanning.")
+
+    @model_validator(mode="after")
+    def _steps_fit(self) -> ActionSpec:
+        if self.steps_per_call > self.horizon:
+            raise ValueError(
+                f"steps_per_call ({self.steps_per_call}) cannot exceed horizon ({self.horizon})"
+            )
+        return self
+
+
+class EncoderConfig(_Strict):
+    embed_dim: int = Field(128, gt=0, description="E, the width of every condition token.")
+    image_channels: tuple[int, ...] = Field((32, 64, 128), min_length=1)
+    shared_image_encoder: bool = Field(True, description="One CNN for all views, or one each.")
+    prompt_dropout: float = Field(
+        0.1, ge=0.0, le=1.0, description="Training probability of replacing a prompt by null."
+    )
+
+
+# --- objective, sampler, normalisation, OOD ---------------------------------------------------
+
+
+class ObjectiveConfig(_Strict):
+    """Training objective.
+
+    ``geco``: ``x_γ = γa + (1−γ)ε``, target ``(ε − a)·c(γ)``, with the truncated linear decay
+    ``c = λ`` for ``γ ≤ α`` and ``λ(1−γ)/(1−α)`` above. ``α = 1`` means no truncation.
+    ``rf``: rectified flow, ``x_t = (1−t)a + tε`` (t = 0 is data), target ``ε − a``.
+    """
+
+    kind: Literal["geco", "rf"] = "geco"
+    scale: float = Field(4.0, gt=0, description="λ of c(γ).")
+    alpha: float = Field(
+        0.8,
+        ge=0.0,
+        le=1.0,
+        description="Truncation onset α. The paper's appendix states 0.1 while its ablation "
+        "finds 0.8 best; 0.8 is the default, 1.0 reproduces the no-truncation failure.",
+    )
+    fixed_time: float | None = Field(
+        None,
+        ge=0.0,
+        le=1.0,
+        description="For a GeCO field on a time-conditioned backbone (plug-and-play): the time "
+        "value fed to the network, 0 being the clean-action end of rectified flow.",
+    )
+
+
+class SamplerConfig(_Strict):
+    step_sizes: tuple[float, ...] = Field(PAPER_STEP_SIZES, min_length=1)
+    max_steps: int = Field(30, gt=0, description="K_max: the NFE budget per planning call.")
+    tolerance: float = Field(0.4, ge=0.0, description="τ: stop when ‖f‖₂ < τ.")
+    rf_steps: int = Field(10, gt=0, description="Euler steps of the rectified-flow sampler.")
+    rf_proxy_time: float = Field(
+        1.0, ge=0.0, le=1.0, description="t of the flow-matching-loss OOD proxy (paper: 1)."
+    )
+
+    @field_validator("step_sizes")
+    @classmethod
+    def _positive(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        bad = [v for v in value if not v > 0]
+        if bad:
+            raise ValueError(f"step sizes must be positive, got {bad}")
+        return value
+
+
+class StateStats(_Strict):
+    mean: tuple[float, ...]
+    std: tuple[float, ...]
+
+    @model_validator(mode="after")
+    def _same_length(self) -> StateStats:
+        if len(self.mean) != len(self.std):
+            raise ValueError(f"mean has {len(self.mean)} entries but std has {len(self.std)}")
+        if any(s <= 0 for s in self.std):
+            raise ValueError("std entries must be positive")
+        return self
+
+
+class NormalizationConfig(_Strict):
+    """Dataset statistics: actions map [min, max] → [−1, 1]; states are standardised."""
+
+    action_min: tuple[float, ...]
+    action_max: tuple[float, ...]
+    state: dict[str, StateStats] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> NormalizationConfig:
+        if len(self.action_min) != len(self.action_max):
+            raise ValueError("action_min and action_max differ in length")
+        if any(lo > hi for lo, hi in zip(self.action_min, self.action_max, strict=True)):
+            raise ValueError("action_min exceeds action_max somewhere")
+        return self
+
+
+class MovingAverageFilter(_Strict):
+    window: int = Field(5, gt=0)
+    threshold: float | None = Field(None, description="τ_ma; None until calibrated.")
+
+
+class LeakyBucketFilter(_Strict):
+    tau: float = Field(0.5, ge=0.0, description="Residual level that starts filling the bucket.")
+    leak: float = Field(0.0, ge=0.0, le=1.0, description="λ, the leak per step.")
+    capacity: float | None = Field(None, description="B; None until calibrated.")
+
+
+class OODConfig(_Strict):
+    detector: Literal["score", "moving_average", "leaky_bucket"] = Field(
+        "score", description="Which signal sets the served `ood` flag."
+    )
+    score_threshold: float | None = Field(None, description="τ_OOD on ‖f(â, s)‖₂.")
+    moving_average: MovingAverageFilter = MovingAverageFilter()
+    leaky_bucket: LeakyBucketFilter = LeakyBucketFilter()
+    calibration: dict[str, float | int | str] = Field(
+        default_factory=dict, description="Provenance of the thresholds (data, quantile, n)."
+    )
+
+
+class GeCOConfig(_Strict):
+    """The whole of a checkpoint's ``config.json``."""
+
+    format: Literal["geco-checkpoint"] = FORMAT_NAME
+    format_version: int = FORMAT_VERSION
+    name: str = "geco-policy"
+    version: str = "1"
+    network: NetworkConfig
+    encoder: EncoderConfig = EncoderConfig()
+    objective: ObjectiveConfig = ObjectiveConfig()
+    sampler: SamplerConfig = SamplerConfig()
+    observation: ObservationSpec
+    action: ActionSpec
+    normalization: NormalizationConfig
+    ood: OODConfig = OODConfig()
+    provenance: dict[str, str | int | float] = Field(default_factory=dict)
+
+    @field_validator("format_version")
+    @classmethod
+    def _known_version(cls, value: int) -> int:
+        if value != FORMAT_VERSION:
+            raise ValueError(
+                f"format_version {value} is not supported by this release "
+                f"(it reads version {FORMAT_VERSION})"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self) -> GeCOConfig:
+        n = self.normalization
+        if len(n.action_min) != self.action.dim:
+            raise ValueError(
+                f"normalization has {len(n.action_min)} action entries, action.dim is "
+                f"{self.action.dim}"
+            )
+        for feature in self.observation.of_kind("state"):
+            stats = n.state.get(feature.key)
+            if stats is None:
+                raise ValueError(f"normalization.state lacks statistics for {feature.key!r}")
+            if len(stats.mean) != feature.shape[0]:
+                raise ValueError(
+                    f"normalization.state[{feature.key!r}] has {len(stats.mean)} entries, the "
+                    f"feature has shape {list(feature.shape)}"
+                )
+        needs_time = self.objective.kind == "rf" or self.objective.fixed_time is not None
+        if needs_time != self.network.time_conditioning:
+            raise ValueError(
+                f"objective {self.objective.kind!r} with fixed_time={self.objective.fixed_time} "
+                f"needs network.time_conditioning={needs_time}"
+            )
+        return self

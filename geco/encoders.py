@@ -1,0 +1,128 @@
+"""Observation encoders: state vectors, camera images and the prompt → condition tokens.
+
+Each observation feature becomes one token of width E, so the condition is ``[B, N, E]`` with
+N the number of features, in the order the observation spec lists them. The condition is
+computed once per planning call and reused by every optimisation step.
+"""
+
+from __future__ import annotations
+
+from math import gcd
+
+import torch
+from torch import Tensor, nn
+
+from geco.config import EncoderConfig, ObservationFeature, ObservationSpec
+
+#: Index of the null prompt: unknown or dropped instructions map here (known ones are i + 1).
+NULL_PROMPT = 0
+
+
+class StateEncoder(nn.Module):
+    """Standardised state ``[B, S]`` → token ``[B, E]``."""
+
+    def __init__(self, state_dim: int, embed_dim: int) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(state_dim, embed_dim), nn.SiLU(), nn.Linear(embed_dim, embed_dim)
+        )
+
+    def forward(self, state: Tensor) -> Tensor:
+        return self.net(state)
+
+
+class ImageEncoder(nn.Module):
+    """A small CNN trained from scratch: image ``[B, 3, H, W]`` in [0, 1] → token ``[B, E]``."""
+
+    def __init__(self, channels: tuple[int, ...], embed_dim: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        previous = 3
+        for width in channels:
+            layers += [
+                nn.Conv2d(previous, width, kernel_size=3, stride=2, padding=1),
+                nn.GroupNorm(gcd(8, width), width),
+                nn.SiLU(),
+            ]
+            previous = width
+        self.features = nn.Sequential(*layers)
+        self.project = nn.Linear(previous, embed_dim)
+
+    def forward(self, image: Tensor) -> Tensor:
+        h = self.features(image * 2.0 - 1.0)  # [B, C, H', W']
+        return self.project(h.mean(dim=(2, 3)))  # global average pool → [B, E]
+
+
+class PromptEncoder(nn.Module):
+    """Learned embedding per known instruction, plus a null token (index 0).
+
+    During training a prompt is replaced by null with probability ``dropout``, so the null token
+    learns the prompt-marginal behaviour and an unknown instruction at inference maps to it
+    instead of failing.
+    """
+
+    def __init__(self, num_prompts: int, embed_dim: int, dropout: float) -> None:
+        super().__init__()
+        self.embedding = nn.Embedding(num_prompts + 1, embed_dim)
+        self.dropout = dropout
+
+    def forward(self, index: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        if self.training and self.dropout > 0:
+            drop = torch.rand(index.shape, generator=generator, device=index.device) < self.dropout
+            index = torch.where(drop, torch.full_like(index, NULL_PROMPT), index)
+        return self.embedding(index)
+
+
+class ObservationEncoder(nn.Module):
+    """Encodes a prepared observation batch into condition tokens ``[B, N, E]``.
+
+    The batch maps each feature key to a tensor: states ``[B, S]`` float (already
+    standardised), images ``[B, H, W, 3]`` uint8, the prompt ``[B]`` long indices.
+    """
+
+    def __init__(self, spec: ObservationSpec, cfg: EncoderConfig) -> None:
+        super().__init__()
+        self.spec = spec
+        self.embed_dim = cfg.embed_dim
+        self.states = nn.ModuleDict()
+        self.images = nn.ModuleDict()
+        self.prompt: PromptEncoder | None = None
+        image_keys = [f.key for f in spec.of_kind("image")]
+        shared = ImageEncoder(cfg.image_channels, cfg.embed_dim) if image_keys else None
+        for feature in spec.features:
+            name = _module_name(feature)
+            if feature.kind == "state":
+                self.states[name] = StateEncoder(feature.shape[0], cfg.embed_dim)
+            elif feature.kind == "image":
+                if cfg.shared_image_encoder:
+                    self.images[name] = shared
+                else:
+                    self.images[name] = ImageEncoder(cfg.image_channels, cfg.embed_dim)
+            else:
+                self.prompt = PromptEncoder(len(spec.prompts), cfg.embed_dim, cfg.prompt_dropout)
+        # A learned per-feature embedding tells a shared image encoder's views apart.
+        self.feature_embedding = nn.Parameter(torch.zeros(len(spec.features), cfg.embed_dim))
+
+    @property
+    def num_tokens(self) -> int:
+        return len(self.spec.features)
+
+    def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+        tokens = []
+        for feature in self.spec.features:
+            value = batch[feature.key]
+            name = _module_name(feature)
+            if feature.kind == "state":
+                tokens.append(self.states[name](value))
+            elif feature.kind == "image":
+                image = value.permute(0, 3, 1, 2).float() / 255.0  # [B, H, W, 3] → [B, 3, H, W]
+                tokens.append(self.images[name](image))
+            else:
+                assert self.prompt is not None  # the spec has a prompt feature
+                tokens.append(self.prompt(value, generator))
+        return torch.stack(tokens, dim=1) + self.feature_embedding  # [B, N, E]
+
+
+def _module_name(feature: ObservationFeature) -> str:
+    # ModuleDict keys may not contain dots; observation keys such as "observation/state" may.
+    return feature.key.replace(".", "_")

@@ -1,0 +1,48 @@
+"""The MLP field: flattened chunk and condition through residual blocks (the CPU default)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from geco.config import MLPConfig
+from geco.networks.common import FieldNetwork, SinusoidalTimeEmbedding
+
+
+class _ResidualBlock(nn.Module):
+    def __init__(self, dim: int, dropout: float) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.LayerNorm(dim),
+            nn.Linear(dim, dim),
+            nn.SiLU(),
+            nn.Dropout(dropout),
+            nn.Linear(dim, dim),
+        )
+
+    def forward(self, h: Tensor) -> Tensor:
+        return h + self.net(h)
+
+
+class MLPField(FieldNetwork):
+    def __init__(
+        self, cfg: MLPConfig, horizon: int, action_dim: int, cond_tokens: int, cond_dim: int
+    ) -> None:
+        super().__init__(horizon, action_dim, cfg.time_conditioning)
+        chunk = horizon * action_dim
+        self.time_embedding = (
+            SinusoidalTimeEmbedding(cfg.hidden_dim) if cfg.time_conditioning else None
+        )
+        self.input = nn.Linear(chunk + cond_tokens * cond_dim, cfg.hidden_dim)
+        self.blocks = nn.Sequential(
+            *[_ResidualBlock(cfg.hidden_dim, cfg.dropout) for _ in range(cfg.depth)]
+        )
+        self.output = nn.Sequential(nn.LayerNorm(cfg.hidden_dim), nn.Linear(cfg.hidden_dim, chunk))
+
+    def forward(self, x: Tensor, cond: Tensor, t: Tensor | None = None) -> Tensor:
+        self._check_time(x, t)
+        b = x.shape[0]
+        h = self.input(torch.cat([x.reshape(b, -1), cond.reshape(b, -1)], dim=-1))  # [B, H]
+        if self.time_embedding is not None:
+            h = h + self.time_embedding(t)
+        return self.output(self.blocks(h)).reshape(b, self.horizon, self.action_dim)

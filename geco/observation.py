@@ -1,0 +1,101 @@
+"""Validate raw observations against a model's spec and turn them into encoder tensors.
+
+Accepts per observation a mapping of key → numpy array (or nested lists) for states and
+images, and a ``str`` for the prompt. Refuses, naming the key: a missing key, a wrong shape,
+a dtype that is not numeric (object, complex, structured, strings where arrays belong),
+non-finite state values, and a prompt that is not a string. Extra keys are ignored, as openpi
+clients send e.g. both wrist and base images to policies that use one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geco.config import ObservationFeature, ObservationSpec
+from geco.encoders import NULL_PROMPT
+from geco.errors import ObservationError
+from geco.normalization import Normalizer
+
+MAX_PROMPT_CHARS = 2048
+
+
+class ObservationPreparer:
+    """``prepare(observations) -> {key: tensor [B, ...]}`` for ``GeCOModel.encode``."""
+
+    def __init__(self, spec: ObservationSpec, normalizer: Normalizer) -> None:
+        self.spec = spec
+        self.normalizer = normalizer
+        self.prompt_index = {p: i + 1 for i, p in enumerate(spec.prompts)}
+
+    def prepare(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Tensor]:
+        if not observations:
+            raise ValueError("no observations")
+        batch: dict[str, Tensor] = {}
+        for feature in self.spec.features:
+            values = [self._value(obs, feature) for obs in observations]
+            if feature.kind == "prompt":
+                batch[feature.key] = torch.tensor(values, dtype=torch.long)
+            elif feature.kind == "state":
+                state = torch.from_numpy(np.stack(values))
+                batch[feature.key] = self.normalizer.normalize_state(feature.key, state)
+            else:
+                batch[feature.key] = torch.from_numpy(np.stack(values))
+        return batch
+
+    def prompt_id(self, prompt: str) -> int:
+        """Known instructions map to their embedding; any other maps to the null token."""
+        return self.prompt_index.get(prompt.strip(), NULL_PROMPT)
+
+    def _value(self, obs: Mapping[str, Any], feature: ObservationFeature) -> Any:
+        if feature.key not in obs:
+            raise ObservationError(feature.key, f"missing (the model needs {_describe(feature)})")
+        value = obs[feature.key]
+        if feature.kind == "prompt":
+            if isinstance(value, bytes):
+                try:
+                    value = value.decode("utf-8")
+                except UnicodeDecodeError as exc:
+                    raise ObservationError(feature.key, "prompt is not valid UTF-8") from exc
+            if not isinstance(value, str):
+                raise ObservationError(
+                    feature.key, f"expected a string, got {type(value).__name__}"
+                )
+            if len(value) > MAX_PROMPT_CHARS:
+                raise ObservationError(
+                    feature.key, f"prompt has {len(value)} characters, at most {MAX_PROMPT_CHARS}"
+                )
+            return self.prompt_id(value)
+        if isinstance(value, str | bytes):
+            raise ObservationError(feature.key, f"expected {_describe(feature)}, got a string")
+        array = np.asarray(value)
+        if array.dtype.kind not in "biuf":
+            raise ObservationError(
+                feature.key, f"expected {_describe(feature)}, got dtype {array.dtype}"
+            )
+        if array.shape != feature.shape:
+            raise ObservationError(
+                feature.key, f"expected shape {list(feature.shape)}, got {list(array.shape)}"
+            )
+        if feature.kind == "state":
+            array = array.astype(np.float32)
+            if not np.isfinite(array).all():
+                raise ObservationError(feature.key, "contains NaN or Inf")
+            return array
+        if array.dtype != np.uint8:
+            if array.dtype.kind == "f" or array.min() < 0 or array.max() > 255:
+                raise ObservationError(
+                    feature.key, f"expected uint8 pixels in [0, 255], got dtype {array.dtype}"
+                )
+            array = array.astype(np.uint8)
+        return np.ascontiguousarray(array)
+
+
+def _describe(feature: ObservationFeature) -> str:
+    if feature.kind == "prompt":
+        return "a string prompt"
+    return f"{feature.dtype} array of shape {list(feature.shape)}"

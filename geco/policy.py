@@ -1,0 +1,161 @@
+"""The policy: a checkpoint behind ``infer(requests)``, in robot units.
+
+It owns normalisation, prompt lookup, seeded initial noise and the choice of sampler; the
+math lives in ``geco.sampler``. The pieces (``encode``, ``initial_noise``, ``optimization``,
+``finish``) are public so a server scheduler can interleave rows of many requests in one
+``GeCOOptimization`` while ``infer`` remains the simple path.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from geco.checkpoint import load_model
+from geco.config import GeCOConfig
+from geco.model import GeCOModel
+from geco.normalization import Normalizer
+from geco.observation import ObservationPreparer
+from geco.ood import OODSignals, is_ood, ood_signals
+from geco.sampler import GeCOOptimization, RowResult, fm_loss_proxy, rf_euler_sample
+
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class InferenceRequest:
+    """One planning call. ``None`` parameters take the checkpoint's sampler defaults."""
+
+    observation: Mapping[str, Any]
+    max_steps: int | None = None
+    tolerance: float | None = None
+    seed: int | None = None
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    actions: np.ndarray  # [T_a, d_a] float32, robot units
+    nfe: int  # field evaluations this call's sampling used
+    converged: bool  # ‖f‖ fell below τ (always False for rectified flow: it has no such test)
+    ood_score: float  # GeCO: ‖f(â, s)‖₂; rectified flow: the flow-matching-loss proxy
+    ood: bool
+    seed: int
+    residual_norms: tuple[float, ...] = field(default=())
+    signals: OODSignals | None = None
+
+
+class GeCOPolicy:
+    def __init__(self, cfg: GeCOConfig, model: GeCOModel, device: str | torch.device = "cpu"):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.normalizer = Normalizer(cfg.normalization)
+        self.preparer = ObservationPreparer(cfg.observation, self.normalizer)
+        self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
+
+    @classmethod
+    def from_checkpoint(
+        cls, path: str | os.PathLike[str], device: str | torch.device = "cpu"
+    ) -> GeCOPolicy:
+        cfg, model = load_model(path, device)
+        return cls(cfg, model, device)
+
+    # --- pieces ---------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def encode(self, observations: Sequence[Mapping[str, Any]]) -> Tensor:
+        """Validate and encode: the condition ``[B, N, E]``, once per planning call."""
+        batch = self.preparer.prepare(observations)
+        return self.model.encode({k: v.to(self.device) for k, v in batch.items()})
+
+    def initial_noise(self, seed: int) -> Tensor:
+        """a⁽⁰⁾ ~ N(0, I) ``[T_a, d_a]`` from the request's own seed, drawn on the CPU so the
+        same seed gives the same actions on any device and in any batch."""
+        generator = torch.Generator().manual_seed(seed)
+        shape = (self.cfg.action.horizon, self.cfg.action.dim)
+        return torch.randn(shape, generator=generator).to(self.device)
+
+    def optimization(self) -> GeCOOptimization:
+        return GeCOOptimization(self.model.geco_field, self.cfg.sampler.step_sizes)
+
+    def resolve(self, request: InferenceRequest) -> tuple[int, float, int]:
+        """(K_max, τ, seed) of a request, defaults filled in."""
+        max_steps = (
+            request.max_steps if request.max_steps is not None else self.cfg.sampler.max_steps
+        )
+        tolerance = (
+            request.tolerance if request.tolerance is not None else self.cfg.sampler.tolerance
+        )
+        seed = request.seed if request.seed is not None else secrets.randbelow(MAX_SEED)
+        return max_steps, tolerance, seed
+
+    def finish(self, row: RowResult, seed: int) -> PolicyOutput:
+        signals = ood_signals(row.residual_norms, self.cfg.ood)
+        actions = self.normalizer.unnormalize_actions(row.actions.float())
+        return PolicyOutput(
+            actions=actions.cpu().numpy().astype(np.float32),
+            nfe=row.nfe,
+            converged=row.converged,
+            ood_score=signals.score,
+            ood=is_ood(signals, self.cfg.ood),
+            seed=seed,
+            residual_norms=row.residual_norms,
+            signals=signals,
+        )
+
+    # --- the simple path -----------------------------------------------------------------
+
+    @torch.inference_mode()
+    def infer(self, requests: Sequence[InferenceRequest]) -> list[PolicyOutput]:
+        """Plan for a batch of requests; rows keep their own K_max, τ and seed."""
+        cond = self.encode([r.observation for r in requests])
+        resolved = [self.resolve(r) for r in requests]
+        x0 = torch.stack([self.initial_noise(seed) for _, _, seed in resolved])
+        if self.cfg.objective.kind == "rf":
+            return self._infer_rf(x0, cond, requests, [seed for *_, seed in resolved])
+        opt = self.optimization()
+        opt.join(
+            range(len(requests)), x0, cond, [k for k, _, _ in resolved], [t for _, t, _ in resolved]
+        )
+        rows: list[RowResult] = []
+        while opt.active:
+            rows += opt.step()
+        self.rows_evaluated += opt.rows_evaluated
+        rows.sort(key=lambda r: r.row_id)
+        return [self.finish(row, resolved[row.row_id][2]) for row in rows]
+
+    def _infer_rf(
+        self, x0: Tensor, cond: Tensor, requests: Sequence[InferenceRequest], seeds: list[int]
+    ) -> list[PolicyOutput]:
+        # Rectified flow integrates a fixed schedule: every row of the batch takes the same N,
+        # so rows asking for different step counts are sampled in groups.
+        outputs: dict[int, PolicyOutput] = {}
+        steps = [r.max_steps or self.cfg.sampler.rf_steps for r in requests]
+        for n in sorted(set(steps)):
+            index = [i for i, s in enumerate(steps) if s == n]
+            sel = torch.tensor(index, device=self.device)
+            actions = rf_euler_sample(self.model.rf_field, x0[sel], cond[sel], n)
+            self.rows_evaluated += n * len(index)
+            proxy_noise = torch.stack([self.initial_noise(seeds[i] ^ 0x5EED) for i in index])
+            proxy = fm_loss_proxy(
+                self.model.rf_field, actions, cond[sel], proxy_noise, self.cfg.sampler.rf_proxy_time
+            ).tolist()
+            robot = self.normalizer.unnormalize_actions(actions).cpu().numpy().astype(np.float32)
+            threshold = self.cfg.ood.score_threshold
+            for j, i in enumerate(index):
+                outputs[i] = PolicyOutput(
+                    actions=robot[j],
+                    nfe=n,
+                    converged=False,
+                    ood_score=float(proxy[j]),
+                    ood=threshold is not None and proxy[j] > threshold,
+                    seed=seeds[i],
+                )
+        return [outputs[i] for i in range(len(requests))]
