@@ -151,6 +151,10 @@ def _check_tensors(
                 f"tensor {key!r} has shape {list(found[key].shape)}, the config's network "
                 f"needs {list(tensor.shape)}",
             )
+        if found[key].dtype != tensor.dtype:
+            raise CheckpointError(
+                file, f"tensor {key!r} has dtype {found[key].dtype}, expected {tensor.dtype}"
+            )
         if found[key].is_floating_point() and not torch.isfinite(found[key]).all():
             raise CheckpointError(file, f"tensor {key!r} contains NaN or Inf")
 

@@ -109,10 +109,15 @@ def _run_train(args: argparse.Namespace) -> None:
 
     dataset = EpisodeDataset(args.data)
     objective = ObjectiveConfig(kind=args.objective, scale=args.scale, alpha=args.alpha)
-    overrides = json.loads(args.network_config)
+    try:
+        overrides = json.loads(args.network_config)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"--network-config is not valid JSON ({exc})") from exc
     if not isinstance(overrides, dict):
         raise ValueError("--network-config must be a JSON object")
-    network = NETWORK_DEFAULTS[args.network](time_conditioning=args.objective == "rf", **overrides)
+    # An explicit time_conditioning override is validated against the objective by the config.
+    fields = {"time_conditioning": args.objective == "rf"} | overrides
+    network = NETWORK_DEFAULTS[args.network].model_validate(fields)
     cfg = config_for_dataset(
         dataset,
         network=network,

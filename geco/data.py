@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -37,8 +37,8 @@ DATA_FILE = "data.safetensors"
 class DatasetMeta(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    format: str = "geco-dataset"
-    format_version: int = 1
+    format: Literal["geco-dataset"] = "geco-dataset"
+    format_version: Literal[1] = 1
     features: tuple[ObservationFeature, ...]
     action_dim: int
     prompts: tuple[str, ...] = ()
@@ -65,26 +65,37 @@ class DatasetWriter:
     def add_episode(
         self, observations: Mapping[str, np.ndarray | str], actions: np.ndarray
     ) -> None:
-        """``observations[key]`` is ``[L, ...]`` per step, or one string for the prompt."""
+        """``observations[key]`` is ``[L, ...]`` per step, or one string for the prompt.
+
+        Everything is checked before anything is kept, so a refused episode leaves no trace.
+        """
         actions = np.asarray(actions, dtype=np.float32)
-        length = actions.shape[0]
+        length = actions.shape[0] if actions.ndim else 0
         if actions.shape != (length, self.action_dim) or length == 0:
             raise ValueError(f"actions must be [L>0, {self.action_dim}], got {actions.shape}")
+        columns: dict[str, np.ndarray | str] = {}
         for feature in self.features:
+            if feature.key not in observations:
+                raise ValueError(f"{feature.key}: missing from the episode's observations")
             value = observations[feature.key]
             if feature.kind == "prompt":
-                assert isinstance(value, str)
-                if value not in self.prompts:
-                    self.prompts.append(value)
-                column = np.full(length, self.prompts.index(value), dtype=np.int64)
-            else:
-                dtype = np.float32 if feature.kind == "state" else np.uint8
-                column = np.asarray(value, dtype=dtype)
-                if column.shape != (length, *feature.shape):
-                    raise ValueError(
-                        f"{feature.key}: expected {[length, *feature.shape]}, got {column.shape}"
-                    )
-            self._columns[feature.key].append(column)
+                if not isinstance(value, str):
+                    raise ValueError(f"{feature.key}: expected one string per episode")
+                columns[feature.key] = value
+                continue
+            dtype = np.float32 if feature.kind == "state" else np.uint8
+            column = np.asarray(value, dtype=dtype)
+            if column.shape != (length, *feature.shape):
+                raise ValueError(
+                    f"{feature.key}: expected {[length, *feature.shape]}, got {column.shape}"
+                )
+            columns[feature.key] = column
+        for key, column in columns.items():
+            if isinstance(column, str):
+                if column not in self.prompts:
+                    self.prompts.append(column)
+                column = np.full(length, self.prompts.index(column), dtype=np.int64)
+            self._columns[key].append(column)
         self._actions.append(actions)
         self._ends.append((self._ends[-1] if self._ends else 0) + length)
 
@@ -128,9 +139,14 @@ class EpisodeDataset:
         except (SafetensorError, OSError) as exc:
             raise DatasetError(data_file, f"unreadable ({exc})") from exc
         self.path = folder
+        for name in ("actions", "episode_ends"):
+            if name not in arrays:
+                raise DatasetError(data_file, f"lacks the tensor {name!r}")
         self.actions = torch.from_numpy(arrays["actions"])  # [N, D]
         ends = torch.from_numpy(arrays["episode_ends"])  # [E]
         n = self.actions.shape[0]
+        if ends.numel() == 0 or n == 0:
+            raise DatasetError(data_file, "holds no episodes")
         if ends.numel() != self.meta.num_episodes or int(ends[-1]) != n:
             raise DatasetError(data_file, "episode_ends does not match actions / dataset.json")
         starts = torch.cat([torch.zeros(1, dtype=torch.long), ends[:-1]])

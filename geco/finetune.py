@@ -17,10 +17,13 @@ from geco.errors import CheckpointError
 from geco.training import TrainConfig, Trainer
 
 
-def plug_and_play_config(rf: GeCOConfig, scale: float = 4.0, alpha: float = 0.8) -> GeCOConfig:
+def plug_and_play_config(
+    rf: GeCOConfig, scale: float = 4.0, alpha: float = 0.8, source: object = None
+) -> GeCOConfig:
     if rf.objective.kind != "rf" or not rf.network.time_conditioning:
         raise CheckpointError(
-            rf.name, f"plug-and-play needs a rectified-flow checkpoint, got {rf.objective.kind!r}"
+            source or rf.name,
+            f"plug-and-play needs a rectified-flow checkpoint, got objective {rf.objective.kind!r}",
         )
     return rf.model_copy(
         update={
@@ -42,6 +45,6 @@ def finetune(
     resume: bool = False,
 ) -> Path:
     rf_cfg, rf_model = load_model(rf_checkpoint)
-    cfg = plug_and_play_config(rf_cfg, scale, alpha)
+    cfg = plug_and_play_config(rf_cfg, scale, alpha, source=rf_checkpoint)
     trainer = Trainer(cfg, train, dataset, output, init_weights=rf_model.state_dict())
     return trainer.run(resume=resume)

@@ -9,7 +9,7 @@ from geco.errors import ObservationError
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco.recipe import config_for_dataset
 from geco.toy import IMAGE_KEY, PROMPT_KEY, STATE_KEY, label_image, label_state, make_toy_dataset
-from geco.training import Trainer, TrainConfig
+from geco.training import TrainConfig, Trainer
 
 
 @pytest.fixture(scope="module")

@@ -152,3 +152,16 @@ def test_residual_norms_and_score_are_consistent(geco_policy):
     if out.converged:
         assert out.ood_score < geco_policy.cfg.sampler.tolerance
     assert torch.get_num_threads() >= 1
+
+
+def test_condition_is_encoded_once_per_planning_call(geco_policy):
+    encodes = []
+    hook = geco_policy.model.encoder.register_forward_hook(
+        lambda module, args, output: encodes.append(output.shape[0])
+    )
+    try:
+        outs = _plan(geco_policy, [label_state(i % LABELS, LABELS) for i in range(5)])
+    finally:
+        hook.remove()
+    assert encodes == [5]
+    assert max(o.nfe for o in outs) > 1  # while the field ran several steps

@@ -62,10 +62,12 @@ def main() -> None:
             cfg = config_for_dataset(dataset, network=network, horizon=16, steps_per_call=8)
             train = TrainConfig(steps=args.steps + 3, batch_size=args.batch_size, progress=False)
             trainer = Trainer(cfg, train, dataset, Path(tmp) / "ckpt")
-            for step in range(3):  # warm-up
+            for step in range(1 if getattr(network, "depth", 0) >= 12 else 3):  # warm-up
                 trainer.train_step(step)
             times = []
-            for step in range(3, 3 + args.steps):
+            paper_scale = getattr(network, "depth", 0) >= 12  # seconds per step on 2 cores
+            timed = min(args.steps, 3) if paper_scale else args.steps
+            for step in range(3, 3 + timed):
                 start = time.perf_counter()
                 trainer.train_step(step)
                 times.append((time.perf_counter() - start) * 1e3)
