@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/demo
 
-.PHONY: setup lint test run clean
+.PHONY: setup lint test run toy-model clean
 
 setup: $(VENV)/.installed
 
@@ -14,6 +14,9 @@ $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
 	$(PY) -m pip install --quiet -e ./client -e '.[test]'
+	# The stock openpi client, as the interop tests' peer. It pins numpy<2, so it goes in
+	# without its dependencies (what it imports, msgpack and websockets, we already have).
+	$(PY) -m pip install --quiet --no-deps openpi-client==0.1.2
 	touch $@
 
 lint: setup
@@ -22,16 +25,24 @@ lint: setup
 test: lint
 	$(PY) -m pytest -q
 
-# The main job until the server lands: make a toy dataset, train a GeCO policy on it,
-# calibrate its OOD thresholds on held-out episodes and plan with it.
+# The main job: serve every checkpoint under models/ (HTTP + WebSocket on 127.0.0.1:8000).
 run: setup
-	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/data --seed 0
-	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/heldout --episodes-per-label 16 --seed 1
-	$(VENV)/bin/geco train --data $(RUN_DIR)/data --output $(RUN_DIR)/checkpoint --horizon 8 \
-		--steps-per-call 4 --steps 1500 --lr 1e-3 --ema-decay 0.99 --embed-dim 32 \
-		--network-config '{"hidden_dim": 128, "depth": 2}'
-	$(VENV)/bin/geco calibrate $(RUN_DIR)/checkpoint --data $(RUN_DIR)/heldout
-	$(VENV)/bin/geco infer $(RUN_DIR)/checkpoint --data $(RUN_DIR)/heldout --calls 12
+	$(VENV)/bin/geco serve --model-repository models
+
+# Rebuild the bundled toy checkpoint models/toy-multimodal from scratch (about a minute).
+toy-model: setup
+	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/data --prompt --seed 0
+	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/heldout --prompt --episodes-per-label 16 --seed 1
+	$(VENV)/bin/geco train --data $(RUN_DIR)/data --output $(RUN_DIR)/toy-multimodal \
+		--name toy-multimodal --horizon 8 --steps-per-call 4 --steps 1500 --lr 1e-3 \
+		--ema-decay 0.99 --embed-dim 32 --network-config '{"hidden_dim": 128, "depth": 2}'
+	$(VENV)/bin/geco calibrate $(RUN_DIR)/toy-multimodal --data $(RUN_DIR)/heldout
+	$(VENV)/bin/geco infer $(RUN_DIR)/toy-multimodal --data $(RUN_DIR)/heldout --calls 8
+	rm -rf models/toy-multimodal && mkdir -p models/toy-multimodal
+	cp $(RUN_DIR)/toy-multimodal/config.json $(RUN_DIR)/toy-multimodal/model.safetensors \
+		$(RUN_DIR)/toy-multimodal/README.md models/toy-multimodal/
+	printf '\n## Rebuild\n\n`make toy-model` (toy data seeds 0 and 1, training seed 0).\n' \
+		>> models/toy-multimodal/README.md
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

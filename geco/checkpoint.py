@@ -46,6 +46,7 @@ def save_checkpoint(
         # Keep anything else already in the folder (e.g. train_state/) and swap our files in.
         target.mkdir(exist_ok=True)
         for name in (CONFIG_FILE, WEIGHTS_FILE, CARD_FILE):
+            (staging / name).chmod(0o644)  # readable by a server running as another user
             os.replace(staging / name, target / name)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -94,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     infer.add_argument("--tolerance", type=float, default=None, help="τ override")
     infer.add_argument("--seed", type=int, default=0)
 
+    serve = sub.add_parser(
+        "serve", help="serve the checkpoints of a model repository (HTTP + WebSocket on 8000)"
+    )
+    from geco_server.settings import add_arguments
+
+    add_arguments(serve)
+
     toy = sub.add_parser("toy-data", help="write the toy multimodal dataset (for demos, tests)")
     toy.add_argument("--output", required=True)
     toy.add_argument("--episodes-per-label", type=int, default=64)
@@ -184,7 +191,17 @@ def _run_toy(args: argparse.Namespace) -> None:
     print(f"toy dataset written to {out}")
 
 
+def _run_serve(args: argparse.Namespace) -> None:
+    from geco_server.main import run
+    from geco_server.settings import settings_from
+
+    code = run(settings_from(args))
+    if code:
+        raise SystemExit(code)
+
+
 COMMANDS = {
+    "serve": _run_serve,
     "train": _run_train,
     "finetune": _run_finetune,
     "calibrate": _run_calibrate,

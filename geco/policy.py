@@ -67,13 +67,26 @@ class GeCOPolicy:
         cfg, model = load_model(path, device)
         return cls(cfg, model, device)
 
+    @property
+    def default_max_steps(self) -> int:
+        """K_max for GeCO; the fixed Euler step count N for rectified flow."""
+        if self.cfg.objective.kind == "rf":
+            return self.cfg.sampler.rf_steps
+        return self.cfg.sampler.max_steps
+
     # --- pieces ---------------------------------------------------------------------------
 
+    def prepare(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Tensor]:
+        """Validate raw observations (``ObservationError`` names a bad key) into CPU tensors."""
+        return self.preparer.prepare(observations)
+
     @torch.inference_mode()
-    def encode(self, observations: Sequence[Mapping[str, Any]]) -> Tensor:
-        """Validate and encode: the condition ``[B, N, E]``, once per planning call."""
-        batch = self.preparer.prepare(observations)
+    def encode_prepared(self, batch: Mapping[str, Tensor]) -> Tensor:
+        """The condition ``[B, N, E]`` of prepared observations, once per planning call."""
         return self.model.encode({k: v.to(self.device) for k, v in batch.items()})
+
+    def encode(self, observations: Sequence[Mapping[str, Any]]) -> Tensor:
+        return self.encode_prepared(self.prepare(observations))
 
     def initial_noise(self, seed: int) -> Tensor:
         """a⁽⁰⁾ ~ N(0, I) ``[T_a, d_a]`` from the request's own seed, drawn on the CPU so the
@@ -119,7 +132,8 @@ class GeCOPolicy:
         resolved = [self.resolve(r) for r in requests]
         x0 = torch.stack([self.initial_noise(seed) for _, _, seed in resolved])
         if self.cfg.objective.kind == "rf":
-            return self._infer_rf(x0, cond, requests, [seed for *_, seed in resolved])
+            steps = [r.max_steps or self.default_max_steps for r in requests]
+            return self.sample_rf(x0, cond, steps, [seed for *_, seed in resolved])
         opt = self.optimization()
         opt.join(
             range(len(requests)), x0, cond, [k for k, _, _ in resolved], [t for _, t, _ in resolved]
@@ -131,13 +145,16 @@ class GeCOPolicy:
         rows.sort(key=lambda r: r.row_id)
         return [self.finish(row, resolved[row.row_id][2]) for row in rows]
 
-    def _infer_rf(
-        self, x0: Tensor, cond: Tensor, requests: Sequence[InferenceRequest], seeds: list[int]
+    @torch.inference_mode()
+    def sample_rf(
+        self, x0: Tensor, cond: Tensor, steps: Sequence[int], seeds: Sequence[int]
     ) -> list[PolicyOutput]:
-        # Rectified flow integrates a fixed schedule: every row of the batch takes the same N,
-        # so rows asking for different step counts are sampled in groups.
+        """Rectified-flow baseline for prepared rows: Euler over each row's fixed step count.
+
+        Every row of one Euler pass takes the same N, so rows asking for different counts are
+        sampled in groups. The OOD score is the flow-matching-loss proxy (one more evaluation).
+        """
         outputs: dict[int, PolicyOutput] = {}
-        steps = [r.max_steps or self.cfg.sampler.rf_steps for r in requests]
         for n in sorted(set(steps)):
             index = [i for i, s in enumerate(steps) if s == n]
             sel = torch.tensor(index, device=self.device)
@@ -158,4 +175,4 @@ class GeCOPolicy:
                     ood=threshold is not None and proxy[j] > threshold,
                     seed=seeds[i],
                 )
-        return [outputs[i] for i in range(len(requests))]
+        return [outputs[i] for i in range(len(steps))]

@@ -1,0 +1,48 @@
+"""The ASGI application: HTTP and WebSocket routes over one ``InferenceService``."""
+
+from __future__ import annotations
+
+import logging
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from geco_server import __version__
+from geco_server.errors import InvalidRequest, ServerError
+from geco_server.http_api import http_router
+from geco_server.scoring import scoring_router
+from geco_server.service import InferenceService
+from geco_server.websocket_api import websocket_router
+
+log = logging.getLogger(__name__)
+
+
+def create_app(service: InferenceService) -> FastAPI:
+    app = FastAPI(
+        title="GeCO Serve",
+        version=__version__,
+        description="GeCO policy server: action chunks with adaptive NFE and an OOD score.",
+    )
+    app.state.service = service
+
+    @app.exception_handler(ServerError)
+    async def server_error(request: Request, exc: ServerError) -> JSONResponse:
+        return JSONResponse(exc.body(), status_code=exc.status, headers=exc.headers())
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        first = exc.errors()[0] if exc.errors() else {"loc": (), "msg": "invalid request"}
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        error = InvalidRequest(f"{where}: {first.get('msg')}", key=where or None)
+        return JSONResponse(error.body(), status_code=400)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return JSONResponse(ServerError("internal error").body(), status_code=500)
+
+    app.include_router(http_router(service))
+    app.include_router(scoring_router(service))
+    app.include_router(websocket_router(service))
+    return app

@@ -1,0 +1,142 @@
+"""``geco serve``: load the model repository, warm up, serve HTTP + WebSocket until SIGTERM.
+
+Shutdown on SIGTERM or SIGINT: readiness goes false at once, the listener stops taking new
+connections, in-flight requests finish (up to ``--shutdown-grace-s``), then the schedulers
+drain and the process exits 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from collections.abc import Sequence
+
+import uvicorn
+
+from geco_server.app import create_app
+from geco_server.auth import load_api_keys
+from geco_server.metrics import ServerMetrics
+from geco_server.repository import RepositoryError, load_repository
+from geco_server.service import InferenceService
+from geco_server.settings import ServerSettings, parse_settings
+
+log = logging.getLogger("geco_server")
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        entry = {
+            "time": round(record.created, 3),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        if record.exc_info:
+            entry["exception"] = self.formatException(record.exc_info)
+        return json.dumps(entry)
+
+
+def configure_logging(settings: ServerSettings) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    if settings.log_format == "json":
+        handler.setFormatter(_JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(settings.log_level.upper())
+
+
+def build_service(settings: ServerSettings) -> InferenceService:
+    import torch
+
+    if settings.threads > 0:
+        torch.set_num_threads(settings.threads)
+    keys = load_api_keys(settings.api_key_file) if settings.api_key_file else frozenset()
+    repository = load_repository(
+        settings.model_repository, settings.device, settings.default_model, settings.skip_bad_models
+    )
+    metrics = ServerMetrics(
+        max_nfe=max(p.cfg.sampler.max_steps for p in repository.policies.values())
+    )
+    return InferenceService(repository, settings, metrics, keys)
+
+
+async def serve(settings: ServerSettings) -> None:
+    started = time.perf_counter()
+    service = build_service(settings)
+    service.start()
+    config = uvicorn.Config(
+        create_app(service),
+        host=settings.host,
+        port=settings.http_port,
+        log_config=None,
+        access_log=False,
+        ws_max_size=settings.max_request_bytes,
+        ws_ping_interval=20.0,
+        ws_ping_timeout=60.0,
+        timeout_graceful_shutdown=int(settings.shutdown_grace_s),
+        lifespan="off",
+    )
+    server = uvicorn.Server(config)
+    server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+    loop = asyncio.get_running_loop()
+
+    async def drain_then_exit(signum: int) -> None:
+        log.info("received %s: draining in-flight requests", signal.Signals(signum).name)
+        service.begin_drain()
+        if not await service.drained(settings.shutdown_grace_s):
+            log.warning("grace period over with %d requests in flight", service.in_flight)
+        server.should_exit = True
+
+    draining: set[asyncio.Task[None]] = set()  # keeps the drain task referenced
+
+    def begin_shutdown(signum: int) -> None:
+        if service.draining:
+            server.force_exit = True  # a second signal: stop now
+            return
+        draining.add(loop.create_task(drain_then_exit(signum)))
+
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(signum, begin_shutdown, signum)
+    log.info(
+        "serving %s (default %s) on http://%s:%d, ready in %.2f s",
+        sorted(service.schedulers),
+        service.repository.default,
+        settings.host,
+        settings.http_port,
+        time.perf_counter() - started,
+    )
+    try:
+        await server.serve()
+    finally:
+        await asyncio.to_thread(service.stop)
+        log.info("stopped")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        settings = parse_settings(argv)
+    except ValueError as exc:
+        print(f"geco serve: error: {exc}", file=sys.stderr)
+        return 2
+    return run(settings)
+
+
+def run(settings: ServerSettings) -> int:
+    configure_logging(settings)
+    try:
+        asyncio.run(serve(settings))
+    except (RepositoryError, ValueError) as exc:
+        log.error("%s", exc)
+        print(f"geco serve: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

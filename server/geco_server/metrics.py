@@ -1,0 +1,192 @@
+"""Prometheus metrics for the server (DESIGN.md §7), all named ``geco_*``.
+
+One :class:`ServerMetrics` owns its own ``CollectorRegistry`` rather than the process-global
+default, so tests (and several servers in one process) never collide on metric names.
+
+===================================  =========  ===============================================
+metric                               type       labels
+===================================  =========  ===============================================
+``geco_requests_total``              counter    model, transport, outcome
+``geco_request_duration_seconds``    histogram  model, transport   (end to end, every outcome)
+``geco_queue_duration_seconds``      histogram  model              (submit → compute start)
+``geco_compute_duration_seconds``    histogram  model              (the request's batch compute)
+``geco_nfe``                         histogram  model              (field evaluations used)
+``geco_ood_score``                   histogram  model
+``geco_ood_flags_total``             counter    model              (responses with ``ood=True``)
+``geco_batch_size``                  histogram  model              (rows per scheduler step)
+``geco_queue_depth``                 gauge      model
+``geco_model_info``                  gauge      model, version, objective   (always 1)
+===================================  =========  ===============================================
+
+Label values are bounded: ``outcome`` is one of :data:`OUTCOMES`; ``model`` must be a model the
+server serves — for a request naming an unknown model pass a fixed placeholder, never the
+client's string, or any client could grow the series without bound.
+"""
+
+from __future__ import annotations
+
+import math
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+__all__ = [
+    "BATCH_SIZE_BUCKETS",
+    "LATENCY_BUCKETS",
+    "OOD_SCORE_BUCKETS",
+    "OUTCOMES",
+    "ServerMetrics",
+    "nfe_buckets",
+]
+
+#: Request outcomes, one per error class of DESIGN.md §5.
+OUTCOMES = ("ok", "invalid", "not_found", "unauthenticated", "overloaded", "deadline", "error")
+
+#: Seconds. Sub-millisecond at the bottom: a small MLP policy answers in well under 1 ms.
+LATENCY_BUCKETS = (
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025,
+    0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+)  # fmt: skip
+#: OOD scores are field norms ‖f(a_K, s)‖₂: log-spaced 1-2-5 steps from 0.01 to 100.
+OOD_SCORE_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
+BATCH_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+def nfe_buckets(max_nfe: int) -> tuple[float, ...]:
+    """Every integer 1..min(32, max_nfe), then steps of 8 to 64, then doubling, ending at max_nfe.
+
+    NFE is an integer, so an integer bucket edge makes each count exact in ``le`` terms.
+    """
+    if max_nfe < 1:
+        raise ValueError(f"max_nfe must be >= 1, got {max_nfe}")
+    edges = list(range(1, min(32, max_nfe) + 1))
+    edge = 32
+    while edge < max_nfe:
+        edge = edge + 8 if edge < 64 else edge * 2
+        edges.append(min(edge, max_nfe))
+    return tuple(float(e) for e in edges)
+
+
+class ServerMetrics:
+    """The server's metrics, in a registry of their own; :meth:`render` is ``/metrics``."""
+
+    def __init__(self, max_nfe: int = 64) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        reg = self.registry
+        self.requests = Counter(
+            "geco_requests_total",
+            "Requests answered, by model, transport and outcome.",
+            ("model", "transport", "outcome"),
+            registry=reg,
+        )
+        self.request_seconds = Histogram(
+            "geco_request_duration_seconds",
+            "End-to-end request time in the server, decode to encode.",
+            ("model", "transport"),
+            buckets=LATENCY_BUCKETS,
+            registry=reg,
+        )
+        self.queue_seconds = Histogram(
+            "geco_queue_duration_seconds",
+            "Time a request waited in the scheduler queue before its first compute step.",
+            ("model",),
+            buckets=LATENCY_BUCKETS,
+            registry=reg,
+        )
+        self.compute_seconds = Histogram(
+            "geco_compute_duration_seconds",
+            "Compute time of a request, first step to last, in its batch.",
+            ("model",),
+            buckets=LATENCY_BUCKETS,
+            registry=reg,
+        )
+        self.nfe = Histogram(
+            "geco_nfe",
+            "Field evaluations a request used before early exit or the step limit.",
+            ("model",),
+            buckets=nfe_buckets(max_nfe),
+            registry=reg,
+        )
+        self.ood_score = Histogram(
+            "geco_ood_score",
+            "OOD score (final field norm) of each answered request.",
+            ("model",),
+            buckets=OOD_SCORE_BUCKETS,
+            registry=reg,
+        )
+        self.ood_flags = Counter(
+            "geco_ood_flags_total",
+            "Requests answered with ood=True.",
+            ("model",),
+            registry=reg,
+        )
+        self.batch_size = Histogram(
+            "geco_batch_size",
+            "Rows in each batched compute step.",
+            ("model",),
+            buckets=BATCH_SIZE_BUCKETS,
+            registry=reg,
+        )
+        self.queue_depth = Gauge(
+            "geco_queue_depth", "Requests waiting in the scheduler queue.", ("model",), registry=reg
+        )
+        self.model_info = Gauge(
+            "geco_model_info",
+            "Served model; always 1, the labels carry the information.",
+            ("model", "version", "objective"),
+            registry=reg,
+        )
+        self._info_labels: dict[str, tuple[str, str, str]] = {}
+
+    def observe_request(self, model: str, transport: str, outcome: str, seconds: float) -> None:
+        """Count one finished request (any outcome) and its end-to-end duration."""
+        if outcome not in OUTCOMES:
+            raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
+        self.requests.labels(model, transport, outcome).inc()
+        self.request_seconds.labels(model, transport).observe(seconds)
+
+    def observe_result(
+        self,
+        model: str,
+        nfe: int,
+        ood_score: float,
+        ood: bool,
+        queue_seconds: float,
+        compute_seconds: float,
+    ) -> None:
+        """Record one computed answer: its NFE, OOD score and flag, queue and compute time."""
+        self.nfe.labels(model).observe(nfe)
+        # A NaN would poison the histogram's _sum forever; the flag still counts.
+        if math.isfinite(ood_score):
+            self.ood_score.labels(model).observe(ood_score)
+        if ood:
+            self.ood_flags.labels(model).inc()
+        self.queue_seconds.labels(model).observe(queue_seconds)
+        self.compute_seconds.labels(model).observe(compute_seconds)
+
+    def observe_batch(self, model: str, rows: int) -> None:
+        """Record the number of rows in one batched compute step."""
+        self.batch_size.labels(model).observe(rows)
+
+    def set_queue_depth(self, model: str, n: int) -> None:
+        """Set the number of requests waiting for ``model``."""
+        self.queue_depth.labels(model).set(n)
+
+    def set_model_info(self, model: str, version: str, objective: str) -> None:
+        """Publish ``model``'s version and objective; a reload replaces the previous series."""
+        labels = (model, version, objective)
+        previous = self._info_labels.get(model)
+        if previous is not None and previous != labels:
+            self.model_info.remove(*previous)
+        self.model_info.labels(*labels).set(1)
+        self._info_labels[model] = labels
+
+    def render(self) -> tuple[bytes, str]:
+        """The exposition text and its content type, for the ``/metrics`` response."""
+        return generate_latest(self.registry), CONTENT_TYPE_LATEST

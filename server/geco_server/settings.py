@@ -1,0 +1,119 @@
+"""Server configuration: flags, each with a ``GECO_*`` environment variable as its default.
+
+A flag ``--max-batch-size`` reads ``GECO_MAX_BATCH_SIZE`` when not given; flags win over the
+environment, the environment over the built-in default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+
+@dataclass(frozen=True)
+class ServerSettings:
+    model_repository: str = "models"
+    default_model: str | None = None
+    host: str = "127.0.0.1"
+    http_port: int = 8000
+    device: str = "cpu"
+    max_batch_size: int = 32
+    max_queue_delay_us: int = 500
+    max_queue_size: int = 256
+    batching: str = "iteration"
+    max_request_bytes: int = 64 * 2**20
+    max_steps_limit: int = 128
+    api_key_file: str | None = None
+    skip_bad_models: bool = False
+    threads: int = 0  # torch intra-op threads; 0 keeps torch's default (the machine's cores)
+    shutdown_grace_s: float = 30.0
+    log_level: str = "info"
+    log_format: str = "json"
+
+
+_HELP = {
+    "model_repository": "folder of checkpoint folders, each served under its folder name",
+    "default_model": "model served at ws://host:port/ (default: the only or first model)",
+    "host": "address to bind (127.0.0.1 unless told otherwise; 0.0.0.0 for all)",
+    "http_port": "HTTP + WebSocket port",
+    "device": "cpu or cuda",
+    "max_batch_size": "most requests computed together",
+    "max_queue_delay_us": "batch mode: wait this long for a batch to fill",
+    "max_queue_size": "queued requests per model before 503 / RESOURCE_EXHAUSTED",
+    "batching": "iteration (join mid-optimisation), batch, or none",
+    "max_request_bytes": "largest request body / message accepted",
+    "max_steps_limit": "largest per-request max_steps accepted",
+    "api_key_file": "file of accepted API keys, one per line; enables the key check",
+    "skip_bad_models": "serve the good checkpoints when some fail to load (and report them)",
+    "threads": "torch intra-op threads (0: torch's default)",
+    "shutdown_grace_s": "seconds in-flight requests get to finish after SIGTERM",
+    "log_level": "debug, info, warning or error",
+    "log_format": "json or text",
+}
+_CHOICES = {
+    "device": None,
+    "batching": ["iteration", "batch", "none"],
+    "log_level": ["debug", "info", "warning", "error"],
+    "log_format": ["json", "text"],
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    for f in fields(ServerSettings):
+        flag = "--" + f.name.replace("_", "-")
+        env = "GECO_" + f.name.upper()
+        help_text = f"{_HELP[f.name]} [env {env}; default {f.default}]"
+        if f.type == "bool":
+            parser.add_argument(flag, action="store_true", default=None, help=help_text)
+            continue
+        kind = {"int": int, "float": float}.get(str(f.type), str)
+        parser.add_argument(
+            flag, type=kind, default=None, choices=_CHOICES.get(f.name), help=help_text
+        )
+
+
+def settings_from(
+    args: argparse.Namespace, environ: dict[str, str] | None = None
+) -> ServerSettings:
+    environ = dict(os.environ if environ is None else environ)
+    values: dict[str, Any] = {}
+    for f in fields(ServerSettings):
+        given = getattr(args, f.name, None)
+        if given is not None:
+            values[f.name] = given
+            continue
+        env = environ.get("GECO_" + f.name.upper())
+        if env is None:
+            continue
+        values[f.name] = _parse_env(f.name, str(f.type), env)
+    return ServerSettings(**values)
+
+
+def parse_settings(argv: Sequence[str] | None = None) -> ServerSettings:
+    parser = argparse.ArgumentParser(prog="geco serve")
+    add_arguments(parser)
+    return settings_from(parser.parse_args(argv))
+
+
+def _parse_env(name: str, kind: str, raw: str) -> Any:
+    env = "GECO_" + name.upper()
+    try:
+        if kind == "int":
+            return int(raw)
+        if kind == "float":
+            return float(raw)
+    except ValueError as exc:
+        raise ValueError(f"{env}={raw!r} is not a valid {kind}") from exc
+    if kind == "bool":
+        if raw.lower() in ("1", "true", "yes", "on"):
+            return True
+        if raw.lower() in ("0", "false", "no", "off", ""):
+            return False
+        raise ValueError(f"{env}={raw!r} is not a boolean (use true or false)")
+    choices = _CHOICES.get(name)
+    if choices and raw not in choices:
+        raise ValueError(f"{env}={raw!r} is not one of {choices}")
+    return raw
