@@ -56,6 +56,8 @@ def build_service(settings: ServerSettings) -> InferenceService:
 
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
+    if settings.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {settings.device}: CUDA is not available on this machine")
     keys = load_api_keys(settings.api_key_file) if settings.api_key_file else frozenset()
     repository = load_repository(
         settings.model_repository, settings.device, settings.default_model, settings.skip_bad_models

@@ -12,7 +12,6 @@ import asyncio
 import logging
 import secrets
 import time
-from collections.abc import Mapping
 from typing import Any
 
 from geco.errors import ObservationError
@@ -26,7 +25,7 @@ from geco_server.errors import (
     Unavailable,
 )
 from geco_server.metrics import ServerMetrics
-from geco_server.parameters import MAX_SEED, split_request
+from geco_server.parameters import MAX_SEED, RequestParameters, split_request
 from geco_server.repository import Repository, warm_up
 from geco_server.scheduler import Job, JobResult, Scheduler, SchedulerObserver
 from geco_server.settings import ServerSettings
@@ -146,7 +145,7 @@ class InferenceService:
                 raise Unavailable("the server is shutting down; retry on another replica")
             name, policy = self.model(model)
             label = name
-            job = self._job(policy, payload, timeout_s)
+            job, params = self._job(policy, payload, timeout_s)
             result = await self.schedulers[name].submit(job)
         except ServerError as exc:
             self.metrics.observe_request(
@@ -155,13 +154,15 @@ class InferenceService:
             raise
         finally:
             self.in_flight -= 1
-        response = self._response(name, policy, result, payload)
+        response = self._response(name, policy, result, params.return_trace)
         total = time.perf_counter() - started
         response["server_timing"]["infer_ms"] = total * 1e3
         self.metrics.observe_request(name, transport, "ok", total)
         return response
 
-    def _job(self, policy: GeCOPolicy, payload: Any, timeout_s: float | None) -> Job:
+    def _job(
+        self, policy: GeCOPolicy, payload: Any, timeout_s: float | None
+    ) -> tuple[Job, RequestParameters]:
         cfg = policy.cfg
         observation, params = split_request(payload, cfg.observation, self.settings.max_steps_limit)
         try:
@@ -170,7 +171,7 @@ class InferenceService:
             raise InvalidRequest(str(exc), key=exc.key) from exc
         timeout = params.timeout if params.timeout is not None else timeout_s
         loop = asyncio.get_running_loop()
-        return Job(
+        job = Job(
             batch=batch,
             max_steps=params.max_steps or policy.default_max_steps,
             tolerance=cfg.sampler.tolerance if params.tolerance is None else params.tolerance,
@@ -179,10 +180,11 @@ class InferenceService:
             loop=loop,
             future=loop.create_future(),
         )
+        return job, params
 
     @staticmethod
     def _response(
-        name: str, policy: GeCOPolicy, result: JobResult, payload: Mapping[str, Any]
+        name: str, policy: GeCOPolicy, result: JobResult, return_trace: bool
     ) -> dict[str, Any]:
         out = result.output
         response: dict[str, Any] = {
@@ -198,13 +200,6 @@ class InferenceService:
             "policy_timing": {"infer_ms": result.compute_s * 1e3},
             "server_timing": {"queue_ms": result.queue_s * 1e3},
         }
-        if payload.get("return_trace") is True or _truthy(payload.get("return_trace")):
+        if return_trace:
             response["residual_norms"] = [float(r) for r in out.residual_norms]
         return response
-
-
-def _truthy(value: Any) -> bool:
-    try:
-        return bool(value) and value.item() is True  # numpy bool scalar
-    except AttributeError:
-        return False

@@ -63,3 +63,13 @@ def default_server(module_server_factory: ServerFactory) -> ServerProcess:
     return module_server_factory()
 
 
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    # openpi_client's connect() predates websockets' context-manager-only style.
+    here = Path(__file__).parent
+    for item in items:
+        if here in Path(item.fspath).parents:
+            item.add_marker(
+                pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
+            )

@@ -264,3 +264,15 @@ def deadline(seconds: float) -> Iterator[None]:
     yield
     took = time.monotonic() - started
     assert took < seconds, f"took {took:.2f} s, limit {seconds} s"
+
+
+@contextlib.contextmanager
+def openpi_policy(server: ServerProcess, api_key: str | None = None) -> Iterator[Any]:
+    """A stock openpi ``WebsocketClientPolicy`` on ``server``, closed afterwards."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    policy = WebsocketClientPolicy("127.0.0.1", server.port, api_key=api_key)
+    try:
+        yield policy
+    finally:
+        policy._ws.close()
