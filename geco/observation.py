@@ -72,8 +72,13 @@ class ObservationPreparer:
             return self.prompt_id(value)
         if isinstance(value, str | bytes):
             raise ObservationError(feature.key, f"expected {_describe(feature)}, got a string")
-        array = np.asarray(value)
-        if array.dtype.kind not in "biuf":
+        try:
+            array = np.asarray(value)
+        except (ValueError, TypeError) as exc:  # ragged nested lists, unconvertible objects
+            raise ObservationError(
+                feature.key, f"expected {_describe(feature)}, got a ragged or mixed sequence"
+            ) from exc
+        if array.dtype.kind not in "iuf":
             raise ObservationError(
                 feature.key, f"expected {_describe(feature)}, got dtype {array.dtype}"
             )

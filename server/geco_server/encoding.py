@@ -33,6 +33,8 @@ def decode_body(body: bytes, content_type: str | None) -> Any:
         )
     try:
         return json.loads(body)
+    except RecursionError as exc:
+        raise InvalidRequest("body is nested too deeply") from exc
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise InvalidRequest(f"body is not valid JSON: {exc}") from exc
 

@@ -66,7 +66,7 @@ class Overloaded(ServerError):
 
 
 class Unavailable(ServerError):
-    status, grpc_code, outcome = 503, "UNAVAILABLE", "overloaded"
+    status, grpc_code, outcome = 503, "UNAVAILABLE", "unavailable"
 
 
 class DeadlineExceeded(ServerError):

@@ -7,6 +7,7 @@ status of ``geco_server.errors``.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
@@ -48,8 +49,8 @@ def timeout_from(request: Request) -> float | None:
         value = float(raw)
     except ValueError as exc:
         raise InvalidRequest(f"header X-Request-Timeout must be seconds, got {raw!r}") from exc
-    if not value > 0:
-        raise InvalidRequest(f"header X-Request-Timeout must be > 0, got {raw!r}")
+    if not (value > 0 and math.isfinite(value)):
+        raise InvalidRequest(f"header X-Request-Timeout must be finite and > 0, got {raw!r}")
     return value
 
 

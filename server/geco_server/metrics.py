@@ -46,7 +46,16 @@ __all__ = [
 ]
 
 #: Request outcomes, one per error class of DESIGN.md §5.
-OUTCOMES = ("ok", "invalid", "not_found", "unauthenticated", "overloaded", "deadline", "error")
+OUTCOMES = (
+    "ok",
+    "invalid",
+    "not_found",
+    "unauthenticated",
+    "overloaded",
+    "unavailable",
+    "deadline",
+    "error",
+)
 
 #: Seconds. Sub-millisecond at the bottom: a small MLP policy answers in well under 1 ms.
 LATENCY_BUCKETS = (

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import zipfile
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -49,6 +50,8 @@ def parse_items(body: bytes, content_type: str | None) -> list[dict[str, Any]]:
                 continue
             try:
                 items.append(json.loads(line))
+            except RecursionError as exc:
+                raise InvalidRequest(f"line {number} is nested too deeply") from exc
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
                 raise InvalidRequest(f"line {number} is not valid JSON: {exc}") from exc
         return items
@@ -64,9 +67,12 @@ def parse_items(body: bytes, content_type: str | None) -> list[dict[str, Any]]:
         raise InvalidRequest("msgpack body must be a list of observations or a map of arrays")
     if kind in NPZ_TYPES:
         try:
-            with np.load(io.BytesIO(body), allow_pickle=False) as archive:
+            loaded = np.load(io.BytesIO(body), allow_pickle=False)
+            if not isinstance(loaded, np.lib.npyio.NpzFile):
+                raise InvalidRequest("body is a single .npy array; send an .npz archive of arrays")
+            with loaded as archive:
                 return _unstack({k: archive[k] for k in archive.files})
-        except (ValueError, OSError, EOFError) as exc:
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
             raise InvalidRequest(f"body is not a readable .npz archive (no pickle): {exc}") from exc
     raise InvalidRequest(
         f"unsupported Content-Type {content_type!r} for scoring; use {NDJSON}, "

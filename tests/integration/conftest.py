@@ -8,7 +8,9 @@ module-scoped server with default flags. Every wait here is bounded in time.
 
     def test_x(server_factory):
         srv = server_factory("--batching", "none", "--max-batch-size", "1")
-        httpx.post(srv.url("/v1/models/toy/infer"), json=obs(0))
+        httpx.post(srv.url("/v1/models/toy/infer"), json=json_observation(0))
+
+Every test here is marked ``slow`` (multi-process, as pyproject's marker describes).
 """
 
 from __future__ import annotations
@@ -63,13 +65,12 @@ def default_server(module_server_factory: ServerFactory) -> ServerProcess:
     return module_server_factory()
 
 
-
-
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     # openpi_client's connect() predates websockets' context-manager-only style.
     here = Path(__file__).parent
     for item in items:
         if here in Path(item.fspath).parents:
+            item.add_marker(pytest.mark.slow)
             item.add_marker(
                 pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
             )

@@ -12,7 +12,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -232,15 +232,6 @@ class ServerFactory:
 # --- small helpers the tests share --------------------------------------------------------
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float, interval_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return predicate()
-
-
 def assert_actions(actions: Any) -> np.ndarray:
     array = np.asarray(actions, dtype=np.float32)
     assert array.shape == (HORIZON, ACTION_DIM)
@@ -255,15 +246,6 @@ def error_of(response: httpx.Response) -> dict[str, Any]:
     assert set(body) == {"error"}, body
     assert "Traceback" not in response.text
     return body["error"]
-
-
-@contextlib.contextmanager
-def deadline(seconds: float) -> Iterator[None]:
-    """Fail if the block takes longer than ``seconds`` (checked at the end)."""
-    started = time.monotonic()
-    yield
-    took = time.monotonic() - started
-    assert took < seconds, f"took {took:.2f} s, limit {seconds} s"
 
 
 @contextlib.contextmanager

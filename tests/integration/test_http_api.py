@@ -166,7 +166,9 @@ def test_metrics_is_prometheus_text(client: httpx.Client) -> None:
 
 def test_unknown_model_names_do_not_become_metric_labels(client: httpx.Client) -> None:
     for i in range(3):
-        assert client.post(f"/v1/models/bogus-{i}/infer", json=json_observation(0)).status_code == 404
+        assert (
+            client.post(f"/v1/models/bogus-{i}/infer", json=json_observation(0)).status_code == 404
+        )
     text = client.get("/metrics").text
     # A client must not mint metric series: the requests are counted under a fixed label.
     assert 'model="bogus-' not in text

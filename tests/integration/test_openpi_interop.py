@@ -6,20 +6,26 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
+import websockets.exceptions
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 
-from .support import ACTION_DIM, HORIZON, MODEL, ServerProcess, assert_actions, observation
+from .support import (
+    ACTION_DIM,
+    HORIZON,
+    MODEL,
+    ServerProcess,
+    assert_actions,
+    observation,
+    openpi_policy,
+)
 
 
 @pytest.fixture(scope="module")
 def policy(default_server: ServerProcess) -> Iterator[WebsocketClientPolicy]:
-    client = WebsocketClientPolicy("127.0.0.1", default_server.port)
-    try:
+    with openpi_policy(default_server) as client:
         yield client
-    finally:
-        client._ws.close()
 
 
 def test_metadata_describes_observation_and_action_specs(policy: WebsocketClientPolicy) -> None:
@@ -38,12 +44,10 @@ def test_metadata_describes_observation_and_action_specs(policy: WebsocketClient
 
 def test_infer_returns_the_documented_fields(default_server: ServerProcess) -> None:
     # A connection of its own, so the first call is the connection's first.
-    client = WebsocketClientPolicy("127.0.0.1", default_server.port)
-    try:
+    with openpi_policy(default_server) as client:
+        assert isinstance(client, WebsocketClientPolicy)
         first = client.infer(observation(1))
         second = client.infer(observation(1))
-    finally:
-        client._ws.close()
     for response in (first, second):
         actions = response["actions"]
         assert isinstance(actions, np.ndarray)
@@ -102,3 +106,16 @@ def test_bad_request_raises_runtime_error_naming_the_key_and_connection_survives
         policy.infer({**observation(0), STATE_KEY: np.zeros(3, np.float32)})
     good = policy.infer(observation(0))
     assert_actions(good["actions"])
+
+
+def test_named_model_route_and_unknown_model_handshake(default_server: ServerProcess) -> None:
+    policy = WebsocketClientPolicy(f"{default_server.ws_url}/ws/{MODEL}")
+    try:
+        assert policy.get_server_metadata()["model"] == MODEL
+        assert_actions(policy.infer(observation(0))["actions"])
+    finally:
+        policy._ws.close()
+    with pytest.raises(websockets.exceptions.InvalidStatus) as info:
+        WebsocketClientPolicy(f"{default_server.ws_url}/ws/nope")
+    assert info.value.response.status_code == 404
+    assert b"NOT_FOUND" in info.value.response.body

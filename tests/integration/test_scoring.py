@@ -142,9 +142,7 @@ def test_return_actions_adds_each_chunk_matching_live_inference(client: httpx.Cl
             f"/v1/models/{MODEL}/infer",
             json=json_observation(index, seed=1000 + index, max_steps=5, tolerance=0),
         ).json()
-        np.testing.assert_allclose(
-            results[index]["actions"], live["actions"], rtol=1e-5, atol=1e-5
-        )
+        np.testing.assert_allclose(results[index]["actions"], live["actions"], rtol=1e-5, atol=1e-5)
 
 
 def test_non_map_item_gets_an_error_line(client: httpx.Client) -> None:
@@ -163,7 +161,7 @@ def test_non_map_item_gets_an_error_line(client: httpx.Client) -> None:
         (b"", NDJSON, {}, 400, "no observations"),
         (b"{not json\n", NDJSON, {}, 400, "line 1"),
         (b"\xc1garbage", "application/msgpack", {}, 400, "msgpack"),
-        (b"PK\x03\x04 not a zip", "application/x-npz", {}, 400, "npz"),
+        (b"not an archive", "application/x-npz", {}, 400, "npz"),
         (b'{"prompt": "x"}\n', NDJSON, {"max_steps": 0}, 400, "max_steps"),
         (b'{"prompt": "x"}\n', NDJSON, {"seed": -1}, 400, "seed"),
     ],
@@ -176,8 +174,9 @@ def test_whole_body_errors(
     status: int,
     needle: str,
 ) -> None:
-    response = client.post(SCORE, content=content, headers={"content-type": content_type},
-                           params=params)
+    response = client.post(
+        SCORE, content=content, headers={"content-type": content_type}, params=params
+    )
     assert response.status_code == status, response.text
     error = error_of(response)
     assert error["code"] == "INVALID_ARGUMENT"
@@ -192,7 +191,37 @@ def test_map_of_arrays_with_unequal_lengths_is_refused(client: httpx.Client) -> 
 
 
 def test_unknown_model_is_404(client: httpx.Client) -> None:
-    response = client.post("/v1/models/nope/score", content=b"{}\n",
-                           headers={"content-type": NDJSON})
+    response = client.post(
+        "/v1/models/nope/score", content=b"{}\n", headers={"content-type": NDJSON}
+    )
     assert response.status_code == 404
     assert error_of(response)["code"] == "NOT_FOUND"
+
+
+def _npy_body() -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, _states())  # a lone .npy array, not an .npz archive
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    "body",
+    [b"PK\x03\x04" + b"\x00" * 60, _npy_body()],
+    ids=["corrupt-zip", "plain-npy"],
+)
+def test_unreadable_npz_is_400_not_500(default_server: ServerProcess, body: bytes) -> None:
+    # A fresh connection: a 500 from this server may also reset the connection it came on.
+    with default_server.client() as fresh:
+        response = fresh.post(SCORE, content=body, headers={"content-type": "application/x-npz"})
+    assert response.status_code == 400, response.text
+    assert error_of(response)["code"] == "INVALID_ARGUMENT"
+
+
+def test_npz_with_an_object_array_is_refused_without_unpickling(client: httpx.Client) -> None:
+    buffer = io.BytesIO()
+    np.savez(buffer, **{STATE_KEY: np.array([{"x": 1}] * 3, dtype=object)})
+    response = client.post(
+        SCORE, content=buffer.getvalue(), headers={"content-type": "application/x-npz"}
+    )
+    assert response.status_code == 400
+    assert "pickle" in error_of(response)["message"]
