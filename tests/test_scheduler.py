@@ -154,3 +154,52 @@ def test_stop_finishes_in_flight_work_then_refuses(policy):
         return results
 
     assert len(_run(main())) == 4
+
+
+def test_a_queued_request_fails_at_its_deadline_not_when_reached(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, mode="none")
+        scheduler.start()
+        try:
+            blocker_job = _job(policy, loop, max_steps=4000, tolerance=0.0)
+            blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
+            while not blocker_job.started:
+                await asyncio.sleep(0.001)
+            started = time.perf_counter()
+            with pytest.raises(DeadlineExceeded):
+                await scheduler.submit(_job(policy, loop, timeout=0.02))
+            waited = time.perf_counter() - started
+            still_running = not blocker.done()
+            await blocker
+            return waited, still_running
+        finally:
+            scheduler.stop()
+
+    waited, still_running = _run(main())
+    assert still_running and waited < 0.3
+
+
+def test_a_cancelled_request_frees_its_queue_slot(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, max_queue_size=1, mode="none")
+        scheduler.start()
+        try:
+            blocker_job = _job(policy, loop, max_steps=4000, tolerance=0.0)
+            blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
+            while not blocker_job.started:
+                await asyncio.sleep(0.001)
+            waiting = asyncio.ensure_future(scheduler.submit(_job(policy, loop)))
+            await asyncio.sleep(0.01)
+            assert scheduler.queued == 1
+            waiting.cancel()
+            await asyncio.sleep(0.01)
+            assert scheduler.queued == 0
+            queued_again = asyncio.ensure_future(scheduler.submit(_job(policy, loop, seed=1)))
+            await blocker
+            return await queued_again
+        finally:
+            scheduler.stop()
+
+    assert _run(main()).output.nfe >= 1

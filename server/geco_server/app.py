@@ -7,10 +7,12 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from geco_server import __version__
 from geco_server.errors import InvalidRequest, ServerError
 from geco_server.http_api import http_router
+from geco_server.oip_http import oip_router
 from geco_server.scoring import scoring_router
 from geco_server.service import InferenceService
 from geco_server.websocket_api import websocket_router
@@ -37,6 +39,13 @@ def create_app(service: InferenceService) -> FastAPI:
         error = InvalidRequest(f"{where}: {first.get('msg')}", key=where or None)
         return JSONResponse(error.body(), status_code=400)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        # Unknown routes and methods answer in the same {"error": …} shape as everything else.
+        code = {404: "NOT_FOUND", 405: "UNIMPLEMENTED"}.get(exc.status_code, "INVALID_ARGUMENT")
+        body = {"error": {"code": code, "message": str(exc.detail)}}
+        return JSONResponse(body, status_code=exc.status_code, headers=exc.headers)
+
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
@@ -44,5 +53,6 @@ def create_app(service: InferenceService) -> FastAPI:
 
     app.include_router(http_router(service))
     app.include_router(scoring_router(service))
+    app.include_router(oip_router(service))
     app.include_router(websocket_router(service))
     return app

@@ -1,13 +1,15 @@
-"""``geco serve``: load the model repository, warm up, serve HTTP + WebSocket until SIGTERM.
+"""``geco serve``: load the model repository, warm up, serve HTTP + WebSocket and gRPC
+(one process, one event loop, the same schedulers) until SIGTERM.
 
-Shutdown on SIGTERM or SIGINT: readiness goes false at once, the listener stops taking new
-connections, in-flight requests finish (up to ``--shutdown-grace-s``), then the schedulers
-drain and the process exits 0.
+Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the
+listeners stop taking new connections, in-flight requests finish (up to
+``--shutdown-grace-s``), then the schedulers drain and the process exits 0.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -19,6 +21,7 @@ import uvicorn
 
 from geco_server.app import create_app
 from geco_server.auth import load_api_keys
+from geco_server.grpc_server import GrpcServer, GrpcStartError
 from geco_server.metrics import ServerMetrics
 from geco_server.repository import RepositoryError, load_repository
 from geco_server.service import InferenceService
@@ -71,7 +74,13 @@ def build_service(settings: ServerSettings) -> InferenceService:
 async def serve(settings: ServerSettings) -> None:
     started = time.perf_counter()
     service = build_service(settings)
+    grpc_server = GrpcServer(service, settings)  # checks the TLS files before the warm-up
     service.start()
+    try:
+        grpc_port = await grpc_server.start()
+    except BaseException:
+        await asyncio.to_thread(service.stop)
+        raise
     config = uvicorn.Config(
         create_app(service),
         host=settings.host,
@@ -83,14 +92,19 @@ async def serve(settings: ServerSettings) -> None:
         ws_ping_timeout=60.0,
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),
         lifespan="off",
+        ssl_certfile=settings.tls_cert_file,
+        ssl_keyfile=settings.tls_key_file,
     )
     server = uvicorn.Server(config)
-    server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+    # Our handlers drain first (see begin_shutdown); uvicorn's own would close the listener and
+    # the open WebSockets at once, losing in-flight answers.
+    server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
     loop = asyncio.get_running_loop()
 
     async def drain_then_exit(signum: int) -> None:
         log.info("received %s: draining in-flight requests", signal.Signals(signum).name)
         service.begin_drain()
+        await grpc_server.begin_drain()
         if not await service.drained(settings.shutdown_grace_s):
             log.warning("grace period over with %d requests in flight", service.in_flight)
         server.should_exit = True
@@ -106,16 +120,20 @@ async def serve(settings: ServerSettings) -> None:
     for signum in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(signum, begin_shutdown, signum)
     log.info(
-        "serving %s (default %s) on http://%s:%d, ready in %.2f s",
+        "serving %s (default %s) on %s://%s:%d and gRPC %s:%d, ready in %.2f s",
         sorted(service.schedulers),
         service.repository.default,
+        "https" if settings.tls_cert_file else "http",
         settings.host,
         settings.http_port,
+        settings.host,
+        grpc_port,
         time.perf_counter() - started,
     )
     try:
         await server.serve()
     finally:
+        await grpc_server.stop(settings.shutdown_grace_s)
         await asyncio.to_thread(service.stop)
         log.info("stopped")
 
@@ -133,7 +151,7 @@ def run(settings: ServerSettings) -> int:
     configure_logging(settings)
     try:
         asyncio.run(serve(settings))
-    except (RepositoryError, ValueError) as exc:
+    except (RepositoryError, GrpcStartError, ValueError) as exc:
         log.error("%s", exc)
         print(f"geco serve: error: {exc}", file=sys.stderr)
         return 2

@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 BatchingMode = Literal["iteration", "batch", "none"]
 
 
-@dataclass
+@dataclass(eq=False)  # identity, not field equality: jobs are found in the queue by identity
 class Job:
     """A validated request waiting for, or in, compute."""
 
@@ -117,7 +117,37 @@ class Scheduler:
             self._pending.append(job)
             self.observer.queue_depth(len(self._pending))
             self._wake.notify()
-        return await job.future
+        timer = None
+        if job.deadline is not None:
+            # Fail a queued job at its deadline, not only when the worker reaches it.
+            timer = job.loop.call_later(
+                max(0.0, job.deadline - time.monotonic()), self._expire, job
+            )
+        try:
+            return await job.future
+        except asyncio.CancelledError:
+            self._withdraw(job)  # the client went away: free its queue slot now
+            raise
+        finally:
+            if timer is not None:
+                timer.cancel()
+
+    def _withdraw(self, job: Job) -> bool:
+        """Take a job out of the queue if the worker has not taken it yet."""
+        with self._wake:
+            try:
+                self._pending.remove(job)
+            except ValueError:
+                return False
+            self.observer.queue_depth(len(self._pending))
+            return True
+
+    def _expire(self, job: Job) -> None:
+        if self._withdraw(job):
+            waited_ms = (time.perf_counter() - job.enqueued) * 1e3
+            _set_exception(
+                job.future, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue")
+            )
 
     def stop(self, timeout: float | None = None) -> None:
         """Refuse new work, finish what is queued and in flight, then end the worker."""

@@ -19,6 +19,7 @@ class ServerSettings:
     default_model: str | None = None
     host: str = "127.0.0.1"
     http_port: int = 8000
+    grpc_port: int = 8001
     device: str = "cpu"
     max_batch_size: int = 32
     max_queue_delay_us: int = 500
@@ -27,6 +28,8 @@ class ServerSettings:
     max_request_bytes: int = 64 * 2**20
     max_steps_limit: int = 128
     api_key_file: str | None = None
+    tls_cert_file: str | None = None
+    tls_key_file: str | None = None
     skip_bad_models: bool = False
     threads: int = 0  # torch intra-op threads; 0 keeps torch's default (the machine's cores)
     shutdown_grace_s: float = 30.0
@@ -39,6 +42,7 @@ _HELP = {
     "default_model": "model served at ws://host:port/ (default: the only or first model)",
     "host": "address to bind (127.0.0.1 unless told otherwise; 0.0.0.0 for all)",
     "http_port": "HTTP + WebSocket port",
+    "grpc_port": "gRPC port (geco.v1.PolicyService, Open Inference Protocol, health, reflection)",
     "device": "cpu or cuda",
     "max_batch_size": "most requests computed together",
     "max_queue_delay_us": "batch mode: wait this long for a batch to fill",
@@ -47,6 +51,8 @@ _HELP = {
     "max_request_bytes": "largest request body / message accepted",
     "max_steps_limit": "largest per-request max_steps accepted",
     "api_key_file": "file of accepted API keys, one per line; enables the key check",
+    "tls_cert_file": "PEM certificate chain: serve HTTP and gRPC over TLS (with --tls-key-file)",
+    "tls_key_file": "PEM private key of --tls-cert-file",
     "skip_bad_models": "serve the good checkpoints when some fail to load (and report them)",
     "threads": "torch intra-op threads (0: torch's default)",
     "shutdown_grace_s": "seconds in-flight requests get to finish after SIGTERM",

@@ -208,6 +208,7 @@ class ServerFactory:
             "--model-repository", str(repository),
             "--host", "127.0.0.1",
             "--http-port", str(port),
+            "--grpc-port", str(free_port()),
             *merge_flags(flags),
         ]  # fmt: skip
         log_path = self.workdir / f"server-{len(self.servers)}-{port}.log"

@@ -1,0 +1,1 @@
+"""Generated code of protos/geco (``make proto``)."""

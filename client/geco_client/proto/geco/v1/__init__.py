@@ -1,0 +1,1 @@
+"""Generated code of protos/geco/v1/policy.proto (``make proto``)."""

@@ -1,0 +1,1 @@
+"""Generated code of protos/inference/grpc_inference.proto (``make proto``)."""
