@@ -13,7 +13,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ./client -e '.[test]'
+	$(PY) -m pip install --quiet -e ./client -e '.[test,metaworld]'
 	# The stock openpi client, as the interop tests' peer. It pins numpy<2, so it goes in
 	# without its dependencies (what it imports, msgpack and websockets, we already have).
 	$(PY) -m pip install --quiet --no-deps openpi-client==0.1.2

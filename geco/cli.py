@@ -52,6 +52,16 @@ def _train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def _sim_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tolerance", type=float, default=None, help="τ override")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation layout seed offset")
+    parser.add_argument("--episode-steps", type=int, default=200, help="episode horizon")
+    parser.add_argument("--batch", type=int, default=64, help="envs stepped side by side")
+    parser.add_argument("--workers", type=int, default=1, help="evaluation processes")
+    parser.add_argument("--out", default=None, help="folder for the JSON, markdown (and PNG)")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="geco", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -100,6 +110,40 @@ def build_parser() -> argparse.ArgumentParser:
     from geco_server.settings import add_arguments
 
     add_arguments(serve)
+
+    collect = sub.add_parser(
+        "collect", help="Meta-World expert demonstrations with fresh layouts (successes only)"
+    )
+    collect.add_argument("--output", required=True, help="dataset folder to write")
+    collect.add_argument("--tasks", default="mt10", help="mt10, held-out or a comma list")
+    collect.add_argument("--episodes", type=int, default=50, help="successful demos per task")
+    collect.add_argument("--seed", type=int, default=0, help="first layout seed (default 0)")
+    collect.add_argument("--workers", type=int, default=1, help="collection processes")
+    collect.add_argument("--max-steps", type=int, default=500, help="steps per attempt")
+    collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    evaluate = sub.add_parser("eval", help="closed-loop Meta-World evaluation of a checkpoint")
+    evaluate.add_argument("checkpoint", help="checkpoint folder")
+    _sim_arguments(evaluate)
+    evaluate.add_argument("--tasks", default="mt10", help="mt10, held-out or a comma list")
+    evaluate.add_argument("--episodes", type=int, default=10, help="episodes per task")
+    evaluate.add_argument("--max-steps", type=int, default=None, help="K_max (rf: Euler steps)")
+
+    ood = sub.add_parser("ood", help="the OOD experiment: ID tasks vs held-out tasks (§4.3)")
+    ood.add_argument("checkpoint", help="GeCO checkpoint folder")
+    _sim_arguments(ood)
+    ood.add_argument("--baseline", default=None, help="rectified-flow checkpoint (FM-loss score)")
+    ood.add_argument("--id-tasks", default="mt10")
+    ood.add_argument("--ood-tasks", default="held-out")
+    ood.add_argument("--episodes", type=int, default=20, help="ID test episodes per task")
+    ood.add_argument("--calibration-episodes", type=int, default=10, help="per ID task")
+    ood.add_argument("--ood-episodes", type=int, default=20, help="per held-out task")
+    ood.add_argument("--max-steps", type=int, default=10, help="K_max (default 10, as the paper)")
+    ood.add_argument("--calls-per-episode", type=int, default=20, help="J (default 20)")
+    ood.add_argument("--quantile", type=float, default=0.9, help="ID calibration quantile")
+    ood.add_argument(
+        "--write-thresholds", action="store_true", help="store the thresholds in the checkpoints"
+    )
 
     toy = sub.add_parser("toy-data", help="write the toy multimodal dataset (for demos, tests)")
     toy.add_argument("--output", required=True)
@@ -191,6 +235,73 @@ def _run_toy(args: argparse.Namespace) -> None:
     print(f"toy dataset written to {out}")
 
 
+def _run_collect(args: argparse.Namespace) -> None:
+    from geco.sim.collect import collect
+    from geco.sim.envs import resolve_tasks
+
+    summary = collect(
+        resolve_tasks(args.tasks),
+        args.episodes,
+        args.output,
+        seed=args.seed,
+        workers=args.workers,
+        max_steps=args.max_steps,
+        progress=not args.no_progress,
+    )
+    print(json.dumps(summary, indent=2))
+
+
+def _run_eval(args: argparse.Namespace) -> None:
+    from geco.sim.envs import resolve_tasks
+    from geco.sim.evaluate import evaluate, markdown_table, write_eval
+    from geco.sim.planner import PlannerSpec
+    from geco.sim.rollout import EvalSettings
+
+    settings = EvalSettings(
+        tasks=resolve_tasks(args.tasks),
+        episodes=args.episodes,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        tolerance=args.tolerance,
+        episode_steps=args.episode_steps,
+        batch=args.batch,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    summary, results = evaluate(PlannerSpec(args.checkpoint), settings)
+    print(markdown_table(summary), end="")
+    if args.out:
+        print(f"written to {write_eval(args.out, summary, results)}")
+
+
+def _run_ood(args: argparse.Namespace) -> None:
+    from geco.sim.envs import resolve_tasks
+    from geco.sim.ood import OODSettings, markdown_table, run_ood, write_ood
+    from geco.sim.planner import PlannerSpec
+
+    settings = OODSettings(
+        id_tasks=resolve_tasks(args.id_tasks),
+        ood_tasks=resolve_tasks(args.ood_tasks),
+        episodes=args.episodes,
+        calibration_episodes=args.calibration_episodes,
+        ood_episodes=args.ood_episodes,
+        max_steps=args.max_steps,
+        tolerance=args.tolerance,
+        calls_per_episode=args.calls_per_episode,
+        quantile=args.quantile,
+        episode_steps=args.episode_steps,
+        seed=args.seed,
+        batch=args.batch,
+        workers=args.workers,
+        progress=not args.no_progress,
+    )
+    baseline = PlannerSpec(args.baseline) if args.baseline else None
+    report = run_ood(PlannerSpec(args.checkpoint), baseline, settings, None, args.write_thresholds)
+    print(markdown_table(report), end="")
+    if args.out:
+        print(f"written to {write_ood(args.out, report)}")
+
+
 def _run_serve(args: argparse.Namespace) -> None:
     from geco_server.main import run
     from geco_server.settings import settings_from
@@ -207,6 +318,9 @@ COMMANDS = {
     "calibrate": _run_calibrate,
     "infer": _run_infer,
     "toy-data": _run_toy,
+    "collect": _run_collect,
+    "eval": _run_eval,
+    "ood": _run_ood,
 }
 
 

@@ -14,7 +14,6 @@ import os
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -23,6 +22,7 @@ from geco.data import DatasetWriter
 from geco.sim.envs import ACTION_DIM, EVAL_SEED_BASE, PROMPTS, TaskEnv, expert, features
 
 BLOCK = 5  # episodes per job: the granularity of work sharing and of the progress bar
+_ENVS: dict[str, TaskEnv] = {}
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,9 @@ def _attempt_block(task: str, seeds: Sequence[int], max_steps: int) -> tuple[lis
     from geco.sim.envs import quiet_experts
 
     quiet_experts()
-    env, policy = TaskEnv(task), expert(task)
+    if task not in _ENVS:  # one env per task and process: building one takes ~0.2 s
+        _ENVS[task] = TaskEnv(task)
+    env, policy = _ENVS[task], expert(task)
     demos, steps = [], 0
     for seed in seeds:
         state = env.reset(seed)
@@ -124,7 +126,9 @@ def collect(
         if not demos:
             raise ValueError(f"{task}: the expert succeeded on none of {tried[task]} layouts")
         for demo in demos:
-            writer.add_episode({"observation/state": demo.states, "prompt": PROMPTS[task]}, demo.actions)
+            writer.add_episode(
+                {"observation/state": demo.states, "prompt": PROMPTS[task]}, demo.actions
+            )
         seeds[task] = [d.seed for d in demos]
         per_task[task] = {
             "episodes": len(demos),

@@ -40,14 +40,15 @@ MT10: dict[str, str] = {
     "window-close-v3": "slide the window closed",
 }
 
-#: Held-out tasks for the OOD experiment: outside MT10, two in MT10 scenes with a new goal or
-#: approach (door-close, side button) and three with objects MT10 never shows.
+#: Held-out tasks for the OOD experiment: outside MT10, each with an object or a goal motion MT10
+#: never demonstrates (a pilot MT10 policy solved door-close, coffee-push and plate-slide on its
+#: null prompt: near-distribution tasks, so they are not used; see benchmarks/metaworld/README).
 HELD_OUT: dict[str, str] = {
-    "door-close-v3": "close the door",
     "button-press-v3": "press the button from the side",
-    "coffee-push-v3": "push the mug under the coffee machine",
-    "plate-slide-v3": "slide the plate into the goal",
     "faucet-open-v3": "turn the faucet on",
+    "handle-pull-v3": "pull the handle up",
+    "dial-turn-v3": "turn the dial",
+    "hammer-v3": "hammer the nail in",
 }
 
 PROMPTS: dict[str, str] = {**MT10, **HELD_OUT}

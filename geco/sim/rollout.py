@@ -1,0 +1,139 @@
+"""Closed-loop rollouts: many envs stepped side by side, one batched planning call per round.
+
+Every active episode replans at the same moment (each executes ``steps_per_call`` actions of its
+chunk, 8 of 16 by default), so one ``Planner.plan`` call serves the whole batch; a finished
+episode's slot is refilled from the queue at the next round. An episode succeeds if
+``info["success"]`` is set at any step; it stops there or after ``episode_steps`` steps.
+
+Determinism: an episode's layout comes from its seed (``EVAL_SEED_BASE + seed + index``) and
+planning call j of it draws its noise from ``layout_seed * 1024 + j``; the batch composition
+is fixed by (episodes, batch, workers), so the same settings give identical results.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from geco.sim.envs import EVAL_SEED_BASE, TaskEnv, observation
+from geco.sim.planner import Planner, PlanParams
+
+CALL_SEED_STRIDE = 1024  # > the most planning calls an episode can make (500 / 1)
+_ENVS: dict[str, list[TaskEnv]] = {}  # idle envs of this process, reused across rollouts
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    tasks: tuple[str, ...]
+    episodes: int = 10  # per task
+    seed: int = 0  # offset of the layout seeds above EVAL_SEED_BASE
+    max_steps: int | None = None  # K_max (GeCO) / Euler steps (rf) override
+    tolerance: float | None = None  # τ override
+    episode_steps: int = 200  # T_total: the horizon of an episode
+    batch: int = 64  # episodes stepped side by side per process
+    workers: int = 1  # evaluation processes (each with one torch thread when > 1)
+    trace: bool = False  # keep every call's residual norms (the OOD experiment needs them)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.batch < 1 or self.workers < 1 or self.seed < 0:
+            raise ValueError("episodes, batch and workers must be ≥ 1 and seed ≥ 0")
+        if not 1 <= self.episode_steps <= 500:
+            raise ValueError(f"episode_steps must lie in [1, 500], got {self.episode_steps}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be ≥ 1, got {self.max_steps}")
+        if self.tolerance is not None and self.tolerance < 0:
+            raise ValueError(f"tolerance must be ≥ 0, got {self.tolerance}")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: str
+    seed: int  # the layout seed
+
+
+@dataclass
+class EpisodeResult:
+    task: str
+    seed: int
+    success: bool = False
+    steps: int = 0
+    nfe: list[int] = field(default_factory=list)  # per planning call
+    scores: list[float] = field(default_factory=list)  # per call: ood_score
+    converged: int = 0  # calls whose ‖f‖ fell below τ
+    residuals: list[list[float]] | None = None  # per call: r_k (with trace=True)
+    seconds: float = 0.0  # its share of planning time plus its own env stepping
+
+
+def episode_specs(
+    tasks: Sequence[str], episodes: int, seed: int = 0, first: int = 0
+) -> list[EpisodeSpec]:
+    """Episodes ``first … first + episodes − 1`` of each task, interleaved across tasks (so a
+    batch mixes tasks and each process needs only about ``batch`` envs)."""
+    return [
+        EpisodeSpec(task, EVAL_SEED_BASE + seed + first + i)
+        for i in range(episodes)
+        for task in tasks
+    ]
+
+
+def _env(task: str) -> TaskEnv:
+    idle = _ENVS.setdefault(task, [])
+    return idle.pop() if idle else TaskEnv(task)
+
+
+def rollout(
+    planner: Planner,
+    specs: Sequence[EpisodeSpec],
+    settings: EvalSettings,
+    tick: Callable[[EpisodeResult], None] = lambda _: None,
+) -> list[EpisodeResult]:
+    """Run ``specs`` to completion, ``settings.batch`` at a time; results in ``specs`` order."""
+    steps_per_call = planner.info.steps_per_call
+    pending = deque(enumerate(specs))
+    active: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []
+    done: dict[int, EpisodeResult] = {}
+    while pending or active:
+        while pending and len(active) < settings.batch:
+            index, spec = pending.popleft()
+            env = _env(spec.task)
+            result = EpisodeResult(spec.task, spec.seed, residuals=[] if settings.trace else None)
+            active.append((index, result, env, env.reset(spec.seed)))
+        started = time.perf_counter()
+        params = [
+            PlanParams(
+                seed=r.seed * CALL_SEED_STRIDE + len(r.nfe),
+                max_steps=settings.max_steps,
+                tolerance=settings.tolerance,
+            )
+            for _, r, _, _ in active
+        ]
+        outputs = planner.plan([observation(s, r.task) for _, r, _, s in active], params)
+        share = (time.perf_counter() - started) / len(active)
+        still: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []
+        for (index, result, env, state), out in zip(active, outputs, strict=True):
+            began = time.perf_counter()
+            result.nfe.append(int(out.nfe))
+            result.scores.append(float(out.ood_score))
+            result.converged += bool(out.converged)
+            if result.residuals is not None:
+                result.residuals.append([float(r) for r in out.residual_norms])
+            for action in out.actions[:steps_per_call]:
+                state, success = env.step(action)
+                result.steps += 1
+                if success or result.steps >= settings.episode_steps:
+                    result.success = success
+                    break
+            result.seconds += share + time.perf_counter() - began
+            if result.success or result.steps >= settings.episode_steps:
+                done[index] = result
+                _ENVS[result.task].append(env)
+                tick(result)
+            else:
+                still.append((index, result, env, state))
+        active = still
+    return [done[i] for i in range(len(specs))]
