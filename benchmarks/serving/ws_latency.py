@@ -20,6 +20,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import torch
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 from geco.policy import GeCOPolicy, InferenceRequest
@@ -34,7 +35,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(repository: str, batching: str) -> tuple[subprocess.Popen[bytes], int]:
+def _start(repository: str, batching: str, threads: int) -> tuple[subprocess.Popen[bytes], int]:
     port = _free_port()
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "server"), str(ROOT / "client")])
@@ -46,8 +47,12 @@ def _start(repository: str, batching: str) -> tuple[subprocess.Popen[bytes], int
         repository,
         "--http-port",
         str(port),
+        "--grpc-port",
+        str(_free_port()),
         "--batching",
         batching,
+        "--threads",
+        str(threads),
         "--log-level",
         "warning",
     ]
@@ -90,7 +95,11 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=300)
     parser.add_argument("--clients", type=int, default=16)
     parser.add_argument("--out", default=str(ROOT / "benchmarks/serving/results"))
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads, in-process and in the server"
+    )
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     repo = load_repository(args.model_repository)
     name = repo.default
     policy: GeCOPolicy = repo.policies[name]
@@ -108,7 +117,7 @@ def main() -> None:
         "in_process": _percentiles(in_process),
     }
     for batching in ("iteration", "none"):
-        proc, port = _start(args.model_repository, batching)
+        proc, port = _start(args.model_repository, batching, args.threads)
         try:
             if batching == "iteration":
                 single: list[float] = []

@@ -31,7 +31,10 @@ class ServerSettings:
     tls_cert_file: str | None = None
     tls_key_file: str | None = None
     skip_bad_models: bool = False
-    threads: int = 0  # torch intra-op threads; 0 keeps torch's default (the machine's cores)
+    # torch intra-op threads. 1 by measurement: a small field at batch 1 on this 2-core machine
+    # answers in 5.5 ms with 1 thread and 20 ms with torch's default of 2 (OpenMP overhead on
+    # tiny kernels). Raise it for image encoders or a paper-scale DiT; 0 keeps torch's default.
+    threads: int = 1
     shutdown_grace_s: float = 30.0
     log_level: str = "info"
     log_format: str = "json"
@@ -54,7 +57,7 @@ _HELP = {
     "tls_cert_file": "PEM certificate chain: serve HTTP and gRPC over TLS (with --tls-key-file)",
     "tls_key_file": "PEM private key of --tls-cert-file",
     "skip_bad_models": "serve the good checkpoints when some fail to load (and report them)",
-    "threads": "torch intra-op threads (0: torch's default)",
+    "threads": "torch intra-op threads (0: torch's default, the machine's cores)",
     "shutdown_grace_s": "seconds in-flight requests get to finish after SIGTERM",
     "log_level": "debug, info, warning or error",
     "log_format": "json or text",
