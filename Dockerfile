@@ -1,0 +1,81 @@
+# syntax=docker/dockerfile:1
+#
+# GeCO Serve: `geco serve` of the bundled model repository, HTTP + WebSocket on 8000 and
+# gRPC on 8001 (DESIGN.md §5), as a non-root user.
+#
+#   docker build -t geco-serve:0.1.0 .                                   # CPU (default)
+#   docker build -t geco-serve:0.1.0-cuda --build-arg VARIANT=cuda .     # CUDA
+#   docker run --rm -p 8000:8000 -p 8001:8001 geco-serve:0.1.0 [geco serve flags…]
+#
+# Every `geco serve` flag is also a GECO_* environment variable (`geco serve --help`); the
+# arguments of `docker run` are appended to `geco serve`. `docker stop` sends SIGTERM straight
+# to the server (exec form, no shell in between): readiness goes false, in-flight requests
+# finish within GECO_SHUTDOWN_GRACE_S (30 s), then it exits 0 — give `docker stop -t 40`
+# (compose: stop_grace_period) more than that, or Docker kills it after its default 10 s.
+# `docker run --init` (compose: init: true) also forwards a SIGTERM that arrives while the
+# models are still loading, before the server's handler is installed.
+#
+# tests/deploy/test_dockerfile.py runs this file's install and start steps in a fresh virtual
+# environment (no Docker engine on CI machines): keep its RUN steps plain commands.
+
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+# cpu: the CPU-only torch wheel (small image). cuda: PyPI's Linux torch wheel, which bundles
+# the CUDA runtime libraries; the host needs only the NVIDIA driver and container toolkit.
+ARG VARIANT=cpu
+
+# --- torch, one stage per variant (only the selected one is built) ------------------------
+FROM ${PYTHON_IMAGE} AS torch-cpu
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+
+FROM ${PYTHON_IMAGE} AS torch-cuda
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+RUN pip install --no-cache-dir torch==2.13.0
+
+# --- the project: geco-client (the local client/ folder) and geco-serve -------------------
+# The stage name comes from VARIANT (torch-cpu or torch-cuda above), which hadolint cannot see.
+# hadolint ignore=DL3006
+FROM torch-${VARIANT} AS builder
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY client/ client/
+COPY geco/ geco/
+COPY server/ server/
+RUN pip install --no-cache-dir ./client .
+
+# --- runtime: the virtual environment, the model repository, a non-root user --------------
+FROM ${PYTHON_IMAGE} AS runtime
+ARG VARIANT
+LABEL org.opencontainers.image.title="geco-serve" \
+      org.opencontainers.image.description="GeCO robot policy server: WebSocket (openpi), HTTP and gRPC" \
+      org.opencontainers.image.version="0.1.0" \
+      org.opencontainers.image.licenses="Apache-2.0"
+RUN groupadd --system --gid 10001 geco \
+    && useradd --system --uid 10001 --gid geco --create-home --home-dir /home/geco \
+        --shell /usr/sbin/nologin geco
+COPY --from=builder /opt/venv /opt/venv
+COPY deploy/docker/healthcheck.py /usr/local/lib/geco/healthcheck.py
+# The whole model repository: every checkpoint folder under models/ is served by its name.
+COPY models/ /srv/geco/models/
+WORKDIR /srv/geco
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    GECO_MODEL_REPOSITORY=/srv/geco/models \
+    GECO_HOST=0.0.0.0 \
+    GECO_HTTP_PORT=8000 \
+    GECO_GRPC_PORT=8001 \
+    GECO_DEVICE=${VARIANT} \
+    GECO_LOG_FORMAT=json \
+    NVIDIA_VISIBLE_DEVICES=all \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility
+USER 10001:10001
+EXPOSE 8000 8001
+STOPSIGNAL SIGTERM
+# Ready = every model loaded and warmed up, and not draining (GET /readyz on GECO_HTTP_PORT).
+HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
+    CMD ["python", "/usr/local/lib/geco/healthcheck.py"]
+ENTRYPOINT ["geco", "serve"]
+CMD []
