@@ -66,7 +66,7 @@ def _one_round(server: Server, traffic: Traffic, round_: int) -> None:
             }  # fmt: skip
             client.post(f"/v2/models/{MODEL}/infer", json=oip).raise_for_status()
             _count(traffic, "oip_http")
-    with websockets.sync.client.connect(server.ws_url + "/", open_timeout=10) as ws:
+    with websockets.sync.client.connect(f"{server.ws_url}/ws/{MODEL}", open_timeout=10) as ws:
         msgpack_numpy.unpackb(ws.recv(timeout=10))  # the metadata frame
         for i in range(4):
             obs = _json_obs(i, seed=7 + i)
