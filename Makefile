@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/demo
 
-.PHONY: setup lint test run toy-model clean
+.PHONY: setup lint test run toy-model bench clean
 
 setup: $(VENV)/.installed
 
@@ -17,6 +17,9 @@ $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	# The stock openpi client, as the interop tests' peer. It pins numpy<2, so it goes in
 	# without its dependencies (what it imports, msgpack and websockets, we already have).
 	$(PY) -m pip install --quiet --no-deps openpi-client==0.1.2
+	# openpi's own WebSocket server, the serving benchmark's peer (and its smoke test's): it
+	# needs only openpi-client and websockets, so it too goes in without its dependencies.
+	$(PY) -m pip install --quiet --no-deps openpi-server==0.1.0
 	touch $@
 
 lint: setup
@@ -43,6 +46,14 @@ toy-model: setup
 		$(RUN_DIR)/toy-multimodal/README.md models/toy-multimodal/
 	printf '\n## Rebuild\n\n`make toy-model` (toy data seeds 0 and 1, training seed 0).\n' \
 		>> models/toy-multimodal/README.md
+
+# The serving benchmark (overhead per transport, openpi-server, batching, adaptive compute,
+# footprint): about 10 minutes on 2 cores; writes benchmarks/serving/results/. The pip line
+# brings an existing .venv the peer server. BENCH_FLAGS=--quick is the smoke test.
+BENCH_FLAGS ?=
+bench: setup
+	$(PY) -m pip install --quiet --no-deps openpi-server==0.1.0
+	$(PY) benchmarks/serving/run.py $(BENCH_FLAGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache

@@ -15,6 +15,7 @@ from geco.data import EpisodeDataset
 from geco.errors import GeCOError
 from geco.recipe import NETWORK_DEFAULTS
 from geco.training import TrainConfig
+from geco_client.errors import ClientError
 
 
 def _train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -122,13 +123,23 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--max-steps", type=int, default=500, help="steps per attempt")
     collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
-    evaluate = sub.add_parser("eval", help="closed-loop Meta-World evaluation of a checkpoint")
-    evaluate.add_argument("checkpoint", help="checkpoint folder")
+    evaluate = sub.add_parser(
+        "eval", help="closed-loop Meta-World evaluation of a checkpoint or a policy server"
+    )
+    evaluate.add_argument("checkpoint", nargs="?", default=None, help="checkpoint folder")
+    evaluate.add_argument(
+        "--server", default=None, help="evaluate a policy server instead (ws://, grpc://, http://)"
+    )
     _sim_arguments(evaluate)
     evaluate.add_argument("--tasks", default="mt10", help="mt10, held-out or a comma list")
     evaluate.add_argument("--episodes", type=int, default=10, help="episodes per task")
     evaluate.add_argument("--max-steps", type=int, default=None, help="K_max (rf: Euler steps)")
 
+    sub.add_parser(
+        "score",
+        help="batch offline scoring of a recorded file on a server (see geco-score --help)",
+        add_help=False,
+    )
     ood = sub.add_parser("ood", help="the OOD experiment: ID tasks vs held-out tasks (§4.3)")
     ood.add_argument("checkpoint", help="GeCO checkpoint folder")
     _sim_arguments(ood)
@@ -257,6 +268,10 @@ def _run_eval(args: argparse.Namespace) -> None:
     from geco.sim.planner import PlannerSpec
     from geco.sim.rollout import EvalSettings
 
+    if (args.checkpoint is None) == (args.server is None):
+        raise ValueError("give a checkpoint folder or --server URL (one of them)")
+    if args.server is not None and "://" not in args.server:
+        raise ValueError(f"--server must be a URL such as ws://127.0.0.1:8000, got {args.server!r}")
     settings = EvalSettings(
         tasks=resolve_tasks(args.tasks),
         episodes=args.episodes,
@@ -268,7 +283,7 @@ def _run_eval(args: argparse.Namespace) -> None:
         workers=args.workers,
         progress=not args.no_progress,
     )
-    summary, results = evaluate(PlannerSpec(args.checkpoint), settings)
+    summary, results = evaluate(PlannerSpec(args.server or args.checkpoint), settings)
     print(markdown_table(summary), end="")
     if args.out:
         print(f"written to {write_eval(args.out, summary, results)}")
@@ -325,10 +340,15 @@ COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["score"]:  # batch offline scoring is the client's `geco-score`
+        from geco_client.score import main as score_main
+
+        return score_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         COMMANDS[args.command](args)
-    except (GeCOError, ValueError, ValidationError) as exc:
+    except (GeCOError, ClientError, ValueError, ValidationError) as exc:
         print(f"geco {args.command}: error: {exc}", file=sys.stderr)
         return 2
     return 0

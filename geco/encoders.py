@@ -52,6 +52,13 @@ class ImageEncoder(nn.Module):
         h = self.features(image * 2.0 - 1.0)  # [B, C, H', W']
         return self.project(h.mean(dim=(2, 3)))  # global average pool → [B, E]
 
+    def encode_pixels(self, pixels: Tensor) -> Tensor:
+        """uint8 ``[B, H, W, 3]`` → token ``[B, E]``, scaling to [-1, 1] in one pass."""
+        image = pixels.permute(0, 3, 1, 2).to(torch.float32)  # [B, 3, H, W]
+        image.mul_(2.0 / 255.0).sub_(1.0)  # = (x / 255) * 2 - 1, in place on the fresh copy
+        h = self.features(image)
+        return self.project(h.mean(dim=(2, 3)))
+
 
 class PromptEncoder(nn.Module):
     """Learned embedding per known instruction, plus a null token (index 0).
@@ -108,19 +115,33 @@ class ObservationEncoder(nn.Module):
         return len(self.spec.features)
 
     def forward(self, batch: dict[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
-        tokens = []
+        tokens: dict[str, Tensor] = self._image_tokens(batch)
         for feature in self.spec.features:
             value = batch[feature.key]
             name = _module_name(feature)
             if feature.kind == "state":
-                tokens.append(self.states[name](value))
-            elif feature.kind == "image":
-                image = value.permute(0, 3, 1, 2).float() / 255.0  # [B, H, W, 3] → [B, 3, H, W]
-                tokens.append(self.images[name](image))
-            else:
+                tokens[feature.key] = self.states[name](value)
+            elif feature.kind == "prompt":
                 assert self.prompt is not None  # the spec has a prompt feature
-                tokens.append(self.prompt(value, generator))
-        return torch.stack(tokens, dim=1) + self.feature_embedding  # [B, N, E]
+                tokens[feature.key] = self.prompt(value, generator)
+        ordered = [tokens[f.key] for f in self.spec.features]
+        return torch.stack(ordered, dim=1) + self.feature_embedding  # [B, N, E]
+
+    def _image_tokens(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """One token per view; views sharing one CNN go through it as one batch of B × views
+        (per-sample ops only, so the same tokens as one call per view, in fewer, larger ops)."""
+        groups: dict[int, list[ObservationFeature]] = {}
+        for feature in self.spec.of_kind("image"):
+            groups.setdefault(id(self.images[_module_name(feature)]), []).append(feature)
+        tokens: dict[str, Tensor] = {}
+        for views in groups.values():
+            encoder = self.images[_module_name(views[0])]
+            assert isinstance(encoder, ImageEncoder)
+            pixels = [batch[f.key] for f in views]
+            out = encoder.encode_pixels(pixels[0] if len(views) == 1 else torch.cat(pixels))
+            for feature, token in zip(views, out.chunk(len(views)), strict=True):
+                tokens[feature.key] = token
+        return tokens
 
 
 def _module_name(feature: ObservationFeature) -> str:

@@ -42,7 +42,13 @@ class ObservationPreparer:
                 batch[feature.key] = torch.tensor(values, dtype=torch.long)
             elif feature.kind == "state":
                 state = torch.from_numpy(np.stack(values))
-                batch[feature.key] = self.normalizer.normalize_state(feature.key, state)
+                normalized = self.normalizer.normalize_state(feature.key, state)
+                # Finite but huge values (say 3e38) overflow once normalised (found by fuzzing).
+                if not bool(torch.isfinite(normalized).all()):
+                    raise ObservationError(
+                        feature.key, "values are too large for the model's normalisation"
+                    )
+                batch[feature.key] = normalized
             else:
                 batch[feature.key] = torch.from_numpy(np.stack(values))
         return batch

@@ -21,6 +21,7 @@ from torch import Tensor
 from geco.checkpoint import load_model
 from geco.config import GeCOConfig
 from geco.model import GeCOModel
+from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
 from geco.ood import OODSignals, is_ood, ood_signals
@@ -52,13 +53,24 @@ class PolicyOutput:
 
 
 class GeCOPolicy:
-    def __init__(self, cfg: GeCOConfig, model: GeCOModel, device: str | torch.device = "cpu"):
+    """``cuda_graphs``: replay the GeCO step's field from CUDA graphs (``GraphedField``);
+    ``None`` means on exactly when the device is CUDA. It has no effect on the CPU."""
+
+    def __init__(
+        self,
+        cfg: GeCOConfig,
+        model: GeCOModel,
+        device: str | torch.device = "cpu",
+        cuda_graphs: bool | None = None,
+    ):
         self.cfg = cfg
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.normalizer = Normalizer(cfg.normalization)
         self.preparer = ObservationPreparer(cfg.observation, self.normalizer)
         self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
+        use_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
+        self._field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field
 
     @classmethod
     def from_checkpoint(
@@ -96,7 +108,7 @@ class GeCOPolicy:
         return torch.randn(shape, generator=generator).to(self.device)
 
     def optimization(self) -> GeCOOptimization:
-        return GeCOOptimization(self.model.geco_field, self.cfg.sampler.step_sizes)
+        return GeCOOptimization(self._field, self.cfg.sampler.step_sizes)
 
     def resolve(self, request: InferenceRequest) -> tuple[int, float, int]:
         """(K_max, τ, seed) of a request, defaults filled in."""

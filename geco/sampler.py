@@ -42,17 +42,26 @@ class RowResult:
 
 
 class GeCOOptimization:
-    """Algorithm 1 over a changing set of rows: ``a ← a − η_k f(a, s)`` until ``‖f‖ < τ``."""
+    """Algorithm 1 over a changing set of rows: ``a ← a − η_k f(a, s)`` until ``‖f‖ < τ``.
+
+    Per-row bookkeeping (k, K_max, τ, r_k) lives in Python lists on the host, not in tensors:
+    at the batch sizes a server sees (1–32 rows) a dozen tiny tensor ops per step cost more
+    than the decisions they encode, and the norms must come to the host anyway for early exit.
+    So a step is one field evaluation, one norm reduction, one host sync and one update.
+    """
 
     def __init__(self, field: Field, step_sizes: Sequence[float]) -> None:
+        if not step_sizes:
+            raise ValueError("step_sizes must not be empty")
         self.field = field
-        self.step_sizes = torch.tensor(step_sizes, dtype=torch.float32)
+        # η_k as float32 values, so the update rounds exactly as a float32 tensor of them would.
+        self.step_sizes = [float(torch.tensor(e, dtype=torch.float32)) for e in step_sizes]
         self.rows_evaluated = 0  # Σ NFE over everything this object ran
         self._x: Tensor | None = None  # [A, T, D] active iterates
         self._cond: Tensor | None = None  # [A, N, E]
-        self._k = torch.zeros(0, dtype=torch.long)  # evaluations done per active row
-        self._max_steps = torch.zeros(0, dtype=torch.long)
-        self._tolerance = torch.zeros(0)
+        self._k: list[int] = []  # evaluations done per active row
+        self._max_steps: list[int] = []
+        self._tolerance: list[float] = []
         self._ids: list[int] = []
         self._norms: list[list[float]] = []
 
@@ -73,18 +82,16 @@ class GeCOOptimization:
             raise ValueError("row_ids, x0, cond, max_steps and tolerance must agree in length")
         if any(k < 1 for k in max_steps):
             raise ValueError(f"max_steps must be ≥ 1, got {list(max_steps)}")
-        ks = torch.tensor(list(max_steps), dtype=torch.long)
-        tols = torch.tensor(list(tolerance), dtype=torch.float32)
         if self._x is None or self.active == 0:
             self._x, self._cond = x0, cond
-            self._k, self._max_steps, self._tolerance = torch.zeros_like(ks), ks, tols
         else:
             assert self._cond is not None
             self._x = torch.cat([self._x, x0])
             self._cond = torch.cat([self._cond, cond])
-            self._k = torch.cat([self._k, torch.zeros_like(ks)])
-            self._max_steps = torch.cat([self._max_steps, ks])
-            self._tolerance = torch.cat([self._tolerance, tols])
+        self._k += [0] * len(row_ids)
+        self._max_steps += [int(k) for k in max_steps]
+        # τ compared in float32, as the norms are computed.
+        self._tolerance += [float(torch.tensor(t, dtype=torch.float32)) for t in tolerance]
         self._ids += list(row_ids)
         self._norms += [[] for _ in row_ids]
 
@@ -95,40 +102,50 @@ class GeCOOptimization:
         assert self._x is not None and self._cond is not None
         v = self.field(self._x, self._cond)  # [A, T, D]
         self.rows_evaluated += self.active
-        norms = torch.linalg.vector_norm(v.flatten(1), dim=1).float().cpu()  # the one host sync
-        for row_norms, n in zip(self._norms, norms.tolist(), strict=True):
-            row_norms.append(n)
-        converged = norms < self._tolerance
-        self._k += 1
-        out_of_budget = self._k >= self._max_steps
-        # Converged rows keep a_k (Algorithm 1 breaks before the update); the others step.
-        eta = self.step_sizes[torch.clamp(self._k - 1, max=len(self.step_sizes) - 1)]
-        moving = (~converged).to(v.dtype)[:, None, None] * eta.to(v)[:, None, None]
-        self._x = self._x - moving.to(v.device) * v
-        finished = converged | out_of_budget
-        return self._retire(finished, converged)
+        norms = torch.linalg.vector_norm(v.flatten(1), dim=1).tolist()  # the one host sync
+        last = len(self.step_sizes) - 1
+        etas: list[float] = []
+        finished: list[int] = []
+        converged: list[bool] = []
+        for i, n in enumerate(norms):
+            self._norms[i].append(n)
+            self._k[i] += 1
+            done = n < self._tolerance[i]
+            converged.append(done)
+            # Converged rows keep a_k (Algorithm 1 breaks before the update); the others step.
+            etas.append(0.0 if done else self.step_sizes[min(self._k[i] - 1, last)])
+            if done or self._k[i] >= self._max_steps[i]:
+                finished.append(i)
+        if all(e == etas[0] for e in etas):  # the common case: one η for the whole batch
+            if etas[0] != 0.0:
+                self._x = self._x - v * etas[0]
+        else:
+            eta = torch.tensor(etas, dtype=v.dtype).to(v.device, non_blocking=True)
+            self._x = self._x - v * eta[:, None, None]
+        return self._retire(finished, converged) if finished else []
 
-    def _retire(self, finished: Tensor, converged: Tensor) -> list[RowResult]:
-        if not bool(finished.any()):
-            return []
+    def _retire(self, finished: list[int], converged: list[bool]) -> list[RowResult]:
         assert self._x is not None and self._cond is not None
-        done = finished.nonzero().flatten().tolist()
         results = [
             RowResult(
                 row_id=self._ids[i],
                 actions=self._x[i],
-                nfe=int(self._k[i]),
-                converged=bool(converged[i]),
+                nfe=self._k[i],
+                converged=converged[i],
                 residual_norms=tuple(self._norms[i]),
             )
-            for i in done
+            for i in finished
         ]
-        keep = (~finished).nonzero().flatten()
-        keep_device = keep.to(self._x.device)
-        self._x, self._cond = self._x[keep_device], self._cond[keep_device]
-        self._k, self._max_steps = self._k[keep], self._max_steps[keep]
-        self._tolerance = self._tolerance[keep]
-        kept = keep.tolist()
+        gone = set(finished)
+        kept = [i for i in range(self.active) if i not in gone]
+        if kept:
+            index = torch.tensor(kept).to(self._x.device, non_blocking=True)
+            self._x, self._cond = self._x[index], self._cond[index]
+        else:
+            self._x = self._cond = None
+        self._k = [self._k[i] for i in kept]
+        self._max_steps = [self._max_steps[i] for i in kept]
+        self._tolerance = [self._tolerance[i] for i in kept]
         self._ids = [self._ids[i] for i in kept]
         self._norms = [self._norms[i] for i in kept]
         return results

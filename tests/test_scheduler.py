@@ -72,7 +72,7 @@ def test_a_short_request_joins_a_running_batch_and_leaves_first(policy):
         scheduler = Scheduler(policy, "toy", mode=mode, observer=recorder)
         scheduler.start()
         try:
-            long_job = _job(policy, loop, max_steps=120, tolerance=0.0)
+            long_job = _job(policy, loop, max_steps=1000, tolerance=0.0)
             long_task = asyncio.ensure_future(scheduler.submit(long_job))
             while not long_job.started:
                 await asyncio.sleep(0.001)
@@ -125,7 +125,7 @@ def test_request_past_its_deadline_is_dropped_before_compute(policy):
         scheduler.start()
         try:
             blocker = asyncio.ensure_future(
-                scheduler.submit(_job(policy, loop, max_steps=120, tolerance=0.0))
+                scheduler.submit(_job(policy, loop, max_steps=1000, tolerance=0.0))
             )
             await asyncio.sleep(0.005)
             with pytest.raises(DeadlineExceeded, match="deadline"):

@@ -156,7 +156,12 @@ def test_ood_command_writes_tables_and_thresholds(
     out = capsys.readouterr().out
     assert "Baseline (flow-matching loss, t=1)" in out and "GeCO (leaky bucket" in out
     report = json.loads((tmp_path / "ood" / "ood.json").read_text())
-    assert len(report["rows"]) == 4
+    methods = [r["method"].split(" (")[1].split(",")[0] for r in report["rows"]]
+    expected = ["flow-matching loss", "raw score)", "moving average", "leaky bucket", "NFE used)"]
+    assert methods == expected
+    nfe = report["rows"][-1]["scores"]
+    # The NFE detector reads the steps each call used: whole numbers within the budget of 4.
+    assert all(v in (1.0, 2.0, 3.0, 4.0) for v in nfe["id"] + nfe["ood"])
     assert all(len(r["scores"]["ood"]) == 2 * 3 for r in report["rows"])  # J calls per episode
     assert (tmp_path / "ood" / "roc.png").stat().st_size > 1000
     assert load_config(geco).ood.score_threshold == report["calibrated"]["score_threshold"]

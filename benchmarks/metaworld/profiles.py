@@ -31,7 +31,9 @@ class Profile:
     rf_steps: tuple[int, ...] = (5, 10, 20)
     alphas: tuple[float, ...] = (0.0, 0.4, 0.8, 1.0)
     taus: tuple[float, ...] = (0.4, 1.0, 2.0, 4.0, 8.0, 16.0)
-    tau_slack: float = 0.03  # τ* = the largest τ within this much mean success of the best
+    # τ* = the largest τ within this much mean success of the best. 0.03 (the first full run)
+    # let τ* = 16 give up 0.02 of success for 0.4 NFE; ties only (0) keeps τ* at the knee.
+    tau_slack: float = 0.0
     ablation_k: int = 20  # K_max of the α and τ tables
     ood_k: int = 10  # K_max of the OOD experiment (the paper's)
     workers: int = 2  # training lanes and evaluation processes

@@ -98,7 +98,8 @@ def choose_tau(p: Profile, runner: Runner) -> tuple[float, list[tuple[float, dic
         for tau in p.taus
     ]
     best = max(s["mean"]["success"] for _, s in rows)
-    chosen = max(tau for tau, s in rows if s["mean"]["success"] >= best - p.tau_slack)
+    # 1e-9: success rates are means of 0/1 outcomes, so equal ones may differ in the last bit.
+    chosen = max(tau for tau, s in rows if s["mean"]["success"] >= best - p.tau_slack - 1e-9)
     return chosen, rows
 
 

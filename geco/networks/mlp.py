@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from geco.config import MLPConfig
@@ -21,7 +22,14 @@ class _ResidualBlock(nn.Module):
         )
 
     def forward(self, h: Tensor) -> Tensor:
-        return h + self.net(h)
+        if self.training:
+            return h + self.net(h)
+        # Inference calls the kernels directly: at batch 1 a field step is a few tiny matmuls,
+        # and five nested module calls per block cost about as much as the matmuls themselves.
+        norm, fc1, _, _, fc2 = self.net  # Dropout is the identity in eval mode
+        y = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        y = F.silu(F.linear(y, fc1.weight, fc1.bias))
+        return h + F.linear(y, fc2.weight, fc2.bias)
 
 
 class MLPField(FieldNetwork):
@@ -45,4 +53,8 @@ class MLPField(FieldNetwork):
         h = self.input(torch.cat([x.reshape(b, -1), cond.reshape(b, -1)], dim=-1))  # [B, H]
         if self.time_embedding is not None:
             h = h + self.time_embedding(t)
-        return self.output(self.blocks(h)).reshape(b, self.horizon, self.action_dim)
+        for block in self.blocks:  # not Sequential.__call__: one module call fewer per step
+            h = block(h)
+        norm, linear = self.output
+        h = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        return F.linear(h, linear.weight, linear.bias).reshape(b, self.horizon, self.action_dim)

@@ -14,8 +14,10 @@ of OOD calls flagged (the paper's naming). Time Saved: each OOD episode is termi
 first flagged call, ``1 − t_report / T_total`` (0 when never flagged), averaged over OOD
 episodes; "ID aborted" is the fraction of ID test episodes such a rule would have stopped.
 
-Scores: GeCO's raw final field norm, its moving average over the last w residuals and its
-leaky-bucket peak (``geco.ood``); the baseline is a rectified-flow policy's flow-matching-loss
+Scores: GeCO's raw final field norm, its moving average over the last w residuals, its
+leaky-bucket peak (``geco.ood``) and the number of steps the call used (its NFE: adaptive compute
+read as a signal; it only carries information when τ is tight enough that some calls run to
+K_max); the baseline is a rectified-flow policy's flow-matching-loss
 proxy at t = 1 (one scalar per call, so it has no within-call filter).
 """
 
@@ -180,6 +182,13 @@ def run_ood(
             strict=False,
         ),
     ]
+    # Adaptive compute as the signal: the steps a call took before its residual fell below τ.
+    # Under a tight τ an unfamiliar condition tends not to converge within K_max.
+    calibration_nfe = [n for e in runs["calibration"] for n in e.nfe]
+    nfe_threshold = float(np.quantile(calibration_nfe, s.quantile))
+    rows.append(
+        _detector("GeCO (NFE used)", lambda e: [float(n) for n in e.nfe], nfe_threshold, *args)
+    )
     success = {"geco": _success(runs)}
     if baseline is not None:
         base = _rollouts(baseline, s, pool, "ood baseline")

@@ -1,5 +1,6 @@
-"""The policy behind one small interface, so evaluation can run on a local checkpoint or,
-later, against a policy server (the client issue plugs a URL into ``make_planner``).
+"""The policy behind one small interface, so evaluation runs on a local checkpoint or against
+a policy server: ``make_planner`` takes a checkpoint folder or a server URL (``ws://``,
+``grpc://``, ``http://``, … — anything ``geco_client.connect`` takes).
 
 A planner answers a batch of planning calls with objects shaped like ``geco.policy.PolicyOutput``
 (``actions``, ``nfe``, ``converged``, ``ood_score``, ``residual_norms``), one per observation.
@@ -79,17 +80,92 @@ class LocalPlanner:
 
 
 @dataclass(frozen=True)
+class RemoteOutput:
+    actions: np.ndarray
+    nfe: int
+    converged: bool
+    ood_score: float
+    ood: bool
+    residual_norms: tuple[float, ...]
+
+
+class RemotePlanner:
+    """A policy server, through the robot-side client: a batch's calls go out concurrently on
+    ``connections`` connections, so the server batches them as it batches robots. The API key
+    is ``api_key`` or the environment's ``GECO_API_KEY``."""
+
+    def __init__(self, url: str, connections: int = 4, api_key: str | None = None) -> None:
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        import geco_client
+
+        api_key = api_key or os.environ.get("GECO_API_KEY")
+        if connections < 1:
+            raise ValueError(f"connections must be >= 1, got {connections}")
+        self.url = url
+        self.policies = [geco_client.connect(url, api_key) for _ in range(connections)]
+        self._pool = ThreadPoolExecutor(connections, thread_name_prefix="geco-planner")
+        meta = self.policies[0].get_server_metadata()
+        action, sampler = meta["action_spec"], meta["sampler"]
+        self.info = PlannerInfo(
+            name=str(meta["name"]),
+            objective=str(meta["objective"]),
+            horizon=int(action["horizon"]),
+            steps_per_call=int(action["steps_per_call"]),
+            max_steps=int(sampler["max_steps"]),
+            tolerance=float(sampler["tolerance"]),
+        )
+
+    def plan(
+        self, observations: Sequence[Mapping[str, Any]], params: Sequence[PlanParams]
+    ) -> Sequence[PlanOutput]:
+        n = len(self.policies)
+
+        def one(lane: int) -> list[tuple[int, RemoteOutput]]:
+            out = []
+            for i in range(lane, len(observations), n):  # each lane owns one connection
+                p = params[i]
+                request = {**observations[i], "seed": p.seed, "return_trace": True}
+                if p.max_steps is not None:
+                    request["max_steps"] = p.max_steps
+                if p.tolerance is not None:
+                    request["tolerance"] = p.tolerance
+                reply = self.policies[lane].infer(request)
+                out.append((i, _output(reply)))
+            return out
+
+        results: dict[int, RemoteOutput] = {}
+        for part in self._pool.map(one, range(min(n, len(observations)))):
+            results.update(part)
+        return [results[i] for i in range(len(observations))]
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)
+        for policy in self.policies:
+            policy.close()
+
+
+def _output(reply: Mapping[str, Any]) -> RemoteOutput:
+    return RemoteOutput(
+        actions=reply["actions"],
+        nfe=int(reply["nfe"]),
+        converged=bool(reply["converged"]),
+        ood_score=float(reply["ood_score"]),
+        ood=bool(reply["ood"]),
+        residual_norms=tuple(float(r) for r in reply["residual_norms"]),
+    )
+
+
+@dataclass(frozen=True)
 class PlannerSpec:
     """What a worker process needs to build its own planner (picklable)."""
 
-    target: str  # a checkpoint folder (a server URL once the client issue lands)
+    target: str  # a checkpoint folder, or a server URL (scheme://…)
     device: str = "cpu"
 
 
 def make_planner(spec: PlannerSpec) -> Planner:
     if "://" in spec.target:
-        raise ValueError(
-            f"{spec.target}: evaluating against a policy server is not available yet; "
-            "pass a checkpoint folder"
-        )
+        return RemotePlanner(spec.target)
     return LocalPlanner(spec.target, spec.device)

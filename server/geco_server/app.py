@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -18,6 +19,35 @@ from geco_server.service import InferenceService
 from geco_server.websocket_api import websocket_router
 
 log = logging.getLogger(__name__)
+
+#: Probes that answer without a key unless ``--auth-health`` (orchestrators rarely carry one).
+HEALTH_PATHS = re.compile(
+    r"/(healthz|readyz|v2/health/(live|ready)|v2/models/[^/]+(/versions/[^/]+)?/ready)/?"
+)
+METRICS_PATHS = re.compile(r"/metrics/?")
+
+
+def probe_auth_middleware(service: InferenceService):  # type: ignore[no-untyped-def]
+    """An HTTP middleware: the API key on health probes and /metrics when configured so.
+
+    Every data-plane route checks the key itself; this adds the check, before routing, for the
+    probes the operator chose to protect with ``--auth-health`` / ``--auth-metrics``.
+    """
+    settings = service.settings
+
+    async def check_probe_key(request: Request, call_next):  # type: ignore[no-untyped-def]
+        path = request.url.path
+        guarded = (settings.auth_health and HEALTH_PATHS.fullmatch(path)) or (
+            settings.auth_metrics and METRICS_PATHS.fullmatch(path)
+        )
+        if guarded:
+            try:
+                service.check_key(request.headers.get("authorization"))
+            except ServerError as exc:
+                return JSONResponse(exc.body(), status_code=exc.status)
+        return await call_next(request)
+
+    return check_probe_key
 
 
 def create_app(service: InferenceService) -> FastAPI:
@@ -51,6 +81,8 @@ def create_app(service: InferenceService) -> FastAPI:
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return JSONResponse(ServerError("internal error").body(), status_code=500)
 
+    if service.api_keys and (service.settings.auth_health or service.settings.auth_metrics):
+        app.middleware("http")(probe_auth_middleware(service))
     app.include_router(http_router(service))
     app.include_router(scoring_router(service))
     app.include_router(oip_router(service))

@@ -3,6 +3,7 @@
     ServerError
     ├── InvalidRequest      400  INVALID_ARGUMENT    bad observation, parameter or encoding
     ├── PayloadTooLarge     413  INVALID_ARGUMENT    body above --max-request-bytes
+    ├── BodyTimeout         408  DEADLINE_EXCEEDED   body not sent within --client-timeout-s
     ├── Unauthenticated     401  UNAUTHENTICATED     missing or wrong API key
     ├── ModelNotFound       404  NOT_FOUND           no such model in the repository
     ├── Overloaded          503  RESOURCE_EXHAUSTED  the model's queue is full (Retry-After)
@@ -44,6 +45,10 @@ class InvalidRequest(ServerError):
 
 class PayloadTooLarge(InvalidRequest):
     status = 413
+
+
+class BodyTimeout(InvalidRequest):
+    status, grpc_code = 408, "DEADLINE_EXCEEDED"
 
 
 class Unauthenticated(ServerError):

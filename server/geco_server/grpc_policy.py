@@ -73,13 +73,14 @@ def decode_tensor(key: str, tensor: pb.Tensor) -> np.ndarray:
             key,
         )
     expected = math.prod(shape) * dtype.itemsize  # Python integers: never overflows
-    if len(tensor.data) != expected:
+    data = tensor.data  # each read of a bytes field is a fresh copy: read it once
+    if len(data) != expected:
         raise InvalidRequest(
-            f"tensor {key!r}: {len(tensor.data)} bytes of data, but {tensor.dtype} {shape} "
+            f"tensor {key!r}: {len(data)} bytes of data, but {tensor.dtype} {shape} "
             f"takes {expected}",
             key,
         )
-    return np.frombuffer(tensor.data, dtype=dtype).reshape(shape)
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
 def encode_tensor(array: np.ndarray) -> pb.Tensor:

@@ -14,7 +14,9 @@ the one ``InferenceService`` (so the same schedulers batch gRPC, HTTP and WebSoc
   ``too_many_pings``. Idle connections are never closed by the server.
 - **Bad messages**: a request that is not valid protobuf is INVALID_ARGUMENT, not UNKNOWN.
 - **API key**: ``authorization`` metadata, checked when ``--api-key-file`` is given, except
-  for health, reflection and the OIP liveness/readiness probes.
+  for reflection and (unless ``--auth-health``) health and the OIP liveness/readiness probes.
+- **Concurrency**: at most ``--max-grpc-calls`` calls (streams count as one) in flight;
+  more are answered RESOURCE_EXHAUSTED at once.
 - **TLS** when ``--tls-cert-file`` and ``--tls-key-file`` are both given.
 - **Drain** (SIGTERM): health goes NOT_SERVING, open streams finish the answers they owe
   and end with UNAVAILABLE, new calls get UNAVAILABLE, and ``stop`` waits for the rest.
@@ -43,15 +45,19 @@ from geco_server.settings import ServerSettings
 log = logging.getLogger(__name__)
 
 SERVICES = (grpc_policy.SERVICE_NAME, oip_grpc.SERVICE_NAME)
-#: Methods that answer without an API key (probes and tooling).
-OPEN_METHODS = (
+#: Methods that answer without an API key: tooling, and the probes unless ``--auth-health``.
+TOOLING_METHODS = (f"/{reflection.SERVICE_NAME}/", "/grpc.reflection.v1.ServerReflection/")
+PROBE_METHODS = (
     f"/{HEALTH_SERVICE}/",
-    f"/{reflection.SERVICE_NAME}/",
-    "/grpc.reflection.v1.ServerReflection/",
     f"/{oip_grpc.SERVICE_NAME}/ServerLive",
     f"/{oip_grpc.SERVICE_NAME}/ServerReady",
     f"/{oip_grpc.SERVICE_NAME}/ModelReady",
 )
+OPEN_METHODS = (*TOOLING_METHODS, *PROBE_METHODS)
+
+
+def open_methods(settings: ServerSettings) -> tuple[str, ...]:
+    return TOOLING_METHODS if settings.auth_health else OPEN_METHODS
 READINESS_POLL_S = 0.25
 
 
@@ -103,10 +109,12 @@ class GrpcServer:
         self._watcher: asyncio.Task[None] | None = None
         self.server = grpc.aio.server(
             interceptors=[
-                ApiKeyInterceptor(service, OPEN_METHODS),
+                ApiKeyInterceptor(service, open_methods(settings)),
                 StrictDecodingInterceptor(f"/{name}/" for name in SERVICES),
             ],
             options=server_options(settings),
+            # Calls beyond this are refused at once with RESOURCE_EXHAUSTED.
+            maximum_concurrent_rpcs=settings.max_grpc_calls,
         )
         policy_pb2_grpc.add_PolicyServiceServicer_to_server(
             grpc_policy.PolicyServicer(service, self.streams), self.server

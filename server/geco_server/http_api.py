@@ -7,11 +7,13 @@ status of ``geco_server.errors``.
 
 from __future__ import annotations
 
+import asyncio
 import math
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
+from starlette.requests import ClientDisconnect
 
 from geco_server.encoding import (
     MSGPACK,
@@ -20,7 +22,7 @@ from geco_server.encoding import (
     encode_msgpack,
     is_msgpack,
 )
-from geco_server.errors import InvalidRequest, PayloadTooLarge, Unavailable
+from geco_server.errors import BodyTimeout, InvalidRequest, PayloadTooLarge, Unavailable
 from geco_server.repository import model_metadata
 from geco_server.service import InferenceService
 
@@ -28,10 +30,23 @@ TIMEOUT_HEADER = "x-request-timeout"
 
 
 async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it passes ``limit`` bytes (never buffered past it)."""
+    """The body, refused with 413 as soon as it passes ``limit`` bytes (never buffered past it),
+    and with 408 if it has not all arrived within ``--client-timeout-s`` (a stalled sender)."""
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"body of {declared} bytes exceeds the limit of {limit} bytes")
+    timeout_s = request.app.state.service.settings.client_timeout_s
+    try:
+        return await asyncio.wait_for(_read_capped(request, limit), timeout_s)
+    except asyncio.TimeoutError:
+        raise BodyTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
+    except ClientDisconnect:
+        # Nobody is left to answer; an InvalidRequest ends the request quietly (no 500, no
+        # traceback in the log), which a client vanishing mid-upload is not worth.
+        raise InvalidRequest("the client disconnected before its body arrived") from None
+
+
+async def _read_capped(request: Request, limit: int) -> bytes:
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)

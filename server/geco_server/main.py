@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import re
 import signal
 import sys
 import time
@@ -19,9 +20,11 @@ from collections.abc import Sequence
 
 import uvicorn
 
+from geco_server.allocator import keep_large_buffers
 from geco_server.app import create_app
 from geco_server.auth import load_api_keys
 from geco_server.grpc_server import GrpcServer, GrpcStartError
+from geco_server.limits import slow_client_protocol
 from geco_server.metrics import ServerMetrics
 from geco_server.repository import RepositoryError, load_repository
 from geco_server.service import InferenceService
@@ -43,8 +46,24 @@ class _JsonFormatter(logging.Formatter):
         return json.dumps(entry)
 
 
+#: ``Authorization: <scheme> <credential>`` anywhere in a log line (websockets logs the
+#: handshake's headers at debug level, uvicorn's h11 too): the credential is replaced.
+_CREDENTIAL = re.compile(r"(?i)(authorization['\"]?\s*[:=,]\s*b?['\"]?)([^\r\n'\"]+)")
+
+
+class RedactCredentials(logging.Filter):
+    """Keys never reach the log: the value of any Authorization header is redacted."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        if "uthorization" in message or "UTHORIZATION" in message:
+            record.msg, record.args = _CREDENTIAL.sub(r"\1[redacted]", message), None
+        return True
+
+
 def configure_logging(settings: ServerSettings) -> None:
     handler = logging.StreamHandler(sys.stderr)
+    handler.addFilter(RedactCredentials())
     if settings.log_format == "json":
         handler.setFormatter(_JsonFormatter())
     else:
@@ -57,6 +76,7 @@ def configure_logging(settings: ServerSettings) -> None:
 def build_service(settings: ServerSettings) -> InferenceService:
     import torch
 
+    keep_large_buffers()  # before the models load: no mmap/munmap per camera frame
     if settings.threads > 0:
         torch.set_num_threads(settings.threads)
     if settings.device.startswith("cuda") and not torch.cuda.is_available():
@@ -87,7 +107,10 @@ async def serve(settings: ServerSettings) -> None:
         port=settings.http_port,
         log_config=None,
         access_log=False,
-        ws_max_size=settings.max_request_bytes,
+        ws_max_size=settings.ws_max_size,
+        # uvicorn answers 503 once this many connections are open (it counts the asking one).
+        limit_concurrency=settings.max_connections + 1,
+        http=slow_client_protocol(settings.client_timeout_s),
         ws_ping_interval=20.0,
         ws_ping_timeout=60.0,
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),

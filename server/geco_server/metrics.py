@@ -26,6 +26,7 @@ client's string, or any client could grow the series without bound.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
@@ -152,13 +153,23 @@ class ServerMetrics:
             registry=reg,
         )
         self._info_labels: dict[str, tuple[str, str, str]] = {}
+        # Labelled children by (metric, labels): ``labels()`` validates and locks on every call,
+        # a dict hit does not. These series are never removed, so the cache never goes stale.
+        self._children: dict[tuple[object, tuple[str, ...]], Any] = {}
+
+    def _child(self, metric: Any, *labels: str) -> Any:
+        key = (metric, labels)
+        child = self._children.get(key)
+        if child is None:
+            child = self._children[key] = metric.labels(*labels)
+        return child
 
     def observe_request(self, model: str, transport: str, outcome: str, seconds: float) -> None:
         """Count one finished request (any outcome) and its end-to-end duration."""
         if outcome not in OUTCOMES:
             raise ValueError(f"outcome must be one of {OUTCOMES}, got {outcome!r}")
-        self.requests.labels(model, transport, outcome).inc()
-        self.request_seconds.labels(model, transport).observe(seconds)
+        self._child(self.requests, model, transport, outcome).inc()
+        self._child(self.request_seconds, model, transport).observe(seconds)
 
     def observe_result(
         self,
@@ -170,22 +181,22 @@ class ServerMetrics:
         compute_seconds: float,
     ) -> None:
         """Record one computed answer: its NFE, OOD score and flag, queue and compute time."""
-        self.nfe.labels(model).observe(nfe)
+        self._child(self.nfe, model).observe(nfe)
         # A NaN would poison the histogram's _sum forever; the flag still counts.
         if math.isfinite(ood_score):
-            self.ood_score.labels(model).observe(ood_score)
+            self._child(self.ood_score, model).observe(ood_score)
         if ood:
-            self.ood_flags.labels(model).inc()
-        self.queue_seconds.labels(model).observe(queue_seconds)
-        self.compute_seconds.labels(model).observe(compute_seconds)
+            self._child(self.ood_flags, model).inc()
+        self._child(self.queue_seconds, model).observe(queue_seconds)
+        self._child(self.compute_seconds, model).observe(compute_seconds)
 
     def observe_batch(self, model: str, rows: int) -> None:
         """Record the number of rows in one batched compute step."""
-        self.batch_size.labels(model).observe(rows)
+        self._child(self.batch_size, model).observe(rows)
 
     def set_queue_depth(self, model: str, n: int) -> None:
         """Set the number of requests waiting for ``model``."""
-        self.queue_depth.labels(model).set(n)
+        self._child(self.queue_depth, model).set(n)
 
     def set_model_info(self, model: str, version: str, objective: str) -> None:
         """Publish ``model``'s version and objective; a reload replaces the previous series."""

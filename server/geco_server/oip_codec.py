@@ -45,6 +45,8 @@ from geco_server.errors import InvalidRequest, ModelNotFound, ServerError
 from geco_server.service import InferenceService
 
 MAX_DIMS = 8
+#: Largest product of a shape's (non-zero) dimensions: far above any real tensor, below numpy's.
+MAX_SHAPE_PRODUCT = 2**48
 
 #: Fixed-size datatypes: numpy dtype (little-endian).
 NUMERIC: dict[str, np.dtype[Any]] = {
@@ -98,6 +100,10 @@ def check_shape(name: str, shape: Iterable[Any]) -> tuple[int, ...]:
             raise InvalidRequest(
                 f"input {name!r}: shape {dims} must be a list of non-negative integers", name
             )
+    # Even an empty tensor ([0, 2**40]) must have a shape numpy can represent (found by
+    # fuzzing: numpy's reshape raised ValueError, which reached the client as a 500).
+    if math.prod(max(d, 1) for d in dims) > MAX_SHAPE_PRODUCT:
+        raise InvalidRequest(f"input {name!r}: shape {dims} is too large", name)
     return tuple(int(d) for d in dims)
 
 

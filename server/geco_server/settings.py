@@ -27,7 +27,15 @@ class ServerSettings:
     batching: str = "iteration"
     max_request_bytes: int = 64 * 2**20
     max_steps_limit: int = 128
+    # Connection caps: enough for a fleet of robots, small enough that a flood of idle sockets
+    # cannot take the process's file descriptors (ulimit -n is often 1024).
+    max_connections: int = 512
+    max_grpc_calls: int = 512
+    max_ws_message_bytes: int = 16 * 2**20
+    client_timeout_s: float = 30.0
     api_key_file: str | None = None
+    auth_health: bool = False
+    auth_metrics: bool = False
     tls_cert_file: str | None = None
     tls_key_file: str | None = None
     skip_bad_models: bool = False
@@ -38,6 +46,18 @@ class ServerSettings:
     shutdown_grace_s: float = 30.0
     log_level: str = "info"
     log_format: str = "json"
+
+    def __post_init__(self) -> None:
+        for name in _POSITIVE:
+            value = getattr(self, name)
+            if not value > 0:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag} must be > 0, got {value}")
+
+    @property
+    def ws_max_size(self) -> int:
+        """The WebSocket message cap in force: the smaller of the two byte limits."""
+        return min(self.max_ws_message_bytes, self.max_request_bytes)
 
 
 _HELP = {
@@ -53,7 +73,14 @@ _HELP = {
     "batching": "iteration (join mid-optimisation), batch, or none",
     "max_request_bytes": "largest request body / message accepted",
     "max_steps_limit": "largest per-request max_steps accepted",
+    "max_connections": "HTTP + WebSocket connections open at once (more: 503)",
+    "max_grpc_calls": "gRPC calls in flight at once, streams included (more: RESOURCE_EXHAUSTED)",
+    "max_ws_message_bytes": "largest WebSocket message (larger: close 1009); at most "
+    "--max-request-bytes",
+    "client_timeout_s": "seconds a client gets to send an HTTP request's headers, and its body",
     "api_key_file": "file of accepted API keys, one per line; enables the key check",
+    "auth_health": "with --api-key-file: health and readiness probes need the key too",
+    "auth_metrics": "with --api-key-file: /metrics needs the key too",
     "tls_cert_file": "PEM certificate chain: serve HTTP and gRPC over TLS (with --tls-key-file)",
     "tls_key_file": "PEM private key of --tls-cert-file",
     "skip_bad_models": "serve the good checkpoints when some fail to load (and report them)",
@@ -62,6 +89,17 @@ _HELP = {
     "log_level": "debug, info, warning or error",
     "log_format": "json or text",
 }
+#: Limits that must be positive (0 or less would refuse everything or disable the cap).
+_POSITIVE = (
+    "max_batch_size",
+    "max_queue_size",
+    "max_request_bytes",
+    "max_steps_limit",
+    "max_connections",
+    "max_grpc_calls",
+    "max_ws_message_bytes",
+    "client_timeout_s",
+)
 _CHOICES = {
     "device": None,
     "batching": ["iteration", "batch", "none"],

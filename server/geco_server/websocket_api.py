@@ -6,6 +6,8 @@ frame with one binary response frame, lock-step. Unlike openpi: inference runs o
 loop so many connections proceed at once, the ``Authorization: Api-Key`` header is checked when
 keys are configured (refused at the handshake with HTTP 401), and a bad request is answered
 with a text frame naming the problem while the connection — and the server — keeps serving.
+At most ``--max-connections`` sessions are open at once (more: HTTP 503 at the handshake), and a
+message above ``--max-ws-message-bytes`` closes that connection with 1009 (message too big).
 """
 
 from __future__ import annotations
@@ -17,8 +19,9 @@ import time
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from starlette.responses import PlainTextResponse
 
+from geco.policy import GeCOPolicy
 from geco_client import msgpack_numpy
-from geco_server.errors import InvalidRequest, ServerError
+from geco_server.errors import InvalidRequest, Overloaded, ServerError
 from geco_server.repository import model_metadata
 from geco_server.service import InferenceService
 
@@ -27,14 +30,26 @@ log = logging.getLogger(__name__)
 
 def websocket_router(service: InferenceService) -> APIRouter:
     router = APIRouter()
+    limit = service.settings.max_connections
+    sessions = 0  # open WebSocket sessions; uvicorn's --max-connections cap skips upgrades
 
     async def serve(websocket: WebSocket, model: str | None) -> None:
+        nonlocal sessions
         try:
             service.check_key(websocket.headers.get("authorization"))
             name, policy = service.model(model)
+            if sessions >= limit:
+                raise Overloaded(f"{sessions} WebSocket sessions are open, the most this serves")
         except ServerError as exc:
             await _deny(websocket, exc)
             return
+        sessions += 1
+        try:
+            await session(websocket, name, policy)
+        finally:
+            sessions -= 1
+
+    async def session(websocket: WebSocket, name: str, policy: GeCOPolicy) -> None:
         await websocket.accept()
         await websocket.send_bytes(msgpack_numpy.packb(model_metadata(name, policy)))
         previous_total_ms: float | None = None

@@ -15,6 +15,7 @@ import pytest
 
 from .support import (
     ROOT,
+    STOP_TIMEOUT_S,
     Prometheus,
     Server,
     dead_target,
@@ -36,12 +37,11 @@ def model_repository(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="session")
 def server(model_repository: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    log = tmp_path_factory.mktemp("deploy-server") / "server.log"
-    srv = start_server(model_repository, log)
+    srv = start_server(model_repository, tmp_path_factory.mktemp("deploy-server"))
     try:
         yield srv
     finally:
-        stop_process(srv.process)
+        srv.stop(STOP_TIMEOUT_S)
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,6 @@ import re
 import shlex
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from typing import Any
 
 import httpx
 import yaml
+from server_harness import ServerFactory, ServerProcess, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -47,12 +47,6 @@ MODEL = "toy-multimodal"
 HTTP_PORT, GRPC_PORT = 8000, 8001
 READY_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 45.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def dead_target() -> str:
@@ -100,88 +94,28 @@ def stop_process(process: subprocess.Popen[bytes], timeout_s: float = STOP_TIMEO
 # --- the server ----------------------------------------------------------------------------
 
 
-@dataclass
-class Server:
-    """A running ``geco serve``: its loopback ports, process and log."""
-
-    process: subprocess.Popen[bytes]
-    http_port: int
-    grpc_port: int
-    log_path: Path
-
-    @property
-    def base_url(self) -> str:
-        return f"http://127.0.0.1:{self.http_port}"
-
-    @property
-    def ws_url(self) -> str:
-        return f"ws://127.0.0.1:{self.http_port}"
-
-    def url(self, path: str) -> str:
-        return self.base_url + path
-
-    def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
+class Server(ServerProcess):
+    """A running server (``server_harness``), mapping the ports the shipped files name onto its
+    own free ones."""
 
     def port_for(self, shipped_port: int) -> int:
         """The test server's port standing in for a port the shipped files name."""
         return {HTTP_PORT: self.http_port, GRPC_PORT: self.grpc_port}[shipped_port]
 
-    def metrics_text(self) -> str:
-        response = httpx.get(self.url("/metrics"), timeout=10.0, trust_env=False)
-        response.raise_for_status()
-        return response.text
 
-
-def server_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The caller's environment less any GECO_* (the test's flags alone configure a server)."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
-    paths = [str(ROOT), str(ROOT / "server"), str(ROOT / "client")]
-    if env.get("PYTHONPATH"):
-        paths.append(env["PYTHONPATH"])
-    env["PYTHONPATH"] = os.pathsep.join(paths)
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra or {})
-    return env
-
-
-def start_server(repository: Path, log_path: Path, *flags: str) -> Server:
-    """``python -m geco_server.main`` on free loopback ports, waited on until /readyz is 200."""
-    for attempt in range(3):  # a free port can be taken before the server binds it
-        http_port, grpc_port = free_port(), free_port()
-        args = [
-            sys.executable, "-m", "geco_server.main",
-            "--model-repository", str(repository),
-            "--host", "127.0.0.1",
-            "--http-port", str(http_port),
-            "--grpc-port", str(grpc_port),
-            "--threads", "1",
-            "--log-format", "text",
-            *flags,
-        ]  # fmt: skip
-        with open(log_path, "wb") as log:
-            process = subprocess.Popen(
-                args,
-                cwd=ROOT,
-                env=server_env(),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
-        server = Server(process, http_port, grpc_port, log_path)
-        try:
-            wait_http_ok(server.url("/readyz"), READY_TIMEOUT_S, process)
-            return server
-        except (RuntimeError, TimeoutError) as exc:
-            stop_process(process, 5)
-            if "address already in use" not in server.log().lower() or attempt == 2:
-                raise RuntimeError(
-                    f"server did not come up: {exc}\n{server.log()[-4000:]}"
-                ) from exc
-    raise AssertionError("unreachable")
+def start_server(repository: Path, workdir: Path, *flags: str) -> Server:
+    """``python -m geco_server.main`` on free loopback ports, waited on until /readyz is 200;
+    stop it with ``server.stop()``."""
+    factory = ServerFactory(
+        repository,
+        workdir,
+        base_flags={"--threads": "1", "--log-format": "text"},
+        ready_timeout_s=READY_TIMEOUT_S,
+        process_type=Server,
+    )
+    server = factory(*flags)
+    assert isinstance(server, Server)
+    return server
 
 
 def grpc_health(port: int, service: str = "", timeout_s: float = 5.0) -> str:

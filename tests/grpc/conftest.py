@@ -21,15 +21,13 @@ from grpc_support import (
     ServerProcess,
     make_certificate,
 )
+from server_harness import make_repository
 
 
 @pytest.fixture(scope="session")
 def grpc_repository(tmp_path_factory: pytest.TempPathFactory, tiny_checkpoint: Path) -> Path:
     """A model repository holding ``tiny_checkpoint`` as model ``toy`` (no train state)."""
-    repo = tmp_path_factory.mktemp("grpc") / "repo"
-    shutil.copytree(tiny_checkpoint, repo / MODEL)
-    shutil.rmtree(repo / MODEL / "train_state", ignore_errors=True)
-    return repo
+    return make_repository(tmp_path_factory.mktemp("grpc"), tiny_checkpoint, MODEL)
 
 
 @pytest.fixture(scope="session")

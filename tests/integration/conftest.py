@@ -15,26 +15,19 @@ Every test here is marked ``slow`` (multi-process, as pyproject's marker describ
 
 from __future__ import annotations
 
-import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from server_harness import make_repository
 
 from .support import MODEL, ServerFactory, ServerProcess
-
-
-def _make_repository(root: Path, checkpoint: Path) -> Path:
-    repo = root / "repo"
-    shutil.copytree(checkpoint, repo / MODEL)
-    shutil.rmtree(repo / MODEL / "train_state", ignore_errors=True)
-    return repo
 
 
 @pytest.fixture(scope="session")
 def model_repository(tmp_path_factory: pytest.TempPathFactory, tiny_checkpoint: Path) -> Path:
     """A model repository holding ``tiny_checkpoint`` as model ``toy`` (no train state)."""
-    return _make_repository(tmp_path_factory.mktemp("integration"), tiny_checkpoint)
+    return make_repository(tmp_path_factory.mktemp("integration"), tiny_checkpoint, MODEL)
 
 
 @pytest.fixture

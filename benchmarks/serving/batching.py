@@ -1,0 +1,37 @@
+"""Section 3: throughput and p99 vs concurrent clients, per batching mode.
+
+Three servers of the same model, one per mode — ``none`` (one request at a time), ``batch``
+(batch-level: a batch runs to completion before the next starts) and ``iteration`` (requests
+join the running optimisation at its next step) — driven by N stock openpi clients each; rounds
+alternate between the modes so machine drift hits them alike.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import clients
+from common import Profile, load, merge_rounds
+from servers import Started
+
+MODES = ("none", "batch", "iteration")
+
+
+def measure(profile: Profile, servers: dict[str, Started], obs: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for n in profile.batching_clients:
+        rounds: dict[str, list[dict[str, Any]]] = {m: [] for m in MODES}
+        for r in range(profile.rounds):
+            order = MODES[r % len(MODES) :] + MODES[: r % len(MODES)]
+            for mode in order:
+                port = servers[mode].http_port
+                rounds[mode].append(
+                    load(
+                        lambda port=port: clients.websocket(port, obs),
+                        n,
+                        profile.per_client,
+                        profile.load_timeout_s,
+                    )
+                )
+        out[str(n)] = {m: merge_rounds(rounds[m]) for m in MODES}
+    return out

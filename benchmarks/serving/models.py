@@ -1,0 +1,70 @@
+"""The models the benchmark serves, each in a one-model repository folder of its own.
+
+- ``state``: the bundled default ``models/geco-metaworld-mt10`` (39-D state + prompt).
+- ``image``: the same field and sampler with three 224×224 RGB views added to its observation,
+  built through the project's config/checkpoint code with **random initial weights** (no
+  pretrained image model exists; latency does not depend on what the weights learned, only the
+  NFE does, and every variant runs the same seeds, so it does the same work).
+- ``rf``: the same backbone made time-conditioned (the rectified-flow baseline), random weights,
+  for timing RF's fixed-step Euler sampling at its step count (section 4).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from common import ROOT
+
+from geco.checkpoint import load_config, save_checkpoint
+from geco.config import GeCOConfig, ObservationFeature, ObservationSpec
+from geco.model import GeCOModel
+
+BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
+IMAGE_KEYS = ("observation/image", "observation/wrist_image", "observation/side_image")
+IMAGE_SIZE = 224
+
+
+def state_repository(root: Path) -> Path:
+    """A repository holding only the bundled model (a symlink, nothing copied)."""
+    repo = root / "state"
+    repo.mkdir(parents=True, exist_ok=True)
+    link = repo / BUNDLED.name
+    if not link.exists():
+        link.symlink_to(BUNDLED, target_is_directory=True)
+    return repo
+
+
+def image_config(base: GeCOConfig) -> GeCOConfig:
+    views = tuple(
+        ObservationFeature(key=k, kind="image", dtype="uint8", shape=(IMAGE_SIZE, IMAGE_SIZE, 3))
+        for k in IMAGE_KEYS
+    )
+    features = views + base.observation.features
+    spec = ObservationSpec(features=features, prompts=base.observation.prompts)
+    return base.model_copy(
+        update={"name": "geco-image-3cam", "observation": spec, "provenance": {"init": "random"}}
+    )
+
+
+def image_repository(root: Path, seed: int = 0) -> Path:
+    """A checkpoint with three camera views, randomly initialised under ``seed``."""
+    repo = root / "image"
+    cfg = image_config(load_config(BUNDLED))
+    torch.manual_seed(seed)
+    model = GeCOModel(cfg)
+    # Clones: the shared image encoder's tensors appear under every view's key (as EMA copies do
+    # in training), and safetensors refuses aliased tensors.
+    weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    save_checkpoint(repo / cfg.name, cfg, weights)
+    return repo
+
+
+def rf_model(seed: int = 0) -> tuple[GeCOConfig, GeCOModel]:
+    """The bundled backbone with a time input: rectified flow's network, random weights."""
+    base = load_config(BUNDLED)
+    network = base.network.model_copy(update={"time_conditioning": True})
+    objective = base.objective.model_copy(update={"kind": "rf"})
+    cfg = base.model_copy(update={"name": "rf-timing", "network": network, "objective": objective})
+    torch.manual_seed(seed)
+    return cfg, GeCOModel(cfg).eval()

@@ -1,0 +1,197 @@
+"""RESULTS.md (tables + the issue's targets, met or missed by how much) and the PNG."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from batching import MODES
+from clients import LABELS, TRANSPORTS
+
+TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
+TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model
+TARGET_PEER_SPEEDUP = 4.0  # our throughput / openpi-server's at 16 clients
+TARGET_CLIENTS = 16
+
+
+def _overhead_table(section: dict[str, Any]) -> list[str]:
+    rows = [
+        "| path | p50 ms | p99 ms | added p50 ms | ratio p50 | ratio p99 |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    floor = section["in_process"]
+    rows.append(f"| {LABELS['in_process']} | {floor['p50_ms']} | {floor['p99_ms']} | | 1 | 1 |")
+    for t in TRANSPORTS:
+        s = section[t]
+        rows.append(
+            f"| {LABELS[t]} | {s['p50_ms']} | {s['p99_ms']} | {s['added_p50_ms']} | "
+            f"{s['ratio_p50']} | {s['ratio_p99']} |"
+        )
+    return rows
+
+
+def _clients_at(table: dict[str, Any], n: int) -> str | None:
+    if str(n) in table:
+        return str(n)
+    keys = sorted(table, key=int)
+    return keys[-1] if keys else None
+
+
+def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """(target, met, the measured figures) for each of the issue's targets."""
+    out = []
+    state, image = results["overhead"]["state"], results["overhead"]["image"]
+    for t in ("websocket", "grpc_unary", "grpc_stream"):
+        r = state[t]["ratio_p50"]
+        out.append((f"{t} p50 ≤ {TARGET_RATIO} × in-process (state model)", r <= TARGET_RATIO,
+                    f"{r}× ({state[t]['p50_ms']} vs {state['in_process']['p50_ms']} ms)"))
+        a = image[t]["added_p50_ms"]
+        out.append((f"{t} added p50 ≤ {TARGET_IMAGE_ADDED_MS} ms (3-camera image model)",
+                    a <= TARGET_IMAGE_ADDED_MS,
+                    f"+{a} ms ({image[t]['p50_ms']} vs {image['in_process']['p50_ms']} ms)"))
+    conc = results["openpi"]["concurrent"]
+    n = _clients_at(conc, TARGET_CLIENTS)
+    if n is not None:
+        ours, theirs = conc[n]["geco_serve"], conc[n]["openpi_server"]
+        speedup = conc[n]["throughput_ratio"]
+        out.append((f"throughput ≥ {TARGET_PEER_SPEEDUP} × openpi-server at {n} clients",
+                    speedup >= TARGET_PEER_SPEEDUP,
+                    f"{speedup}× ({ours['throughput_rps']} vs {theirs['throughput_rps']} req/s)"))
+        out.append((f"our p99 < openpi-server's at {n} clients", ours["p99_ms"] < theirs["p99_ms"],
+                    f"{ours['p99_ms']} vs {theirs['p99_ms']} ms"))
+    bat = results["batching"]
+    n = _clients_at(bat, TARGET_CLIENTS)
+    if n is not None:
+        it, bl = bat[n]["iteration"], bat[n]["batch"]
+        met = it["p99_ms"] < bl["p99_ms"] and it["throughput_rps"] >= bl["throughput_rps"]
+        out.append((f"iteration p99 < batch p99 at ≥ throughput, {n} clients", met,
+                    f"p99 {it['p99_ms']} vs {bl['p99_ms']} ms; "
+                    f"{it['throughput_rps']} vs {bl['throughput_rps']} req/s"))
+    ad = results["adaptive"]["per_call"]
+    rf = results["adaptive"]["matched_rf"]
+    g = ad["geco_early_exit"]
+    for variant in (rf, f"{rf}_sampling_only"):
+        out.append((f"GeCO early exit faster than {variant} (p50, wall time)",
+                    g["p50_ms"] < ad[variant]["p50_ms"],
+                    f"{g['p50_ms']} vs {ad[variant]['p50_ms']} ms"))
+    return out  # fmt: skip
+
+
+def markdown(results: dict[str, Any]) -> str:
+    run = results.get("run", {})
+    lines = [
+        "# Serving benchmark",
+        "",
+        f"`{run.get('command', 'run.py')}` — profile **{run.get('profile')}**, device "
+        f"{run.get('device')}, {run.get('cpus')} CPUs, torch {run.get('torch')} with "
+        f"{run.get('torch_threads')} thread(s) in every server and in the in-process floor, "
+        f"{run.get('wall_s')} s in all; load average at the end {run.get('load_average_at_end')}. "
+        "All variants of a table were measured in the same run, taking turns (blocks or "
+        "alternating rounds); on a shared, loaded machine the ratios are the figures to read.",
+        "",
+        "## Targets",
+        "",
+        "| target | met | measured |",
+        "|---|---|---|",
+    ]
+    lines += [f"| {t} | {'yes' if ok else '**no**'} | {m} |" for t, ok, m in targets(results)]
+    for kind, title in (("state", "bundled state model"), ("image", "three 224×224 RGB views")):
+        section = results["overhead"][kind]
+        lines += ["", f"## 1. Overhead vs in-process: {title} (`{section['model']}`)", ""]
+        lines += _overhead_table(section)
+        lines += ["", f"{section['requests']} requests per path, one client, same seeds."]
+    op = results["openpi"]
+    lines += ["", "## 2. openpi-server 0.1.0 vs ours (same policy, stock openpi-client)", ""]
+    lines += [
+        "| clients | server | throughput req/s | p50 ms | p99 ms |",
+        "|---:|---|---:|---:|---:|",
+    ]
+    for v in ("openpi_server", "geco_serve"):
+        s = op["one_client"][v]
+        lines.append(f"| 1 | {v} | | {s['p50_ms']} | {s['p99_ms']} |")
+    for n, row in op["concurrent"].items():
+        for v in ("openpi_server", "geco_serve"):
+            s = row[v]
+            lines.append(
+                f"| {n} | {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |"
+            )
+    lines += ["", "## 3. Batching: throughput and p99 vs concurrent clients (WebSocket)", ""]
+    lines += [
+        "| clients | " + " | ".join(f"{m} req/s | {m} p99 ms" for m in MODES) + " |",
+        "|---:|" + "---:|" * (2 * len(MODES)),
+    ]
+    for n, row in results["batching"].items():
+        cells = " | ".join(f"{row[m]['throughput_rps']} | {row[m]['p99_ms']}" for m in MODES)
+        lines.append(f"| {n} | {cells} |")
+    ad = results["adaptive"]
+    lines += [
+        "",
+        "## 4. Adaptive compute in wall time (in-process, one call at a time)",
+        "",
+        f"{ad['observations']} observations recorded from rollouts of the bundled model on "
+        f"{', '.join(ad['tasks'])}; K_max {ad['k_max']}, τ {ad['tolerance']}. RF: the same "
+        "backbone with a time input, random weights (timing only; success from "
+        "`benchmarks/metaworld/RESULTS.md`); as served it adds one field evaluation for its OOD "
+        "proxy.",
+        "",
+        "| variant | p50 ms | p99 ms | mean ms | field evals / call | Meta-World success |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, s in ad["per_call"].items():
+        lines.append(
+            f"| {name} | {s['p50_ms']} | {s['p99_ms']} | {s['mean_ms']} | "
+            f"{s['mean_field_evals']} | {s.get('success_metaworld', '')} |"
+        )
+    lines += ["", "| batched call over all observations | rows evaluated | Σ NFE | ms |"]
+    lines += ["|---|---:|---:|---:|"]
+    for name, s in ad["batched"].items():
+        lines.append(f"| {name} (batch {s['batch']}) | {s['rows_evaluated']} | {s['sum_nfe']} | {s['ms']} |")  # noqa: E501
+    fp = results["footprint"]
+    client = fp["client"]
+    lines += [
+        "",
+        "## 5. Footprint",
+        "",
+        "| measurement | value |",
+        "|---|---:|",
+        f"| server RSS, bundled model, after warm-up (ready) | {fp['server_rss_mb_ready']} MiB |",
+        f"| server RSS after the load sections | {fp['server_rss_mb_after_load']} MiB |",
+        f"| openpi-server RSS (same policy) after load | "
+        f"{fp['openpi_server_rss_mb_after_load']} MiB |",
+        f"| start-to-ready (process start → `/readyz` 200) | {fp['start_to_ready_s']} s |",
+        f"| `import geco_client` (wall, minus bare interpreter) | {client['import_ms']} ms |",
+        f"| `-X importtime` cumulative `geco_client` | {client['importtime_cumulative_ms']} ms |",
+        f"| client imports torch | {client['imports_torch']} |",
+        "",
+        f"Section wall times (s): {results.get('seconds')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict[str, Any], path: Any) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_p99, ax_rps) = plt.subplots(1, 2, figsize=(10, 4))
+    series: dict[str, dict[int, dict[str, Any]]] = {}
+    for n, row in results["batching"].items():
+        for m in MODES:
+            series.setdefault(f"ours, batching {m}", {})[int(n)] = row[m]
+    for n, row in results["openpi"]["concurrent"].items():
+        series.setdefault("openpi-server 0.1.0", {})[int(n)] = row["openpi_server"]
+    for label, points in series.items():
+        xs = sorted(points)
+        ax_p99.plot(xs, [points[x]["p99_ms"] for x in xs], marker="o", label=label)
+        ax_rps.plot(xs, [points[x]["throughput_rps"] for x in xs], marker="o", label=label)
+    for ax, ylabel in ((ax_p99, "p99 latency (ms)"), (ax_rps, "throughput (req/s)")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("concurrent clients")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    ax_p99.set_yscale("log")
+    ax_rps.legend(fontsize=8)
+    fig.suptitle("WebSocket, bundled model: latency and throughput vs concurrency")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,152 @@
+"""The serving benchmark, in one command: overhead, openpi-server, batching, adaptive compute,
+footprint — side by side in one run on one machine and the same observations.
+
+1. one client per transport (WebSocket, HTTP msgpack, gRPC unary/stream, OIP gRPC) vs the policy
+   in-process, for the bundled state model and a three-camera 224×224 image model;
+2. the same policy behind openpi-server's WebSocket server vs ours (stock openpi-client):
+   one client, then 4/8/16/32 concurrent clients;
+3. throughput and p99 vs concurrent clients with batching off, batch-level and iteration-level;
+4. GeCO early exit vs forced K_max vs rectified flow, on observations recorded from Meta-World;
+5. server RSS, start-to-ready time, client import time.
+
+Writes ``results.json``, ``RESULTS.md`` and ``latency_vs_concurrency.png`` to ``--out``.
+Usage: ``python benchmarks/serving/run.py [--quick] [--device cpu|cuda] [--out DIR]``;
+``--quick`` is the CI smoke test (tiny counts, asserts nothing about speed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import adaptive
+import batching
+import footprint
+import numpy as np
+import overhead
+import peer
+import report
+import torch
+from common import FULL, QUICK, ROOT, Profile
+from servers import Launcher, rss_mb
+
+from geco.policy import GeCOPolicy
+from geco_server.allocator import keep_large_buffers
+from geco_server.repository import load_repository, neutral_observation
+from models import IMAGE_KEYS, image_repository, state_repository
+
+
+def _observation(policy: GeCOPolicy) -> dict[str, Any]:
+    """The neutral observation, with seeded random pixels in the camera views."""
+    obs = neutral_observation(policy.cfg)
+    rng = np.random.default_rng(0)
+    for key in IMAGE_KEYS:
+        if key in obs:
+            obs[key] = rng.integers(0, 256, size=np.shape(obs[key]), dtype=np.uint8)
+    return obs
+
+
+def _policy(repo: Path, device: str) -> tuple[str, GeCOPolicy]:
+    loaded = load_repository(str(repo), device)
+    return loaded.default, loaded.policies[loaded.default]
+
+
+def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, Any]:
+    torch.set_num_threads(threads)  # the in-process floor runs as the servers do
+    keep_large_buffers()  # and with the servers' malloc thresholds, so the floor stays fair
+    state_repo, image_repo = state_repository(work), image_repository(work)
+    state_name, state_policy = _policy(state_repo, device)
+    image_name, image_policy = _policy(image_repo, device)
+    results: dict[str, Any] = {}
+    timings: dict[str, float] = {}
+
+    started = time.perf_counter()  # before any server exists: a quiet machine for the rollouts
+    results["adaptive"] = adaptive.measure(profile, state_policy)
+    timings["adaptive"] = time.perf_counter() - started
+
+    with Launcher(work, threads, device) as launch:
+        launch.geco("state-iteration", state_repo, "iteration")
+        (state,) = launch.wait()  # alone, so its start-to-ready time is its own
+        rss_ready = rss_mb(state.pid)
+        launch.geco("image-iteration", image_repo, "iteration")
+        launch.openpi("openpi-peer", state_repo / state_name)
+        launch.geco("state-none", state_repo, "none")
+        launch.geco("state-batch", state_repo, "batch")
+        image, theirs, none, batch = launch.wait()
+
+        started = time.perf_counter()
+        state_obs, image_obs = _observation(state_policy), _observation(image_policy)
+        results["overhead"] = {
+            "state": overhead.measure(
+                profile, state, state_name, state_policy, state_obs, profile.requests
+            ),
+            "image": overhead.measure(
+                profile, image, image_name, image_policy, image_obs, profile.image_requests
+            ),
+        }
+        timings["overhead"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        results["openpi"] = peer.measure(profile, state, theirs, state_obs)
+        timings["openpi"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        modes = {"none": none, "batch": batch, "iteration": state}
+        results["batching"] = batching.measure(profile, modes, state_obs)
+        timings["batching"] = time.perf_counter() - started
+
+        results["footprint"] = {
+            "server_rss_mb_ready": rss_ready,
+            "server_rss_mb_after_load": rss_mb(state.pid),
+            "openpi_server_rss_mb_after_load": rss_mb(theirs.pid),
+            "start_to_ready_s": round(state.ready_s, 2),
+            "client": footprint.client_import(3 if profile is QUICK else 7),
+        }
+    results["seconds"] = {k: round(v, 1) for k, v in timings.items()}
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="CI smoke test: tiny counts")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (servers and in-process)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads, servers and floor")
+    parser.add_argument("--out", default=str(ROOT / "benchmarks/serving/results"))
+    args = parser.parse_args()
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: CUDA is not available on this machine")
+    profile = QUICK if args.quick else FULL
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="geco-bench-serving-") as work:
+        results = run(profile, args.device, args.threads, Path(work))
+    results["run"] = {
+        "profile": profile.name,
+        "device": args.device,
+        "torch_threads": args.threads,
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
+        "wall_s": round(time.perf_counter() - started, 1),
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    markdown = report.markdown(results)
+    (out / "RESULTS.md").write_text(markdown)
+    report.plot(results, out / "latency_vs_concurrency.png")
+    print(markdown)
+
+
+if __name__ == "__main__":
+    main()

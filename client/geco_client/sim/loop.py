@@ -1,0 +1,107 @@
+"""The robot-side control loop in MuJoCo: one Meta-World episode against a remote policy.
+
+Each control step sends the observation through an ``ActionChunkBroker`` (which asks the
+server for a new chunk every ``replan_steps`` steps) wrapped around an ``OODWatchdog``; the
+episode ends at success, after ``episode_steps`` steps, or — with ``stop_on_ood`` — at the
+first planning call the watchdog flags. Planning call j of an episode with layout seed s asks
+for noise seed ``s * 1024 + j``, as ``geco eval`` does, so a run is reproducible.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from geco_client.broker import ActionChunkBroker
+from geco_client.sim.envs import TaskEnv, observation
+from geco_client.watchdog import OODStop, OODWatchdog
+
+CALL_SEED_STRIDE = 1024  # > the most planning calls an episode can make
+
+
+@dataclass
+class CallRecord:
+    step: int  # the control step whose observation was sent
+    nfe: int
+    latency_ms: float  # the client's round trip
+    ood_score: float
+    ood: bool
+
+
+@dataclass
+class EpisodeReport:
+    task: str
+    seed: int
+    success: bool = False
+    steps: int = 0
+    calls: list[CallRecord] = field(default_factory=list)
+    ood_stop: OODStop | None = None
+
+    @property
+    def mean_nfe(self) -> float:
+        return float(np.mean([c.nfe for c in self.calls])) if self.calls else 0.0
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    episode_steps: int = 200
+    stop_on_ood: bool = False
+    render_every: int = 0  # keep a frame every this many steps (0: none)
+    width: int = 320
+    height: int = 240
+
+
+def run_episode(
+    broker: ActionChunkBroker,
+    watchdog: OODWatchdog,
+    env: TaskEnv,
+    seed: int,
+    settings: LoopSettings,
+    on_call: Callable[[EpisodeReport, CallRecord], None] = lambda *_: None,
+    frames: list[np.ndarray] | None = None,
+) -> EpisodeReport:
+    """One episode from layout ``seed``; ``on_call`` sees every planning call as it returns."""
+    from geco_client.sim.video import caption
+
+    broker.reset()  # also resets the watchdog inside it
+    report = EpisodeReport(env.task, seed)
+    state = env.reset(seed)
+    replan = broker.replan_steps
+    lead = broker.prefetch_lead if broker.prefetch else 0
+    for step in range(settings.episode_steps):
+        call = (step + lead) // replan  # the planning call this step's observation may start
+        request: dict[str, Any] = {
+            **observation(state, env.task),
+            "seed": seed * CALL_SEED_STRIDE + call,
+        }
+        reply = broker.infer(request)
+        if reply["replanned"]:  # a new chunk takes over at this step
+            record = CallRecord(
+                step,
+                int(reply["nfe"]),
+                float(reply["client_timing"]["round_trip_ms"]),
+                float(reply["ood_score"]),
+                bool(reply["ood"]),
+            )
+            report.calls.append(record)
+            on_call(report, record)
+        if settings.stop_on_ood and reply["ood_stop"]:  # before executing the flagged chunk
+            break
+        state, success = env.step(reply["actions"])
+        report.steps = step + 1
+        if frames is not None and settings.render_every and step % settings.render_every == 0:
+            last = report.calls[-1] if report.calls else None
+            text = [
+                f"{env.task}  step {step + 1}  call {len(report.calls)}",
+                f"NFE {last.nfe if last else 0}  ood {last.ood_score if last else 0:.1f}"
+                + ("  OOD" if last and last.ood else ""),
+            ]
+            frames.append(caption(env.render(settings.width, settings.height), text))
+        if success:
+            report.success = True
+            break
+    report.ood_stop = watchdog.stop
+    return report

@@ -1,0 +1,53 @@
+"""Connection-level limits uvicorn lacks: a deadline for a client to send its request headers.
+
+uvicorn's h11 protocol waits forever for the first request on a new connection, so a client
+that opens sockets and sends a byte a minute (slowloris) holds them all; with
+``--max-connections`` that would lock everyone out. ``slow_client_protocol(timeout_s)`` is
+uvicorn's h11 protocol with one change: a connection whose first request's headers have not
+arrived within ``timeout_s`` is closed. Later requests on a kept-alive connection are covered
+by uvicorn's own keep-alive timeout, bodies by ``http_api.read_body``'s deadline, and a
+connection upgraded to WebSocket by the WebSocket ping timeout.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
+
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+log = logging.getLogger(__name__)
+
+
+def slow_client_protocol(timeout_s: float) -> type[H11Protocol]:
+    """uvicorn's h11 protocol, closing connections that do not send headers in ``timeout_s``."""
+
+    class SlowClientH11Protocol(H11Protocol):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self._headers_deadline: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self._headers_deadline = self.loop.call_later(timeout_s, self._too_slow)
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel_deadline()
+            super().connection_lost(exc)
+
+        def _cancel_deadline(self) -> None:
+            if self._headers_deadline is not None:
+                self._headers_deadline.cancel()
+                self._headers_deadline = None
+
+        def _too_slow(self) -> None:
+            self._headers_deadline = None
+            # A request has begun (its headers arrived), or the connection became a WebSocket.
+            if self.cycle is not None or self.transport.get_protocol() is not self:
+                return
+            if not self.transport.is_closing():
+                log.info("closing a connection that sent no request in %.0f s", timeout_s)
+                self.transport.close()
+
+    return SlowClientH11Protocol

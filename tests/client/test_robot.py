@@ -1,0 +1,130 @@
+"""``geco-robot`` and ``geco eval --server``: Meta-World episodes in MuJoCo against the server."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from integration.support import ServerProcess
+
+from .support import API_KEY, run_script, urls
+
+TASKS = "drawer-close,button-press-topdown"  # model card: success 1.0 on both (50 episodes)
+
+
+def robot(*args: str, timeout_s: float = 180.0) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "GECO_API_KEY": API_KEY}
+    return run_script(["-m", "geco_client.sim.robot", *args], timeout_s, env=env)
+
+
+@pytest.mark.parametrize("transport", ["ws", "grpc"])
+def test_episodes_of_two_mt10_tasks(
+    shared_server: ServerProcess, transport: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "robot.json"
+    result = robot(urls(shared_server)[transport], "--task", TASKS, "--episodes", "3",
+                   "--json", str(out))  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "nfe" in result.stdout and " ms " in result.stdout  # live per-call lines
+    report = json.loads(out.read_text())
+    assert set(report["per_task"]) == {"drawer-close-v3", "button-press-topdown-v3"}
+    for task in report["per_task"].values():
+        assert task["episodes"] == 3 and task["success"] >= 2 / 3  # card: 1.0
+        assert 1 <= task["mean_nfe"] <= 10  # K_max 10
+    for episode in report["episodes_detail"]:
+        calls = episode["calls"]
+        assert [c["step"] for c in calls] == list(range(0, 8 * len(calls), 8))
+        assert len(calls) == -(-episode["steps"] // 8)
+
+
+def test_watchdog_stops_an_out_of_distribution_task(
+    shared_server: ServerProcess, tmp_path: Path
+) -> None:
+    out = tmp_path / "ood.json"
+    result = robot(urls(shared_server)["ws"], "--task", "hammer,dial-turn", "--episodes", "2",
+                   "--stop-on-ood", "--json", str(out), "--quiet")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    for episode in json.loads(out.read_text())["episodes_detail"]:
+        stop, calls = episode["ood_stop"], episode["calls"]
+        assert stop is not None, episode["task"]
+        flagged = [i for i, c in enumerate(calls) if c["ood"]]
+        assert stop["call"] == flagged[0] == len(calls) - 1  # stopped at the first flag
+        assert stop["score"] == calls[-1]["ood_score"] and stop["threshold"] is None
+        assert episode["steps"] == 8 * stop["call"] and not episode["success"]
+
+
+def test_client_threshold_replaces_the_server_flag(
+    shared_server: ServerProcess, tmp_path: Path
+) -> None:
+    out = tmp_path / "threshold.json"
+    result = robot(urls(shared_server)["http"], "--task", "hammer", "--episodes", "1",
+                   "--episode-steps", "24", "--stop-on-ood", "--ood-threshold", "1e9",
+                   "--json", str(out), "--quiet")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    episode = json.loads(out.read_text())["episodes_detail"][0]
+    assert episode["ood_stop"] is None and episode["steps"] == 24
+    result = robot(urls(shared_server)["http"], "--task", "drawer-close", "--episodes", "1",
+                   "--stop-on-ood", "--ood-threshold", "0", "--json", str(out), "--quiet")
+    episode = json.loads(out.read_text())["episodes_detail"][0]
+    assert episode["ood_stop"]["call"] == 0 and episode["ood_stop"]["threshold"] == 0
+    assert episode["steps"] == 0
+
+
+def test_errors_are_reported_without_a_traceback(shared_server: ServerProcess) -> None:
+    result = run_script(["-m", "geco_client.sim.robot", urls(shared_server)["ws"], "--episodes",
+                         "1"], env={k: v for k, v in os.environ.items() if k != "GECO_API_KEY"})
+    assert result.returncode == 2 and "missing API key" in result.stderr
+    assert "Traceback" not in result.stderr
+    result = robot(urls(shared_server)["ws"], "--task", "no-such-task")
+    assert result.returncode == 2 and "unknown task" in result.stderr
+
+
+def _offscreen_rendering() -> str | None:
+    """Why MuJoCo cannot render offscreen here (None when it can)."""
+    probe = (
+        "import os; os.environ.setdefault('MUJOCO_GL', 'egl'); import mujoco; "
+        "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\".1\"/>"
+        "</worldbody></mujoco>'); r = mujoco.Renderer(m, 32, 32); r.render(); r.close()"
+    )
+    try:
+        done = subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        return "the offscreen rendering probe timed out"
+    if done.returncode:
+        return "MuJoCo offscreen rendering (EGL) is not available: " + done.stderr.decode()[-300:]
+    return None
+
+
+def test_render_writes_a_gif_with_captions(shared_server: ServerProcess, tmp_path: Path) -> None:
+    why = _offscreen_rendering()
+    if why:
+        pytest.skip(why)
+    from PIL import Image
+
+    video = tmp_path / "rollout.gif"
+    result = robot(urls(shared_server)["ws"], "--task", "drawer-close", "--episodes", "1",
+                   "--episode-steps", "10", "--render", str(video), "--size", "96x72",
+                   "--render-every", "2", "--quiet")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    with Image.open(video) as gif:
+        assert gif.size == (96, 72) and gif.n_frames == 5
+        gif.seek(2)
+        frame = gif.convert("RGB")
+    assert frame.getpixel((1, 1)) == (0, 0, 0)  # the caption band
+    scene = np.asarray(frame)[40:].reshape(-1, 3)
+    assert len(np.unique(scene, axis=0)) > 10  # a rendered scene, not a blank frame
+
+
+def test_geco_eval_runs_through_the_client(shared_server: ServerProcess) -> None:
+    env = {**os.environ, "GECO_API_KEY": API_KEY}
+    # --batch 1: one episode at a time, as the shared server queues a single request.
+    command = ["-m", "geco.cli", "eval", "--server", urls(shared_server)["grpc"],
+               "--tasks", "drawer-close", "--episodes", "2", "--batch", "1", "--no-progress"]
+    result = run_script(command, env=env)
+    assert result.returncode == 0, result.stderr
+    assert "| drawer-close-v3 | 1.00 |" in result.stdout

@@ -1,0 +1,335 @@
+"""The one way the tests run the REAL server: ``python -m geco_server.main`` as a subprocess on
+free loopback ports (HTTP + WebSocket, and gRPC), ready once ``GET /readyz`` answers 200,
+stopped with SIGTERM (then SIGKILL) at teardown. Every wait here is bounded in time.
+
+    factory = ServerFactory(repository, tmp_path)
+    server = factory("--batching", "none", tls=(cert, key), api_key="k")
+    server.client().post("/v1/models/toy/infer", json=...)
+    server.policy_stub().Infer(...)
+    factory.close()
+
+``tests/integration/support.py``, ``tests/grpc/grpc_support.py`` and ``tests/deploy/support.py``
+build their fixtures and request helpers on this module.
+
+The gRPC stubs are imported only when asked for: our ``inference`` protobuf code must never
+share a process with ``tritonclient.grpc`` (both declare ``inference.ServerLiveRequest`` …).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import ssl
+import subprocess
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+READY_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 15.0
+CALL_TIMEOUT_S = 30.0
+#: Flags every test server gets unless the test passes its own value for the same flag:
+#: text logs (readable in a failure report) and one torch thread (the CI box has two cores
+#: shared by the server and the test's client threads).
+BASE_FLAGS = {"--log-format": "text", "--threads": "1", "--log-level": "info"}
+
+
+def free_ports(count: int) -> list[int]:
+    """``count`` distinct free loopback ports (all held open until all are chosen)."""
+    with contextlib.ExitStack() as stack:
+        ports = []
+        for _ in range(count):
+            sock = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_STREAM))
+            sock.bind(("127.0.0.1", 0))
+            ports.append(sock.getsockname()[1])
+        return ports
+
+
+def free_port() -> int:
+    return free_ports(1)[0]
+
+
+def server_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
+    """The caller's environment less any ``GECO_*`` (only the test's flags configure a server),
+    with the source tree importable."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
+    paths = [str(ROOT), str(ROOT / "server"), str(ROOT / "client")]
+    if env.get("PYTHONPATH"):
+        paths.append(env["PYTHONPATH"])
+    env["PYTHONPATH"] = os.pathsep.join(paths)
+    env["PYTHONUNBUFFERED"] = "1"
+    env.update(extra or {})
+    return env
+
+
+def merge_flags(flags: Sequence[str], base: Mapping[str, str] = BASE_FLAGS) -> list[str]:
+    """``flags`` plus every base flag the caller did not give a value of its own."""
+    given = {f for f in flags if f.startswith("--")}
+    merged = list(flags)
+    for flag, value in base.items():
+        if flag not in given:
+            merged += [flag, value]
+    return merged
+
+
+@dataclass
+class ServerProcess:
+    """One running server: its ports, URLs, process, log file, and (when it has them) the
+    certificate its clients trust and the API key they send."""
+
+    process: subprocess.Popen[bytes]
+    http_port: int
+    grpc_port: int
+    args: list[str]
+    log_path: Path
+    tls_cert: Path | None = None
+    api_key: str | None = None
+    returncode: int | None = None
+    channels: list[Any] = field(default_factory=list)
+
+    @property
+    def port(self) -> int:
+        return self.http_port
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    @property
+    def base_url(self) -> str:
+        scheme = "https" if self.tls_cert else "http"
+        return f"{scheme}://127.0.0.1:{self.http_port}"
+
+    @property
+    def ws_url(self) -> str:
+        scheme = "wss" if self.tls_cert else "ws"
+        return f"{scheme}://127.0.0.1:{self.http_port}"
+
+    @property
+    def http_target(self) -> str:
+        return f"127.0.0.1:{self.http_port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    def url(self, path: str) -> str:
+        return self.base_url + path
+
+    def client(self, **kwargs: Any) -> httpx.Client:
+        """An HTTP client on this server (trusting its certificate, if it has one)."""
+        kwargs.setdefault("timeout", CALL_TIMEOUT_S)
+        kwargs.setdefault("trust_env", False)
+        if self.tls_cert:
+            kwargs.setdefault("verify", ssl.create_default_context(cafile=str(self.tls_cert)))
+        return httpx.Client(base_url=self.base_url, **kwargs)
+
+    http = client
+
+    def channel(self) -> Any:
+        """A gRPC channel on this server, closed when the server is stopped."""
+        import grpc
+
+        if self.tls_cert:
+            credentials = grpc.ssl_channel_credentials(self.tls_cert.read_bytes())
+            channel = grpc.secure_channel(self.grpc_target, credentials)
+        else:
+            channel = grpc.insecure_channel(self.grpc_target)
+        self.channels.append(channel)
+        return channel
+
+    def policy_stub(self) -> Any:
+        from geco_client.proto.geco.v1 import policy_pb2_grpc
+
+        return policy_pb2_grpc.PolicyServiceStub(self.channel())
+
+    def oip_stub(self) -> Any:
+        from geco_client.proto.inference import grpc_inference_pb2_grpc
+
+        return grpc_inference_pb2_grpc.GRPCInferenceServiceStub(self.channel())
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> ServerProcess:
+        deadline = time.monotonic() + timeout_s
+        last = "no answer yet"
+        with self.client(timeout=2.0) as client:
+            while time.monotonic() < deadline:
+                if self.process.poll() is not None:
+                    raise ServerStartError(self, f"exited with {self.process.returncode}")
+                try:
+                    response = client.get("/readyz")
+                    if response.status_code == 200:
+                        return self
+                    last = f"/readyz {response.status_code}: {response.text[:200]}"
+                except httpx.HTTPError as exc:
+                    last = repr(exc)
+                time.sleep(0.05)
+        raise ServerStartError(self, f"not ready after {timeout_s:.0f} s ({last})")
+
+    def metrics_text(self) -> str:
+        with self.client(timeout=10.0) as client:
+            response = client.get("/metrics")
+        response.raise_for_status()
+        return response.text
+
+    def signal(self, signum: int = signal.SIGTERM) -> None:
+        if self.process.poll() is None:
+            self.process.send_signal(signum)
+
+    def wait(self, timeout_s: float) -> int:
+        self.returncode = self.process.wait(timeout=timeout_s)
+        return self.returncode
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
+        """SIGTERM, wait up to ``timeout_s``, then SIGKILL; the exit code (negative if killed)."""
+        for channel in self.channels:
+            channel.close()
+        self.channels.clear()
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout=10)
+        self.returncode = self.process.returncode
+        return self.returncode
+
+
+class ServerStartError(RuntimeError):
+    def __init__(self, server: ServerProcess, why: str) -> None:
+        tail = server.log()[-4000:]
+        super().__init__(f"server {' '.join(server.args)} {why}; log tail:\n{tail}")
+        self.server = server
+        self.address_in_use = "address already in use" in tail.lower()
+
+
+class ServerFactory:
+    """``factory(*flags, env=, repository=, tls=(cert, key), api_key=, wait=True)`` starts a
+    server; ``close()`` stops all of them. A start that loses its free port to another process
+    is retried on new ports."""
+
+    def __init__(
+        self,
+        repository: Path,
+        workdir: Path,
+        base_flags: Mapping[str, str] = BASE_FLAGS,
+        ready_timeout_s: float = READY_TIMEOUT_S,
+        process_type: type[ServerProcess] = ServerProcess,
+    ) -> None:
+        self.repository = repository
+        self.workdir = workdir
+        self.base_flags = dict(base_flags)
+        self.ready_timeout_s = ready_timeout_s
+        self.process_type = process_type
+        self.servers: list[ServerProcess] = []
+
+    def __call__(
+        self,
+        *flags: str,
+        env: Mapping[str, str] | None = None,
+        repository: Path | None = None,
+        tls: tuple[Path, Path] | None = None,
+        api_key: str | None = None,
+        wait: bool = True,
+    ) -> ServerProcess:
+        for attempt in range(3):
+            server = self._spawn(list(flags), env, repository or self.repository, tls, api_key)
+            if not wait:
+                return server
+            try:
+                return server.wait_ready(self.ready_timeout_s)
+            except ServerStartError as exc:
+                server.stop(timeout_s=5)
+                if not exc.address_in_use or attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _spawn(
+        self,
+        flags: list[str],
+        env: Mapping[str, str] | None,
+        repository: Path,
+        tls: tuple[Path, Path] | None,
+        api_key: str | None,
+    ) -> ServerProcess:
+        http_port, grpc_port = free_ports(2)
+        extra: list[str] = []
+        if tls:
+            extra += ["--tls-cert-file", str(tls[0]), "--tls-key-file", str(tls[1])]
+        if api_key:
+            key_file = self.workdir / f"keys-{len(self.servers)}.txt"
+            key_file.write_text(f"# test keys\n{api_key}\n")
+            extra += ["--api-key-file", str(key_file)]
+        args = [
+            sys.executable, "-m", "geco_server.main",
+            "--model-repository", str(repository),
+            "--host", "127.0.0.1",
+            "--http-port", str(http_port),
+            "--grpc-port", str(grpc_port),
+            *merge_flags(flags + extra, self.base_flags),
+        ]  # fmt: skip
+        log_path = self.workdir / f"server-{len(self.servers)}-{http_port}.log"
+        with open(log_path, "wb") as log:
+            process = subprocess.Popen(
+                args,
+                cwd=ROOT,
+                env=server_env(env),
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        server = self.process_type(
+            process, http_port, grpc_port, args, log_path, tls[0] if tls else None, api_key
+        )
+        self.servers.append(server)
+        return server
+
+    def close(self) -> None:
+        for server in self.servers:
+            server.stop()
+
+
+def make_repository(root: Path, checkpoint: Path, name: str) -> Path:
+    """A model repository ``root/repo`` holding ``checkpoint`` as model ``name`` (without its
+    ``train_state/``)."""
+    repo = root / "repo"
+    shutil.copytree(checkpoint, repo / name, ignore=shutil.ignore_patterns("train_state"))
+    return repo
+
+
+def make_certificate(folder: Path) -> tuple[Path, Path]:
+    """A self-signed certificate for 127.0.0.1 and localhost (the openssl command line)."""
+    cert, key = folder / "cert.pem", folder / "key.pem"
+    command = [
+        "openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1",
+        "-keyout", str(key), "-out", str(cert), "-subj", "/CN=localhost",
+        "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1",
+    ]  # fmt: skip
+    subprocess.run(command, check=True, capture_output=True, timeout=60)
+    return cert, key
+
+
+def metric_value(text: str, name: str, **labels: str) -> float:
+    """The value of one sample of the Prometheus exposition ``text`` (0 when absent)."""
+    for line in text.splitlines():
+        if not line.startswith(name + "{") and line.split(" ")[0] != name:
+            continue
+        head, _, value = line.rpartition(" ")
+        if all(f'{k}="{v}"' in head for k, v in labels.items()):
+            return float(value)
+    return 0.0
