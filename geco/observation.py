@@ -31,24 +31,32 @@ class ObservationPreparer:
         self.spec = spec
         self.normalizer = normalizer
         self.prompt_index = {p: i + 1 for i, p in enumerate(spec.prompts)}
+        # The state statistics as float32 numpy: a server prepares requests on its event loop,
+        # and each torch op there hands the GIL to the model's worker thread and waits for it
+        # back. numpy's float32 ``(x - mean) / std`` rounds exactly as torch's does.
+        self._state_stats = {
+            key: (mean.numpy(), std.numpy()) for key, (mean, std) in normalizer.state.items()
+        }
 
     def prepare(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Tensor]:
+        """Per key a CPU tensor ``[B, ...]``; no torch computation (numpy, then wrapped)."""
         if not observations:
             raise ValueError("no observations")
         batch: dict[str, Tensor] = {}
         for feature in self.spec.features:
             values = [self._value(obs, feature) for obs in observations]
             if feature.kind == "prompt":
-                batch[feature.key] = torch.tensor(values, dtype=torch.long)
+                batch[feature.key] = torch.from_numpy(np.array(values, dtype=np.int64))
             elif feature.kind == "state":
-                state = torch.from_numpy(np.stack(values))
-                normalized = self.normalizer.normalize_state(feature.key, state)
+                mean, std = self._state_stats[feature.key]
+                with np.errstate(over="ignore", invalid="ignore"):
+                    normalized = (np.stack(values) - mean) / std
                 # Finite but huge values (say 3e38) overflow once normalised (found by fuzzing).
-                if not bool(torch.isfinite(normalized).all()):
+                if not np.isfinite(normalized).all():
                     raise ObservationError(
                         feature.key, "values are too large for the model's normalisation"
                     )
-                batch[feature.key] = normalized
+                batch[feature.key] = torch.from_numpy(normalized)
             else:
                 batch[feature.key] = torch.from_numpy(np.stack(values))
         return batch

@@ -122,18 +122,31 @@ class GeCOPolicy:
         return max_steps, tolerance, seed
 
     def finish(self, row: RowResult, seed: int) -> PolicyOutput:
-        signals = ood_signals(row.residual_norms, self.cfg.ood)
-        actions = self.normalizer.unnormalize_actions(row.actions.float())
-        return PolicyOutput(
-            actions=actions.cpu().numpy().astype(np.float32),
-            nfe=row.nfe,
-            converged=row.converged,
-            ood_score=signals.score,
-            ood=is_ood(signals, self.cfg.ood),
-            seed=seed,
-            residual_norms=row.residual_norms,
-            signals=signals,
-        )
+        return self.finish_rows([row], [seed])[0]
+
+    def finish_rows(self, rows: Sequence[RowResult], seeds: Sequence[int]) -> list[PolicyOutput]:
+        """Outputs of finished rows: one unnormalisation and one host copy for all of them
+        (a server's worker finishes several rows per step; each torch op is a GIL hand-off)."""
+        if not rows:
+            return []
+        stacked = torch.stack([row.actions for row in rows]).float()
+        robot = self.normalizer.unnormalize_actions(stacked).cpu().numpy().astype(np.float32)
+        outputs = []
+        for row, seed, actions in zip(rows, seeds, robot, strict=True):
+            signals = ood_signals(row.residual_norms, self.cfg.ood)
+            outputs.append(
+                PolicyOutput(
+                    actions=actions,
+                    nfe=row.nfe,
+                    converged=row.converged,
+                    ood_score=signals.score,
+                    ood=is_ood(signals, self.cfg.ood),
+                    seed=seed,
+                    residual_norms=row.residual_norms,
+                    signals=signals,
+                )
+            )
+        return outputs
 
     # --- the simple path -----------------------------------------------------------------
 
@@ -155,7 +168,7 @@ class GeCOPolicy:
             rows += opt.step()
         self.rows_evaluated += opt.rows_evaluated
         rows.sort(key=lambda r: r.row_id)
-        return [self.finish(row, resolved[row.row_id][2]) for row in rows]
+        return self.finish_rows(rows, [resolved[row.row_id][2] for row in rows])
 
     @torch.inference_mode()
     def sample_rf(

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -91,7 +92,8 @@ class GeCOOptimization:
         self._k += [0] * len(row_ids)
         self._max_steps += [int(k) for k in max_steps]
         # τ compared in float32, as the norms are computed.
-        self._tolerance += [float(torch.tensor(t, dtype=torch.float32)) for t in tolerance]
+        with np.errstate(over="ignore"):  # τ beyond float32 becomes inf, as in torch
+            self._tolerance += [float(np.float32(t)) for t in tolerance]
         self._ids += list(row_ids)
         self._norms += [[] for _ in row_ids]
 

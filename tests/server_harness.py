@@ -41,6 +41,10 @@ CALL_TIMEOUT_S = 30.0
 #: text logs (readable in a failure report) and one torch thread (the CI box has two cores
 #: shared by the server and the test's client threads).
 BASE_FLAGS = {"--log-format": "text", "--threads": "1", "--log-level": "info"}
+#: Steps of a "long" request: with tolerance 0 it never converges and keeps the tiny toy
+#: model's worker busy for about half a second (~60 µs a step on the CI box); a server must be
+#: started with ``--max-steps-limit`` at least this to accept it.
+LONG_STEPS = 8000
 
 
 def free_ports(count: int) -> list[int]:

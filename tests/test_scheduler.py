@@ -162,7 +162,7 @@ def test_a_queued_request_fails_at_its_deadline_not_when_reached(policy):
         scheduler = Scheduler(policy, "toy", max_batch_size=1, mode="none")
         scheduler.start()
         try:
-            blocker_job = _job(policy, loop, max_steps=4000, tolerance=0.0)
+            blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
             blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
             while not blocker_job.started:
                 await asyncio.sleep(0.001)
@@ -186,7 +186,7 @@ def test_a_cancelled_request_frees_its_queue_slot(policy):
         scheduler = Scheduler(policy, "toy", max_batch_size=1, max_queue_size=1, mode="none")
         scheduler.start()
         try:
-            blocker_job = _job(policy, loop, max_steps=4000, tolerance=0.0)
+            blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
             blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
             while not blocker_job.started:
                 await asyncio.sleep(0.001)

@@ -116,3 +116,27 @@ def test_roc_points_and_histogram(tmp_path: Path) -> None:
     assert np.all(np.diff(fpr) >= 0) and np.all(np.diff(tpr) >= 0)
     path = nfe_histogram({"K_max 5": [5, 5, 3], "K_max 10": [2, 10]}, tmp_path / "h.png")
     assert path.stat().st_size > 1000
+
+
+@pytest.mark.slow
+def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) -> None:
+    checkpoint = tmp_path / "mt10"
+    bundled = ROOT / "models" / "geco-metaworld-mt10"
+    checkpoint.mkdir()
+    for name in ("config.json", "model.safetensors", "README.md"):
+        (checkpoint / name).write_bytes((bundled / name).read_bytes())
+    command = [
+        sys.executable, "benchmarks/metaworld/investigate.py", "--quick",
+        "--checkpoint", str(checkpoint), "--out", str(tmp_path / "inv"),
+        "--k-max", "5", "--taus", "16", "--ood-taus", "16", "--apply", "4",
+    ]  # fmt: skip
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr[-3000:]
+    text = (tmp_path / "inv" / "investigation.md").read_text()
+    assert "| 16 | " in text and "GeCO (NFE used)" in text
+    cfg = load_config(checkpoint)
+    assert cfg.sampler.tolerance == 4.0 and cfg.sampler.max_steps == 10
+    applied = json.loads((tmp_path / "inv" / "applied" / "ood-tau4" / "ood.json").read_text())
+    assert cfg.ood.score_threshold == applied["calibrated"]["score_threshold"]
+    card = (checkpoint / "README.md").read_text()
+    assert "(τ and OOD thresholds)" in card and "τ 4.0" in card

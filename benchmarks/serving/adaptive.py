@@ -8,8 +8,10 @@ the bundled backbone made time-conditioned (a time-embedding MLP added), with ra
 a fixed-step Euler sampler costs the same whatever its weights, so its wall time is honest even
 though its actions are not; RF success rates come from ``benchmarks/metaworld/RESULTS.md``.
 RF is timed as served (N Euler steps + the flow-matching-loss OOD proxy, one more field
-evaluation) and as sampling alone. A batched pass over all observations shows that network
-rows evaluated equal Σ NFE under per-sample early exit.
+evaluation) and as sampling alone. τ is read from the checkpoint; GeCO is compared with the RF
+step count whose Meta-World success first matches GeCO's at that τ (``matched_rf``). A batched
+pass over all observations shows that network rows evaluated equal Σ NFE under per-sample early
+exit.
 """
 
 from __future__ import annotations
@@ -27,10 +29,21 @@ from geco.sampler import rf_euler_sample
 from geco.sim.envs import MT10, TaskEnv, observation
 from models import rf_model
 
-#: Success rates of benchmarks/metaworld/RESULTS.md (Table 1, MT10, 50 episodes per task).
-SUCCESS = {"geco_early_exit": 0.962, "geco_forced_kmax": 0.962, "rf_5": 0.974, "rf_10": 0.974}
-MATCHED_RF = "rf_5"  # RF's fewest measured steps already match GeCO's success (0.974 ≥ 0.962)
-RF_STEPS = (5, 10)
+#: RF success by Euler steps: benchmarks/metaworld/RESULTS.md, Table 1 (MT10, 50 episodes/task).
+RF_SUCCESS = {5: 0.974, 10: 0.974, 20: 0.980}
+RF_STEPS = tuple(RF_SUCCESS)
+#: GeCO success at K_max 10 by the served τ: benchmarks/metaworld/INVESTIGATION.md (τ = 2, 4,
+#: 8; 50 episodes/task, same weights) and RESULTS.md Table 1 (τ* = 16). Another τ has no figure.
+GECO_SUCCESS = {2.0: 0.978, 4.0: 0.976, 8.0: 0.972, 16.0: 0.962}
+
+
+def matched_rf(geco_success: float | None) -> str:
+    """The RF variant to beat: its fewest steps whose success is at least GeCO's (or, if none
+    reaches it, RF's best), so GeCO is timed against an RF that plans as well as it does."""
+    steps = max(RF_SUCCESS, key=lambda n: (RF_SUCCESS[n], -n))
+    if geco_success is not None:
+        steps = min((n for n, s in RF_SUCCESS.items() if s >= geco_success), default=steps)
+    return f"rf_{steps}"
 
 
 def record(policy: GeCOPolicy, tasks: int, calls: int, seed: int = 0) -> list[dict[str, Any]]:
@@ -129,14 +142,19 @@ def measure(profile: Profile, policy: GeCOPolicy) -> dict[str, Any]:
         n: {**summarize(ms[n]), "mean_field_evals": round(float(np.mean(nfe[n])), 2)}
         for n in names
     }
-    for n, s in SUCCESS.items():
-        per_call[n]["success_metaworld"] = s
+    tolerance = float(policy.cfg.sampler.tolerance)  # the checkpoint's served τ
+    geco_success = GECO_SUCCESS.get(tolerance) if policy.cfg.sampler.max_steps == 10 else None
+    if geco_success is not None:
+        per_call["geco_early_exit"]["success_metaworld"] = geco_success
+    for n, s in RF_SUCCESS.items():
+        per_call[f"rf_{n}"]["success_metaworld"] = s
     return {
         "observations": len(obs),
         "tasks": list(MT10)[: profile.tasks],
         "k_max": policy.cfg.sampler.max_steps,
-        "tolerance": policy.cfg.sampler.tolerance,
-        "matched_rf": MATCHED_RF,
+        "tolerance": tolerance,
+        "geco_success": geco_success,
+        "matched_rf": matched_rf(geco_success),
         "per_call": per_call,
         "batched": _batched(policy, rf, obs),
     }

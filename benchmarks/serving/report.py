@@ -83,7 +83,8 @@ def markdown(results: dict[str, Any]) -> str:
         "",
         f"`{run.get('command', 'run.py')}` — profile **{run.get('profile')}**, device "
         f"{run.get('device')}, {run.get('cpus')} CPUs, torch {run.get('torch')} with "
-        f"{run.get('torch_threads')} thread(s) in every server and in the in-process floor, "
+        f"{run.get('torch_threads')} thread(s) in every server and in the in-process floor "
+        f"(both with the servers' malloc thresholds: {run.get('malloc_tuned')}), "
         f"{run.get('wall_s')} s in all; load average at the end {run.get('load_average_at_end')}. "
         "All variants of a table were measured in the same run, taking turns (blocks or "
         "alternating rounds); on a shared, loaded machine the ratios are the figures to read.",
@@ -128,8 +129,10 @@ def markdown(results: dict[str, Any]) -> str:
         "## 4. Adaptive compute in wall time (in-process, one call at a time)",
         "",
         f"{ad['observations']} observations recorded from rollouts of the bundled model on "
-        f"{', '.join(ad['tasks'])}; K_max {ad['k_max']}, τ {ad['tolerance']}. RF: the same "
-        "backbone with a time input, random weights (timing only; success from "
+        f"{', '.join(ad['tasks'])}; K_max {ad['k_max']}, τ {ad['tolerance']} (read from the "
+        f"checkpoint). GeCO's success at this τ: {ad.get('geco_success') or 'no figure'}; it is "
+        f"compared with **{ad['matched_rf']}**, the fewest RF steps whose success matches it. RF: "
+        "the same backbone with a time input, random weights (timing only; success from "
         "`benchmarks/metaworld/RESULTS.md`); as served it adds one field evaluation for its OOD "
         "proxy.",
         "",

@@ -62,7 +62,7 @@ def _policy(repo: Path, device: str) -> tuple[str, GeCOPolicy]:
 
 def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, Any]:
     torch.set_num_threads(threads)  # the in-process floor runs as the servers do
-    keep_large_buffers()  # and with the servers' malloc thresholds, so the floor stays fair
+    malloc_tuned = keep_large_buffers()  # the servers' malloc thresholds: a fair floor
     state_repo, image_repo = state_repository(work), image_repository(work)
     state_name, state_policy = _policy(state_repo, device)
     image_name, image_policy = _policy(image_repo, device)
@@ -70,7 +70,10 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
     timings: dict[str, float] = {}
 
     started = time.perf_counter()  # before any server exists: a quiet machine for the rollouts
+    sampler = state_policy.cfg.sampler
+    print(f"section 4: served τ {sampler.tolerance} (checkpoint), K_max {sampler.max_steps}")
     results["adaptive"] = adaptive.measure(profile, state_policy)
+    print(f"section 4: GeCO compared with {results['adaptive']['matched_rf']}")
     timings["adaptive"] = time.perf_counter() - started
 
     with Launcher(work, threads, device) as launch:
@@ -112,6 +115,7 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
             "client": footprint.client_import(3 if profile is QUICK else 7),
         }
     results["seconds"] = {k: round(v, 1) for k, v in timings.items()}
+    results["malloc_tuned"] = malloc_tuned
     return results
 
 
@@ -132,6 +136,7 @@ def main() -> None:
         "profile": profile.name,
         "device": args.device,
         "torch_threads": args.threads,
+        "malloc_tuned": results.pop("malloc_tuned"),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,

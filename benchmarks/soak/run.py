@@ -107,6 +107,7 @@ class Phase:
         self.counts: Counter[str] = Counter()
         self.by_transport: dict[str, Counter[str]] = {t: Counter() for t in TRANSPORTS}
         self.latency: dict[str, list[float]] = {"ok": [], "refused": []}
+        self.refused_by_transport: dict[str, list[float]] = {t: [] for t in TRANSPORTS}
         self.lock = threading.Lock()
         self.ids = itertools.count(1)
 
@@ -124,6 +125,8 @@ class Phase:
                     self.by_transport[transport][outcome] += 1
                     if outcome in self.latency:
                         self.latency[outcome].append(elapsed)
+                    if outcome == "refused":
+                        self.refused_by_transport[transport].append(elapsed)
                 if outcome == "refused":
                     time.sleep(0.005)  # a polite client backs off a little
         finally:
@@ -161,6 +164,9 @@ class Phase:
             "refused_p50_ms": pct(self.latency["refused"], 50),
             "refused_p99_ms": pct(self.latency["refused"], 99),
             "by_transport": {t: dict(c) for t, c in self.by_transport.items()},
+            "refused_p99_ms_by_transport": {
+                t: pct(v, 99) for t, v in self.refused_by_transport.items() if v
+            },
         }
 
 

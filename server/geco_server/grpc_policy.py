@@ -36,6 +36,8 @@ log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 MAX_DIMS = 8
+#: Largest product of a shape's non-zero dimensions: far above any real tensor, below numpy's.
+MAX_SHAPE_PRODUCT = 2**48
 #: Tensor dtypes accepted on the wire (numpy names), decoded as little-endian.
 DTYPES = {
     name: np.dtype(name).newbyteorder("<")
@@ -72,6 +74,10 @@ def decode_tensor(key: str, tensor: pb.Tensor) -> np.ndarray:
             f"tensor {key!r}: shape {shape} must have at most {MAX_DIMS} non-negative dimensions",
             key,
         )
+    # Even an empty tensor ([0, 2**62]) must have a shape numpy can represent (found by
+    # fuzzing: reshape raised ValueError, which reached the client as INTERNAL).
+    if math.prod(max(d, 1) for d in shape) > MAX_SHAPE_PRODUCT:
+        raise InvalidRequest(f"tensor {key!r}: shape {shape} is too large", key)
     expected = math.prod(shape) * dtype.itemsize  # Python integers: never overflows
     data = tensor.data  # each read of a bytes field is a fresh copy: read it once
     if len(data) != expected:

@@ -29,6 +29,7 @@ from geco_server.metrics import ServerMetrics
 from geco_server.repository import RepositoryError, load_repository
 from geco_server.service import InferenceService
 from geco_server.settings import ServerSettings, parse_settings
+from geco_server.ws_protocol import LockstepWebSocketProtocol
 
 log = logging.getLogger("geco_server")
 
@@ -111,6 +112,7 @@ async def serve(settings: ServerSettings) -> None:
         # uvicorn answers 503 once this many connections are open (it counts the asking one).
         limit_concurrency=settings.max_connections + 1,
         http=slow_client_protocol(settings.client_timeout_s),
+        ws=LockstepWebSocketProtocol,
         ws_ping_interval=20.0,
         ws_ping_timeout=60.0,
         timeout_graceful_shutdown=int(settings.shutdown_grace_s),

@@ -192,6 +192,7 @@ class Scheduler:
                 if taken:  # the gauge changes only when jobs leave the queue
                     self.observer.queue_depth(len(self._pending))
             jobs = self._drop_expired(taken)
+            finishing: list[Job] = []  # left ``running`` this step, not yet answered
             try:
                 if self.policy.cfg.objective.kind == "rf":
                     self._run_rf(jobs)
@@ -205,10 +206,14 @@ class Scheduler:
                     self.observer.batch(len(running))
                     done = [(running.pop(r.row_id), r) for r in opt.step()]
                     if done:
-                        self._resolve_all([(j, self.policy.finish(r, j.seed)) for j, r in done])
+                        finishing = [job for job, _ in done]
+                        outputs = self.policy.finish_rows(
+                            [r for _, r in done], [job.seed for job in finishing]
+                        )
+                        self._resolve_all(list(zip(finishing, outputs, strict=True)))
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
-                for job in [*jobs, *running.values()]:
+                for job in [*jobs, *finishing, *running.values()]:
                     _fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
                 running.clear()
                 opt = self.policy.optimization()

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 from integration.support import ROOT, ServerProcess
-from server_harness import metric_value
+from server_harness import LONG_STEPS, metric_value
 
 MT10_MODEL = "geco-metaworld-mt10"
 API_KEY = "client-test-key-0123"
@@ -20,10 +20,8 @@ API_KEY = "client-test-key-0123"
 #: timeout tests), an API key (the authentication tests), the Meta-World model the default.
 SHARED_FLAGS = (
     "--batching", "none", "--max-batch-size", "1", "--max-queue-size", "1",
-    "--max-steps-limit", "4000", "--default-model", MT10_MODEL,
+    "--max-steps-limit", str(LONG_STEPS), "--default-model", MT10_MODEL,
 )  # fmt: skip
-#: tolerance 0 never converges: LONG_STEPS steps of the toy model keep the worker ~0.5 s busy.
-LONG_STEPS = 4000
 
 
 def wait_queued(server: ServerProcess, model: str, depth: int, timeout_s: float = 10.0) -> None:

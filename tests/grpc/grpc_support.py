@@ -17,6 +17,7 @@ import grpc
 import numpy as np
 from server_harness import (  # noqa: F401  (re-exported: the gRPC tests import them here)
     CALL_TIMEOUT_S,
+    LONG_STEPS,
     ServerFactory,
     ServerProcess,
     make_certificate,
@@ -32,9 +33,6 @@ ROOT = Path(__file__).resolve().parents[2]
 MODEL = "toy"
 NUM_LABELS = 3
 HORIZON, ACTION_DIM = 4, 2
-#: With ``--max-steps-limit LONG_STEPS`` a request of ``LONG_STEPS`` steps at tolerance 0 keeps
-#: the tiny model's worker busy for about half a second.
-LONG_STEPS = 4000
 API_KEY = "test-key-0123456789"
 
 

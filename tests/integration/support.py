@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 from server_harness import (  # noqa: F401  (re-exported: the integration tests import them here)
     BASE_FLAGS,
+    LONG_STEPS,
     READY_TIMEOUT_S,
     STOP_TIMEOUT_S,
     ServerFactory,
@@ -32,10 +33,7 @@ MODEL = "toy"
 NUM_LABELS = 3
 HORIZON, ACTION_DIM = 4, 2
 #: A server started with this ``--max-steps-limit`` accepts the "long" requests below.
-LONG_STEPS_LIMIT = 4000
-#: tolerance 0 never converges, so a request runs all its steps: ~0.15 ms each for the tiny
-#: model at batch 1, so about 0.5 s of worker time (more on a loaded machine).
-LONG_STEPS = 4000
+LONG_STEPS_LIMIT = LONG_STEPS
 
 
 def observation(label: int = 0, *, as_list: bool = False, **extra: Any) -> dict[str, Any]:

@@ -22,7 +22,6 @@ from .support import (
     ServerFactory,
     ServerProcess,
     json_observation,
-    long_request,
     observation,
     openpi_policy,
 )
@@ -32,6 +31,9 @@ GRACE_S = 20
 IN_FLIGHT_HTTP = 3
 POLL_S = 1.0
 LATE_S = 0.5  # well after SIGTERM, still well inside the drain
+# Twice the harness's long request: its ~0.5 s estimate is ~0.25 s now that the worker's
+# per-step overhead is lower, too close to the 0.3 s this scenario needs before SIGTERM.
+DRAIN_STEPS = LONG_STEPS
 
 
 @dataclass
@@ -52,7 +54,7 @@ class Drain:
 def drain(module_server_factory: ServerFactory) -> Drain:
     server = module_server_factory(
         "--batching", "none", "--max-batch-size", "1",
-        "--max-steps-limit", str(LONG_STEPS_LIMIT),
+        "--max-steps-limit", str(max(LONG_STEPS_LIMIT, DRAIN_STEPS)),
         "--shutdown-grace-s", str(GRACE_S),
     )  # fmt: skip
     record = Drain(server)
@@ -60,14 +62,15 @@ def drain(module_server_factory: ServerFactory) -> Drain:
     def http_long(name: str) -> None:
         try:
             with server.client() as client:
-                record.http[name] = client.post(INFER, json=long_request())
+                long = json_observation(0, max_steps=DRAIN_STEPS, tolerance=0.0, seed=1)
+                record.http[name] = client.post(INFER, json=long)
         except Exception as exc:
             record.errors.append(f"{name}: {exc!r}")
 
     def websocket_long(policy: Any) -> None:
         try:
             record.websocket = policy.infer(
-                observation(0, max_steps=LONG_STEPS, tolerance=0.0, seed=3)
+                observation(0, max_steps=DRAIN_STEPS, tolerance=0.0, seed=3)
             )
         except Exception as exc:
             record.errors.append(f"websocket: {exc!r}")
@@ -126,7 +129,7 @@ def test_in_flight_http_requests_complete_with_200(drain: Drain) -> None:
     assert sorted(drain.http) == [f"http{i}" for i in range(IN_FLIGHT_HTTP)]
     for response in drain.http.values():
         assert response.status_code == 200, response.text
-        assert response.json()["nfe"] == LONG_STEPS
+        assert response.json()["nfe"] == DRAIN_STEPS
 
 
 def test_process_exits_0_within_the_grace_period(drain: Drain) -> None:
@@ -163,4 +166,4 @@ def test_listener_answers_503_unavailable_for_the_whole_drain(drain: Drain) -> N
 
 def test_in_flight_websocket_request_is_answered(drain: Drain) -> None:
     assert not [e for e in drain.errors if e.startswith("websocket")], drain.errors
-    assert drain.websocket is not None and drain.websocket["nfe"] == LONG_STEPS
+    assert drain.websocket is not None and drain.websocket["nfe"] == DRAIN_STEPS

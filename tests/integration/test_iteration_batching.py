@@ -2,10 +2,10 @@
 
 The long request runs with tolerance 0 (never converges, so it uses all its steps). At the
 brief's 128 steps the tiny model finishes in ~17 ms, too short a window to send the second
-request "after the first started" reliably, so both servers take ``--max-steps-limit 4000`` and
-the long request runs 4000 steps (~0.5 s). In ``--batching iteration`` the short one (1 step)
-joins at the next step and returns at once; in ``--batching batch`` it has to wait for the
-whole long batch.
+request "after the first started" reliably, so both servers take a ``--max-steps-limit`` of
+``LONG_STEPS`` and the long request runs that many steps (~0.5 s). In ``--batching iteration``
+the short one (1 step) joins at the next step and returns at once; in ``--batching batch`` it
+has to wait for the whole long batch.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ import grpc
 import httpx
 import numpy as np
 import websockets.sync.client
-from server_harness import ServerProcess
+from server_harness import LONG_STEPS, ServerProcess  # noqa: F401  (re-exported)
 
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state
 from geco_client import msgpack_numpy
@@ -20,7 +20,6 @@ from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc
 
 MODEL = "toy"
-LONG_STEPS = 4000  # with tolerance 0: about half a second of the tiny model's worker
 
 
 def obs(label: int = 0, **params: Any) -> dict[str, Any]:

@@ -1,5 +1,6 @@
-"""Property-based fuzzing of what decodes untrusted input: the msgpack-numpy codec, the Open
-Inference Protocol tensor decoder and the observation validator (with the request splitter).
+"""Property-based fuzzing of what decodes untrusted input: the msgpack-numpy codec, the
+``geco.v1`` gRPC tensor decoder, the Open Inference Protocol tensor decoder and the observation
+validator (with the request splitter).
 
 Every target must either return a well-formed value or refuse with its own error type
 (``CodecError``, ``InvalidRequest``, ``ObservationError``); any other exception is a bug that
@@ -23,7 +24,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from geco.errors import ObservationError
@@ -31,7 +32,8 @@ from geco.policy import GeCOPolicy
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
 from geco_client.msgpack_numpy import CodecError
-from geco_server import oip_codec
+from geco_client.proto.geco.v1 import policy_pb2
+from geco_server import grpc_policy, oip_codec
 from geco_server.errors import InvalidRequest
 from geco_server.parameters import split_request
 
@@ -125,6 +127,38 @@ def test_codec_depth_bombs_are_refused_past_max_depth(depth: int, kind: bytes) -
 def test_codec_huge_declared_shapes_allocate_nothing(shape: list[int], dtype: str) -> None:
     frame = msgpack.packb({"obs": _ndarray_map(dtype, shape, b"\x00" * 16)})
     _assert_small_allocation(lambda: msgpack_numpy.unpackb(frame), CodecError, len(frame))
+
+
+# --- geco.v1 gRPC tensors -------------------------------------------------------------------
+
+INT64S = st.one_of(st.integers(-3, 8), st.sampled_from([2**31, 2**40, 2**62, 2**63 - 1, -(2**63)]))
+
+
+@FUZZ
+@example(dtype="float32", shape=[0, 2**62], data=b"")  # found by hand: numpy refused the shape
+@given(
+    dtype=st.one_of(st.sampled_from(sorted(grpc_policy.DTYPES)), st.text(max_size=8)),
+    shape=st.lists(INT64S, max_size=40),
+    data=st.binary(max_size=96),
+)
+def test_grpc_tensors_decode_or_refuse(dtype: str, shape: list[int], data: bytes) -> None:
+    tensor = policy_pb2.Tensor(dtype=dtype, shape=shape, data=data)
+    try:
+        array = grpc_policy.decode_tensor("x", tensor)
+    except InvalidRequest as exc:
+        assert exc.key == "x"
+        return
+    assert array.shape == tuple(shape) and array.nbytes == len(data)
+    assert not array.flags.writeable  # a view of the request's bytes, never scribbled on
+
+
+@settings(FUZZ, max_examples=max(10, EXAMPLES // 5))
+@given(shape=st.lists(st.integers(1, 2**20), min_size=1, max_size=8))
+def test_grpc_huge_declared_shapes_allocate_nothing(shape: list[int]) -> None:
+    tensor = policy_pb2.Tensor(dtype="float32", shape=shape, data=b"\x00" * 16)
+    if math.prod(shape) * 4 == 16:
+        return  # the one shape that fits
+    _assert_small_allocation(lambda: grpc_policy.decode_tensor("x", tensor), InvalidRequest, 16)
 
 
 # --- Open Inference Protocol tensors -------------------------------------------------------
