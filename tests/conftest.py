@@ -1,17 +1,28 @@
-"""Shared, cheap fixtures: a toy dataset, a tiny model config and a tiny trained checkpoint.
+"""Shared fixtures: a toy dataset, a tiny model config, a tiny trained checkpoint, and the real
+server on it.
 
-All three are session-scoped and built once. Treat them as read-only: a test that changes a
+The first three are session-scoped and built once. Treat them as read-only: a test that changes a
 checkpoint (calibration, damage) copies ``tiny_checkpoint`` into its own ``tmp_path`` first
 (``shutil.copytree``); ``tiny_config`` is a frozen ``GeCOConfig`` (derive variants with
 ``model_copy``).
+
+``toy_repository`` holds ``tiny_checkpoint`` as model ``toy``; ``server_factory`` (per test) and
+``module_server_factory`` (per module) start real servers on it (``server_harness.py``) and stop
+them afterwards:
+
+    def test_x(server_factory):
+        srv = server_factory("--batching", "none", "--max-batch-size", "1")
+        srv.client().post("/v1/models/toy/infer", json=...)
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
+from server_harness import ServerFactory, make_repository
 
 from geco.config import EncoderConfig, GeCOConfig, MLPConfig
 from geco.data import EpisodeDataset
@@ -21,6 +32,15 @@ from geco.training import TrainConfig, Trainer
 
 # Small tensors: more threads only add scheduling overhead, and CI runners have few cores.
 torch.set_num_threads(2)
+
+TESTS = Path(__file__).parent
+#: Folders whose tests start real servers or other processes (pyproject's ``slow`` marker), and
+#: whether their stock peers (openpi_client, plain websockets clients) may use websockets'
+#: deprecated non-context-manager ``connect()`` — our own client (``client/``) must not.
+SERVER_FOLDERS = {"integration": True, "reliability": True, "security": True, "client": False}
+#: Modules in those folders that start no server.
+UNIT_MODULES = {"test_fuzz_decoders.py", "test_package_scan.py"}
+WEBSOCKETS_CONNECT_WARNING = "ignore:connect\\(\\) must be used:DeprecationWarning"
 
 #: The settings ``tiny_checkpoint`` is trained with.
 TINY_TRAIN = TrainConfig(steps=5, batch_size=16, progress=False, save_every=100)
@@ -56,3 +76,45 @@ def tiny_checkpoint(
     """
     output = tmp_path_factory.mktemp("checkpoints") / "tiny"
     return Trainer(tiny_config, TINY_TRAIN, EpisodeDataset(toy_dataset), output).run()
+
+
+@pytest.fixture(scope="session")
+def toy_repository(tmp_path_factory: pytest.TempPathFactory, tiny_checkpoint: Path) -> Path:
+    """A model repository holding ``tiny_checkpoint`` as model ``toy`` (no train state)."""
+    return make_repository(tmp_path_factory.mktemp("toy-repository"), tiny_checkpoint, "toy")
+
+
+@pytest.fixture
+def server_factory(toy_repository: Path, tmp_path: Path) -> Iterator[ServerFactory]:
+    """Start servers for one test: ``server_factory("--batching", "none", ...)``."""
+    factory = ServerFactory(toy_repository, tmp_path)
+    try:
+        yield factory
+    finally:
+        factory.close()
+
+
+@pytest.fixture(scope="module")
+def module_server_factory(
+    toy_repository: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[ServerFactory]:
+    """Like ``server_factory``, for servers a whole module shares."""
+    factory = ServerFactory(toy_repository, tmp_path_factory.mktemp("servers"))
+    try:
+        yield factory
+    finally:
+        factory.close()
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        path = Path(item.fspath)
+        if TESTS not in path.parents:
+            continue
+        folder = path.relative_to(TESTS).parts[0]
+        if folder not in SERVER_FOLDERS:
+            continue
+        if path.name not in UNIT_MODULES:
+            item.add_marker(pytest.mark.slow)
+        if SERVER_FOLDERS[folder]:
+            item.add_marker(pytest.mark.filterwarnings(WEBSOCKETS_CONNECT_WARNING))

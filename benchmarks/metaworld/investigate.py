@@ -35,11 +35,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import torch
 from profiles import FULL, QUICK, Profile
 from report import write_model_card
-from run import Runner, _set_defaults
+from run import Runner, _set_defaults, ood_settings_for
 
 from geco.checkpoint import load_config
 from geco.sim.evaluate import EvalPool
-from geco.sim.ood import OODSettings, run_ood, write_ood
+from geco.sim.ood import run_ood, write_ood
 from geco.sim.planner import PlannerSpec
 
 REFERENCE_RF20 = 0.980  # RF at 20 Euler steps, RESULTS.md Table 1 (same layouts)
@@ -68,19 +68,7 @@ def _ood(
     folder = out / f"ood-tau{tau:g}"
     if resume and not write and (folder / "ood.json").is_file():
         return json.loads((folder / "ood.json").read_text())
-    settings = OODSettings(
-        id_tasks=p.tasks,
-        ood_tasks=p.ood_tasks,
-        episodes=p.ood_episodes,
-        calibration_episodes=p.ood_calibration_episodes,
-        ood_episodes=p.ood_episodes,
-        max_steps=p.ood_k,
-        tolerance=tau,
-        episode_steps=p.episode_steps,
-        batch=p.batch,
-        workers=p.workers,
-        progress=False,
-    )
+    settings = ood_settings_for(p, tau, progress=False)
     report = run_ood(PlannerSpec(checkpoint), None, settings, pool, write_thresholds=write)
     write_ood(folder, report)
     best = max(report["rows"], key=lambda r: r["auroc"])

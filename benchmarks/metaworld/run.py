@@ -103,6 +103,23 @@ def choose_tau(p: Profile, runner: Runner) -> tuple[float, list[tuple[float, dic
     return chosen, rows
 
 
+def ood_settings_for(p: Profile, tau: float, progress: bool = True) -> OODSettings:
+    """The §4.3 experiment of profile ``p`` at K_max ``p.ood_k`` and tolerance ``tau``."""
+    return OODSettings(
+        id_tasks=p.tasks,
+        ood_tasks=p.ood_tasks,
+        episodes=p.ood_episodes,
+        calibration_episodes=p.ood_calibration_episodes,
+        ood_episodes=p.ood_episodes,
+        max_steps=p.ood_k,
+        tolerance=tau,
+        episode_steps=p.episode_steps,
+        batch=p.batch,
+        workers=p.workers,
+        progress=progress,
+    )
+
+
 def _set_defaults(path: Path, tau: float, max_steps: int) -> None:
     """The served sampler defaults of the main checkpoint: τ* and the OOD experiment's K_max
     (so the thresholds calibrated there hold for a request that sets neither)."""
@@ -178,18 +195,7 @@ def main() -> None:
         timings["evaluate"] = {"seconds": time.perf_counter() - t, "rate": _rate(runner)}
 
         t = time.perf_counter()
-        ood_settings = OODSettings(
-            id_tasks=p.tasks,
-            ood_tasks=p.ood_tasks,
-            episodes=p.ood_episodes,
-            calibration_episodes=p.ood_calibration_episodes,
-            ood_episodes=p.ood_episodes,
-            max_steps=p.ood_k,
-            tolerance=tau,
-            episode_steps=p.episode_steps,
-            batch=p.batch,
-            workers=p.workers,
-        )
+        ood_settings = ood_settings_for(p, tau)
         # As served (K_max 10, τ*): these thresholds go into the checkpoints. Then without
         # early exit (τ = 0, every call runs all K_max steps), the setting of the paper's table.
         ood = run_ood(

@@ -2,7 +2,8 @@
 
 ``shared_server`` serves the tiny ``toy`` checkpoint and the bundled Meta-World model (the
 default) with an API key, one request at a time and a queue of one (see ``support.py``);
-``client_factory`` starts servers for one test. Every test here is marked ``slow``.
+``client_factory`` starts servers for one test. Every test here is marked ``slow``
+(``tests/conftest.py``).
 """
 
 from __future__ import annotations
@@ -46,10 +47,3 @@ def client_factory(client_repository: Path, tmp_path: Path) -> Iterator[ServerFa
         yield factory
     finally:
         factory.close()
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    here = Path(__file__).parent
-    for item in items:
-        if here in Path(item.fspath).parents:
-            item.add_marker(pytest.mark.slow)

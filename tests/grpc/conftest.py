@@ -16,34 +16,17 @@ import pytest
 from grpc_support import (
     API_KEY,
     LONG_STEPS,
-    MODEL,
     ServerFactory,
     ServerProcess,
     make_certificate,
 )
-from server_harness import make_repository
-
-
-@pytest.fixture(scope="session")
-def grpc_repository(tmp_path_factory: pytest.TempPathFactory, tiny_checkpoint: Path) -> Path:
-    """A model repository holding ``tiny_checkpoint`` as model ``toy`` (no train state)."""
-    return make_repository(tmp_path_factory.mktemp("grpc"), tiny_checkpoint, MODEL)
 
 
 @pytest.fixture(scope="session")
 def session_factory(
-    grpc_repository: Path, tmp_path_factory: pytest.TempPathFactory
+    toy_repository: Path, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[ServerFactory]:
-    factory = ServerFactory(grpc_repository, tmp_path_factory.mktemp("grpc-servers"))
-    try:
-        yield factory
-    finally:
-        factory.close()
-
-
-@pytest.fixture
-def server_factory(grpc_repository: Path, tmp_path: Path) -> Iterator[ServerFactory]:
-    factory = ServerFactory(grpc_repository, tmp_path)
+    factory = ServerFactory(toy_repository, tmp_path_factory.mktemp("grpc-servers"))
     try:
         yield factory
     finally:

@@ -238,8 +238,8 @@ def test_tritonclient_http_over_tls_with_the_api_key(secure_server: ServerProces
         client.close()
 
 
-def test_tls_needs_both_files(grpc_repository: Path, tls_files: tuple[Path, Path]) -> None:
-    args = [sys.executable, "-m", "geco_server.main", "--model-repository", str(grpc_repository)]
+def test_tls_needs_both_files(toy_repository: Path, tls_files: tuple[Path, Path]) -> None:
+    args = [sys.executable, "-m", "geco_server.main", "--model-repository", str(toy_repository)]
     done = subprocess.run(
         [*args, "--tls-cert-file", str(tls_files[0]), "--http-port", "0", "--grpc-port", "0"],
         capture_output=True,

@@ -89,9 +89,9 @@ def _corrupt_repository(tmp_path: Path, good: Path) -> Path:
 
 
 def test_corrupted_checkpoint_stops_the_start_naming_it(
-    reliability_repository: Path, tmp_path: Path
+    toy_repository: Path, tmp_path: Path
 ) -> None:
-    repo = _corrupt_repository(tmp_path, reliability_repository)
+    repo = _corrupt_repository(tmp_path, toy_repository)
     done = subprocess.run(
         [sys.executable, "-m", "geco_server.main", "--model-repository", str(repo),
          "--http-port", "0", "--grpc-port", "0", "--log-format", "text"],
@@ -104,9 +104,9 @@ def test_corrupted_checkpoint_stops_the_start_naming_it(
 
 
 def test_skip_bad_models_serves_the_rest_and_reports_it(
-    server_factory: ServerFactory, reliability_repository: Path, tmp_path: Path
+    server_factory: ServerFactory, toy_repository: Path, tmp_path: Path
 ) -> None:
-    repo = _corrupt_repository(tmp_path, reliability_repository)
+    repo = _corrupt_repository(tmp_path, toy_repository)
     server = server_factory("--skip-bad-models", repository=repo)
     with server.client() as http:
         ready = http.get("/readyz").json()
@@ -118,11 +118,11 @@ def test_skip_bad_models_serves_the_rest_and_reports_it(
     assert "skipping model broken" in server.log()
 
 
-def test_soak_benchmark_bounded_run(reliability_repository: Path, tmp_path: Path) -> None:
+def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> None:
     """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost."""
     out = tmp_path / "soak"
     command = [
-        sys.executable, "benchmarks/soak/run.py", "--model-repository", str(reliability_repository),
+        sys.executable, "benchmarks/soak/run.py", "--model-repository", str(toy_repository),
         "--clients", "32", "--duration", "8", "--burst-clients", "64", "--burst-duration", "4",
         "--recovery-duration", "2", "--max-queue-size", "24", "--out", str(out),
     ]  # fmt: skip
