@@ -44,6 +44,8 @@ def test_all_metric_families_are_registered_with_the_documented_types() -> None:
         "geco_ood_flags": "counter",
         "geco_batch_size": "histogram",
         "geco_queue_depth": "gauge",
+        "geco_queue_capacity": "gauge",
+        "geco_budget_exhausted": "counter",
         "geco_model_info": "gauge",
     }
 
@@ -170,3 +172,14 @@ def test_instances_have_independent_registries() -> None:
     first.observe_batch("toy", 2)
     assert value(first, "geco_batch_size_count", model="toy") == 1
     assert ("geco_batch_size_count", frozenset({("model", "toy")})) not in samples(second)
+
+
+def test_budget_exhausted_counts_only_flagged_answers_and_capacity_is_published() -> None:
+    metrics = ServerMetrics()
+    metrics.set_queue_capacity("toy", 48)
+    metrics.observe_result("toy", 30, 2.0, False, 0.0, 0.01, budget_exhausted=True)
+    metrics.observe_result("toy", 4, 0.1, False, 0.0, 0.01)
+    metrics.observe_result("toy", 30, 2.0, False, 0.0, 0.01, budget_exhausted=True)
+    assert value(metrics, "geco_budget_exhausted_total", model="toy") == 2
+    assert value(metrics, "geco_nfe_count", model="toy") == 3
+    assert value(metrics, "geco_queue_capacity", model="toy") == 48

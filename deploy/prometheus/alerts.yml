@@ -20,12 +20,11 @@ groups:
         expr: >-
           sum by (model) (rate(geco_ood_flags_total[1d]))
           / sum by (model) (rate(geco_nfe_count[1d]))
-      # Share of answered requests that used the whole step budget. NFE buckets are integers,
-      # so observations above le="29.0" are exactly the ones that ran K_max = 30 steps (the
-      # sampler default of the bundled models; change 29.0 to K_max - 1 for another budget).
+      # Share of answered requests that used their whole step budget without converging
+      # (counted by the server for each request's own K_max, whatever it was).
       - record: geco:nfe_at_budget_ratio:rate10m
         expr: >-
-          1 - sum by (model) (rate(geco_nfe_bucket{le="29.0"}[10m]))
+          sum by (model) (rate(geco_budget_exhausted_total[10m]))
           / sum by (model) (rate(geco_nfe_count[10m]))
 
   - name: geco-serve.alerts
@@ -67,13 +66,13 @@ groups:
             5 minutes, on at least 20 answers: robots see observations unlike the training data.
 
       - alert: GecoQueueSaturated
-        # 200 = 80% of GECO_MAX_QUEUE_SIZE (256 by default); keep it in step with that setting.
-        expr: max by (model) (geco_queue_depth) > 200
+        # The server exports its queue size (GECO_MAX_QUEUE_SIZE) as geco_queue_capacity.
+        expr: max by (model) (geco_queue_depth / geco_queue_capacity) > 0.8
         for: 2m
         labels:
           severity: warning
         annotations:
-          summary: "Queue of model {{ $labels.model }} holds {{ $value }} requests"
+          summary: "Queue of model {{ $labels.model }} is {{ $value | humanizePercentage }} full"
           description: >-
             The scheduler queue has stayed above 80% of its capacity for 2 minutes; when it is
             full, requests are refused with 503 / RESOURCE_EXHAUSTED.

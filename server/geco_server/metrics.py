@@ -13,8 +13,10 @@ metric                               type       labels
 ``geco_nfe``                         histogram  model              (field evaluations used)
 ``geco_ood_score``                   histogram  model
 ``geco_ood_flags_total``             counter    model              (responses with ``ood=True``)
+``geco_budget_exhausted_total``      counter    model              (GeCO: K_max, unconverged)
 ``geco_batch_size``                  histogram  model              (rows per scheduler step)
 ``geco_queue_depth``                 gauge      model
+``geco_queue_capacity``              gauge      model              (``--max-queue-size``)
 ``geco_model_info``                  gauge      model, version, objective   (always 1)
 ===================================  =========  ===============================================
 
@@ -146,6 +148,18 @@ class ServerMetrics:
         self.queue_depth = Gauge(
             "geco_queue_depth", "Requests waiting in the scheduler queue.", ("model",), registry=reg
         )
+        self.queue_capacity = Gauge(
+            "geco_queue_capacity",
+            "Requests the scheduler queue holds before refusing (--max-queue-size).",
+            ("model",),
+            registry=reg,
+        )
+        self.budget_exhausted = Counter(
+            "geco_budget_exhausted_total",
+            "GeCO answers whose optimisation used its whole step budget without converging.",
+            ("model",),
+            registry=reg,
+        )
         self.model_info = Gauge(
             "geco_model_info",
             "Served model; always 1, the labels carry the information.",
@@ -179,9 +193,13 @@ class ServerMetrics:
         ood: bool,
         queue_seconds: float,
         compute_seconds: float,
+        budget_exhausted: bool = False,
     ) -> None:
-        """Record one computed answer: its NFE, OOD score and flag, queue and compute time."""
+        """Record one computed answer: its NFE, OOD score and flag, whether it ran out of steps
+        without converging (GeCO only), queue and compute time."""
         self._child(self.nfe, model).observe(nfe)
+        if budget_exhausted:
+            self._child(self.budget_exhausted, model).inc()
         # A NaN would poison the histogram's _sum forever; the flag still counts.
         if math.isfinite(ood_score):
             self._child(self.ood_score, model).observe(ood_score)
@@ -197,6 +215,10 @@ class ServerMetrics:
     def set_queue_depth(self, model: str, n: int) -> None:
         """Set the number of requests waiting for ``model``."""
         self._child(self.queue_depth, model).set(n)
+
+    def set_queue_capacity(self, model: str, n: int) -> None:
+        """Publish the queue size at which ``model``'s scheduler refuses new requests."""
+        self._child(self.queue_capacity, model).set(n)
 
     def set_model_info(self, model: str, version: str, objective: str) -> None:
         """Publish ``model``'s version and objective; a reload replaces the previous series."""

@@ -34,8 +34,10 @@ log = logging.getLogger(__name__)
 
 
 class _MetricsObserver(SchedulerObserver):
-    def __init__(self, metrics: ServerMetrics, model: str) -> None:
-        self.metrics, self.model = metrics, model
+    def __init__(self, metrics: ServerMetrics, model: str, stops_early: bool) -> None:
+        # ``stops_early``: the objective has a convergence test (GeCO); rectified flow always
+        # runs its fixed step count, so "unconverged at the budget" does not apply to it.
+        self.metrics, self.model, self.stops_early = metrics, model, stops_early
 
     def queue_depth(self, depth: int) -> None:
         self.metrics.set_queue_depth(self.model, depth)
@@ -46,7 +48,13 @@ class _MetricsObserver(SchedulerObserver):
     def result(self, result: JobResult) -> None:
         out = result.output
         self.metrics.observe_result(
-            self.model, out.nfe, out.ood_score, out.ood, result.queue_s, result.compute_s
+            self.model,
+            out.nfe,
+            out.ood_score,
+            out.ood,
+            result.queue_s,
+            result.compute_s,
+            budget_exhausted=self.stops_early and not out.converged,
         )
 
 
@@ -82,8 +90,11 @@ class InferenceService:
                 max_queue_delay_us=self.settings.max_queue_delay_us,
                 max_queue_size=self.settings.max_queue_size,
                 mode=self.settings.batching,  # type: ignore[arg-type]
-                observer=_MetricsObserver(self.metrics, name),
+                observer=_MetricsObserver(
+                    self.metrics, name, stops_early=policy.cfg.objective.kind == "geco"
+                ),
             )
+            self.metrics.set_queue_capacity(name, self.settings.max_queue_size)
             scheduler.start()
             self.schedulers[name] = scheduler
             cfg = policy.cfg

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
+from server_harness import metric_value
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -173,3 +174,18 @@ def test_unknown_model_names_do_not_become_metric_labels(client: httpx.Client) -
     # A client must not mint metric series: the requests are counted under a fixed label.
     assert 'model="bogus-' not in text
     assert 'outcome="not_found"' in text
+
+
+def test_metrics_count_answers_that_ran_out_of_steps(default_server: ServerProcess) -> None:
+    with default_server.client() as client:
+        exhausted = "geco_budget_exhausted_total"
+        before = metric_value(client.get("/metrics").text, exhausted, model=MODEL)
+        # tolerance 0 never converges: the answer uses its whole budget of 3 steps.
+        body = client.post(INFER, json=json_observation(0, max_steps=3, tolerance=0.0)).json()
+        assert (body["nfe"], body["converged"]) == (3, False)
+        # a huge tolerance converges at once: not counted.
+        body = client.post(INFER, json=json_observation(0, tolerance=1e6)).json()
+        assert body["converged"] is True
+        text = client.get("/metrics").text
+    assert metric_value(text, exhausted, model=MODEL) == before + 1
+    assert metric_value(text, "geco_queue_capacity", model=MODEL) == 256  # the default

@@ -23,7 +23,7 @@ spec:
         sum by (model) (rate(geco_ood_flags_total[1d])) / sum by (model) (rate(geco_nfe_count[1d]))
     - record: geco:nfe_at_budget_ratio:rate10m
       expr: >-
-        1 - sum by (model) (rate(geco_nfe_bucket{le="29.0"}[10m])) / sum by (model) (rate(geco_nfe_count[10m]))
+        sum by (model) (rate(geco_budget_exhausted_total[10m])) / sum by (model) (rate(geco_nfe_count[10m]))
   - name: geco-serve.alerts
     rules:
     - alert: GecoServerDown
@@ -60,12 +60,12 @@ spec:
           More than 25% of answers (and twice the day's share) carry ood=true over the last 5 minutes,
           on at least 20 answers: robots see observations unlike the training data.
     - alert: GecoQueueSaturated
-      expr: max by (model) (geco_queue_depth) > 200
+      expr: max by (model) (geco_queue_depth / geco_queue_capacity) > 0.8
       for: 2m
       labels:
         severity: warning
       annotations:
-        summary: Queue of model {{ $labels.model }} holds {{ $value }} requests
+        summary: Queue of model {{ $labels.model }} is {{ $value | humanizePercentage }} full
         description: >-
           The scheduler queue has stayed above 80% of its capacity for 2 minutes; when it is full, requests
           are refused with 503 / RESOURCE_EXHAUSTED.
