@@ -140,3 +140,16 @@ def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) ->
     assert cfg.ood.score_threshold == applied["calibrated"]["score_threshold"]
     card = (checkpoint / "README.md").read_text()
     assert "(τ and OOD thresholds)" in card and "τ 4.0" in card
+
+
+@pytest.mark.slow
+def test_alpha_check_trains_one_ablation_model_and_tabulates_it(tmp_path: Path) -> None:
+    command = [sys.executable, "benchmarks/metaworld/alpha_check.py", "--quick", "--alpha", "1.0",
+               "--taus", "2,16", "--out", str(tmp_path)]  # fmt: skip
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert load_config(tmp_path / "checkpoints" / "geco-alpha1").objective.alpha == 1.0
+    text = (tmp_path / "alpha.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith(("| 2 |", "| 16 |"))]
+    assert len(rows) == 2
+    assert not (tmp_path / "checkpoints" / "rf").exists()  # only the asked-for model is trained

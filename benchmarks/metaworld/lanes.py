@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Collection
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
@@ -60,10 +61,15 @@ def _models(p: Profile) -> dict[str, ObjectiveConfig]:
     return models
 
 
-def train_all(p: Profile, data: Path, out: Path, command: str) -> dict[str, Any]:
+def train_all(
+    p: Profile, data: Path, out: Path, command: str, only: Collection[str] | None = None
+) -> dict[str, Any]:
+    """Train every model of ``p`` (or those named in ``only``) into ``out/checkpoints``."""
     dataset = EpisodeDataset(data)
     jobs = []
     for name, objective in _models(p).items():
+        if only is not None and name not in only:
+            continue
         rf = objective.kind == "rf"
         cfg = config_for_dataset(
             dataset,
@@ -92,7 +98,7 @@ def train_all(p: Profile, data: Path, out: Path, command: str) -> dict[str, Any]
                 "threads": 1,
             }
         )
-    if p.workers == 1:
+    if p.workers == 1 or len(jobs) == 1:
         results = [_train_job(job) for job in jobs]
     else:
         with ProcessPoolExecutor(p.workers, mp_context=get_context("spawn")) as lanes:
