@@ -32,7 +32,7 @@ class StateEncoder(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """A small CNN trained from scratch: image ``[B, 3, H, W]`` in [0, 1] → token ``[B, E]``."""
+    """A small CNN trained from scratch: uint8 pixels ``[B, H, W, 3]`` → token ``[B, E]``."""
 
     def __init__(self, channels: tuple[int, ...], embed_dim: int) -> None:
         super().__init__()
@@ -48,16 +48,12 @@ class ImageEncoder(nn.Module):
         self.features = nn.Sequential(*layers)
         self.project = nn.Linear(previous, embed_dim)
 
-    def forward(self, image: Tensor) -> Tensor:
-        h = self.features(image * 2.0 - 1.0)  # [B, C, H', W']
-        return self.project(h.mean(dim=(2, 3)))  # global average pool → [B, E]
-
-    def encode_pixels(self, pixels: Tensor) -> Tensor:
+    def forward(self, pixels: Tensor) -> Tensor:
         """uint8 ``[B, H, W, 3]`` → token ``[B, E]``, scaling to [-1, 1] in one pass."""
         image = pixels.permute(0, 3, 1, 2).to(torch.float32)  # [B, 3, H, W]
         image.mul_(2.0 / 255.0).sub_(1.0)  # = (x / 255) * 2 - 1, in place on the fresh copy
-        h = self.features(image)
-        return self.project(h.mean(dim=(2, 3)))
+        h = self.features(image)  # [B, C, H', W']
+        return self.project(h.mean(dim=(2, 3)))  # global average pool → [B, E]
 
 
 class PromptEncoder(nn.Module):
@@ -136,9 +132,8 @@ class ObservationEncoder(nn.Module):
         tokens: dict[str, Tensor] = {}
         for views in groups.values():
             encoder = self.images[_module_name(views[0])]
-            assert isinstance(encoder, ImageEncoder)
             pixels = [batch[f.key] for f in views]
-            out = encoder.encode_pixels(pixels[0] if len(views) == 1 else torch.cat(pixels))
+            out = encoder(pixels[0] if len(views) == 1 else torch.cat(pixels))
             for feature, token in zip(views, out.chunk(len(views)), strict=True):
                 tokens[feature.key] = token
         return tokens

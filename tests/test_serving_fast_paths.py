@@ -34,13 +34,14 @@ def _state_key(policy: GeCOPolicy) -> str:
 def test_prepared_state_is_bit_identical_to_torch_normalisation(policy: GeCOPolicy) -> None:
     key = _state_key(policy)
     rng = np.random.default_rng(0)
-    mean, std = policy.normalizer.state[key]
+    shape = policy.normalizer.state[key][0].shape
     for scale in (1e-3, 1.0, 1e3, 1e6):
         obs = [neutral_observation(policy.cfg) for _ in range(3)]
         for o in obs:
-            o[key] = (rng.standard_normal(mean.shape) * scale).astype(np.float32)
+            o[key] = (rng.standard_normal(shape) * scale).astype(np.float32)
         prepared = policy.prepare(obs)[key]
-        expected = (torch.from_numpy(np.stack([o[key] for o in obs])) - mean) / std
+        states = torch.from_numpy(np.stack([o[key] for o in obs]))
+        expected = policy.normalizer.normalize_state(key, states)  # the training path's twin
         assert prepared.dtype == torch.float32
         assert torch.equal(prepared, expected)
 
@@ -66,7 +67,7 @@ def test_shared_image_encoder_batches_views_like_one_call_per_view() -> None:
         got = encoder(batch)
         shared = encoder.images["cam0"]
         assert isinstance(shared, ImageEncoder)
-        per_view = [shared(batch[v.key].permute(0, 3, 1, 2).float() / 255.0) for v in views]
+        per_view = [shared(batch[v.key]) for v in views]
         expected = torch.stack(per_view, dim=1) + encoder.feature_embedding
     assert got.shape == (2, 3, 8)
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)

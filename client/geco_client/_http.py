@@ -16,8 +16,8 @@ from typing import Any
 from urllib.parse import quote
 
 from geco_client import msgpack_numpy
-from geco_client._transport import Dropped, Transport
-from geco_client.errors import RequestTimeout, ServerError, ServerUnavailable, error_for
+from geco_client._transport import Dropped, Transport, decode_reply
+from geco_client.errors import RequestTimeout, ServerUnavailable, error_for
 
 MSGPACK = "application/msgpack"
 _BROKEN = (ConnectionError, http.client.RemoteDisconnected, http.client.BadStatusLine, OSError)
@@ -77,13 +77,7 @@ class HttpTransport(Transport):
         )
         if status != 200:
             raise _http_error(status, headers, data)
-        try:
-            decoded = msgpack_numpy.unpackb(data)
-        except msgpack_numpy.CodecError as exc:
-            raise ServerError(f"{self.url}: undecodable reply: {exc}") from None
-        if not isinstance(decoded, dict):
-            raise ServerError(f"{self.url}: reply is a {type(decoded).__name__}, not a map")
-        return decoded
+        return decode_reply(self.url, data)
 
     def close(self) -> None:
         conn, self._conn = self._conn, None

@@ -9,7 +9,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from geco_client.errors import ServerUnavailable
+from geco_client import msgpack_numpy
+from geco_client.errors import ServerError, ServerUnavailable
 
 T = TypeVar("T")
 
@@ -74,6 +75,17 @@ def parse_error_text(text: str) -> tuple[str, str]:
     if sep and head.isupper() and head.replace("_", "").isalpha():
         return head, rest.strip()
     return "INTERNAL", text.strip()
+
+
+def decode_reply(url: str, data: bytes) -> dict[str, Any]:
+    """A msgpack-numpy reply body as a map, or ``ServerError`` saying what it was instead."""
+    try:
+        decoded = msgpack_numpy.unpackb(data)
+    except msgpack_numpy.CodecError as exc:
+        raise ServerError(f"{url}: undecodable reply: {exc}") from None
+    if not isinstance(decoded, dict):
+        raise ServerError(f"{url}: reply is a {type(decoded).__name__}, not a map")
+    return decoded
 
 
 def normalize_reply(raw: Mapping[str, Any]) -> dict[str, Any]:

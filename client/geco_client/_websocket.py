@@ -16,11 +16,10 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 from websockets.sync.client import ClientConnection, connect
 
 from geco_client import msgpack_numpy
-from geco_client._transport import Dropped, Transport, parse_error_text
+from geco_client._transport import Dropped, Transport, decode_reply, parse_error_text
 from geco_client.errors import (
     ClientError,
     RequestTimeout,
-    ServerError,
     ServerUnavailable,
     error_for,
 )
@@ -89,13 +88,7 @@ class WebsocketTransport(Transport):
             raise Dropped(f"{self.url}: connection lost ({exc or type(exc).__name__})") from None
         if isinstance(reply, str):  # the server's error frame; the connection goes on
             raise error_for(*parse_error_text(reply))
-        try:
-            decoded = msgpack_numpy.unpackb(reply)
-        except msgpack_numpy.CodecError as exc:
-            raise ServerError(f"{self.url}: undecodable reply: {exc}") from None
-        if not isinstance(decoded, dict):
-            raise ServerError(f"{self.url}: reply is a {type(decoded).__name__}, not a map")
-        return decoded
+        return decode_reply(self.url, reply)
 
     def close(self) -> None:
         self._ws = None

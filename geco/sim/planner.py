@@ -8,11 +8,15 @@ A planner answers a batch of planning calls with objects shaped like ``geco.poli
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+
+import geco_client
 
 
 @dataclass(frozen=True)
@@ -95,11 +99,6 @@ class RemotePlanner:
     is ``api_key`` or the environment's ``GECO_API_KEY``."""
 
     def __init__(self, url: str, connections: int = 4, api_key: str | None = None) -> None:
-        import os
-        from concurrent.futures import ThreadPoolExecutor
-
-        import geco_client
-
         api_key = api_key or os.environ.get("GECO_API_KEY")
         if connections < 1:
             raise ValueError(f"connections must be >= 1, got {connections}")
