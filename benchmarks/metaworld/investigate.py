@@ -112,8 +112,13 @@ def main() -> None:
     parser.add_argument("--k-max", default=None, help="comma list of K_max (default 5,10,20)")
     parser.add_argument("--taus", default="2,4,8,16", help="comma list of τ")
     parser.add_argument("--ood-taus", default="16,8,4,2,0", help="τ of the OOD runs (0: none)")
-    parser.add_argument("--apply", type=float, default=None, metavar="TAU",
-                        help="make TAU the checkpoint's default and store its OOD thresholds")
+    parser.add_argument(
+        "--apply",
+        type=float,
+        default=None,
+        metavar="TAU",
+        help="make TAU the checkpoint's default and store its OOD thresholds",
+    )
     parser.add_argument("--resume", action="store_true", help="reuse finished evaluations")
     parser.add_argument("--quick", action="store_true", help="smoke-test sizes")
     args = parser.parse_args()

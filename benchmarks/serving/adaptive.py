@@ -69,6 +69,7 @@ def record(policy: GeCOPolicy, tasks: int, calls: int, seed: int = 0) -> list[di
 
 def _variants(policy: GeCOPolicy, rf: GeCOPolicy) -> dict[str, Callable[[dict, int], int]]:
     """name → ``run(obs, seed) -> field evaluations`` for one planning call."""
+
     def geco(tolerance: float | None) -> Callable[[dict, int], int]:
         def run(obs: dict, seed: int) -> int:
             return policy.infer([InferenceRequest(obs, seed=seed, tolerance=tolerance)])[0].nfe
@@ -139,8 +140,7 @@ def measure(profile: Profile, policy: GeCOPolicy) -> dict[str, Any]:
                 ms[name].append((time.perf_counter() - started) * 1e3)
                 nfe[name].append(evaluations)
     per_call = {
-        n: {**summarize(ms[n]), "mean_field_evals": round(float(np.mean(nfe[n])), 2)}
-        for n in names
+        n: {**summarize(ms[n]), "mean_field_evals": round(float(np.mean(nfe[n])), 2)} for n in names
     }
     tolerance = float(policy.cfg.sampler.tolerance)  # the checkpoint's served τ
     geco_success = GECO_SUCCESS.get(tolerance) if policy.cfg.sampler.max_steps == 10 else None

@@ -42,37 +42,64 @@ def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     state, image = results["overhead"]["state"], results["overhead"]["image"]
     for t in ("websocket", "grpc_unary", "grpc_stream"):
         r = state[t]["ratio_p50"]
-        out.append((f"{t} p50 ≤ {TARGET_RATIO} × in-process (state model)", r <= TARGET_RATIO,
-                    f"{r}× ({state[t]['p50_ms']} vs {state['in_process']['p50_ms']} ms)"))
+        out.append(
+            (
+                f"{t} p50 ≤ {TARGET_RATIO} × in-process (state model)",
+                r <= TARGET_RATIO,
+                f"{r}× ({state[t]['p50_ms']} vs {state['in_process']['p50_ms']} ms)",
+            )
+        )
         a = image[t]["added_p50_ms"]
-        out.append((f"{t} added p50 ≤ {TARGET_IMAGE_ADDED_MS} ms (3-camera image model)",
-                    a <= TARGET_IMAGE_ADDED_MS,
-                    f"+{a} ms ({image[t]['p50_ms']} vs {image['in_process']['p50_ms']} ms)"))
+        out.append(
+            (
+                f"{t} added p50 ≤ {TARGET_IMAGE_ADDED_MS} ms (3-camera image model)",
+                a <= TARGET_IMAGE_ADDED_MS,
+                f"+{a} ms ({image[t]['p50_ms']} vs {image['in_process']['p50_ms']} ms)",
+            )
+        )
     conc = results["openpi"]["concurrent"]
     n = _clients_at(conc, TARGET_CLIENTS)
     if n is not None:
         ours, theirs = conc[n]["geco_serve"], conc[n]["openpi_server"]
         speedup = conc[n]["throughput_ratio"]
-        out.append((f"throughput ≥ {TARGET_PEER_SPEEDUP} × openpi-server at {n} clients",
-                    speedup >= TARGET_PEER_SPEEDUP,
-                    f"{speedup}× ({ours['throughput_rps']} vs {theirs['throughput_rps']} req/s)"))
-        out.append((f"our p99 < openpi-server's at {n} clients", ours["p99_ms"] < theirs["p99_ms"],
-                    f"{ours['p99_ms']} vs {theirs['p99_ms']} ms"))
+        out.append(
+            (
+                f"throughput ≥ {TARGET_PEER_SPEEDUP} × openpi-server at {n} clients",
+                speedup >= TARGET_PEER_SPEEDUP,
+                f"{speedup}× ({ours['throughput_rps']} vs {theirs['throughput_rps']} req/s)",
+            )
+        )
+        out.append(
+            (
+                f"our p99 < openpi-server's at {n} clients",
+                ours["p99_ms"] < theirs["p99_ms"],
+                f"{ours['p99_ms']} vs {theirs['p99_ms']} ms",
+            )
+        )
     bat = results["batching"]
     n = _clients_at(bat, TARGET_CLIENTS)
     if n is not None:
         it, bl = bat[n]["iteration"], bat[n]["batch"]
         met = it["p99_ms"] < bl["p99_ms"] and it["throughput_rps"] >= bl["throughput_rps"]
-        out.append((f"iteration p99 < batch p99 at ≥ throughput, {n} clients", met,
-                    f"p99 {it['p99_ms']} vs {bl['p99_ms']} ms; "
-                    f"{it['throughput_rps']} vs {bl['throughput_rps']} req/s"))
+        out.append(
+            (
+                f"iteration p99 < batch p99 at ≥ throughput, {n} clients",
+                met,
+                f"p99 {it['p99_ms']} vs {bl['p99_ms']} ms; "
+                f"{it['throughput_rps']} vs {bl['throughput_rps']} req/s",
+            )
+        )
     ad = results["adaptive"]["per_call"]
     rf = results["adaptive"]["matched_rf"]
     g = ad["geco_early_exit"]
     for variant in (rf, f"{rf}_sampling_only"):
-        out.append((f"GeCO early exit faster than {variant} (p50, wall time)",
-                    g["p50_ms"] < ad[variant]["p50_ms"],
-                    f"{g['p50_ms']} vs {ad[variant]['p50_ms']} ms"))
+        out.append(
+            (
+                f"GeCO early exit faster than {variant} (p50, wall time)",
+                g["p50_ms"] < ad[variant]["p50_ms"],
+                f"{g['p50_ms']} vs {ad[variant]['p50_ms']} ms",
+            )
+        )
     return out  # fmt: skip
 
 
@@ -112,9 +139,7 @@ def markdown(results: dict[str, Any]) -> str:
     for n, row in op["concurrent"].items():
         for v in ("openpi_server", "geco_serve"):
             s = row[v]
-            lines.append(
-                f"| {n} | {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |"
-            )
+            lines.append(f"| {n} | {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |")
     lines += ["", "## 3. Batching: throughput and p99 vs concurrent clients (WebSocket)", ""]
     lines += [
         "| clients | " + " | ".join(f"{m} req/s | {m} p99 ms" for m in MODES) + " |",
@@ -147,7 +172,9 @@ def markdown(results: dict[str, Any]) -> str:
     lines += ["", "| batched call over all observations | rows evaluated | Σ NFE | ms |"]
     lines += ["|---|---:|---:|---:|"]
     for name, s in ad["batched"].items():
-        lines.append(f"| {name} (batch {s['batch']}) | {s['rows_evaluated']} | {s['sum_nfe']} | {s['ms']} |")  # noqa: E501
+        lines.append(
+            f"| {name} (batch {s['batch']}) | {s['rows_evaluated']} | {s['sum_nfe']} | {s['ms']} |"
+        )  # noqa: E501
     fp = results["footprint"]
     client = fp["client"]
     lines += [

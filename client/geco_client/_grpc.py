@@ -31,9 +31,7 @@ try:
     from geco_client.proto.geco.v1 import policy_pb2 as pb
     from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
 except ImportError as exc:  # pragma: no cover - depends on the environment
-    raise ImportError(
-        "grpc:// needs the grpc extra: pip install 'geco-client[grpc]'"
-    ) from exc
+    raise ImportError("grpc:// needs the grpc extra: pip install 'geco-client[grpc]'") from exc
 
 MAX_MESSAGE_BYTES = 256 * 2**20
 _OPTIONS = [

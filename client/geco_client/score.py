@@ -201,9 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         print(f"geco-score: error: {exc}", file=sys.stderr)
         return 2
-    progress = _Progress(
-        count_items(args.file, data), sys.stderr, not args.no_progress
-    )
+    progress = _Progress(count_items(args.file, data), sys.stderr, not args.no_progress)
     write, close = _writer(args.output)
     summary: dict[str, Any] | None = None
     try:

@@ -58,6 +58,8 @@ OPEN_METHODS = (*TOOLING_METHODS, *PROBE_METHODS)
 
 def open_methods(settings: ServerSettings) -> tuple[str, ...]:
     return TOOLING_METHODS if settings.auth_health else OPEN_METHODS
+
+
 READINESS_POLL_S = 0.25
 
 

@@ -68,16 +68,29 @@ def test_client_threshold_replaces_the_server_flag(
     assert result.returncode == 0, result.stderr
     episode = json.loads(out.read_text())["episodes_detail"][0]
     assert episode["ood_stop"] is None and episode["steps"] == 24
-    result = robot(urls(shared_server)["http"], "--task", "drawer-close", "--episodes", "1",
-                   "--stop-on-ood", "--ood-threshold", "0", "--json", str(out), "--quiet")
+    result = robot(
+        urls(shared_server)["http"],
+        "--task",
+        "drawer-close",
+        "--episodes",
+        "1",
+        "--stop-on-ood",
+        "--ood-threshold",
+        "0",
+        "--json",
+        str(out),
+        "--quiet",
+    )
     episode = json.loads(out.read_text())["episodes_detail"][0]
     assert episode["ood_stop"]["call"] == 0 and episode["ood_stop"]["threshold"] == 0
     assert episode["steps"] == 0
 
 
 def test_errors_are_reported_without_a_traceback(shared_server: ServerProcess) -> None:
-    result = run_script(["-m", "geco_client.sim.robot", urls(shared_server)["ws"], "--episodes",
-                         "1"], env={k: v for k, v in os.environ.items() if k != "GECO_API_KEY"})
+    result = run_script(
+        ["-m", "geco_client.sim.robot", urls(shared_server)["ws"], "--episodes", "1"],
+        env={k: v for k, v in os.environ.items() if k != "GECO_API_KEY"},
+    )
     assert result.returncode == 2 and "missing API key" in result.stderr
     assert "Traceback" not in result.stderr
     result = robot(urls(shared_server)["ws"], "--task", "no-such-task")
@@ -88,7 +101,7 @@ def _offscreen_rendering() -> str | None:
     """Why MuJoCo cannot render offscreen here (None when it can)."""
     probe = (
         "import os; os.environ.setdefault('MUJOCO_GL', 'egl'); import mujoco; "
-        "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\".1\"/>"
+        'm = mujoco.MjModel.from_xml_string(\'<mujoco><worldbody><geom size=".1"/>'
         "</worldbody></mujoco>'); r = mujoco.Renderer(m, 32, 32); r.render(); r.close()"
     )
     try:
@@ -123,8 +136,20 @@ def test_render_writes_a_gif_with_captions(shared_server: ServerProcess, tmp_pat
 def test_geco_eval_runs_through_the_client(shared_server: ServerProcess) -> None:
     env = {**os.environ, "GECO_API_KEY": API_KEY}
     # --batch 1: one episode at a time, as the shared server queues a single request.
-    command = ["-m", "geco.cli", "eval", "--server", urls(shared_server)["grpc"],
-               "--tasks", "drawer-close", "--episodes", "2", "--batch", "1", "--no-progress"]
+    command = [
+        "-m",
+        "geco.cli",
+        "eval",
+        "--server",
+        urls(shared_server)["grpc"],
+        "--tasks",
+        "drawer-close",
+        "--episodes",
+        "2",
+        "--batch",
+        "1",
+        "--no-progress",
+    ]
     result = run_script(command, env=env)
     assert result.returncode == 0, result.stderr
     assert "| drawer-close-v3 | 1.00 |" in result.stdout

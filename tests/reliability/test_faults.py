@@ -104,7 +104,7 @@ def test_a_stalled_http_body_is_408_after_the_client_timeout(server: ServerProce
     with socket.create_connection(("127.0.0.1", server.http_port), timeout=10) as sock:
         sock.sendall(
             b"POST /v1/models/toy/infer HTTP/1.1\r\nHost: x\r\nContent-Type: application/json"
-            b"\r\nContent-Length: 500\r\n\r\n{\"prompt\": "
+            b'\r\nContent-Length: 500\r\n\r\n{"prompt": '
         )
         everyone_is_served(server)
         reply = b""

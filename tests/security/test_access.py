@@ -160,9 +160,7 @@ def test_keys_are_never_logged_nor_echoed(keyed: ServerProcess, http: httpx.Clie
     assert KEY not in log and WRONG not in log
 
 
-def test_websocket_over_tls_with_the_key(
-    server_factory: ServerFactory, tmp_path: Any
-) -> None:
+def test_websocket_over_tls_with_the_key(server_factory: ServerFactory, tmp_path: Any) -> None:
     cert, key = make_certificate(tmp_path)
     server = server_factory(tls=(cert, key), api_key=KEY)
     context = ssl.create_default_context(cafile=str(cert))

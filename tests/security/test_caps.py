@@ -150,4 +150,3 @@ def _retry_infer(stub: policy_pb2_grpc.PolicyServiceStub) -> pb.InferResponse:
                 raise
         time.sleep(0.1)
     raise AssertionError("the gRPC call slots never freed up")
-

@@ -34,7 +34,9 @@ DEFAULT_TASKS = "drawer-close,button-press-topdown"
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="geco-robot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("url", help="server URL: ws://, wss://, grpc://, grpcs://, http://, https://")
+    parser.add_argument(
+        "url", help="server URL: ws://, wss://, grpc://, grpcs://, http://, https://"
+    )
     parser.add_argument("--task", default=DEFAULT_TASKS, help="comma list, mt10 or held-out")
     parser.add_argument("--episodes", type=int, default=2, help="episodes per task")
     parser.add_argument("--seed", type=int, default=0, help="layout seed offset (eval range)")
