@@ -59,7 +59,7 @@ clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
 
 # Regenerate the protobuf/gRPC code of protos/ into client/geco_client/proto with the pinned
-# grpcio-tools of the test extra; tests/grpc fails while the committed code is stale.
+# grpcio-tools of the test extra; tests/server/grpc fails while the committed code is stale.
 .PHONY: proto
 proto: setup
 	$(PY) protos/generate.py

@@ -108,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser(
         "serve", help="serve the checkpoints of a model repository (HTTP + WebSocket on 8000)"
     )
-    from geco_server.settings import add_arguments
+    from geco_server.runtime.settings import add_arguments
 
     add_arguments(serve)
 
@@ -319,7 +319,7 @@ def _run_ood(args: argparse.Namespace) -> None:
 
 def _run_serve(args: argparse.Namespace) -> None:
     from geco_server.main import run
-    from geco_server.settings import settings_from
+    from geco_server.runtime.settings import settings_from
 
     code = run(settings_from(args))
     if code:

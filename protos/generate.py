@@ -1,6 +1,6 @@
 """Generate the Python protobuf and gRPC code of ``protos/`` into ``client/geco_client/proto``.
 
-``make proto`` runs this; ``tests/grpc/test_generated_code.py`` runs it into a temporary
+``make proto`` runs this; ``tests/server/grpc/test_grpc_generated.py`` runs it into a temporary
 folder and fails if the committed code differs. The output depends on the grpcio-tools
 version (it is written into the files), so that version is pinned in the test extra.
 

@@ -8,7 +8,7 @@ stopped with SIGTERM (then SIGKILL) at teardown. Every wait here is bounded in t
     server.policy_stub().Infer(...)
     factory.close()
 
-``tests/integration/support.py``, ``tests/grpc/grpc_support.py`` and ``tests/deploy/support.py``
+``tests/integration/support.py``, ``tests/server/grpc_support.py`` and ``tests/deploy/support.py``
 build their fixtures and request helpers on this module.
 
 The gRPC stubs are imported only when asked for: our ``inference`` protobuf code must never

@@ -17,7 +17,7 @@ from openpi_client.base_policy import BasePolicy
 from openpi_server.websocket_policy_server import WebsocketPolicyServer
 
 from geco.policy import GeCOPolicy, InferenceRequest
-from geco_server.repository import model_metadata, warm_up
+from geco_server.runtime.repository import model_metadata, warm_up
 
 
 class OpenpiGeCOPolicy(BasePolicy):

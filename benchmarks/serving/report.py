@@ -174,7 +174,7 @@ def markdown(results: dict[str, Any]) -> str:
     for name, s in ad["batched"].items():
         lines.append(
             f"| {name} (batch {s['batch']}) | {s['rows_evaluated']} | {s['sum_nfe']} | {s['ms']} |"
-        )  # noqa: E501
+        )
     fp = results["footprint"]
     client = fp["client"]
     lines += [

@@ -40,8 +40,8 @@ from common import FULL, QUICK, ROOT, Profile
 from servers import Launcher, rss_mb
 
 from geco.policy import GeCOPolicy
-from geco_server.allocator import keep_large_buffers
-from geco_server.repository import load_repository, neutral_observation
+from geco_server.runtime.allocator import keep_large_buffers
+from geco_server.runtime.repository import load_repository, neutral_observation
 from models import IMAGE_KEYS, image_repository, state_repository
 
 

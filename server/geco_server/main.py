@@ -20,16 +20,16 @@ from collections.abc import Sequence
 
 import uvicorn
 
-from geco_server.allocator import keep_large_buffers
-from geco_server.app import create_app
-from geco_server.auth import load_api_keys
-from geco_server.grpc_server import GrpcServer, GrpcStartError
-from geco_server.limits import slow_client_protocol
-from geco_server.metrics import ServerMetrics
-from geco_server.repository import RepositoryError, load_repository
-from geco_server.service import InferenceService
-from geco_server.settings import ServerSettings, parse_settings
-from geco_server.ws_protocol import LockstepWebSocketProtocol
+from geco_server.grpc.server import GrpcServer, GrpcStartError
+from geco_server.http.app import create_app
+from geco_server.http.limits import slow_client_protocol
+from geco_server.runtime.allocator import keep_large_buffers
+from geco_server.runtime.auth import load_api_keys
+from geco_server.runtime.metrics import ServerMetrics
+from geco_server.runtime.repository import RepositoryError, load_repository
+from geco_server.runtime.service import InferenceService
+from geco_server.runtime.settings import ServerSettings, parse_settings
+from geco_server.websocket.protocol import LockstepWebSocketProtocol
 
 log = logging.getLogger("geco_server")
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import yaml
 
-from geco_server.settings import ServerSettings, settings_from
+from geco_server.runtime.settings import ServerSettings, settings_from
 
 from .support import (
     COMPOSE,

@@ -28,7 +28,7 @@ import yaml
 from kubernetes_validate import utils as kv_utils
 from referencing import Registry, Resource
 
-from geco_server.settings import ServerSettings, settings_from
+from geco_server.runtime.settings import ServerSettings, settings_from
 
 from .support import (
     GRPC_PORT,

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 
 import pytest
 
-from geco_server.metrics import OUTCOMES
+from geco_server.runtime.metrics import OUTCOMES
 
 from .support import (
     DASHBOARD,

@@ -1,7 +1,7 @@
 """A WebSocket client that sends several requests before reading any answer is served in order.
 
 The server reads a lock-step client's socket without pausing around each message
-(``geco_server.ws_protocol``) and falls back to uvicorn's pause/resume once a second message
+(``geco_server.websocket.protocol``) and falls back to uvicorn's pause/resume once a second message
 waits; both paths must answer every request, in the order sent.
 """
 

@@ -4,7 +4,7 @@ and nothing reaches the log as an unexpected error.
 Covered here: disconnecting mid-request (HTTP, WebSocket, gRPC), a half-sent WebSocket frame
 and a stalled HTTP header or body (slowloris), a client that never reads its replies. A
 deadline passing while queued and SIGTERM under load are ``tests/integration``'s
-``test_backpressure.py`` / ``test_graceful_shutdown.py`` and ``tests/grpc/test_grpc_ops.py``.
+``test_backpressure.py`` / ``test_graceful_shutdown.py`` and ``tests/server/grpc/test_grpc_ops.py``.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 both ports, and no client-chosen model path.
 
 Extends ``tests/integration/test_api_key.py`` (the native HTTP routes and openpi's WebSocket
-client) and ``tests/grpc/test_grpc_ops.py`` (gRPC and OIP REST over TLS with a key).
+client) and ``tests/server/grpc/test_grpc_ops.py`` (gRPC and OIP REST over TLS with a key).
 """
 
 from __future__ import annotations

@@ -21,7 +21,7 @@ from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc
-from geco_server.settings import ServerSettings, add_arguments, settings_from
+from geco_server.runtime.settings import ServerSettings, add_arguments, settings_from
 
 MODEL = "toy"
 OBS = {STATE_KEY: [1.0, 0.0], PROMPT_KEY: "go to target 0"}

@@ -33,9 +33,10 @@ from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
 from geco_client.msgpack_numpy import CodecError
 from geco_client.proto.geco.v1 import policy_pb2
-from geco_server import grpc_policy, oip_codec
-from geco_server.errors import InvalidRequest
-from geco_server.parameters import split_request
+from geco_server.grpc import policy as grpc_policy
+from geco_server.oip import codec as oip_codec
+from geco_server.runtime.errors import InvalidRequest
+from geco_server.runtime.parameters import split_request
 
 EXAMPLES = int(os.environ.get("GECO_FUZZ_EXAMPLES", "150"))
 FUZZ = settings(

@@ -1,0 +1,449 @@
+"""The Open Inference Protocol (KServe v2) mapping of a GeCO model, shared by gRPC and REST.
+
+**Inputs** are the observation keys the model declares, by name: a state is ``FP32``
+``[B, dim]``, an image ``UINT8`` ``[B, H, W, 3]``, the prompt ``BYTES`` ``[B]`` (``[B, 1]``
+is accepted too). The batch dimension may be left out for one observation (``[dim]``,
+``[H, W, 3]``, ``[]``). Datatypes are checked strictly, as Triton does: a state sent as
+``FP64`` is refused, naming the input and the datatype expected.
+
+**Outputs** always carry the batch dimension, Triton's convention for a model with
+``max_batch_size > 0`` (what ``tritonclient`` users index with ``[0]``): ``actions`` ``FP32``
+``[B, horizon, action_dim]`` in robot units, ``nfe`` ``INT32`` ``[B]``, ``ood_score`` ``FP32``
+``[B]``, ``ood`` ``BOOL`` ``[B]``, ``converged`` ``BOOL`` ``[B]``, and with ``return_trace``
+``residual_norms`` ``FP32`` ``[B, K]`` (rows shorter than the longest padded with NaN).
+
+**Parameters** (request ``parameters``): GeCO's ``max_steps``, ``tolerance``, ``seed`` and
+``return_trace``; Triton's ``timeout`` in **microseconds** (what ``tritonclient``'s
+``infer(timeout=…)`` sends; GeCO's own APIs take seconds). Triton's ``priority``,
+``sequence_id``, ``sequence_start``, ``sequence_end``, ``binary_data_output`` and ``triton_*``
+names are accepted and have no effect; any other name is refused. With ``B > 1`` rows each go
+to the scheduler as their own request (so they batch with other clients'), row ``i`` with
+seed ``seed + i`` when a seed is given; a batch answers only when all its rows have.
+
+**Tensor bytes** are little-endian and row-major; a ``BYTES`` element is a 4-byte
+little-endian length and its bytes. Every length is checked against ``prod(shape) *
+itemsize`` (Python integers) before anything is decoded, and a decoded array is a view of the
+received bytes (``np.frombuffer``): a shape claiming billions of elements allocates nothing.
+
+What the protocol reports about the server and its models: ``oip_metadata``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import struct
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from geco.config import ObservationFeature
+from geco.policy import GeCOPolicy
+from geco_server.runtime.errors import InvalidRequest, ModelNotFound, ServerError
+from geco_server.runtime.service import InferenceService
+
+MAX_DIMS = 8
+#: Largest product of a shape's (non-zero) dimensions: far above any real tensor, below numpy's.
+MAX_SHAPE_PRODUCT = 2**48
+
+#: Fixed-size datatypes: numpy dtype (little-endian).
+NUMERIC: dict[str, np.dtype[Any]] = {
+    "BOOL": np.dtype(np.bool_),
+    "UINT8": np.dtype("<u1"),
+    "UINT16": np.dtype("<u2"),
+    "UINT32": np.dtype("<u4"),
+    "UINT64": np.dtype("<u8"),
+    "INT8": np.dtype("<i1"),
+    "INT16": np.dtype("<i2"),
+    "INT32": np.dtype("<i4"),
+    "INT64": np.dtype("<i8"),
+    "FP16": np.dtype("<f2"),
+    "FP32": np.dtype("<f4"),
+    "FP64": np.dtype("<f8"),
+}
+DATATYPES = (*NUMERIC, "BYTES")
+#: The datatype each kind of observation feature must arrive as.
+FEATURE_DATATYPE = {"state": "FP32", "image": "UINT8", "prompt": "BYTES"}
+#: Outputs in the order they are returned, and their datatypes.
+OUTPUTS = {
+    "actions": "FP32",
+    "nfe": "INT32",
+    "ood_score": "FP32",
+    "ood": "BOOL",
+    "converged": "BOOL",
+}
+TRACE_OUTPUT = "residual_norms"
+#: GeCO parameters passed to the data plane as they are.
+GECO_PARAMETERS = ("max_steps", "tolerance", "seed", "return_trace")
+#: Triton's reserved request parameters: accepted, and without effect here (``timeout`` aside).
+TRITON_PARAMETERS = (
+    "sequence_id",
+    "sequence_start",
+    "sequence_end",
+    "priority",
+    "binary_data_output",
+    "headers",
+)
+
+
+# --- tensors ------------------------------------------------------------------------------
+
+
+def check_shape(name: str, shape: Iterable[Any]) -> tuple[int, ...]:
+    dims = list(shape)
+    if len(dims) > MAX_DIMS:
+        raise InvalidRequest(f"input {name!r}: {len(dims)} dimensions, at most {MAX_DIMS}", name)
+    for d in dims:
+        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
+            raise InvalidRequest(
+                f"input {name!r}: shape {dims} must be a list of non-negative integers", name
+            )
+    # Even an empty tensor ([0, 2**40]) must have a shape numpy can represent (found by
+    # fuzzing: numpy's reshape raised ValueError, which reached the client as a 500).
+    if math.prod(max(d, 1) for d in dims) > MAX_SHAPE_PRODUCT:
+        raise InvalidRequest(f"input {name!r}: shape {dims} is too large", name)
+    return tuple(int(d) for d in dims)
+
+
+def element_count(shape: Sequence[int]) -> int:
+    return math.prod(shape)  # Python integers: no overflow, whatever a client claims
+
+
+def decode_raw(name: str, datatype: str, shape: tuple[int, ...], data: bytes | memoryview) -> Any:
+    """The array that ``data`` holds, a zero-copy view (BYTES: an object array of bytes)."""
+    count = element_count(shape)
+    if datatype == "BYTES":
+        return decode_bytes(name, shape, count, data)
+    dtype = NUMERIC.get(datatype)
+    if dtype is None:
+        raise InvalidRequest(
+            f"input {name!r}: unsupported datatype {datatype!r}; use one of {list(DATATYPES)}",
+            name,
+        )
+    expected = count * dtype.itemsize
+    if len(data) != expected:
+        raise InvalidRequest(
+            f"input {name!r}: {len(data)} bytes of data, but {datatype} {list(shape)} "
+            f"takes {expected}",
+            name,
+        )
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+def decode_bytes(name: str, shape: tuple[int, ...], count: int, data: bytes | memoryview) -> Any:
+    """BYTES elements: each a 4-byte little-endian length, then that many bytes."""
+    view = memoryview(data)
+    if count * 4 > len(view):
+        raise InvalidRequest(
+            f"input {name!r}: {len(view)} bytes cannot hold {count} BYTES elements "
+            f"(shape {list(shape)})",
+            name,
+        )
+    items: list[bytes] = []
+    offset = 0
+    for _ in range(count):
+        if offset + 4 > len(view):
+            raise InvalidRequest(f"input {name!r}: BYTES data ends inside an element length", name)
+        (length,) = struct.unpack_from("<I", view, offset)
+        offset += 4
+        if offset + length > len(view):
+            raise InvalidRequest(f"input {name!r}: BYTES element runs past the data", name)
+        items.append(bytes(view[offset : offset + length]))
+        offset += length
+    if offset != len(view):
+        raise InvalidRequest(
+            f"input {name!r}: {len(view) - offset} bytes left over after {count} BYTES elements",
+            name,
+        )
+    array = np.empty(count, dtype=object)
+    array[:] = items
+    return array.reshape(shape)
+
+
+def decode_list(name: str, datatype: str, shape: tuple[int, ...], values: Any) -> Any:
+    """An array from JSON ``data`` or typed gRPC contents (flat or nested, row-major)."""
+    count = element_count(shape)
+    if datatype == "BYTES":
+        flat = _flatten(name, values)
+        if len(flat) != count:
+            raise InvalidRequest(
+                f"input {name!r}: {len(flat)} elements, but shape {list(shape)} takes {count}",
+                name,
+            )
+        items = []
+        for item in flat:
+            if isinstance(item, str):
+                items.append(item.encode("utf-8"))
+            elif isinstance(item, bytes):
+                items.append(item)
+            else:
+                raise InvalidRequest(f"input {name!r}: BYTES elements must be strings", name)
+        array = np.empty(count, dtype=object)
+        array[:] = items
+        return array.reshape(shape)
+    dtype = NUMERIC.get(datatype)
+    if dtype is None:
+        raise InvalidRequest(
+            f"input {name!r}: unsupported datatype {datatype!r}; use one of {list(DATATYPES)}",
+            name,
+        )
+    flat = _flatten(name, values)
+    if len(flat) != count:
+        raise InvalidRequest(
+            f"input {name!r}: {len(flat)} elements, but shape {list(shape)} takes {count}", name
+        )
+    kinds = {"BOOL": (bool,), "FP16": (int, float), "FP32": (int, float), "FP64": (int, float)}
+    allowed = kinds.get(datatype, (int,))
+    if any(
+        not isinstance(v, allowed) or (bool not in allowed and isinstance(v, bool)) for v in flat
+    ):
+        raise InvalidRequest(
+            f"input {name!r}: {datatype} data must be {_kind_word(datatype)}", name
+        )
+    try:
+        array = np.asarray(flat, dtype=dtype)
+    except (OverflowError, ValueError, TypeError) as exc:
+        raise InvalidRequest(f"input {name!r}: data does not fit {datatype}: {exc}", name) from exc
+    return array.reshape(shape)
+
+
+def _kind_word(datatype: str) -> str:
+    if datatype == "BOOL":
+        return "true/false values"
+    return "numbers" if datatype.startswith("FP") else "integers"
+
+
+def _flatten(name: str, values: Any) -> list[Any]:
+    if isinstance(values, str | bytes) or not isinstance(values, Iterable | Sequence):
+        values = [values]  # a scalar: data of a single element
+    elif not isinstance(values, list | tuple):
+        values = list(values)  # a protobuf repeated field, say
+    flat: list[Any] = []
+    stack = [iter(values)]
+    depth_limit = MAX_DIMS + 1
+    while stack:
+        item = next(stack[-1], _END)
+        if item is _END:
+            stack.pop()
+        elif isinstance(item, list | tuple):
+            if len(stack) >= depth_limit:
+                raise InvalidRequest(f"input {name!r}: data nests deeper than its shape", name)
+            stack.append(iter(item))
+        else:
+            flat.append(item)
+    return flat
+
+
+_END = object()
+
+
+# --- requests -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class InputHeader:
+    """An input tensor's declared name, datatype and shape, before its data is read."""
+
+    name: str
+    datatype: str
+    shape: tuple[int, ...]
+
+
+def check_input(
+    header: InputHeader, features: Mapping[str, ObservationFeature], model: str
+) -> int | None:
+    """Refuse an unknown name, a wrong datatype or shape before any data is read.
+
+    Returns the input's batch size, or None for an input without the batch dimension.
+    """
+    feature = features.get(header.name)
+    if feature is None:
+        raise InvalidRequest(
+            f"unknown input {header.name!r}; model {model!r} takes inputs {sorted(features)}",
+            header.name,
+        )
+    expected = FEATURE_DATATYPE[feature.kind]
+    if header.datatype != expected:
+        raise InvalidRequest(
+            f"input {header.name!r} has datatype {header.datatype!r}, expected {expected}",
+            header.name,
+        )
+    dims, shape = tuple(feature.shape), header.shape
+    if shape == dims:
+        return None
+    if len(shape) == len(dims) + 1 and shape[1:] == dims:
+        return shape[0]
+    if feature.kind == "prompt" and len(shape) == 2 and shape[1] == 1:
+        return shape[0]
+    raise InvalidRequest(
+        f"input {header.name!r} has shape {list(shape)}, expected {[-1, *dims]} "
+        f"(or {list(dims)} for one observation)",
+        header.name,
+    )
+
+
+def batch_size(sizes: Mapping[str, int | None], max_rows: int) -> int:
+    """The request's batch size, which every batched input must agree on."""
+    batched = {name: size for name, size in sizes.items() if size is not None}
+    values = set(batched.values())
+    if len(values) > 1:
+        raise InvalidRequest(f"inputs disagree on the batch size: {batched}")
+    rows = values.pop() if values else 1
+    if rows > 1 and len(batched) < len(sizes):
+        unbatched = sorted(set(sizes) - set(batched))
+        raise InvalidRequest(
+            f"inputs {unbatched} have no batch dimension while the others have {rows} rows"
+        )
+    if not 1 <= rows <= max_rows:
+        raise InvalidRequest(f"batch size {rows} is outside [1, {max_rows}]")
+    return rows
+
+
+def split_rows(
+    arrays: Mapping[str, Any], sizes: Mapping[str, int | None], rows: int
+) -> list[dict[str, Any]]:
+    """One observation per row; a BYTES element becomes its bytes."""
+    out: list[dict[str, Any]] = [{} for _ in range(rows)]
+    for name, array in arrays.items():
+        for i in range(rows):
+            value = array if sizes[name] is None else array[i]
+            if isinstance(value, np.ndarray) and value.dtype == object and value.size == 1:
+                value = value.reshape(-1)[0]
+            out[i][name] = value
+    return out
+
+
+def parameter_payload(params: Mapping[str, Any]) -> tuple[dict[str, Any], float | None]:
+    """GeCO parameters for the data plane, and Triton's ``timeout`` (µs) in seconds."""
+    geco: dict[str, Any] = {}
+    timeout_s = None
+    for key, value in params.items():
+        if key in GECO_PARAMETERS:
+            geco[key] = value
+        elif key == "timeout":
+            if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+                raise InvalidRequest(
+                    f"parameter 'timeout' is in microseconds and must be an integer > 0, "
+                    f"got {value!r}",
+                    "timeout",
+                )
+            timeout_s = value / 1e6
+        elif key in TRITON_PARAMETERS or key.startswith("triton_"):
+            continue
+        else:
+            raise InvalidRequest(
+                f"unknown parameter {key!r}; GeCO takes {list(GECO_PARAMETERS)} and 'timeout' "
+                f"(microseconds)",
+                key,
+            )
+    return geco, timeout_s
+
+
+def earliest(*timeouts: float | None) -> float | None:
+    given = [t for t in timeouts if t is not None]
+    return min(given) if given else None
+
+
+async def infer_rows(
+    service: InferenceService,
+    model: str,
+    rows: list[dict[str, Any]],
+    params: Mapping[str, Any],
+    *,
+    transport: str,
+    timeout_s: float | None,
+) -> list[dict[str, Any]]:
+    """Every row through the data plane at once; the first error, if any row fails."""
+    payloads = []
+    for i, row in enumerate(rows):
+        payload = {**row, **params}
+        if i and isinstance(params.get("seed"), int) and not isinstance(params["seed"], bool):
+            payload["seed"] = params["seed"] + i
+        payloads.append(payload)
+    if len(payloads) == 1:
+        return [
+            await service.infer(payloads[0], model=model, transport=transport, timeout_s=timeout_s)
+        ]
+    results = await asyncio.gather(
+        *(
+            service.infer(p, model=model, transport=transport, timeout_s=timeout_s)
+            for p in payloads
+        ),
+        return_exceptions=True,
+    )
+    for result in results:
+        if isinstance(result, BaseException):
+            raise result
+    return results  # type: ignore[return-value]
+
+
+def resolve_model(
+    service: InferenceService, name: str | None, version: str | None
+) -> tuple[str, GeCOPolicy]:
+    chosen, policy = service.model(name or None)
+    if version and version != str(policy.cfg.version):
+        raise ModelNotFound(
+            f"model {chosen!r} has no version {version!r}; it serves version {policy.cfg.version!r}"
+        )
+    return chosen, policy
+
+
+# --- responses ----------------------------------------------------------------------------
+
+
+def output_arrays(responses: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    """The outputs of a batch of answers, each with the batch dimension first."""
+    arrays = {
+        "actions": np.stack([np.asarray(r["actions"], dtype="<f4") for r in responses]),
+        "nfe": np.array([r["nfe"] for r in responses], dtype="<i4"),
+        "ood_score": np.array([r["ood_score"] for r in responses], dtype="<f4"),
+        "ood": np.array([r["ood"] for r in responses], dtype=np.bool_),
+        "converged": np.array([r["converged"] for r in responses], dtype=np.bool_),
+    }
+    if any(TRACE_OUTPUT in r for r in responses):
+        traces = [r.get(TRACE_OUTPUT, []) for r in responses]
+        longest = max((len(t) for t in traces), default=0)
+        padded = np.full((len(traces), longest), np.nan, dtype="<f4")
+        for i, trace in enumerate(traces):
+            padded[i, : len(trace)] = trace
+        arrays[TRACE_OUTPUT] = padded
+    return arrays
+
+
+def output_datatype(name: str) -> str:
+    return OUTPUTS.get(name, "FP32")
+
+
+def requested_outputs(requested: Sequence[str], return_trace: bool) -> list[str]:
+    """The outputs to return, in order, checked before any compute: the requested ones, or all."""
+    available = [*OUTPUTS, TRACE_OUTPUT] if return_trace else list(OUTPUTS)
+    if not requested:
+        return available
+    for name in requested:
+        if name == TRACE_OUTPUT and not return_trace:
+            raise InvalidRequest(
+                f"output {name!r} is only returned with the parameter return_trace", name
+            )
+        if name not in available:
+            raise InvalidRequest(f"unknown output {name!r}; the model returns {available}", name)
+    if len(set(requested)) != len(requested):
+        raise InvalidRequest(f"outputs are requested more than once: {list(requested)}")
+    return list(requested)
+
+
+def response_parameters(responses: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Server timings (ms; the slowest row's) and, for one row, the seed used."""
+    params: dict[str, Any] = {
+        "queue_ms": max(float(r["queue_ms"]) for r in responses),
+        "policy_infer_ms": max(float(r["policy_timing"]["infer_ms"]) for r in responses),
+        "server_infer_ms": max(float(r["server_timing"]["infer_ms"]) for r in responses),
+    }
+    if len(responses) == 1:
+        params["seed"] = int(responses[0]["seed"])
+    return params
+
+
+def error_message(exc: ServerError) -> str:
+    return f"{exc.grpc_code}: {exc.message}"

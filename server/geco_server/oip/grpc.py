@@ -1,0 +1,268 @@
+"""``inference.GRPCInferenceService``: the Open Inference Protocol on gRPC, for
+``tritonclient.grpc``, KServe clients and ``perf_analyzer``.
+
+How a GeCO model maps onto the protocol (inputs, outputs, parameters, batches) is in
+``oip_codec``. Outputs always go back in ``raw_output_contents`` (``tritonclient``'s
+``as_numpy`` reads nothing else for numbers); inputs may come raw or as typed contents.
+``ModelInfer`` and ``ModelStreamInfer`` record metrics under transport ``oip_grpc``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator, Mapping
+from typing import Any
+
+import grpc
+
+from geco_client.proto.inference import grpc_inference_pb2 as pb
+from geco_client.proto.inference import grpc_inference_pb2_grpc as pb_grpc
+from geco_server.grpc.common import (
+    StreamRegistry,
+    Undecodable,
+    ordered_stream,
+    remaining_s,
+    unary_handler,
+)
+from geco_server.oip import codec as oip
+from geco_server.oip import metadata as oip_metadata
+from geco_server.runtime.errors import InvalidRequest, ServerError
+from geco_server.runtime.service import InferenceService
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name
+TRANSPORT = "oip_grpc"
+#: Which typed-contents field carries each datatype (FP16 and BF16 only travel raw).
+TYPED_FIELD = {
+    "BOOL": "bool_contents",
+    "INT8": "int_contents",
+    "INT16": "int_contents",
+    "INT32": "int_contents",
+    "INT64": "int64_contents",
+    "UINT8": "uint_contents",
+    "UINT16": "uint_contents",
+    "UINT32": "uint_contents",
+    "UINT64": "uint64_contents",
+    "FP32": "fp32_contents",
+    "FP64": "fp64_contents",
+    "BYTES": "bytes_contents",
+}
+
+
+def parameter_value(name: str, param: pb.InferParameter) -> Any:
+    choice = param.WhichOneof("parameter_choice")
+    if choice is None:
+        raise InvalidRequest(f"parameter {name!r} has no value", name)
+    return getattr(param, choice)
+
+
+def set_parameter(target: Any, key: str, value: Any) -> None:
+    if isinstance(value, bool):
+        target[key].bool_param = value
+    elif isinstance(value, int):
+        target[key].int64_param = value
+    elif isinstance(value, float):
+        target[key].double_param = value
+    else:
+        target[key].string_param = str(value)
+
+
+def decode_input(tensor: pb.ModelInferRequest.InferInputTensor, shape: tuple[int, ...]) -> Any:
+    field = TYPED_FIELD.get(tensor.datatype)
+    if field is None:
+        raise InvalidRequest(
+            f"input {tensor.name!r}: {tensor.datatype} data must be sent in raw_input_contents",
+            tensor.name,
+        )
+    return oip.decode_list(tensor.name, tensor.datatype, shape, getattr(tensor.contents, field))
+
+
+def decode_request(
+    service: InferenceService, request: pb.ModelInferRequest, model: str
+) -> tuple[list[dict[str, Any]], dict[str, Any], float | None]:
+    """(observation rows, GeCO parameters, the ``timeout`` parameter in seconds)."""
+    _, policy = service.model(model)
+    features = {f.key: f for f in policy.cfg.observation.features}
+    raw = request.raw_input_contents
+    if raw and len(raw) != len(request.inputs):
+        raise InvalidRequest(
+            f"{len(raw)} raw_input_contents for {len(request.inputs)} inputs; send one per input"
+        )
+    sizes: dict[str, int | None] = {}
+    arrays: dict[str, Any] = {}
+    for i, tensor in enumerate(request.inputs):
+        header = oip.InputHeader(
+            tensor.name, tensor.datatype, oip.check_shape(tensor.name, tensor.shape)
+        )
+        if header.name in sizes:
+            raise InvalidRequest(f"input {header.name!r} is given twice", header.name)
+        sizes[header.name] = oip.check_input(header, features, model)
+        if raw:
+            arrays[header.name] = oip.decode_raw(header.name, header.datatype, header.shape, raw[i])
+        else:
+            arrays[header.name] = decode_input(tensor, header.shape)
+    rows = oip.split_rows(arrays, sizes, oip.batch_size(sizes, service.settings.max_batch_size))
+    params = {k: parameter_value(k, v) for k, v in request.parameters.items()}
+    geco, timeout_s = oip.parameter_payload(params)
+    return rows, geco, timeout_s
+
+
+def response_message(
+    model: str,
+    version: str,
+    request_id: str,
+    responses: list[Mapping[str, Any]],
+    names: list[str],
+) -> pb.ModelInferResponse:
+    arrays = oip.output_arrays(responses)
+    message = pb.ModelInferResponse(model_name=model, model_version=version, id=request_id)
+    for key, value in oip.response_parameters(responses).items():
+        set_parameter(message.parameters, key, value)
+    for name in names:
+        array = arrays[name]
+        message.outputs.add(name=name, datatype=oip.output_datatype(name), shape=array.shape)
+        message.raw_output_contents.append(array.tobytes())
+    return message
+
+
+def model_config_message(config: Mapping[str, Any]) -> pb.ModelConfig:
+    def tensor(entry: Mapping[str, Any], kind: Any) -> Any:
+        out = kind(name=entry["name"], data_type=pb.DataType.Value(entry["data_type"]))
+        out.dims.extend(entry["dims"])
+        if "reshape" in entry:
+            out.reshape.shape.extend(entry["reshape"]["shape"])
+            if not entry["reshape"]["shape"]:
+                out.reshape.SetInParent()
+        return out
+
+    return pb.ModelConfig(
+        name=config["name"],
+        platform=config["platform"],
+        backend=config["backend"],
+        max_batch_size=config["max_batch_size"],
+        input=[tensor(e, pb.ModelInput) for e in config["input"]],
+        output=[tensor(e, pb.ModelOutput) for e in config["output"]],
+        dynamic_batching=pb.ModelDynamicBatching(
+            max_queue_delay_microseconds=config["dynamic_batching"]["max_queue_delay_microseconds"]
+        ),
+    )
+
+
+class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
+    def __init__(self, service: InferenceService, streams: StreamRegistry) -> None:
+        self.service = service
+        self.streams = streams
+
+    async def _infer(
+        self, request: pb.ModelInferRequest, remaining: float | None
+    ) -> pb.ModelInferResponse:
+        started = time.perf_counter()
+        name: str | None = None
+        try:
+            name, policy = oip.resolve_model(
+                self.service, request.model_name, request.model_version
+            )
+            rows, params, timeout_s = decode_request(self.service, request, name)
+            names = oip.requested_outputs(
+                [o.name for o in request.outputs], params.get("return_trace") is True
+            )
+        except ServerError as exc:  # refused before the data plane: count it here
+            elapsed = time.perf_counter() - started
+            self.service.metrics.observe_request(
+                name or "_unknown", TRANSPORT, exc.outcome, elapsed
+            )
+            raise
+        responses = await oip.infer_rows(
+            self.service,
+            name,
+            rows,
+            params,
+            transport=TRANSPORT,
+            timeout_s=oip.earliest(timeout_s, remaining),
+        )
+        return response_message(name, str(policy.cfg.version), request.id, responses, names)
+
+    @unary_handler
+    async def ServerLive(
+        self, request: pb.ServerLiveRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerLiveResponse:
+        return pb.ServerLiveResponse(live=True)
+
+    @unary_handler
+    async def ServerReady(
+        self, request: pb.ServerReadyRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerReadyResponse:
+        return pb.ServerReadyResponse(ready=self.service.ready)
+
+    @unary_handler
+    async def ModelReady(
+        self, request: pb.ModelReadyRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelReadyResponse:
+        name, _ = oip.resolve_model(self.service, request.name, request.version)
+        return pb.ModelReadyResponse(ready=self.service.ready and name in self.service.schedulers)
+
+    @unary_handler
+    async def ServerMetadata(
+        self, request: pb.ServerMetadataRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ServerMetadataResponse:
+        return pb.ServerMetadataResponse(**oip_metadata.server_metadata())
+
+    @unary_handler
+    async def ModelMetadata(
+        self, request: pb.ModelMetadataRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelMetadataResponse:
+        name, policy = oip.resolve_model(self.service, request.name, request.version)
+        meta = oip_metadata.model_metadata(name, policy)
+        tensor = pb.ModelMetadataResponse.TensorMetadata
+        return pb.ModelMetadataResponse(
+            name=meta["name"],
+            versions=meta["versions"],
+            platform=meta["platform"],
+            inputs=[tensor(**t) for t in meta["inputs"]],
+            outputs=[tensor(**t) for t in meta["outputs"]],
+            properties=meta["properties"],
+        )
+
+    @unary_handler
+    async def ModelConfig(
+        self, request: pb.ModelConfigRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelConfigResponse:
+        name, policy = oip.resolve_model(self.service, request.name, request.version)
+        config = oip_metadata.model_config(name, policy, self.service)
+        return pb.ModelConfigResponse(config=model_config_message(config))
+
+    @unary_handler
+    async def ModelInfer(
+        self, request: pb.ModelInferRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ModelInferResponse:
+        return await self._infer(request, remaining_s(context))
+
+    async def ModelStreamInfer(
+        self,
+        request_iterator: AsyncIterator[pb.ModelInferRequest],
+        context: grpc.aio.ServicerContext,
+    ) -> AsyncIterator[pb.ModelStreamInferResponse]:
+        async def handle(request: pb.ModelInferRequest) -> pb.ModelStreamInferResponse:
+            if isinstance(request, Undecodable):
+                return pb.ModelStreamInferResponse(
+                    error_message=f"INVALID_ARGUMENT: {request.message}"
+                )
+            try:
+                response = await self._infer(request, remaining_s(context))
+            except ServerError as exc:
+                return pb.ModelStreamInferResponse(
+                    error_message=oip.error_message(exc),
+                    infer_response=pb.ModelInferResponse(id=request.id),
+                )
+            except Exception:
+                log.exception("unexpected error on a ModelStreamInfer request")
+                return pb.ModelStreamInferResponse(
+                    error_message="INTERNAL: internal error",
+                    infer_response=pb.ModelInferResponse(id=request.id),
+                )
+            return pb.ModelStreamInferResponse(infer_response=response)
+
+        async for answer in ordered_stream(request_iterator, handle, self.streams, context):
+            yield answer

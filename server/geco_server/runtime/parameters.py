@@ -1,0 +1,100 @@
+"""Split a request into its observation and its per-request parameters, and check both.
+
+A request is flat, as openpi's are: the observation keys the model declares, plus optional
+parameters ``max_steps`` (K_max, 1 … the server's limit), ``tolerance`` (τ ≥ 0), ``seed``
+(0 … 2⁶³−1), ``return_trace`` (bool) and ``timeout`` (seconds > 0). Any other key is refused,
+naming it and listing what the model takes — a typo must not be silently ignored.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from geco.config import ObservationSpec
+from geco_server.runtime.errors import InvalidRequest
+
+PARAMETER_KEYS = ("max_steps", "tolerance", "seed", "return_trace", "timeout")
+MAX_SEED = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class RequestParameters:
+    max_steps: int | None = None
+    tolerance: float | None = None
+    seed: int | None = None
+    return_trace: bool = False
+    timeout: float | None = None
+
+
+def split_request(
+    payload: Any, spec: ObservationSpec, max_steps_limit: int
+) -> tuple[dict[str, Any], RequestParameters]:
+    if not isinstance(payload, Mapping):
+        raise InvalidRequest(f"the request must be a map of keys, got {type(payload).__name__}")
+    known = {f.key for f in spec.features}
+    observation: dict[str, Any] = {}
+    raw: dict[str, Any] = {}
+    for key, value in payload.items():
+        if not isinstance(key, str):
+            raise InvalidRequest(f"request keys must be strings, got {key!r}")
+        if key in known:
+            observation[key] = value
+        elif key in PARAMETER_KEYS:
+            raw[key] = value
+        else:
+            expected = sorted(known) + list(PARAMETER_KEYS)
+            raise InvalidRequest(f"unexpected key {key!r}; this model takes {expected}", key=key)
+    return observation, parse_parameters(raw, max_steps_limit)
+
+
+def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> RequestParameters:
+    return RequestParameters(
+        max_steps=_integer(raw, "max_steps", 1, max_steps_limit),
+        tolerance=_number(raw, "tolerance", minimum=0.0, strict=False),
+        seed=_integer(raw, "seed", 0, MAX_SEED),
+        return_trace=_boolean(raw, "return_trace"),
+        timeout=_number(raw, "timeout", minimum=0.0, strict=True),
+    )
+
+
+def _scalar(value: Any) -> Any:
+    if isinstance(value, np.ndarray) and value.shape == ():
+        return value.item()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _integer(raw: Mapping[str, Any], key: str, low: int, high: int) -> int | None:
+    value = _scalar(raw.get(key))
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidRequest(f"parameter {key!r} must be an integer, got {value!r}", key=key)
+    if not low <= value <= high:
+        raise InvalidRequest(f"parameter {key!r} must lie in [{low}, {high}], got {value}", key=key)
+    return value
+
+
+def _number(raw: Mapping[str, Any], key: str, minimum: float, strict: bool) -> float | None:
+    value = _scalar(raw.get(key))
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise InvalidRequest(f"parameter {key!r} must be a finite number, got {value!r}", key=key)
+    if value < minimum or (strict and value == minimum):
+        bound = f"> {minimum}" if strict else f">= {minimum}"
+        raise InvalidRequest(f"parameter {key!r} must be {bound}, got {value}", key=key)
+    return float(value)
+
+
+def _boolean(raw: Mapping[str, Any], key: str) -> bool:
+    value = _scalar(raw.get(key, False))
+    if not isinstance(value, bool):
+        raise InvalidRequest(f"parameter {key!r} must be true or false, got {value!r}", key=key)
+    return value

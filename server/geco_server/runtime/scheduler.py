@@ -1,0 +1,300 @@
+"""One scheduler per model: owns the torch model on a worker thread and batches across clients.
+
+Front ends (on the event loop) validate a request into prepared tensors and ``await
+submit(job)``; the worker thread does all torch work, so the event loop never blocks on a model.
+
+Batching modes:
+
+- ``iteration`` (default, GeCO only): because the field has no time input, a request that
+  arrives while a batch is mid-optimisation joins it at the next step, and converged rows leave
+  at once (per-row early exit). Rows keep their own K_max, τ and seed.
+- ``batch``: a batch runs to completion before the next starts; the next gathers up to
+  ``max_batch_size`` queued requests, waiting at most ``max_queue_delay_us`` for stragglers.
+- ``none``: one request at a time (what openpi's server does), for comparison.
+
+An idle worker starts at once. The queue is bounded: a full queue refuses at once with
+``Overloaded``; a request whose deadline passed while queued is dropped before compute with
+``DeadlineExceeded``. Rectified-flow models (time-conditioned) always use ``batch``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from geco.policy import GeCOPolicy, PolicyOutput
+from geco.sampler import GeCOOptimization
+from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unavailable
+
+log = logging.getLogger(__name__)
+
+BatchingMode = Literal["iteration", "batch", "none"]
+
+
+@dataclass(eq=False)  # identity, not field equality: jobs are found in the queue by identity
+class Job:
+    """A validated request waiting for, or in, compute."""
+
+    batch: dict[str, Tensor]  # prepared observation, leading dimension 1
+    max_steps: int
+    tolerance: float
+    seed: int
+    deadline: float | None  # time.monotonic() value, or None
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future[JobResult]
+    enqueued: float = field(default_factory=time.perf_counter)
+    started: float = 0.0
+
+
+@dataclass(frozen=True)
+class JobResult:
+    output: PolicyOutput
+    queue_s: float
+    compute_s: float
+
+
+class SchedulerObserver:
+    """What the scheduler reports as it works (the metrics hook); methods may be no-ops."""
+
+    def queue_depth(self, depth: int) -> None: ...
+
+    def batch(self, rows: int) -> None: ...
+
+    def result(self, result: JobResult) -> None: ...
+
+
+class Scheduler:
+    def __init__(
+        self,
+        policy: GeCOPolicy,
+        name: str,
+        max_batch_size: int = 32,
+        max_queue_delay_us: int = 500,
+        max_queue_size: int = 256,
+        mode: BatchingMode = "iteration",
+        observer: SchedulerObserver | None = None,
+    ) -> None:
+        if policy.cfg.objective.kind == "rf" and mode == "iteration":
+            mode = "batch"  # a time-conditioned sampler cannot take rows mid-schedule
+        self.policy = policy
+        self.name = name
+        self.mode: BatchingMode = mode
+        self.max_batch_size = 1 if mode == "none" else max_batch_size
+        self.max_queue_delay_s = max_queue_delay_us / 1e6
+        self.max_queue_size = max_queue_size
+        self.observer = observer or SchedulerObserver()
+        self._pending: collections.deque[Job] = collections.deque()
+        self._wake = threading.Condition()
+        self._accepting = True
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=f"scheduler-{name}", daemon=True)
+        self._mean_compute_s = 0.05  # for the Retry-After hint; updated as jobs finish
+
+    # --- the front-end side (event loop) ----------------------------------------------------
+
+    def start(self) -> None:
+        self._thread.start()
+
+    async def submit(self, job: Job) -> JobResult:
+        with self._wake:
+            if not self._accepting:
+                raise Unavailable("the server is shutting down")
+            if len(self._pending) >= self.max_queue_size:
+                hint = self._mean_compute_s * len(self._pending) / self.max_batch_size
+                raise Overloaded(
+                    f"model {self.name!r} has {len(self._pending)} requests queued "
+                    f"(limit {self.max_queue_size}); retry later",
+                    retry_after_s=hint,
+                )
+            self._pending.append(job)
+            self.observer.queue_depth(len(self._pending))
+            self._wake.notify()
+        timer = None
+        if job.deadline is not None:
+            # Fail a queued job at its deadline, not only when the worker reaches it.
+            timer = job.loop.call_later(
+                max(0.0, job.deadline - time.monotonic()), self._expire, job
+            )
+        try:
+            return await job.future
+        except asyncio.CancelledError:
+            self._withdraw(job)  # the client went away: free its queue slot now
+            raise
+        finally:
+            if timer is not None:
+                timer.cancel()
+
+    def _withdraw(self, job: Job) -> bool:
+        """Take a job out of the queue if the worker has not taken it yet."""
+        with self._wake:
+            try:
+                self._pending.remove(job)
+            except ValueError:
+                return False
+            self.observer.queue_depth(len(self._pending))
+            return True
+
+    def _expire(self, job: Job) -> None:
+        if self._withdraw(job):
+            waited_ms = (time.perf_counter() - job.enqueued) * 1e3
+            _set_exception(
+                job.future, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue")
+            )
+
+    def stop(self, timeout: float | None = None) -> None:
+        """Refuse new work, finish what is queued and in flight, then end the worker."""
+        with self._wake:
+            self._accepting = False
+            self._stopping = True
+            self._wake.notify()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+
+    @property
+    def queued(self) -> int:
+        return len(self._pending)
+
+    # --- the worker thread ------------------------------------------------------------------
+
+    def _run(self) -> None:
+        # inference_mode, not only no_grad: no version counters or view tracking on the
+        # worker's tensors (measured: a 5-step call of the bundled model ~10% faster).
+        with torch.inference_mode():
+            self._loop()
+
+    def _loop(self) -> None:
+        opt = self.policy.optimization()
+        running: dict[int, Job] = {}
+        next_id = 0
+        while True:
+            with self._wake:
+                idle = not self._pending and not running
+                while not self._pending and not running and not self._stopping:
+                    self._wake.wait()
+                if self._stopping and not self._pending and not running:
+                    return
+                if self.mode != "iteration" and not running and not idle:
+                    # Batch mode, worker just finished a batch: give concurrent requests a
+                    # moment to fill the next one. An idle worker starts at once (DESIGN §6).
+                    self._gather_stragglers()
+                capacity = self.max_batch_size - len(running)
+                if self.mode != "iteration" and running:
+                    capacity = 0
+                taken = [self._pending.popleft() for _ in range(min(capacity, len(self._pending)))]
+                if taken:  # the gauge changes only when jobs leave the queue
+                    self.observer.queue_depth(len(self._pending))
+            jobs = self._drop_expired(taken)
+            finishing: list[Job] = []  # left ``running`` this step, not yet answered
+            try:
+                if self.policy.cfg.objective.kind == "rf":
+                    self._run_rf(jobs)
+                    continue
+                if jobs:
+                    ids = list(range(next_id, next_id + len(jobs)))
+                    next_id += len(jobs)
+                    self._join(opt, ids, jobs)
+                    running.update(zip(ids, jobs, strict=True))
+                if running:
+                    self.observer.batch(len(running))
+                    done = [(running.pop(r.row_id), r) for r in opt.step()]
+                    if done:
+                        finishing = [job for job, _ in done]
+                        outputs = self.policy.finish_rows(
+                            [r for _, r in done], [job.seed for job in finishing]
+                        )
+                        self._resolve_all(list(zip(finishing, outputs, strict=True)))
+            except Exception as exc:  # a model failure must not kill the worker
+                log.exception("model %s failed; failing its in-flight requests", self.name)
+                for job in [*jobs, *finishing, *running.values()]:
+                    _fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
+                running.clear()
+                opt = self.policy.optimization()
+
+    def _gather_stragglers(self) -> None:
+        # Batch mode only: give concurrent requests a moment to fill the batch (lock held).
+        if not self._pending or len(self._pending) >= self.max_batch_size:
+            return
+        if self.max_queue_delay_s <= 0 or self.max_batch_size == 1:
+            return
+        deadline = time.monotonic() + self.max_queue_delay_s
+        while len(self._pending) < self.max_batch_size and not self._stopping:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            self._wake.wait(left)
+
+    def _drop_expired(self, jobs: list[Job]) -> list[Job]:
+        now = time.monotonic()
+        alive = []
+        for job in jobs:
+            if job.future.cancelled():
+                continue  # the client went away while its request was queued
+            if job.deadline is not None and now > job.deadline:
+                waited_ms = (time.perf_counter() - job.enqueued) * 1e3
+                _fail(job, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue"))
+            else:
+                job.started = time.perf_counter()
+                alive.append(job)
+        return alive
+
+    def _prepare(self, jobs: list[Job]) -> tuple[Tensor, Tensor]:
+        keys = jobs[0].batch.keys()
+        if len(jobs) == 1:
+            batch = jobs[0].batch  # nothing to concatenate: no copy of the camera frames
+        else:
+            batch = {k: torch.cat([j.batch[k] for j in jobs]) for k in keys}
+        cond = self.policy.encode_prepared(batch)  # once per planning call
+        x0 = torch.stack([self.policy.initial_noise(j.seed) for j in jobs])
+        return x0, cond
+
+    def _join(self, opt: GeCOOptimization, ids: list[int], jobs: list[Job]) -> None:
+        x0, cond = self._prepare(jobs)
+        opt.join(ids, x0, cond, [j.max_steps for j in jobs], [j.tolerance for j in jobs])
+
+    def _run_rf(self, jobs: list[Job]) -> None:
+        if not jobs:
+            return
+        x0, cond = self._prepare(jobs)
+        self.observer.batch(len(jobs))
+        outputs = self.policy.sample_rf(
+            x0, cond, [j.max_steps for j in jobs], [j.seed for j in jobs]
+        )
+        self._resolve_all(list(zip(jobs, outputs, strict=True)))
+
+    def _resolve_all(self, done: list[tuple[Job, PolicyOutput]]) -> None:
+        """Hand finished jobs to their event loops: one wake-up per loop, not one per job —
+        each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop."""
+        if not done:
+            return
+        finished = time.perf_counter()
+        by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future, JobResult]]] = {}
+        for job, output in done:
+            result = JobResult(output, job.started - job.enqueued, finished - job.started)
+            self._mean_compute_s = 0.9 * self._mean_compute_s + 0.1 * result.compute_s
+            self.observer.result(result)
+            by_loop.setdefault(job.loop, []).append((job.future, result))
+        for loop, results in by_loop.items():
+            loop.call_soon_threadsafe(_set_results, results)
+
+
+def _set_results(results: list[tuple[asyncio.Future[JobResult], JobResult]]) -> None:
+    for future, result in results:
+        if not future.done():
+            future.set_result(result)
+
+
+def _set_exception(future: asyncio.Future[JobResult], exc: BaseException) -> None:
+    if not future.done():
+        future.set_exception(exc)
+
+
+def _fail(job: Job, exc: BaseException) -> None:
+    job.loop.call_soon_threadsafe(_set_exception, job.future, exc)

@@ -1,0 +1,65 @@
+"""``benchmarks/serving/run.py --quick`` end to end: the smoke test of ``make bench``.
+
+Real servers (ours in three batching modes and openpi-server's) on loopback, the stock openpi
+client, recorded Meta-World rollouts. Asserts that every section ran and produced sane,
+internally consistent figures — nothing about speed.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+SCRIPT = ROOT / "benchmarks" / "serving" / "run.py"
+TIMEOUT_S = 240
+
+
+def test_quick_run_writes_every_section(tmp_path: Path) -> None:
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=TIMEOUT_S, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert (tmp_path / "latency_vs_concurrency.png").stat().st_size > 1000
+    markdown = (tmp_path / "RESULTS.md").read_text()
+    assert "## Targets" in markdown and "openpi-server" in markdown
+
+    transports = ("websocket", "http_msgpack", "grpc_unary", "grpc_stream", "oip_grpc")
+    for kind in ("state", "image"):
+        section = results["overhead"][kind]
+        assert section["in_process"]["p50_ms"] > 0
+        for t in transports:
+            assert section[t]["n"] == section["requests"], (kind, t)
+            assert section[t]["p50_ms"] > 0 and section[t]["ratio_p50"] > 0
+
+    peer = results["openpi"]
+    assert set(peer["one_client"]) == {"openpi_server", "geco_serve"}
+    for row in peer["concurrent"].values():
+        for server in ("openpi_server", "geco_serve"):
+            assert "errors" not in row[server], row[server]
+            assert row[server]["throughput_rps"] > 0
+
+    for row in results["batching"].values():
+        for mode in ("none", "batch", "iteration"):
+            assert "errors" not in row[mode], row[mode]
+            assert row[mode]["n"] > 0
+
+    adaptive = results["adaptive"]
+    assert adaptive["observations"] >= 1
+    calls = adaptive["per_call"]
+    # Forced to K_max, every call runs exactly K_max evaluations; early exit never more.
+    assert calls["geco_forced_kmax"]["mean_field_evals"] == adaptive["k_max"]
+    assert calls["geco_early_exit"]["mean_field_evals"] <= adaptive["k_max"]
+    batched = adaptive["batched"]
+    for variant in ("geco_early_exit", "geco_forced_kmax"):
+        assert batched[variant]["rows_evaluated"] == batched[variant]["sum_nfe"]
+    assert batched["geco_forced_kmax"]["sum_nfe"] == adaptive["k_max"] * adaptive["observations"]
+
+    footprint = results["footprint"]
+    assert footprint["server_rss_mb_ready"] > 50
+    assert footprint["start_to_ready_s"] > 0
+    assert footprint["client"]["imports_torch"] is False

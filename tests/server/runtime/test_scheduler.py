@@ -1,0 +1,205 @@
+"""The scheduler in-process, on a real (tiny) policy: joins, modes, backpressure, deadlines."""
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from geco.policy import GeCOPolicy, InferenceRequest
+from geco.toy import STATE_KEY, label_state
+from geco_server.runtime.errors import DeadlineExceeded, Overloaded, Unavailable
+from geco_server.runtime.scheduler import Job, Scheduler, SchedulerObserver
+
+
+class Recorder(SchedulerObserver):
+    def __init__(self) -> None:
+        self.batches: list[int] = []
+        self.results = 0
+
+    def batch(self, rows: int) -> None:
+        self.batches.append(rows)
+
+    def result(self, result) -> None:
+        self.results += 1
+
+
+@pytest.fixture(scope="module")
+def policy(tiny_checkpoint):
+    return GeCOPolicy.from_checkpoint(tiny_checkpoint)
+
+
+def _job(policy, loop, label=0, max_steps=30, tolerance=0.4, seed=0, timeout=None):
+    obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
+    return Job(
+        batch=policy.prepare([obs]),
+        max_steps=max_steps,
+        tolerance=tolerance,
+        seed=seed,
+        deadline=None if timeout is None else time.monotonic() + timeout,
+        loop=loop,
+        future=loop.create_future(),
+    )
+
+
+def _run(coro):
+    return asyncio.run(coro)
+
+
+def test_results_match_the_policy_called_directly(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy")
+        scheduler.start()
+        try:
+            jobs = [_job(policy, loop, label=i % 3, seed=i, max_steps=5 + i) for i in range(6)]
+            return await asyncio.gather(*(scheduler.submit(j) for j in jobs))
+        finally:
+            scheduler.stop()
+
+    results = _run(main())
+    for i, result in enumerate(results):
+        obs = {STATE_KEY: label_state(i % 3, 3), "prompt": f"go to target {i % 3}"}
+        (direct,) = policy.infer([InferenceRequest(obs, max_steps=5 + i, seed=i)])
+        assert result.output.nfe == direct.nfe
+        assert np.allclose(result.output.actions, direct.actions, atol=1e-5)
+
+
+def test_a_short_request_joins_a_running_batch_and_leaves_first(policy):
+    async def main(mode):
+        loop = asyncio.get_running_loop()
+        recorder = Recorder()
+        scheduler = Scheduler(policy, "toy", mode=mode, observer=recorder)
+        scheduler.start()
+        try:
+            long_job = _job(policy, loop, max_steps=1000, tolerance=0.0)
+            long_task = asyncio.ensure_future(scheduler.submit(long_job))
+            while not long_job.started:
+                await asyncio.sleep(0.001)
+            short = await scheduler.submit(_job(policy, loop, max_steps=1, seed=5))
+            still_running = not long_task.done()
+            await long_task
+            return short, still_running, recorder.batches
+        finally:
+            scheduler.stop()
+
+    short, long_still_running, batches = _run(main("iteration"))
+    assert short.output.nfe == 1
+    assert long_still_running  # the short one did not wait for the long one
+    assert 2 in batches  # one step ran both rows
+    _, long_still_running, batches = _run(main("batch"))
+    assert not long_still_running  # batch mode: it had to wait for the whole batch
+    assert max(batches) == 1
+
+
+def test_full_queue_refuses_at_once_and_recovers(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, max_queue_size=2, mode="none")
+        scheduler.start()
+        try:
+            tasks = [
+                asyncio.ensure_future(
+                    scheduler.submit(_job(policy, loop, max_steps=100, tolerance=0.0))
+                )
+                for _ in range(8)
+            ]
+            outcomes = await asyncio.gather(*tasks, return_exceptions=True)
+            after = await scheduler.submit(_job(policy, loop, max_steps=2))
+            return outcomes, after
+        finally:
+            scheduler.stop()
+
+    outcomes, after = _run(main())
+    refused = [o for o in outcomes if isinstance(o, Overloaded)]
+    assert refused and len(refused) < len(outcomes)
+    assert all(o.headers()["Retry-After"].isdigit() for o in refused)
+    assert after.output.nfe <= 2
+
+
+def test_request_past_its_deadline_is_dropped_before_compute(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        recorder = Recorder()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, mode="none", observer=recorder)
+        scheduler.start()
+        try:
+            blocker = asyncio.ensure_future(
+                scheduler.submit(_job(policy, loop, max_steps=1000, tolerance=0.0))
+            )
+            await asyncio.sleep(0.005)
+            with pytest.raises(DeadlineExceeded, match="deadline"):
+                await scheduler.submit(_job(policy, loop, timeout=0.001))
+            await blocker
+            return recorder.results
+        finally:
+            scheduler.stop()
+
+    assert _run(main()) == 1  # only the blocker was computed
+
+
+def test_stop_finishes_in_flight_work_then_refuses(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy")
+        scheduler.start()
+        tasks = [
+            asyncio.ensure_future(scheduler.submit(_job(policy, loop, seed=i))) for i in range(4)
+        ]
+        await asyncio.sleep(0)
+        await asyncio.to_thread(scheduler.stop)
+        results = await asyncio.gather(*tasks)
+        with pytest.raises(Unavailable):
+            await scheduler.submit(_job(policy, loop))
+        return results
+
+    assert len(_run(main())) == 4
+
+
+def test_a_queued_request_fails_at_its_deadline_not_when_reached(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, mode="none")
+        scheduler.start()
+        try:
+            blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
+            blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
+            while not blocker_job.started:
+                await asyncio.sleep(0.001)
+            started = time.perf_counter()
+            with pytest.raises(DeadlineExceeded):
+                await scheduler.submit(_job(policy, loop, timeout=0.02))
+            waited = time.perf_counter() - started
+            still_running = not blocker.done()
+            await blocker
+            return waited, still_running
+        finally:
+            scheduler.stop()
+
+    waited, still_running = _run(main())
+    assert still_running and waited < 0.3
+
+
+def test_a_cancelled_request_frees_its_queue_slot(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy", max_batch_size=1, max_queue_size=1, mode="none")
+        scheduler.start()
+        try:
+            blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
+            blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
+            while not blocker_job.started:
+                await asyncio.sleep(0.001)
+            waiting = asyncio.ensure_future(scheduler.submit(_job(policy, loop)))
+            await asyncio.sleep(0.01)
+            assert scheduler.queued == 1
+            waiting.cancel()
+            await asyncio.sleep(0.01)
+            assert scheduler.queued == 0
+            queued_again = asyncio.ensure_future(scheduler.submit(_job(policy, loop, seed=1)))
+            await blocker
+            return await queued_again
+        finally:
+            scheduler.stop()
+
+    assert _run(main()).output.nfe >= 1
