@@ -1,14 +1,14 @@
 # syntax=docker/dockerfile:1
 #
-# GeCO Serve: `geco serve` of the bundled model repository, HTTP + WebSocket on 8000 and
+# GeCO Serve: `geco-serve` of the bundled model repository, HTTP + WebSocket on 8000 and
 # gRPC on 8001 (DESIGN.md §5), as a non-root user.
 #
 #   docker build -t geco-serve:0.1.0 .                                   # CPU (default)
 #   docker build -t geco-serve:0.1.0-cuda --build-arg VARIANT=cuda .     # CUDA
-#   docker run --rm -p 8000:8000 -p 8001:8001 geco-serve:0.1.0 [geco serve flags…]
+#   docker run --rm -p 8000:8000 -p 8001:8001 geco-serve:0.1.0 [geco-serve flags…]
 #
-# Every `geco serve` flag is also a GECO_* environment variable (`geco serve --help`); the
-# arguments of `docker run` are appended to `geco serve`. `docker stop` sends SIGTERM straight
+# Every `geco-serve` flag is also a GECO_* environment variable (`geco-serve --help`); the
+# arguments of `docker run` are appended to `geco-serve`. `docker stop` sends SIGTERM straight
 # to the server (exec form, no shell in between): readiness goes false, in-flight requests
 # finish within GECO_SHUTDOWN_GRACE_S (30 s), then it exits 0 — give `docker stop -t 40`
 # (compose: stop_grace_period) more than that, or Docker kills it after its default 10 s.
@@ -77,5 +77,5 @@ STOPSIGNAL SIGTERM
 # Ready = every model loaded and warmed up, and not draining (GET /readyz on GECO_HTTP_PORT).
 HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "/usr/local/lib/geco/healthcheck.py"]
-ENTRYPOINT ["geco", "serve"]
+ENTRYPOINT ["geco-serve"]
 CMD []

@@ -17,7 +17,8 @@ from openpi_client.base_policy import BasePolicy
 from openpi_server.websocket_policy_server import WebsocketPolicyServer
 
 from geco.policy import GeCOPolicy, InferenceRequest
-from geco_server.runtime.repository import model_metadata, warm_up
+from geco_server.runtime.metadata import ModelMetadata
+from geco_server.runtime.warmup import warm_up
 
 
 class OpenpiGeCOPolicy(BasePolicy):
@@ -46,7 +47,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     policy = GeCOPolicy.from_checkpoint(args.checkpoint, args.device)
     warm_up(policy)
-    metadata = model_metadata(policy.cfg.name, policy)
+    metadata = ModelMetadata.of(policy.cfg.name, policy).wire()
     server = WebsocketPolicyServer(OpenpiGeCOPolicy(policy), "127.0.0.1", args.port, metadata)
     server.serve_forever()
 

@@ -41,7 +41,8 @@ from servers import Launcher, rss_mb
 
 from geco.policy import GeCOPolicy
 from geco_server.runtime.allocator import keep_large_buffers
-from geco_server.runtime.repository import load_repository, neutral_observation
+from geco_server.runtime.repository import load_repository
+from geco_server.runtime.warmup import neutral_observation
 from models import IMAGE_KEYS, image_repository, state_repository
 
 

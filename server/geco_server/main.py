@@ -22,7 +22,7 @@ import uvicorn
 
 from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
-from geco_server.http.limits import slow_client_protocol
+from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
 from geco_server.runtime.metrics import ServerMetrics
@@ -121,6 +121,8 @@ async def serve(settings: ServerSettings) -> None:
         ssl_keyfile=settings.tls_key_file,
     )
     server = uvicorn.Server(config)
+    refusals = ConnectionCapCounter(lambda: service.count("http"))
+    logging.getLogger("uvicorn.error").addFilter(refusals)
     # Our handlers drain first (see begin_shutdown); uvicorn's own would close the listener and
     # the open WebSockets at once, losing in-flight answers.
     server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
@@ -160,6 +162,7 @@ async def serve(settings: ServerSettings) -> None:
     finally:
         await grpc_server.stop(settings.shutdown_grace_s)
         await asyncio.to_thread(service.stop)
+        logging.getLogger("uvicorn.error").removeFilter(refusals)
         log.info("stopped")
 
 
@@ -167,7 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         settings = parse_settings(argv)
     except ValueError as exc:
-        print(f"geco serve: error: {exc}", file=sys.stderr)
+        print(f"geco-serve: error: {exc}", file=sys.stderr)
         return 2
     return run(settings)
 
@@ -178,7 +181,7 @@ def run(settings: ServerSettings) -> int:
         asyncio.run(serve(settings))
     except (RepositoryError, GrpcStartError, ValueError) as exc:
         log.error("%s", exc)
-        print(f"geco serve: error: {exc}", file=sys.stderr)
+        print(f"geco-serve: error: {exc}", file=sys.stderr)
         return 2
     return 0
 

@@ -2,8 +2,8 @@
 
 hadolint lints the file; static checks pin what the issue asks of the image (multi-stage,
 CPU by default and CUDA by build argument, non-root, models inside, ports, health check, an
-exec-form ``geco serve``). Then the Dockerfile's own install and start steps run outside a
-container (``DockerBuildEmulator`` in support.py): ``python -m venv``, then exactly its
+exec-form ``geco-serve``). Then the Dockerfile's own install and start steps run outside a
+container (``DockerBuildEmulator`` in docker_build.py): ``python -m venv``, then exactly its
 ``pip install`` commands in a fresh virtual environment (no system site packages), its COPY
 steps from the build context as ``.dockerignore`` filters it, and its ENTRYPOINT/CMD with its
 ENV — the server must become ready, pass the image's HEALTHCHECK, serve the bundled model and
@@ -24,24 +24,12 @@ from pathlib import Path
 
 import httpx
 import pytest
+from server_harness import free_port
 
-from .support import (
-    DOCKERFILE,
-    DOCKERIGNORE,
-    MODEL,
-    ROOT,
-    DockerBuildEmulator,
-    DockerIgnore,
-    Server,
-    env_pairs,
-    exec_form,
-    expand,
-    free_port,
-    grpc_health,
-    parse_dockerfile,
-    stop_process,
-    wait_http_ok,
-)
+from .docker_build import DockerBuildEmulator
+from .dockerfile import DockerIgnore, env_pairs, exec_form, expand, parse_dockerfile
+from .processes import Server, grpc_health, stop_process, wait_http_ok
+from .shipped import DOCKERFILE, DOCKERIGNORE, MODEL, ROOT
 
 HEALTHCHECK_SCRIPT = ROOT / "deploy" / "docker" / "healthcheck.py"
 #: The whole build context must stay small: the code, the models, one script.
@@ -107,7 +95,7 @@ def test_image_runs_geco_serve_as_non_root_with_ports_and_health_check() -> None
     (entrypoint,) = by_keyword["ENTRYPOINT"]
     argv = exec_form(entrypoint) + exec_form(by_keyword.get("CMD", ["[]"])[-1])
     # exec form, no shell in between: SIGTERM from `docker stop` reaches the server itself
-    assert argv[:2] == ["geco", "serve"], argv
+    assert argv[:1] == ["geco-serve"], argv
     assert not {"sh", "bash", "/bin/sh", "-c"} & set(argv)
     assert by_keyword.get("STOPSIGNAL", ["SIGTERM"]) == ["SIGTERM"]
     (healthcheck,) = by_keyword["HEALTHCHECK"]

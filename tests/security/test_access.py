@@ -18,7 +18,7 @@ import pytest
 import websockets.exceptions
 import websockets.sync.client
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from server_harness import ServerFactory, ServerProcess, make_certificate
+from server_harness import ServerFactory, ServerProcess, make_certificate, wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -40,16 +40,18 @@ DOCS = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
 
 
 def _wait_ready(server: ServerProcess, headers: dict[str, str]) -> ServerProcess:
-    deadline = time.monotonic() + 30
     with server.client(timeout=2) as http:
-        while time.monotonic() < deadline:
-            try:
-                if http.get("/readyz", headers=headers).status_code == 200:
-                    return server
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-    raise AssertionError(f"not ready: {server.log()[-2000:]}")
+        try:
+            wait_for(
+                lambda: http.get("/readyz", headers=headers).status_code == 200,
+                30,
+                "GET /readyz 200 with the key",
+                interval_s=0.05,
+                ignore=(httpx.HTTPError,),
+            )
+        except AssertionError as exc:
+            raise AssertionError(f"{exc}; log tail:\n{server.log()[-2000:]}") from None
+    return server
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ import grpc
 import pytest
 import websockets.exceptions
 import websockets.sync.client
-from server_harness import ServerFactory
+from server_harness import ServerFactory, wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -80,8 +80,9 @@ def test_connection_cap_refuses_websocket_and_http_beyond_it(server_factory: Ser
 def test_grpc_call_cap_is_resource_exhausted(server_factory: ServerFactory) -> None:
     server = server_factory("--max-grpc-calls", "2")
     stub = policy_pb2_grpc.PolicyServiceStub(server.channel())
-    # Two open streams hold both slots (their request iterators never end).
-    streams = [stub.StreamInfer(iter(_forever()), timeout=30) for _ in range(2)]
+    # Two open streams hold both slots (their request iterators do not end before `release`).
+    release = threading.Event()
+    streams = [stub.StreamInfer(_held_open(release), timeout=30) for _ in range(2)]
     try:
         for stream in streams:
             assert next(stream).id == "0"  # each is open and answering
@@ -91,6 +92,7 @@ def test_grpc_call_cap_is_resource_exhausted(server_factory: ServerFactory) -> N
     finally:
         for stream in streams:
             stream.cancel()
+        release.set()
     assert _retry_infer(stub).nfe >= 1
 
 
@@ -134,19 +136,22 @@ def _request(request_id: str = "", prompt: str = "go to target 0") -> pb.InferRe
     )
 
 
-def _forever() -> Iterator[pb.InferRequest]:
-    """One request, then a stream that stays open (bounded: 30 s) without sending more."""
+def _held_open(release: threading.Event) -> Iterator[pb.InferRequest]:
+    """One request, then a stream that stays open without sending more until ``release`` is
+    set (bounded: 30 s)."""
     yield _request("0")
-    threading.Event().wait(30)
+    release.wait(30)
 
 
 def _retry_infer(stub: policy_pb2_grpc.PolicyServiceStub) -> pb.InferResponse:
     """The slots free up once the server sees the cancellations (within a few tries)."""
-    for _ in range(50):
+
+    def served() -> pb.InferResponse | None:
         try:
             return stub.Infer(_request(), timeout=10)
         except grpc.RpcError as exc:
             if exc.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
                 raise
-        time.sleep(0.1)
-    raise AssertionError("the gRPC call slots never freed up")
+            return None
+
+    return wait_for(served, 10, "a gRPC call slot to free up", interval_s=0.1)

@@ -270,8 +270,9 @@ def test_observation_validator_accepts_only_clean_requests(
 ) -> None:
     payload = {STATE_KEY: state, PROMPT_KEY: prompt, **extra}
     try:
-        observation, params = split_request(payload, policy.cfg.observation, 128)
-        batch = policy.prepare([observation])
+        request = split_request(payload, policy.cfg.observation, 128)
+        params = request.parameters
+        batch = policy.prepare([dict(request.observation)])
     except InvalidRequest as exc:
         assert exc.key is None or exc.key in payload
         return

@@ -19,12 +19,17 @@ def is_msgpack(content_type: str | None) -> bool:
     return bool(content_type) and content_type.split(";")[0].strip().lower() in MSGPACK_TYPES
 
 
+def decode_frame(data: bytes, what: str = "frame") -> Any:
+    """A msgpack-numpy message (a WebSocket frame, an HTTP msgpack body), or a 400 saying why."""
+    try:
+        return msgpack_numpy.unpackb(data)
+    except msgpack_numpy.CodecError as exc:
+        raise InvalidRequest(f"{what} is not valid msgpack-numpy: {exc}") from exc
+
+
 def decode_body(body: bytes, content_type: str | None) -> Any:
     if is_msgpack(content_type):
-        try:
-            return msgpack_numpy.unpackb(body)
-        except msgpack_numpy.CodecError as exc:
-            raise InvalidRequest(f"body is not valid msgpack-numpy: {exc}") from exc
+        return decode_frame(body, "body")
     kind = (content_type or "application/json").split(";")[0].strip().lower()
     if kind not in ("application/json", "text/json", ""):
         raise InvalidRequest(

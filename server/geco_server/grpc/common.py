@@ -18,7 +18,8 @@ from typing import Any, TypeVar
 
 import grpc
 
-from geco_server.runtime.errors import DeadlineExceeded, ServerError, Unauthenticated
+from geco_server.runtime.accounting import RequestCount
+from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unauthenticated
 from geco_server.runtime.service import InferenceService
 
 log = logging.getLogger(__name__)
@@ -115,8 +116,13 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         try:
             self.service.check_key(header)
         except Unauthenticated as exc:
-            return _denying(handler, exc.message)
+            return _denying(handler, exc, self._count(method))
         return handler
+
+    def _count(self, method: str) -> RequestCount | None:
+        """The count of a refused call, for the inference methods (the others are not requests)."""
+        transport = INFERENCE_METHODS.get(method.rpartition("/")[2])
+        return None if transport is None else self.service.count(transport)
 
     def _open(self, method: str) -> bool:
         return any(
@@ -124,10 +130,73 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
         )
 
 
-def _denying(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
-    async def deny(request: Any, context: grpc.aio.ServicerContext) -> None:
-        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+#: The inference methods of both services, by name, and the transport label they count under.
+INFERENCE_METHODS = {
+    "Infer": "grpc",
+    "StreamInfer": "grpc_stream",
+    "ModelInfer": "oip_grpc",
+    "ModelStreamInfer": "oip_grpc",
+}
 
+
+class CallLimitInterceptor(grpc.aio.ServerInterceptor):
+    """RESOURCE_EXHAUSTED at once for a call beyond ``limit`` in flight (streams count as one).
+
+    gRPC's own ``maximum_concurrent_rpcs`` refuses such calls inside the C core, where they
+    cannot be counted; this does the same where ``geco_requests_total`` sees them.
+    """
+
+    def __init__(self, service: InferenceService, limit: int) -> None:
+        self.service = service
+        self.limit = limit
+        self.in_flight = 0
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        handler_call_details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        handler = await continuation(handler_call_details)
+        if handler is None:
+            return handler
+        if self.in_flight >= self.limit:
+            transport = INFERENCE_METHODS.get(handler_call_details.method.rpartition("/")[2])
+            count = None if transport is None else self.service.count(transport)
+            error = Overloaded(f"{self.in_flight} gRPC calls are in flight, the most served")
+            return _denying(handler, error, count)
+        return self._tracked(handler)
+
+    def _tracked(self, handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
+        limiter = self
+
+        if handler.response_streaming:
+            behavior = handler.stream_stream or handler.unary_stream
+
+            async def streaming(request: Any, context: grpc.aio.ServicerContext) -> Any:
+                limiter.in_flight += 1
+                try:
+                    async for answer in behavior(request, context):
+                        yield answer
+                finally:
+                    limiter.in_flight -= 1
+
+            wrapped: Any = streaming
+        else:
+            behavior = handler.unary_unary or handler.stream_unary
+
+            async def unary(request: Any, context: grpc.aio.ServicerContext) -> Any:
+                limiter.in_flight += 1
+                try:
+                    return await behavior(request, context)
+                finally:
+                    limiter.in_flight -= 1
+
+            wrapped = unary
+        return _handler_like(handler, wrapped)
+
+
+def _handler_like(handler: grpc.RpcMethodHandler, behavior: Any) -> grpc.RpcMethodHandler:
+    """A handler of ``handler``'s kind and (de)serializers that runs ``behavior``."""
     kinds = {
         (False, False): grpc.unary_unary_rpc_method_handler,
         (False, True): grpc.unary_stream_rpc_method_handler,
@@ -136,10 +205,24 @@ def _denying(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHand
     }
     make = kinds[(bool(handler.request_streaming), bool(handler.response_streaming))]
     return make(
-        deny,
+        behavior,
         request_deserializer=handler.request_deserializer,
         response_serializer=handler.response_serializer,
     )
+
+
+def _denying(
+    handler: grpc.RpcMethodHandler, error: ServerError, count: RequestCount | None
+) -> grpc.RpcMethodHandler:
+    """A handler answering ``error`` (counted in ``count`` when it is an inference call)."""
+
+    async def deny(request: Any, context: grpc.aio.ServicerContext) -> None:
+        if count is not None:
+            with count:
+                count.refused(error)
+        await abort(context, error)
+
+    return _handler_like(handler, deny)
 
 
 # --- undecodable messages -----------------------------------------------------------------

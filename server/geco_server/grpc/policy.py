@@ -10,9 +10,7 @@ records metrics under transport ``grpc``, ``StreamInfer`` under ``grpc_stream``.
 from __future__ import annotations
 
 import logging
-import math
-import time
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator
 from typing import Any
 
 import grpc
@@ -20,6 +18,7 @@ import numpy as np
 
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
+from geco_server.codec import tensors
 from geco_server.codec.bodies import encode_json
 from geco_server.grpc.common import (
     StreamRegistry,
@@ -28,16 +27,15 @@ from geco_server.grpc.common import (
     remaining_s,
     unary_handler,
 )
+from geco_server.runtime.accounting import RequestCount
+from geco_server.runtime.dataplane import InferRequest, InferResult
 from geco_server.runtime.errors import InvalidRequest, ServerError
-from geco_server.runtime.repository import model_metadata
+from geco_server.runtime.parameters import parse_parameters, split_request
 from geco_server.runtime.service import InferenceService
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
-MAX_DIMS = 8
-#: Largest product of a shape's non-zero dimensions: far above any real tensor, below numpy's.
-MAX_SHAPE_PRODUCT = 2**48
 #: Tensor dtypes accepted on the wire (numpy names), decoded as little-endian.
 DTYPES = {
     name: np.dtype(name).newbyteorder("<")
@@ -64,29 +62,9 @@ DTYPES = {
 def decode_tensor(key: str, tensor: pb.Tensor) -> np.ndarray:
     """The array a ``Tensor`` holds: a read-only view of its bytes, checked before use."""
     dtype = DTYPES.get(tensor.dtype)
-    if dtype is None:
-        raise InvalidRequest(
-            f"tensor {key!r}: unsupported dtype {tensor.dtype!r}; use one of {list(DTYPES)}", key
-        )
-    shape = list(tensor.shape)
-    if len(shape) > MAX_DIMS or any(d < 0 for d in shape):
-        raise InvalidRequest(
-            f"tensor {key!r}: shape {shape} must have at most {MAX_DIMS} non-negative dimensions",
-            key,
-        )
-    # Even an empty tensor ([0, 2**62]) must have a shape numpy can represent (found by
-    # fuzzing: reshape raised ValueError, which reached the client as INTERNAL).
-    if math.prod(max(d, 1) for d in shape) > MAX_SHAPE_PRODUCT:
-        raise InvalidRequest(f"tensor {key!r}: shape {shape} is too large", key)
-    expected = math.prod(shape) * dtype.itemsize  # Python integers: never overflows
+    shape = tensors.check_shape(key, tensor.shape, "tensor")
     data = tensor.data  # each read of a bytes field is a fresh copy: read it once
-    if len(data) != expected:
-        raise InvalidRequest(
-            f"tensor {key!r}: {len(data)} bytes of data, but {tensor.dtype} {shape} "
-            f"takes {expected}",
-            key,
-        )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    return tensors.from_bytes(key, dtype, tensor.dtype, shape, data, list(DTYPES), "tensor")
 
 
 def encode_tensor(array: np.ndarray) -> pb.Tensor:
@@ -95,107 +73,98 @@ def encode_tensor(array: np.ndarray) -> pb.Tensor:
     return pb.Tensor(dtype=array.dtype.name, shape=list(array.shape), data=little.tobytes())
 
 
-def prompt_key(service: InferenceService, model: str | None) -> str:
-    """The key of the model's prompt feature ("prompt" for a model without one)."""
-    _, policy = service.model(model)
-    for feature in policy.cfg.observation.features:
-        if feature.kind == "prompt":
-            return feature.key
-    return "prompt"
-
-
-def request_payload(
+def infer_request(
     service: InferenceService, request: pb.InferRequest, remaining: float | None
-) -> tuple[dict[str, Any], float | None]:
-    """The data plane's flat request, and the call's remaining deadline in seconds."""
-    payload: dict[str, Any] = {
+) -> InferRequest:
+    """The data plane's typed request; the call's deadline caps the ``timeout_s`` parameter."""
+    observation: dict[str, Any] = {
         key: decode_tensor(key, tensor) for key, tensor in request.observation.items()
     }
     if request.HasField("prompt"):
-        key = prompt_key(service, request.model or None)
-        if key in payload:
+        key = service.metadata(request.model or None).prompt_key or "prompt"
+        if key in observation:
             raise InvalidRequest(f"{key!r} is given both as a tensor and as the prompt", key)
-        payload[key] = request.prompt
+        observation[key] = request.prompt
     params = request.parameters
+    raw: dict[str, Any] = {}
     if params.HasField("max_steps"):
-        payload["max_steps"] = params.max_steps
+        raw["max_steps"] = params.max_steps
     if params.HasField("tolerance"):
-        payload["tolerance"] = params.tolerance
+        raw["tolerance"] = params.tolerance
     if params.HasField("seed"):
-        payload["seed"] = params.seed
+        raw["seed"] = params.seed
     if params.return_trace:
-        payload["return_trace"] = True
+        raw["return_trace"] = True
     if params.HasField("timeout_s"):
         # The earlier of the parameter and the call's deadline wins; the data plane checks it.
         timeout = params.timeout_s
-        payload["timeout"] = (
-            remaining if remaining is not None and 0 < remaining < timeout else timeout
-        )
-    return payload, remaining
+        raw["timeout"] = remaining if remaining is not None and 0 < remaining < timeout else timeout
+    _, policy = service.model(request.model or None)
+    spec, limit = policy.cfg.observation, service.settings.max_steps_limit
+    unknown = set(observation) - {f.key for f in spec.features}
+    if unknown:
+        # The same refusal as a flat request's (it names the key and what the model takes).
+        split_request({**observation, **raw}, spec, limit)
+    return InferRequest(observation, parse_parameters(raw, limit))
 
 
 def response_message(
-    request_id: str, response: Mapping[str, Any], prev_total_ms: float | None = None
+    request_id: str, result: InferResult, prev_total_ms: float | None = None
 ) -> pb.InferResponse:
     timing = pb.Timing(
-        queue_ms=float(response["queue_ms"]),
-        policy_infer_ms=float(response["policy_timing"]["infer_ms"]),
-        server_infer_ms=float(response["server_timing"]["infer_ms"]),
+        queue_ms=result.timings.queue_ms,
+        policy_infer_ms=result.timings.compute_ms,
+        server_infer_ms=result.timings.total_ms,
     )
     if prev_total_ms is not None:
         timing.prev_total_ms = prev_total_ms
     return pb.InferResponse(
         id=request_id,
-        actions=encode_tensor(np.asarray(response["actions"], dtype=np.float32)),
-        nfe=int(response["nfe"]),
-        ood_score=float(response["ood_score"]),
-        ood=bool(response["ood"]),
-        converged=bool(response["converged"]),
-        model=str(response["model"]),
-        version=str(response["version"]),
-        residual_norms=list(response.get("residual_norms", ())),
-        seed=int(response["seed"]),
+        actions=encode_tensor(np.asarray(result.actions, dtype=np.float32)),
+        nfe=result.nfe,
+        ood_score=result.ood_score,
+        ood=result.ood,
+        converged=result.converged,
+        model=result.model,
+        version=result.version,
+        residual_norms=list(result.residual_norms or ()),
+        seed=result.seed,
         timing=timing,
     )
 
 
 def metadata_message(service: InferenceService, model: str | None) -> pb.ModelMetadata:
-    name, policy = service.model(model)
-    meta = model_metadata(name, policy)
-    action, sampler, ood = meta["action_spec"], meta["sampler"], meta["ood"]
+    meta = service.metadata(model)
     message = pb.ModelMetadata(
-        model=name,
-        name=str(meta["name"]),
-        version=str(meta["version"]),
-        objective=str(meta["objective"]),
-        network=str(meta["network"]),
+        model=meta.model,
+        name=meta.name,
+        version=meta.version,
+        objective=meta.objective,
+        network=meta.network,
         observation=[
-            pb.ObservationFeature(key=f["key"], kind=f["kind"], dtype=f["dtype"], shape=f["shape"])
-            for f in meta["observation_spec"]  # type: ignore[attr-defined]
+            pb.ObservationFeature(key=f.key, kind=f.kind, dtype=f.dtype, shape=list(f.shape))
+            for f in meta.observation
         ],
-        prompts=list(meta["prompts"]),  # type: ignore[call-overload]
+        prompts=list(meta.prompts),
         action=pb.ActionSpec(
-            key=action["key"],  # type: ignore[index]
-            horizon=action["horizon"],  # type: ignore[index]
-            dim=action["dim"],  # type: ignore[index]
-            dtype=action["dtype"],  # type: ignore[index]
-            steps_per_call=action["steps_per_call"],  # type: ignore[index]
+            key=meta.action.key,
+            horizon=meta.action.horizon,
+            dim=meta.action.dim,
+            dtype=meta.action.dtype,
+            steps_per_call=meta.action.steps_per_call,
         ),
         sampler=pb.SamplerDefaults(
-            max_steps=sampler["max_steps"],  # type: ignore[index]
-            tolerance=sampler["tolerance"],  # type: ignore[index]
-            step_sizes=sampler["step_sizes"],  # type: ignore[index]
+            max_steps=meta.sampler.max_steps,
+            tolerance=meta.sampler.tolerance,
+            step_sizes=list(meta.sampler.step_sizes),
         ),
-        ood=pb.OodSetup(
-            detector=ood["detector"],  # type: ignore[index]
-            calibrated=ood["calibrated"],  # type: ignore[index]
-        ),
+        ood=pb.OodSetup(detector=meta.ood.detector, calibrated=meta.ood.calibrated),
         models=sorted(service.repository.policies),
         default_model=service.repository.default,
-        json=encode_json(meta).decode(),
+        json=encode_json(meta.wire()).decode(),
     )
-    if ood["score_threshold"] is not None:  # type: ignore[index]
-        message.ood.score_threshold = ood["score_threshold"]  # type: ignore[index]
+    if meta.ood.score_threshold is not None:
+        message.ood.score_threshold = meta.ood.score_threshold
     return message
 
 
@@ -212,40 +181,36 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self.streams = streams
 
     async def _infer(
-        self, request: pb.InferRequest, transport: str, remaining: float | None
-    ) -> dict[str, Any]:
-        started = time.perf_counter()
-        try:
-            payload, timeout_s = request_payload(self.service, request, remaining)
-        except ServerError as exc:  # refused before the data plane: count it here
-            chosen = request.model or self.service.repository.default
-            label = chosen if chosen in self.service.schedulers else "_unknown"
-            elapsed = time.perf_counter() - started
-            self.service.metrics.observe_request(label, transport, exc.outcome, elapsed)
-            raise
-        return await self.service.infer(
-            payload, model=request.model or None, transport=transport, timeout_s=timeout_s
-        )
+        self, request: pb.InferRequest, remaining: float | None, count: RequestCount
+    ) -> InferResult:
+        count.model = request.model or self.service.repository.default
+        typed = infer_request(self.service, request, remaining)
+        return await self.service.infer(typed, model=request.model or None, timeout_s=remaining)
 
     @unary_handler
     async def Infer(
         self, request: pb.InferRequest, context: grpc.aio.ServicerContext
     ) -> pb.InferResponse:
-        response = await self._infer(request, "grpc", remaining_s(context))
-        return response_message(request.id, response)
+        with self.service.count("grpc") as count:
+            result = await self._infer(request, remaining_s(context), count)
+            return response_message(request.id, result)
 
     async def StreamInfer(
         self, request_iterator: AsyncIterator[pb.InferRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.StreamInferResponse]:
         previous: list[float | None] = [None]
 
-        async def handle(request: pb.InferRequest) -> tuple[str, dict[str, Any] | ServerError]:
-            if isinstance(request, Undecodable):
-                return "", InvalidRequest(request.message)
-            try:
-                return request.id, await self._infer(request, "grpc_stream", remaining_s(context))
-            except ServerError as exc:
-                return request.id, exc
+        async def handle(request: pb.InferRequest) -> tuple[str, InferResult | ServerError]:
+            with self.service.count("grpc_stream") as count:
+                if isinstance(request, Undecodable):
+                    error = InvalidRequest(request.message)
+                    count.refused(error)
+                    return "", error
+                try:
+                    return request.id, await self._infer(request, remaining_s(context), count)
+                except ServerError as exc:
+                    count.refused(exc)
+                    return request.id, exc
 
         async for request_id, result in ordered_stream(
             request_iterator, _safe(handle), self.streams, context
@@ -254,7 +219,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
                 yield pb.StreamInferResponse(id=request_id, error=error_message(result))
                 continue
             message = response_message(request_id, result, previous[0])
-            previous[0] = float(result["server_timing"]["infer_ms"])
+            previous[0] = result.timings.total_ms
             yield pb.StreamInferResponse(id=request_id, response=message)
 
     @unary_handler
@@ -267,7 +232,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 def _safe(handle: Any) -> Any:
     """``handle``, with an unexpected exception answered as an in-band INTERNAL error."""
 
-    async def wrapped(request: pb.InferRequest) -> tuple[str, dict[str, Any] | ServerError]:
+    async def wrapped(request: pb.InferRequest) -> tuple[str, InferResult | ServerError]:
         try:
             return await handle(request)
         except Exception:

@@ -38,7 +38,12 @@ from grpc_reflection.v1alpha import reflection
 from geco_client.proto.geco.v1 import policy_pb2_grpc
 from geco_client.proto.inference import grpc_inference_pb2_grpc
 from geco_server.grpc import policy as grpc_policy
-from geco_server.grpc.common import ApiKeyInterceptor, StreamRegistry, StrictDecodingInterceptor
+from geco_server.grpc.common import (
+    ApiKeyInterceptor,
+    CallLimitInterceptor,
+    StreamRegistry,
+    StrictDecodingInterceptor,
+)
 from geco_server.oip import grpc as oip_grpc
 from geco_server.runtime.service import InferenceService
 from geco_server.runtime.settings import ServerSettings
@@ -112,12 +117,12 @@ class GrpcServer:
         self._watcher: asyncio.Task[None] | None = None
         self.server = grpc.aio.server(
             interceptors=[
+                # Outermost first: calls beyond the cap are refused (and counted) before the key.
+                CallLimitInterceptor(service, settings.max_grpc_calls),
                 ApiKeyInterceptor(service, open_methods(settings)),
                 StrictDecodingInterceptor(f"/{name}/" for name in SERVICES),
             ],
             options=server_options(settings),
-            # Calls beyond this are refused at once with RESOURCE_EXHAUSTED.
-            maximum_concurrent_rpcs=settings.max_grpc_calls,
         )
         policy_pb2_grpc.add_PolicyServiceServicer_to_server(
             grpc_policy.PolicyServicer(service, self.streams), self.server

@@ -7,73 +7,16 @@ status of ``geco_server.runtime.errors``.
 
 from __future__ import annotations
 
-import asyncio
-import math
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
-from starlette.requests import ClientDisconnect
 
-from geco_server.codec.bodies import (
-    MSGPACK,
-    decode_body,
-    encode_json,
-    encode_msgpack,
-    is_msgpack,
-)
-from geco_server.runtime.errors import BodyTimeout, InvalidRequest, PayloadTooLarge, Unavailable
-from geco_server.runtime.repository import model_metadata
+from geco_server.codec.bodies import MSGPACK, decode_body, is_msgpack
+from geco_server.http.body import read_body, respond, timeout_from
+from geco_server.runtime.errors import Unavailable
+from geco_server.runtime.parameters import split_request
 from geco_server.runtime.service import InferenceService
-
-TIMEOUT_HEADER = "x-request-timeout"
-
-
-async def read_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 as soon as it passes ``limit`` bytes (never buffered past it),
-    and with 408 if it has not all arrived within ``--client-timeout-s`` (a stalled sender)."""
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
-        raise PayloadTooLarge(f"body of {declared} bytes exceeds the limit of {limit} bytes")
-    timeout_s = request.app.state.service.settings.client_timeout_s
-    try:
-        return await asyncio.wait_for(_read_capped(request, limit), timeout_s)
-    except asyncio.TimeoutError:
-        raise BodyTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
-    except ClientDisconnect:
-        # Nobody is left to answer; an InvalidRequest ends the request quietly (no 500, no
-        # traceback in the log), which a client vanishing mid-upload is not worth.
-        raise InvalidRequest("the client disconnected before its body arrived") from None
-
-
-async def _read_capped(request: Request, limit: int) -> bytes:
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise PayloadTooLarge(f"body exceeds the limit of {limit} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
-
-
-def timeout_from(request: Request) -> float | None:
-    raw = request.headers.get(TIMEOUT_HEADER)
-    if raw is None:
-        return None
-    try:
-        value = float(raw)
-    except ValueError as exc:
-        raise InvalidRequest(f"header X-Request-Timeout must be seconds, got {raw!r}") from exc
-    if not (value > 0 and math.isfinite(value)):
-        raise InvalidRequest(f"header X-Request-Timeout must be finite and > 0, got {raw!r}")
-    return value
-
-
-def respond(request: Request, body: Any, msgpack_request: bool) -> Response:
-    accept = request.headers.get("accept", "")
-    if is_msgpack(accept) or (msgpack_request and "json" not in accept):
-        return Response(encode_msgpack(body), media_type=MSGPACK)
-    return Response(encode_json(body), media_type="application/json")
 
 
 def http_router(service: InferenceService) -> APIRouter:
@@ -109,19 +52,17 @@ def http_router(service: InferenceService) -> APIRouter:
         """The served models, which one is the default, and any that failed to load."""
         return {
             "default": service.repository.default,
-            "models": [model_metadata(n, p) for n, p in service.repository.policies.items()],
+            "models": [meta.wire() for meta in service.repository.metadata.values()],
             "failed": service.repository.failed,
         }
 
     @router.get("/v1/models/{model}", dependencies=protected, tags=["models"])
     async def get_model(model: str) -> dict[str, Any]:
         """One model's metadata: observation and action specs, sampler defaults, OOD setup."""
-        name, policy = service.model(model)
-        return model_metadata(name, policy)
+        return service.metadata(model).wire()
 
     @router.post(
         "/v1/models/{model}/infer",
-        dependencies=protected,
         tags=["inference"],
         openapi_extra={
             "requestBody": {
@@ -138,14 +79,20 @@ def http_router(service: InferenceService) -> APIRouter:
         ``max_steps``, ``tolerance``, ``seed``, ``return_trace``, ``timeout``; as JSON or
         msgpack-numpy (``Content-Type: application/msgpack``). The reply uses the same
         encoding unless ``Accept`` asks otherwise."""
-        if not service.ready:
-            raise Unavailable("the server is not ready")
-        msgpack_request = is_msgpack(request.headers.get("content-type"))
-        body = await read_body(request, service.settings.max_request_bytes)
-        payload = decode_body(body, request.headers.get("content-type"))
-        response = await service.infer(
-            payload, model=model, transport="http", timeout_s=timeout_from(request)
-        )
-        return respond(request, response, msgpack_request)
+        with service.count("http") as count:
+            require_key(request)
+            if not service.ready:
+                raise Unavailable("the server is not ready")
+            name, policy = service.model(model)
+            count.model = name
+            content_type = request.headers.get("content-type")
+            body = await read_body(request, service.settings.max_request_bytes)
+            infer_request = split_request(
+                decode_body(body, content_type),
+                policy.cfg.observation,
+                service.settings.max_steps_limit,
+            )
+            result = await service.infer(infer_request, model=name, timeout_s=timeout_from(request))
+            return respond(request, result.fields(), is_msgpack(content_type))
 
     return router

@@ -5,7 +5,7 @@ that opens sockets and sends a byte a minute (slowloris) holds them all; with
 ``--max-connections`` that would lock everyone out. ``slow_client_protocol(timeout_s)`` is
 uvicorn's h11 protocol with one change: a connection whose first request's headers have not
 arrived within ``timeout_s`` is closed. Later requests on a kept-alive connection are covered
-by uvicorn's own keep-alive timeout, bodies by ``http_api.read_body``'s deadline, and a
+by uvicorn's own keep-alive timeout, bodies by ``http/body.read_body``'s deadline, and a
 connection upgraded to WebSocket by the WebSocket ping timeout.
 """
 
@@ -13,9 +13,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Callable
 from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from geco_server.runtime.accounting import RequestCount
+from geco_server.runtime.errors import Overloaded
 
 log = logging.getLogger(__name__)
 
@@ -51,3 +55,28 @@ def slow_client_protocol(timeout_s: float) -> type[H11Protocol]:
                 self.transport.close()
 
     return SlowClientH11Protocol
+
+
+#: What uvicorn logs (``uvicorn.error``, warning) each time ``limit_concurrency`` answers 503.
+CONCURRENCY_REFUSAL = "Exceeded concurrency limit."
+
+
+class ConnectionCapCounter(logging.Filter):
+    """Counts uvicorn's own connection-cap refusals in ``geco_requests_total``.
+
+    uvicorn answers 503 past ``--max-connections`` before the application sees the request, so
+    the only trace of it in the process is this log line; the count is the transport ``http``
+    (a WebSocket handshake is an HTTP request until it is upgraded), model ``_unknown``, outcome
+    ``overloaded``. ``tests/server/http`` drives the cap and reads the counter, so a uvicorn that
+    changes its message fails there.
+    """
+
+    def __init__(self, count: Callable[[], RequestCount]) -> None:
+        super().__init__()
+        self._count = count
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.msg == CONCURRENCY_REFUSAL:
+            with self._count() as count:
+                count.refused(Overloaded("too many connections"))
+        return True

@@ -27,13 +27,15 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
 from geco_client import msgpack_numpy
 from geco_server.codec.bodies import encode_json, is_msgpack
-from geco_server.http.api import read_body
+from geco_server.http.body import read_body
+from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.errors import InvalidRequest, ServerError, Unavailable
+from geco_server.runtime.parameters import split_request
 from geco_server.runtime.service import InferenceService
 
 NDJSON = "application/x-ndjson"
@@ -136,7 +138,6 @@ def scoring_router(service: InferenceService) -> APIRouter:
 
     @router.post(
         "/v1/models/{model}/score",
-        dependencies=[Depends(require_key)],
         tags=["inference"],
         response_class=StreamingResponse,
         responses={200: {"content": {NDJSON: {}}, "description": "JSON lines, summary last"}},
@@ -160,19 +161,24 @@ def scoring_router(service: InferenceService) -> APIRouter:
         return_actions: bool = Query(False),
     ) -> StreamingResponse:
         """Score many observations; streams one JSON line per item, then a summary line."""
-        if not service.ready:
-            raise Unavailable("the server is not ready")
-        service.model(model)  # 404 before reading the body
-        body = await read_body(request, service.settings.max_request_bytes)
-        items = parse_items(body, request.headers.get("content-type"))
-        if not items:
-            raise InvalidRequest("no observations to score")
-        extra = {
-            k: v for k, v in (("max_steps", max_steps), ("tolerance", tolerance)) if v is not None
-        }
-        return StreamingResponse(
-            _stream(service, model, items, extra, seed, return_actions), media_type=NDJSON
-        )
+        with service.count("http_score") as count:
+            require_key(request)
+            if not service.ready:
+                raise Unavailable("the server is not ready")
+            name, _ = service.model(model)  # 404 before reading the body
+            count.model = name
+            body = await read_body(request, service.settings.max_request_bytes)
+            items = parse_items(body, request.headers.get("content-type"))
+            if not items:
+                raise InvalidRequest("no observations to score")
+            extra = {
+                k: v
+                for k, v in (("max_steps", max_steps), ("tolerance", tolerance))
+                if v is not None
+            }
+            # Counted when its stream ends; here only if it is refused before streaming.
+            stream = _stream(service, name, items, extra, seed, return_actions, count.detach())
+            return StreamingResponse(stream, media_type=NDJSON)
 
     return router
 
@@ -184,9 +190,12 @@ async def _stream(
     extra: dict[str, Any],
     seed: int | None,
     return_actions: bool,
+    count: RequestCount,
 ) -> AsyncIterator[bytes]:
     window = max(1, service.settings.max_batch_size)
     limiter = asyncio.Semaphore(window)
+    _, policy = service.model(model)
+    spec, limit = policy.cfg.observation, service.settings.max_steps_limit
 
     async def one(index: int, item: Any) -> dict[str, Any]:
         async with limiter:
@@ -199,28 +208,29 @@ async def _stream(
             if seed is not None:
                 payload["seed"] = seed + index
             try:
-                response = await service.infer(payload, model=model, transport="http_score")
+                response = await service.infer(split_request(payload, spec, limit), model=model)
             except ServerError as exc:
                 return {"index": index, **exc.body()}
-            result = {
+            result: dict[str, Any] = {
                 "index": index,
-                "nfe": response["nfe"],
-                "ood_score": response["ood_score"],
-                "ood": response["ood"],
-                "converged": response["converged"],
+                "nfe": response.nfe,
+                "ood_score": response.ood_score,
+                "ood": response.ood,
+                "converged": response.converged,
             }
             if return_actions:
-                result["actions"] = response["actions"]
+                result["actions"] = response.actions
             return result
 
-    tasks = [asyncio.ensure_future(one(i, item)) for i, item in enumerate(items)]
-    results = []
-    try:
-        for task in tasks:
-            result = await task
-            results.append(result)
-            yield encode_json(result) + b"\n"
-        yield encode_json({"summary": summarize(results)}) + b"\n"
-    finally:
-        for task in tasks:
-            task.cancel()
+    with count:
+        tasks = [asyncio.ensure_future(one(i, item)) for i, item in enumerate(items)]
+        results = []
+        try:
+            for task in tasks:
+                result = await task
+                results.append(result)
+                yield encode_json(result) + b"\n"
+            yield encode_json({"summary": summarize(results)}) + b"\n"
+        finally:
+            for task in tasks:
+                task.cancel()

@@ -21,18 +21,16 @@ to the scheduler as their own request (so they batch with other clients'), row `
 seed ``seed + i`` when a seed is given; a batch answers only when all its rows have.
 
 **Tensor bytes** are little-endian and row-major; a ``BYTES`` element is a 4-byte
-little-endian length and its bytes. Every length is checked against ``prod(shape) *
-itemsize`` (Python integers) before anything is decoded, and a decoded array is a view of the
-received bytes (``np.frombuffer``): a shape claiming billions of elements allocates nothing.
+little-endian length and its bytes; limits and refusals are the server's one tensor codec,
+``geco_server.codec.tensors``.
 
-What the protocol reports about the server and its models: ``oip_metadata``.
+This module only maps between tensors and the data plane; sending rows to the service is
+``dispatch.py``'s, and what the protocol reports about models is ``metadata.py``'s.
 """
 
 from __future__ import annotations
 
-import asyncio
 import math
-import struct
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -40,13 +38,9 @@ from typing import Any
 import numpy as np
 
 from geco.config import ObservationFeature
-from geco.policy import GeCOPolicy
-from geco_server.runtime.errors import InvalidRequest, ModelNotFound, ServerError
-from geco_server.runtime.service import InferenceService
-
-MAX_DIMS = 8
-#: Largest product of a shape's (non-zero) dimensions: far above any real tensor, below numpy's.
-MAX_SHAPE_PRODUCT = 2**48
+from geco_server.codec import tensors
+from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.errors import InvalidRequest
 
 #: Fixed-size datatypes: numpy dtype (little-endian).
 NUMERIC: dict[str, np.dtype[Any]] = {
@@ -92,120 +86,40 @@ TRITON_PARAMETERS = (
 
 
 def check_shape(name: str, shape: Iterable[Any]) -> tuple[int, ...]:
-    dims = list(shape)
-    if len(dims) > MAX_DIMS:
-        raise InvalidRequest(f"input {name!r}: {len(dims)} dimensions, at most {MAX_DIMS}", name)
-    for d in dims:
-        if isinstance(d, bool) or not isinstance(d, int) or d < 0:
-            raise InvalidRequest(
-                f"input {name!r}: shape {dims} must be a list of non-negative integers", name
-            )
-    # Even an empty tensor ([0, 2**40]) must have a shape numpy can represent (found by
-    # fuzzing: numpy's reshape raised ValueError, which reached the client as a 500).
-    if math.prod(max(d, 1) for d in dims) > MAX_SHAPE_PRODUCT:
-        raise InvalidRequest(f"input {name!r}: shape {dims} is too large", name)
-    return tuple(int(d) for d in dims)
-
-
-def element_count(shape: Sequence[int]) -> int:
-    return math.prod(shape)  # Python integers: no overflow, whatever a client claims
+    return tensors.check_shape(name, shape)
 
 
 def decode_raw(name: str, datatype: str, shape: tuple[int, ...], data: bytes | memoryview) -> Any:
     """The array that ``data`` holds, a zero-copy view (BYTES: an object array of bytes)."""
-    count = element_count(shape)
     if datatype == "BYTES":
-        return decode_bytes(name, shape, count, data)
-    dtype = NUMERIC.get(datatype)
-    if dtype is None:
-        raise InvalidRequest(
-            f"input {name!r}: unsupported datatype {datatype!r}; use one of {list(DATATYPES)}",
-            name,
-        )
-    expected = count * dtype.itemsize
-    if len(data) != expected:
-        raise InvalidRequest(
-            f"input {name!r}: {len(data)} bytes of data, but {datatype} {list(shape)} "
-            f"takes {expected}",
-            name,
-        )
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
-
-
-def decode_bytes(name: str, shape: tuple[int, ...], count: int, data: bytes | memoryview) -> Any:
-    """BYTES elements: each a 4-byte little-endian length, then that many bytes."""
-    view = memoryview(data)
-    if count * 4 > len(view):
-        raise InvalidRequest(
-            f"input {name!r}: {len(view)} bytes cannot hold {count} BYTES elements "
-            f"(shape {list(shape)})",
-            name,
-        )
-    items: list[bytes] = []
-    offset = 0
-    for _ in range(count):
-        if offset + 4 > len(view):
-            raise InvalidRequest(f"input {name!r}: BYTES data ends inside an element length", name)
-        (length,) = struct.unpack_from("<I", view, offset)
-        offset += 4
-        if offset + length > len(view):
-            raise InvalidRequest(f"input {name!r}: BYTES element runs past the data", name)
-        items.append(bytes(view[offset : offset + length]))
-        offset += length
-    if offset != len(view):
-        raise InvalidRequest(
-            f"input {name!r}: {len(view) - offset} bytes left over after {count} BYTES elements",
-            name,
-        )
-    array = np.empty(count, dtype=object)
-    array[:] = items
-    return array.reshape(shape)
+        return tensors.bytes_elements(name, shape, data)
+    return tensors.from_bytes(name, NUMERIC.get(datatype), datatype, shape, data, DATATYPES)
 
 
 def decode_list(name: str, datatype: str, shape: tuple[int, ...], values: Any) -> Any:
     """An array from JSON ``data`` or typed gRPC contents (flat or nested, row-major)."""
-    count = element_count(shape)
-    if datatype == "BYTES":
-        flat = _flatten(name, values)
-        if len(flat) != count:
-            raise InvalidRequest(
-                f"input {name!r}: {len(flat)} elements, but shape {list(shape)} takes {count}",
-                name,
-            )
-        items = []
-        for item in flat:
-            if isinstance(item, str):
-                items.append(item.encode("utf-8"))
-            elif isinstance(item, bytes):
-                items.append(item)
-            else:
-                raise InvalidRequest(f"input {name!r}: BYTES elements must be strings", name)
-        array = np.empty(count, dtype=object)
-        array[:] = items
-        return array.reshape(shape)
-    dtype = NUMERIC.get(datatype)
-    if dtype is None:
-        raise InvalidRequest(
-            f"input {name!r}: unsupported datatype {datatype!r}; use one of {list(DATATYPES)}",
-            name,
-        )
-    flat = _flatten(name, values)
+    count = math.prod(shape)
+    Refusal = tensors.Refusal
+    if datatype != "BYTES" and datatype not in NUMERIC:
+        raise Refusal.UNSUPPORTED_DTYPE.error(name, dtype=datatype, allowed=list(DATATYPES))
+    flat = tensors.flatten(name, values)
     if len(flat) != count:
-        raise InvalidRequest(
-            f"input {name!r}: {len(flat)} elements, but shape {list(shape)} takes {count}", name
-        )
+        raise Refusal.ELEMENT_COUNT.error(name, got=len(flat), shape=list(shape), expected=count)
+    if datatype == "BYTES":
+        if not all(isinstance(item, str | bytes) for item in flat):
+            raise Refusal.BYTES_NOT_STRINGS.error(name)
+        items = [item.encode("utf-8") if isinstance(item, str) else item for item in flat]
+        return tensors.object_array(items, shape)
     kinds = {"BOOL": (bool,), "FP16": (int, float), "FP32": (int, float), "FP64": (int, float)}
     allowed = kinds.get(datatype, (int,))
     if any(
         not isinstance(v, allowed) or (bool not in allowed and isinstance(v, bool)) for v in flat
     ):
-        raise InvalidRequest(
-            f"input {name!r}: {datatype} data must be {_kind_word(datatype)}", name
-        )
+        raise Refusal.ELEMENT_KIND.error(name, dtype=datatype, kind=_kind_word(datatype))
     try:
-        array = np.asarray(flat, dtype=dtype)
+        array = np.asarray(flat, dtype=NUMERIC[datatype])
     except (OverflowError, ValueError, TypeError) as exc:
-        raise InvalidRequest(f"input {name!r}: data does not fit {datatype}: {exc}", name) from exc
+        raise Refusal.ELEMENT_RANGE.error(name, dtype=datatype, detail=exc) from exc
     return array.reshape(shape)
 
 
@@ -213,30 +127,6 @@ def _kind_word(datatype: str) -> str:
     if datatype == "BOOL":
         return "true/false values"
     return "numbers" if datatype.startswith("FP") else "integers"
-
-
-def _flatten(name: str, values: Any) -> list[Any]:
-    if isinstance(values, str | bytes) or not isinstance(values, Iterable | Sequence):
-        values = [values]  # a scalar: data of a single element
-    elif not isinstance(values, list | tuple):
-        values = list(values)  # a protobuf repeated field, say
-    flat: list[Any] = []
-    stack = [iter(values)]
-    depth_limit = MAX_DIMS + 1
-    while stack:
-        item = next(stack[-1], _END)
-        if item is _END:
-            stack.pop()
-        elif isinstance(item, list | tuple):
-            if len(stack) >= depth_limit:
-                raise InvalidRequest(f"input {name!r}: data nests deeper than its shape", name)
-            stack.append(iter(item))
-        else:
-            flat.append(item)
-    return flat
-
-
-_END = object()
 
 
 # --- requests -----------------------------------------------------------------------------
@@ -341,69 +231,20 @@ def parameter_payload(params: Mapping[str, Any]) -> tuple[dict[str, Any], float 
     return geco, timeout_s
 
 
-def earliest(*timeouts: float | None) -> float | None:
-    given = [t for t in timeouts if t is not None]
-    return min(given) if given else None
-
-
-async def infer_rows(
-    service: InferenceService,
-    model: str,
-    rows: list[dict[str, Any]],
-    params: Mapping[str, Any],
-    *,
-    transport: str,
-    timeout_s: float | None,
-) -> list[dict[str, Any]]:
-    """Every row through the data plane at once; the first error, if any row fails."""
-    payloads = []
-    for i, row in enumerate(rows):
-        payload = {**row, **params}
-        if i and isinstance(params.get("seed"), int) and not isinstance(params["seed"], bool):
-            payload["seed"] = params["seed"] + i
-        payloads.append(payload)
-    if len(payloads) == 1:
-        return [
-            await service.infer(payloads[0], model=model, transport=transport, timeout_s=timeout_s)
-        ]
-    results = await asyncio.gather(
-        *(
-            service.infer(p, model=model, transport=transport, timeout_s=timeout_s)
-            for p in payloads
-        ),
-        return_exceptions=True,
-    )
-    for result in results:
-        if isinstance(result, BaseException):
-            raise result
-    return results  # type: ignore[return-value]
-
-
-def resolve_model(
-    service: InferenceService, name: str | None, version: str | None
-) -> tuple[str, GeCOPolicy]:
-    chosen, policy = service.model(name or None)
-    if version and version != str(policy.cfg.version):
-        raise ModelNotFound(
-            f"model {chosen!r} has no version {version!r}; it serves version {policy.cfg.version!r}"
-        )
-    return chosen, policy
-
-
 # --- responses ----------------------------------------------------------------------------
 
 
-def output_arrays(responses: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+def output_arrays(results: Sequence[InferResult]) -> dict[str, np.ndarray]:
     """The outputs of a batch of answers, each with the batch dimension first."""
     arrays = {
-        "actions": np.stack([np.asarray(r["actions"], dtype="<f4") for r in responses]),
-        "nfe": np.array([r["nfe"] for r in responses], dtype="<i4"),
-        "ood_score": np.array([r["ood_score"] for r in responses], dtype="<f4"),
-        "ood": np.array([r["ood"] for r in responses], dtype=np.bool_),
-        "converged": np.array([r["converged"] for r in responses], dtype=np.bool_),
+        "actions": np.stack([np.asarray(r.actions, dtype="<f4") for r in results]),
+        "nfe": np.array([r.nfe for r in results], dtype="<i4"),
+        "ood_score": np.array([r.ood_score for r in results], dtype="<f4"),
+        "ood": np.array([r.ood for r in results], dtype=np.bool_),
+        "converged": np.array([r.converged for r in results], dtype=np.bool_),
     }
-    if any(TRACE_OUTPUT in r for r in responses):
-        traces = [r.get(TRACE_OUTPUT, []) for r in responses]
+    if any(r.residual_norms is not None for r in results):
+        traces = [r.residual_norms or () for r in results]
         longest = max((len(t) for t in traces), default=0)
         padded = np.full((len(traces), longest), np.nan, dtype="<f4")
         for i, trace in enumerate(traces):
@@ -433,17 +274,13 @@ def requested_outputs(requested: Sequence[str], return_trace: bool) -> list[str]
     return list(requested)
 
 
-def response_parameters(responses: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def response_parameters(results: Sequence[InferResult]) -> dict[str, Any]:
     """Server timings (ms; the slowest row's) and, for one row, the seed used."""
     params: dict[str, Any] = {
-        "queue_ms": max(float(r["queue_ms"]) for r in responses),
-        "policy_infer_ms": max(float(r["policy_timing"]["infer_ms"]) for r in responses),
-        "server_infer_ms": max(float(r["server_timing"]["infer_ms"]) for r in responses),
+        "queue_ms": max(r.timings.queue_ms for r in results),
+        "policy_infer_ms": max(r.timings.compute_ms for r in results),
+        "server_infer_ms": max(r.timings.total_ms for r in results),
     }
-    if len(responses) == 1:
-        params["seed"] = int(responses[0]["seed"])
+    if len(results) == 1:
+        params["seed"] = results[0].seed
     return params
-
-
-def error_message(exc: ServerError) -> str:
-    return f"{exc.grpc_code}: {exc.message}"

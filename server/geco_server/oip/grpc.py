@@ -10,7 +10,6 @@ How a GeCO model maps onto the protocol (inputs, outputs, parameters, batches) i
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import AsyncIterator, Mapping
 from typing import Any
 
@@ -27,13 +26,16 @@ from geco_server.grpc.common import (
 )
 from geco_server.oip import codec as oip
 from geco_server.oip import metadata as oip_metadata
+from geco_server.oip.dispatch import earliest, infer_rows, resolve_model, row_requests
+from geco_server.runtime.accounting import RequestCount
+from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import InvalidRequest, ServerError
 from geco_server.runtime.service import InferenceService
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["GRPCInferenceService"].full_name
-TRANSPORT = "oip_grpc"
+TRANSPORT = "oip_grpc"  # ModelInfer and each ModelStreamInfer message alike
 #: Which typed-contents field carries each datatype (FP16 and BF16 only travel raw).
 TYPED_FIELD = {
     "BOOL": "bool_contents",
@@ -113,7 +115,7 @@ def response_message(
     model: str,
     version: str,
     request_id: str,
-    responses: list[Mapping[str, Any]],
+    responses: list[InferResult],
     names: list[str],
 ) -> pb.ModelInferResponse:
     arrays = oip.output_arrays(responses)
@@ -156,33 +158,18 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         self.streams = streams
 
     async def _infer(
-        self, request: pb.ModelInferRequest, remaining: float | None
+        self, request: pb.ModelInferRequest, remaining: float | None, count: RequestCount
     ) -> pb.ModelInferResponse:
-        started = time.perf_counter()
-        name: str | None = None
-        try:
-            name, policy = oip.resolve_model(
-                self.service, request.model_name, request.model_version
-            )
-            rows, params, timeout_s = decode_request(self.service, request, name)
-            names = oip.requested_outputs(
-                [o.name for o in request.outputs], params.get("return_trace") is True
-            )
-        except ServerError as exc:  # refused before the data plane: count it here
-            elapsed = time.perf_counter() - started
-            self.service.metrics.observe_request(
-                name or "_unknown", TRANSPORT, exc.outcome, elapsed
-            )
-            raise
-        responses = await oip.infer_rows(
-            self.service,
-            name,
-            rows,
-            params,
-            transport=TRANSPORT,
-            timeout_s=oip.earliest(timeout_s, remaining),
+        service = self.service
+        name, policy = resolve_model(service, request.model_name, request.model_version)
+        count.model = name
+        rows, params, timeout_s = decode_request(service, request, name)
+        names = oip.requested_outputs(
+            [o.name for o in request.outputs], params.get("return_trace") is True
         )
-        return response_message(name, str(policy.cfg.version), request.id, responses, names)
+        requests = row_requests(rows, params, service.settings.max_steps_limit)
+        results = await infer_rows(service, name, requests, earliest(timeout_s, remaining))
+        return response_message(name, str(policy.cfg.version), request.id, results, names)
 
     @unary_handler
     async def ServerLive(
@@ -200,7 +187,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def ModelReady(
         self, request: pb.ModelReadyRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelReadyResponse:
-        name, _ = oip.resolve_model(self.service, request.name, request.version)
+        name, _ = resolve_model(self.service, request.name, request.version)
         return pb.ModelReadyResponse(ready=self.service.ready and name in self.service.schedulers)
 
     @unary_handler
@@ -213,7 +200,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def ModelMetadata(
         self, request: pb.ModelMetadataRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelMetadataResponse:
-        name, policy = oip.resolve_model(self.service, request.name, request.version)
+        name, policy = resolve_model(self.service, request.name, request.version)
         meta = oip_metadata.model_metadata(name, policy)
         tensor = pb.ModelMetadataResponse.TensorMetadata
         return pb.ModelMetadataResponse(
@@ -229,7 +216,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def ModelConfig(
         self, request: pb.ModelConfigRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelConfigResponse:
-        name, policy = oip.resolve_model(self.service, request.name, request.version)
+        name, policy = resolve_model(self.service, request.name, request.version)
         config = oip_metadata.model_config(name, policy, self.service)
         return pb.ModelConfigResponse(config=model_config_message(config))
 
@@ -237,7 +224,8 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def ModelInfer(
         self, request: pb.ModelInferRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelInferResponse:
-        return await self._infer(request, remaining_s(context))
+        with self.service.count(TRANSPORT) as count:
+            return await self._infer(request, remaining_s(context), count)
 
     async def ModelStreamInfer(
         self,
@@ -245,24 +233,24 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         context: grpc.aio.ServicerContext,
     ) -> AsyncIterator[pb.ModelStreamInferResponse]:
         async def handle(request: pb.ModelInferRequest) -> pb.ModelStreamInferResponse:
-            if isinstance(request, Undecodable):
+            with self.service.count(TRANSPORT) as count:
+                if isinstance(request, Undecodable):
+                    error: ServerError = InvalidRequest(request.message)
+                    count.refused(error)
+                    return pb.ModelStreamInferResponse(error_message=error.text())
+                try:
+                    response = await self._infer(request, remaining_s(context), count)
+                except ServerError as exc:
+                    error = exc
+                except Exception:
+                    log.exception("unexpected error on a ModelStreamInfer request")
+                    error = ServerError("internal error")
+                else:
+                    return pb.ModelStreamInferResponse(infer_response=response)
+                count.refused(error)
                 return pb.ModelStreamInferResponse(
-                    error_message=f"INVALID_ARGUMENT: {request.message}"
+                    error_message=error.text(), infer_response=pb.ModelInferResponse(id=request.id)
                 )
-            try:
-                response = await self._infer(request, remaining_s(context))
-            except ServerError as exc:
-                return pb.ModelStreamInferResponse(
-                    error_message=oip.error_message(exc),
-                    infer_response=pb.ModelInferResponse(id=request.id),
-                )
-            except Exception:
-                log.exception("unexpected error on a ModelStreamInfer request")
-                return pb.ModelStreamInferResponse(
-                    error_message="INTERNAL: internal error",
-                    infer_response=pb.ModelInferResponse(id=request.id),
-                )
-            return pb.ModelStreamInferResponse(infer_response=response)
 
         async for answer in ordered_stream(request_iterator, handle, self.streams, context):
             yield answer

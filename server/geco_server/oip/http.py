@@ -21,7 +21,6 @@ import functools
 import json
 import logging
 import math
-import time
 import zlib
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
@@ -30,9 +29,11 @@ import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
-from geco_server.http.api import read_body
+from geco_server.http.body import read_body
 from geco_server.oip import codec as oip
 from geco_server.oip import metadata as oip_metadata
+from geco_server.oip.dispatch import infer_rows, resolve_model, row_requests
+from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import InvalidRequest, PayloadTooLarge, ServerError, Unavailable
 from geco_server.runtime.service import InferenceService
 
@@ -201,7 +202,7 @@ def response_body(
     model: str,
     version: str,
     request_id: Any,
-    responses: list[Mapping[str, Any]],
+    responses: list[InferResult],
     names: list[str],
     binary: Mapping[str, bool],
 ) -> Response:
@@ -293,14 +294,14 @@ def oip_router(service: InferenceService) -> APIRouter:
     async def model_metadata(request: Request, model: str, version: str | None = None) -> Any:
         """A model's inputs and outputs (the batch dimension as -1)."""
         require_key(request)
-        name, policy = oip.resolve_model(service, model, version)
+        name, policy = resolve_model(service, model, version)
         return oip_metadata.model_metadata(name, policy)
 
     @both("/ready")
     @oip_errors
     async def model_ready(model: str, version: str | None = None) -> Any:
         """Whether a model is ready (503 when not)."""
-        name, _ = oip.resolve_model(service, model, version)
+        name, _ = resolve_model(service, model, version)
         if service.ready and name in service.schedulers:
             return {"name": name, "ready": True}
         return JSONResponse(
@@ -313,20 +314,19 @@ def oip_router(service: InferenceService) -> APIRouter:
     async def model_config(request: Request, model: str, version: str | None = None) -> Any:
         """Triton's model configuration of a model (what perf_analyzer reads)."""
         require_key(request)
-        name, policy = oip.resolve_model(service, model, version)
+        name, policy = resolve_model(service, model, version)
         return oip_metadata.model_config(name, policy, service)
 
     @both("/infer", method="POST")
     @oip_errors
     async def infer(request: Request, model: str, version: str | None = None) -> Response:
         """One inference: JSON, or JSON + binary tensors (``Inference-Header-Content-Length``)."""
-        require_key(request)
-        started = time.perf_counter()
-        name: str | None = None
-        try:
+        with service.count(TRANSPORT) as count:
+            require_key(request)
             if not service.ready:
                 raise Unavailable("the server is not ready")
-            name, policy = oip.resolve_model(service, model, version)
+            name, policy = resolve_model(service, model, version)
+            count.model = name
             limit = service.settings.max_request_bytes
             body = await read_body(request, limit)
             body = decompress(body, request.headers.get("content-encoding"), limit)
@@ -334,16 +334,11 @@ def oip_router(service: InferenceService) -> APIRouter:
             rows, params, timeout_s = decode_request(service, name, header, binary)
             names, binary_outputs = requested(header)
             names = oip.requested_outputs(names, params.get("return_trace") is True)
-        except ServerError as exc:  # refused before the data plane: count it here
-            elapsed = time.perf_counter() - started
-            service.metrics.observe_request(name or "_unknown", TRANSPORT, exc.outcome, elapsed)
-            raise
-        responses = await oip.infer_rows(
-            service, name, rows, params, transport=TRANSPORT, timeout_s=timeout_s
-        )
-        # Responses go uncompressed whatever Accept-Encoding says: they are a few hundred bytes.
-        return response_body(
-            name, str(policy.cfg.version), header.get("id"), responses, names, binary_outputs
-        )
+            requests = row_requests(rows, params, service.settings.max_steps_limit)
+            results = await infer_rows(service, name, requests, timeout_s)
+            # Responses go uncompressed whatever Accept-Encoding says: a few hundred bytes.
+            return response_body(
+                name, str(policy.cfg.version), header.get("id"), results, names, binary_outputs
+            )
 
     return router

@@ -11,7 +11,9 @@
     └── DeadlineExceeded    504  DEADLINE_EXCEEDED   the request's deadline passed while queued
 
 Every transport turns these into its own status at one boundary; messages are written for the
-client (they name the key and what was expected) and never carry a traceback.
+client (they name the key and what was expected) and never carry a traceback. The one text form
+of an error, ``"CODE: message"`` (WebSocket text frames, OIP stream errors, handshake denials),
+is :meth:`ServerError.text`.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ class ServerError(Exception):
 
     def headers(self) -> dict[str, str]:
         return {}
+
+    def text(self) -> str:
+        """The error as one line of text: ``"INVALID_ARGUMENT: <message>"``."""
+        return f"{self.grpc_code}: {self.message}"
 
 
 class InvalidRequest(ServerError):

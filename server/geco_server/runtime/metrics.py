@@ -48,9 +48,11 @@ __all__ = [
     "nfe_buckets",
 ]
 
-#: Request outcomes, one per error class of DESIGN.md §5.
+#: Request outcomes: one per error class of DESIGN.md §5, and ``cancelled`` for a client that
+#: went away before its answer (``runtime/accounting.py`` decides which).
 OUTCOMES = (
     "ok",
+    "cancelled",
     "invalid",
     "not_found",
     "unauthenticated",

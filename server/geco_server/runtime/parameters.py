@@ -10,30 +10,20 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from geco.config import ObservationSpec
+from geco_server.runtime.dataplane import InferRequest, RequestParameters
 from geco_server.runtime.errors import InvalidRequest
 
 PARAMETER_KEYS = ("max_steps", "tolerance", "seed", "return_trace", "timeout")
 MAX_SEED = 2**63 - 1
 
 
-@dataclass(frozen=True)
-class RequestParameters:
-    max_steps: int | None = None
-    tolerance: float | None = None
-    seed: int | None = None
-    return_trace: bool = False
-    timeout: float | None = None
-
-
-def split_request(
-    payload: Any, spec: ObservationSpec, max_steps_limit: int
-) -> tuple[dict[str, Any], RequestParameters]:
+def split_request(payload: Any, spec: ObservationSpec, max_steps_limit: int) -> InferRequest:
+    """A flat request map (WebSocket, HTTP) as the typed request of the data plane."""
     if not isinstance(payload, Mapping):
         raise InvalidRequest(f"the request must be a map of keys, got {type(payload).__name__}")
     known = {f.key for f in spec.features}
@@ -49,7 +39,7 @@ def split_request(
         else:
             expected = sorted(known) + list(PARAMETER_KEYS)
             raise InvalidRequest(f"unexpected key {key!r}; this model takes {expected}", key=key)
-    return observation, parse_parameters(raw, max_steps_limit)
+    return InferRequest(observation, parse_parameters(raw, max_steps_limit))
 
 
 def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> RequestParameters:

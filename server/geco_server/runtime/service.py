@@ -1,9 +1,10 @@
-"""The one data plane every transport calls: validate, schedule, answer, count.
+"""The one data plane every transport calls: validate, schedule, answer.
 
-``InferenceService.infer(payload, model=…, transport=…)`` takes a decoded request (a flat map
-of observation keys and parameters), returns the response fields of DESIGN §5 (``actions`` as
-a float32 array in robot units) or raises a ``ServerError``. Validation happens here, before
-anything is queued, so a bad request never reaches the model or disturbs other clients.
+``InferenceService.infer(request, model=…)`` takes a typed ``InferRequest`` (``dataplane.py``)
+and returns a typed ``InferResult`` (DESIGN §5; ``actions`` float32 in robot units) or raises a
+``ServerError``. Validation against the model happens here, before anything is queued, so a
+bad request never reaches the model or disturbs other clients. Every transport counts its
+requests through ``count(transport)`` (``accounting.py``), refusals before this point included.
 """
 
 from __future__ import annotations
@@ -12,23 +13,25 @@ import asyncio
 import logging
 import secrets
 import time
-from typing import Any
 
 from geco.errors import ObservationError
 from geco.policy import GeCOPolicy
+from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
+from geco_server.runtime.dataplane import InferRequest, InferResult, Timings
 from geco_server.runtime.errors import (
     InvalidRequest,
     ModelNotFound,
-    ServerError,
     Unauthenticated,
     Unavailable,
 )
+from geco_server.runtime.metadata import ModelMetadata
 from geco_server.runtime.metrics import ServerMetrics
-from geco_server.runtime.parameters import MAX_SEED, RequestParameters, split_request
-from geco_server.runtime.repository import Repository, warm_up
+from geco_server.runtime.parameters import MAX_SEED
+from geco_server.runtime.repository import Repository
 from geco_server.runtime.scheduler import Job, JobResult, Scheduler, SchedulerObserver
 from geco_server.runtime.settings import ServerSettings
+from geco_server.runtime.warmup import warm_up
 
 log = logging.getLogger(__name__)
 
@@ -139,50 +142,64 @@ class InferenceService:
             )
         return chosen, policy
 
+    def count(self, transport: str) -> RequestCount:
+        """Open the one count of a request arriving on ``transport`` (``runtime/accounting``)."""
+        return RequestCount(self.metrics, self.schedulers, transport)
+
+    def metadata(self, name: str | None) -> ModelMetadata:
+        chosen, _ = self.model(name)
+        return self.repository.metadata[chosen]
+
     async def infer(
-        self,
-        payload: Any,
-        *,
-        model: str | None = None,
-        transport: str,
-        timeout_s: float | None = None,
-    ) -> dict[str, Any]:
+        self, request: InferRequest, *, model: str | None = None, timeout_s: float | None = None
+    ) -> InferResult:
+        """Validate ``request`` against the model, queue it, and answer it (or raise).
+
+        ``timeout_s``: the transport's deadline (a header, the gRPC deadline); the request's own
+        ``timeout`` parameter wins when given. Counting is the transport's (``count``).
+        """
         started = time.perf_counter()
-        # Unknown names are counted under one label: clients must not mint metric series.
-        label = "_unknown"
         self.in_flight += 1
         try:
             if self.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
             name, policy = self.model(model)
-            label = name
-            job, params = self._job(policy, payload, timeout_s)
+            job = self._job(policy, request, timeout_s)
             result = await self.schedulers[name].submit(job)
-        except ServerError as exc:
-            self.metrics.observe_request(
-                label, transport, exc.outcome, time.perf_counter() - started
-            )
-            raise
         finally:
             self.in_flight -= 1
-        response = self._response(name, policy, result, params.return_trace)
-        total = time.perf_counter() - started
-        response["server_timing"]["infer_ms"] = total * 1e3
-        self.metrics.observe_request(name, transport, "ok", total)
-        return response
+        out = result.output
+        return InferResult(
+            model=name,
+            version=str(policy.cfg.version),
+            actions=out.actions,
+            nfe=int(out.nfe),
+            converged=bool(out.converged),
+            ood_score=float(out.ood_score),
+            ood=bool(out.ood),
+            seed=int(out.seed),
+            timings=Timings(
+                queue_ms=result.queue_s * 1e3,
+                compute_ms=result.compute_s * 1e3,
+                total_ms=(time.perf_counter() - started) * 1e3,
+            ),
+            residual_norms=(
+                tuple(float(r) for r in out.residual_norms)
+                if request.parameters.return_trace
+                else None
+            ),
+        )
 
-    def _job(
-        self, policy: GeCOPolicy, payload: Any, timeout_s: float | None
-    ) -> tuple[Job, RequestParameters]:
+    def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
         cfg = policy.cfg
-        observation, params = split_request(payload, cfg.observation, self.settings.max_steps_limit)
+        params = request.parameters
         try:
-            batch = policy.prepare([observation])
+            batch = policy.prepare([dict(request.observation)])
         except ObservationError as exc:
             raise InvalidRequest(str(exc), key=exc.key) from exc
         timeout = params.timeout if params.timeout is not None else timeout_s
         loop = asyncio.get_running_loop()
-        job = Job(
+        return Job(
             batch=batch,
             max_steps=params.max_steps or policy.default_max_steps,
             tolerance=cfg.sampler.tolerance if params.tolerance is None else params.tolerance,
@@ -191,26 +208,3 @@ class InferenceService:
             loop=loop,
             future=loop.create_future(),
         )
-        return job, params
-
-    @staticmethod
-    def _response(
-        name: str, policy: GeCOPolicy, result: JobResult, return_trace: bool
-    ) -> dict[str, Any]:
-        out = result.output
-        response: dict[str, Any] = {
-            "actions": out.actions,
-            "nfe": int(out.nfe),
-            "ood_score": float(out.ood_score),
-            "ood": bool(out.ood),
-            "converged": bool(out.converged),
-            "model": name,
-            "version": policy.cfg.version,
-            "seed": int(out.seed),
-            "queue_ms": result.queue_s * 1e3,
-            "policy_timing": {"infer_ms": result.compute_s * 1e3},
-            "server_timing": {"queue_ms": result.queue_s * 1e3},
-        }
-        if return_trace:
-            response["residual_norms"] = [float(r) for r in out.residual_norms]
-        return response

@@ -140,7 +140,7 @@ def settings_from(
 
 
 def parse_settings(argv: Sequence[str] | None = None) -> ServerSettings:
-    parser = argparse.ArgumentParser(prog="geco serve")
+    parser = argparse.ArgumentParser(prog="geco-serve")
     add_arguments(parser)
     return settings_from(parser.parse_args(argv))
 

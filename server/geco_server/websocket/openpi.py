@@ -21,11 +21,14 @@ from starlette.responses import PlainTextResponse
 
 from geco.policy import GeCOPolicy
 from geco_client import msgpack_numpy
+from geco_server.codec.bodies import decode_frame
 from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError
-from geco_server.runtime.repository import model_metadata
+from geco_server.runtime.parameters import split_request
 from geco_server.runtime.service import InferenceService
 
 log = logging.getLogger(__name__)
+
+TRANSPORT = "websocket"
 
 
 def websocket_router(service: InferenceService) -> APIRouter:
@@ -36,10 +39,13 @@ def websocket_router(service: InferenceService) -> APIRouter:
     async def serve(websocket: WebSocket, model: str | None) -> None:
         nonlocal sessions
         try:
-            service.check_key(websocket.headers.get("authorization"))
-            name, policy = service.model(model)
-            if sessions >= limit:
-                raise Overloaded(f"{sessions} WebSocket sessions are open, the most this serves")
+            with service.count(TRANSPORT) as count:  # a refused handshake is one request
+                service.check_key(websocket.headers.get("authorization"))
+                name, policy = service.model(model)
+                count.model = name
+                if sessions >= limit:
+                    raise Overloaded(f"{sessions} WebSocket sessions are open, the most served")
+                count.detach()  # accepted: each frame is counted on its own from here
         except ServerError as exc:
             await _deny(websocket, exc)
             return
@@ -51,7 +57,9 @@ def websocket_router(service: InferenceService) -> APIRouter:
 
     async def session(websocket: WebSocket, name: str, policy: GeCOPolicy) -> None:
         await websocket.accept()
-        await websocket.send_bytes(msgpack_numpy.packb(model_metadata(name, policy)))
+        await websocket.send_bytes(msgpack_numpy.packb(service.repository.metadata[name].wire()))
+        spec, steps_limit = policy.cfg.observation, service.settings.max_steps_limit
+        max_bytes = service.settings.max_request_bytes
         previous_total_ms: float | None = None
         while True:
             try:
@@ -61,29 +69,29 @@ def websocket_router(service: InferenceService) -> APIRouter:
             if message["type"] == "websocket.disconnect":
                 return
             started = time.perf_counter()
-            try:
-                data = message.get("bytes")
-                if data is None:
-                    raise InvalidRequest("send observations as binary msgpack-numpy frames")
-                if len(data) > service.settings.max_request_bytes:
-                    raise InvalidRequest(
-                        f"message of {len(data)} bytes exceeds the limit of "
-                        f"{service.settings.max_request_bytes}"
-                    )
+            reply: bytes | None = None
+            with service.count(TRANSPORT) as count:
+                count.model = name
                 try:
-                    payload = msgpack_numpy.unpackb(data)
-                except msgpack_numpy.CodecError as exc:
-                    raise InvalidRequest(f"frame is not valid msgpack-numpy: {exc}") from exc
-                response = await service.infer(payload, model=name, transport="websocket")
-                if previous_total_ms is not None:
-                    response["server_timing"]["prev_total_ms"] = previous_total_ms
-                reply = msgpack_numpy.packb(response)
-            except ServerError as exc:
-                await _send_error(websocket, exc)
-                continue
-            except Exception:
-                log.exception("unexpected error on a WebSocket request")
-                await _send_error(websocket, ServerError("internal error"))
+                    data = message.get("bytes")
+                    if data is None:
+                        raise InvalidRequest("send observations as binary msgpack-numpy frames")
+                    if len(data) > max_bytes:
+                        raise InvalidRequest(
+                            f"message of {len(data)} bytes exceeds the limit of {max_bytes}"
+                        )
+                    request = split_request(decode_frame(data), spec, steps_limit)
+                    result = await service.infer(request, model=name)
+                    reply = msgpack_numpy.packb(result.fields(previous_total_ms))
+                except ServerError as exc:
+                    count.refused(exc)
+                    await _send_error(websocket, exc)
+                except Exception:
+                    log.exception("unexpected error on a WebSocket request")
+                    error = ServerError("internal error")
+                    count.refused(error)
+                    await _send_error(websocket, error)
+            if reply is None:
                 continue
             try:
                 await websocket.send_bytes(reply)
@@ -105,12 +113,12 @@ def websocket_router(service: InferenceService) -> APIRouter:
 async def _send_error(websocket: WebSocket, exc: ServerError) -> None:
     # openpi clients raise RuntimeError("Error in inference server:\n<text>") on a text frame.
     with contextlib.suppress(WebSocketDisconnect, RuntimeError):
-        await websocket.send_text(f"{exc.grpc_code}: {exc.message}")
+        await websocket.send_text(exc.text())
 
 
 async def _deny(websocket: WebSocket, exc: ServerError) -> None:
     """Refuse the handshake with the HTTP status (401, 404) where the server supports it."""
-    response = PlainTextResponse(f"{exc.grpc_code}: {exc.message}\n", status_code=exc.status)
+    response = PlainTextResponse(exc.text() + "\n", status_code=exc.status)
     try:
         await websocket.send_denial_response(response)
     except RuntimeError:

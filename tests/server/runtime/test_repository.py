@@ -3,7 +3,8 @@ from pathlib import Path
 
 import pytest
 
-from geco_server.runtime.repository import RepositoryError, load_repository, model_metadata
+from geco_server.runtime.metadata import ModelMetadata
+from geco_server.runtime.repository import RepositoryError, load_repository
 
 
 @pytest.fixture()
@@ -18,7 +19,7 @@ def test_every_checkpoint_is_loaded_and_the_first_is_default(repo):
     assert sorted(repository.policies) == ["alpha", "beta"]
     assert repository.default == "alpha"
     assert load_repository(repo, default="beta").default == "beta"
-    meta = model_metadata("beta", repository.policies["beta"])
+    meta = ModelMetadata.of("beta", repository.policies["beta"]).wire()
     assert meta["action_spec"]["horizon"] == 4
     assert [f["key"] for f in meta["observation_spec"]] == ["observation/state", "prompt"]
 
@@ -43,6 +44,6 @@ def test_missing_or_empty_repository_and_unknown_default(tmp_path, repo):
 
 
 def test_the_bundled_model_repository_loads():
-    repository = load_repository(Path(__file__).resolve().parents[2] / "models")
+    repository = load_repository(Path(__file__).resolve().parents[3] / "models")
     assert "toy-multimodal" in repository.policies
     assert repository.policies["toy-multimodal"].cfg.ood.score_threshold is not None

@@ -19,7 +19,7 @@ from geco.encoders import ImageEncoder, ObservationEncoder
 from geco.errors import ObservationError
 from geco.policy import GeCOPolicy
 from geco_server.runtime.allocator import keep_large_buffers
-from geco_server.runtime.repository import neutral_observation
+from geco_server.runtime.warmup import neutral_observation
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,63 @@
+"""What every HTTP route shares: reading a capped body, the timeout header, the reply encoding."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from typing import Any
+
+from fastapi import Request
+from fastapi.responses import Response
+from starlette.requests import ClientDisconnect
+
+from geco_server.codec.bodies import MSGPACK, encode_json, encode_msgpack, is_msgpack
+from geco_server.runtime.errors import BodyTimeout, InvalidRequest, PayloadTooLarge
+
+TIMEOUT_HEADER = "x-request-timeout"
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The body, refused with 413 as soon as it passes ``limit`` bytes (never buffered past it),
+    and with 408 if it has not all arrived within ``--client-timeout-s`` (a stalled sender)."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise PayloadTooLarge(f"body of {declared} bytes exceeds the limit of {limit} bytes")
+    timeout_s = request.app.state.service.settings.client_timeout_s
+    try:
+        return await asyncio.wait_for(_read_capped(request, limit), timeout_s)
+    except asyncio.TimeoutError:
+        raise BodyTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
+    except ClientDisconnect:
+        # Nobody is left to answer; an InvalidRequest ends the request quietly (no 500, no
+        # traceback in the log), which a client vanishing mid-upload is not worth.
+        raise InvalidRequest("the client disconnected before its body arrived") from None
+
+
+async def _read_capped(request: Request, limit: int) -> bytes:
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise PayloadTooLarge(f"body exceeds the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def timeout_from(request: Request) -> float | None:
+    raw = request.headers.get(TIMEOUT_HEADER)
+    if raw is None:
+        return None
+    try:
+        value = float(raw)
+    except ValueError as exc:
+        raise InvalidRequest(f"header X-Request-Timeout must be seconds, got {raw!r}") from exc
+    if not (value > 0 and math.isfinite(value)):
+        raise InvalidRequest(f"header X-Request-Timeout must be finite and > 0, got {raw!r}")
+    return value
+
+
+def respond(request: Request, body: Any, msgpack_request: bool) -> Response:
+    accept = request.headers.get("accept", "")
+    if is_msgpack(accept) or (msgpack_request and "json" not in accept):
+        return Response(encode_msgpack(body), media_type=MSGPACK)
+    return Response(encode_json(body), media_type="application/json")

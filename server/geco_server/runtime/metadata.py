@@ -1,0 +1,123 @@
+"""What a served model tells its clients, as one typed object each transport renders.
+
+``ModelMetadata.of(name, policy)`` is built once per model at start; the WebSocket metadata
+frame and ``GET /v1/models/{model}`` send :meth:`ModelMetadata.wire` (a map), ``geco.v1``
+renders the same fields into its ``ModelMetadata`` message, and the Open Inference Protocol
+reads the specs from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from geco.policy import GeCOPolicy
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    key: str
+    kind: str  # "state", "image" or "prompt"
+    dtype: str
+    shape: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    key: str
+    horizon: int
+    dim: int
+    steps_per_call: int
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class SamplerDefaults:
+    max_steps: int
+    tolerance: float
+    step_sizes: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class OodSetup:
+    detector: str
+    score_threshold: float | None
+
+    @property
+    def calibrated(self) -> bool:
+        return self.score_threshold is not None
+
+
+@dataclass(frozen=True)
+class ModelMetadata:
+    model: str  # the name it is served under (its folder)
+    name: str  # the checkpoint's own name
+    version: str
+    objective: str
+    network: str
+    observation: tuple[FeatureSpec, ...]
+    prompts: tuple[str, ...]
+    action: ActionSpec
+    sampler: SamplerDefaults
+    ood: OodSetup
+
+    @classmethod
+    def of(cls, name: str, policy: GeCOPolicy) -> ModelMetadata:
+        cfg = policy.cfg
+        return cls(
+            model=name,
+            name=cfg.name,
+            version=str(cfg.version),
+            objective=cfg.objective.kind,
+            network=cfg.network.kind,
+            observation=tuple(
+                FeatureSpec(f.key, f.kind, f.dtype, tuple(f.shape))
+                for f in cfg.observation.features
+            ),
+            prompts=tuple(cfg.observation.prompts),
+            action=ActionSpec(
+                cfg.action.key, cfg.action.horizon, cfg.action.dim, cfg.action.steps_per_call
+            ),
+            sampler=SamplerDefaults(
+                policy.default_max_steps, cfg.sampler.tolerance, tuple(cfg.sampler.step_sizes)
+            ),
+            ood=OodSetup(cfg.ood.detector, cfg.ood.score_threshold),
+        )
+
+    @property
+    def prompt_key(self) -> str | None:
+        """The key of the prompt feature, or None for a model without one."""
+        return next((f.key for f in self.observation if f.kind == "prompt"), None)
+
+    def wire(self) -> dict[str, Any]:
+        """The metadata as a map: the WebSocket's first frame and ``GET /v1/models/{m}``."""
+        return {
+            "model": self.model,
+            "name": self.name,
+            "version": self.version,
+            "objective": self.objective,
+            "network": self.network,
+            "observation_spec": [
+                {"key": f.key, "kind": f.kind, "dtype": f.dtype, "shape": list(f.shape)}
+                for f in self.observation
+            ],
+            "prompts": list(self.prompts),
+            "action_spec": {
+                "key": self.action.key,
+                "horizon": self.action.horizon,
+                "dim": self.action.dim,
+                "dtype": self.action.dtype,
+                "steps_per_call": self.action.steps_per_call,
+            },
+            "action_horizon": self.action.horizon,  # openpi clients read this key
+            "sampler": {
+                "max_steps": self.sampler.max_steps,
+                "tolerance": self.sampler.tolerance,
+                "step_sizes": list(self.sampler.step_sizes),
+            },
+            "ood": {
+                "detector": self.ood.detector,
+                "score_threshold": self.ood.score_threshold,
+                "calibrated": self.ood.calibrated,
+            },
+        }
