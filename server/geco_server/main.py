@@ -125,7 +125,7 @@ async def serve(settings: ServerSettings) -> None:
     logging.getLogger("uvicorn.error").addFilter(refusals)
     # Our handlers drain first (see begin_shutdown); uvicorn's own would close the listener and
     # the open WebSockets at once, losing in-flight answers.
-    server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign]
+    server.capture_signals = contextlib.nullcontext  # type: ignore[method-assign,assignment]
     loop = asyncio.get_running_loop()
 
     async def drain_then_exit(signum: int) -> None:

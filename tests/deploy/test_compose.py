@@ -13,15 +13,8 @@ import yaml
 
 from geco_server.runtime.settings import ServerSettings, settings_from
 
-from .support import (
-    COMPOSE,
-    COMPOSE_GPU,
-    DASHBOARD,
-    DEPLOY,
-    DOCKERFILE,
-    PROMETHEUS_CONFIG,
-    parse_dockerfile,
-)
+from .dockerfile import parse_dockerfile
+from .shipped import COMPOSE, COMPOSE_GPU, DASHBOARD, DEPLOY, DOCKERFILE, PROMETHEUS_CONFIG
 
 
 def _compose() -> dict[str, Any]:
@@ -53,7 +46,7 @@ def _seconds(duration: str) -> float:
 
 
 def _settings(env: dict[str, str]) -> ServerSettings:
-    keys = {"GECO_" + name.upper() for name in ServerSettings.__dataclass_fields__}
+    keys = {"GECO_" + name.upper() for name in ServerSettings.model_fields}
     assert set(env) <= keys, set(env) - keys
     return settings_from(argparse.Namespace(), environ=env)
 

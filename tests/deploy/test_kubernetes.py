@@ -7,7 +7,7 @@ preStop ``sleep`` action) and at the newest the package knows. The custom resour
 (ServiceMonitor, PrometheusRule, InferenceService) have no schema there: their embedded pod
 specs validate against the core schemas and the rest is checked field by field here.
 Overlays are rendered with ``kubectl kustomize`` where kubectl exists (it does on these
-machines) and always with the small renderer in ``support.py``; both must agree.
+machines) and always with the small renderer in ``kustomize.py``; both must agree.
 """
 
 from __future__ import annotations
@@ -30,22 +30,17 @@ from referencing import Registry, Resource
 
 from geco_server.runtime.settings import ServerSettings, settings_from
 
-from .support import (
+from .kustomize import by_kind_and_name, kubectl_kustomize, render_kustomization
+from .processes import Server, grpc_health
+from .promql import metric_families, metric_names, series_names
+from .shipped import (
     GRPC_PORT,
     HTTP_PORT,
     K8S_BASE,
     K8S_OVERLAYS,
     KSERVE,
     PROMETHEUS_DIR,
-    Server,
-    by_kind_and_name,
-    grpc_health,
-    kubectl_kustomize,
     load_yaml_documents,
-    metric_families,
-    metric_names,
-    render_kustomization,
-    series_names,
 )
 
 KUBERNETES_VERSIONS = ("1.30.0", kv_utils.latest_version())
@@ -72,7 +67,7 @@ def _settings_of(env: Mapping[str, str]) -> ServerSettings:
 
 
 def _geco_keys() -> set[str]:
-    return {"GECO_" + name.upper() for name in ServerSettings.__dataclass_fields__}
+    return {"GECO_" + name.upper() for name in ServerSettings.model_fields}
 
 
 @cache

@@ -16,7 +16,9 @@ MSGPACK = "application/msgpack"
 
 
 def is_msgpack(content_type: str | None) -> bool:
-    return bool(content_type) and content_type.split(";")[0].strip().lower() in MSGPACK_TYPES
+    if not content_type:
+        return False
+    return content_type.split(";")[0].strip().lower() in MSGPACK_TYPES
 
 
 def decode_frame(data: bytes, what: str = "frame") -> Any:

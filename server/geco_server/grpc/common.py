@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import functools
+import inspect
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
 from typing import Any, TypeVar
@@ -175,7 +176,11 @@ class CallLimitInterceptor(grpc.aio.ServerInterceptor):
             async def streaming(request: Any, context: grpc.aio.ServicerContext) -> Any:
                 limiter.in_flight += 1
                 try:
-                    async for answer in behavior(request, context):
+                    answers = behavior(request, context)
+                    if inspect.isawaitable(answers):  # a refusal (``_denying``): no answers
+                        await answers
+                        return
+                    async for answer in answers:
                         yield answer
                 finally:
                     limiter.in_flight -= 1

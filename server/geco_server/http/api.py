@@ -81,10 +81,10 @@ def http_router(service: InferenceService) -> APIRouter:
         encoding unless ``Accept`` asks otherwise."""
         with service.count("http") as count:
             require_key(request)
-            if not service.ready:
-                raise Unavailable("the server is not ready")
             name, policy = service.model(model)
             count.model = name
+            if not service.ready:
+                raise Unavailable("the server is not ready")
             content_type = request.headers.get("content-type")
             body = await read_body(request, service.settings.max_request_bytes)
             infer_request = split_request(

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import logging
 import re
+from collections.abc import Awaitable, Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from geco_server import __version__
@@ -27,7 +28,9 @@ HEALTH_PATHS = re.compile(
 METRICS_PATHS = re.compile(r"/metrics/?")
 
 
-def probe_auth_middleware(service: InferenceService):  # type: ignore[no-untyped-def]
+def probe_auth_middleware(
+    service: InferenceService,
+) -> Callable[[Request, Callable[[Request], Awaitable[Response]]], Awaitable[Response]]:
     """An HTTP middleware: the API key on health probes and /metrics when configured so.
 
     Every data-plane route checks the key itself; this adds the check, before routing, for the
@@ -35,7 +38,9 @@ def probe_auth_middleware(service: InferenceService):  # type: ignore[no-untyped
     """
     settings = service.settings
 
-    async def check_probe_key(request: Request, call_next):  # type: ignore[no-untyped-def]
+    async def check_probe_key(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
         path = request.url.path
         guarded = (settings.auth_health and HEALTH_PATHS.fullmatch(path)) or (
             settings.auth_metrics and METRICS_PATHS.fullmatch(path)

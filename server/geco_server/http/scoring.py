@@ -86,9 +86,9 @@ def _unstack(columns: dict[str, Any]) -> list[dict[str, Any]]:
     """A map of arrays with a common leading dimension N → N observation maps."""
     arrays = {k: np.asarray(v) for k, v in columns.items()}
     lengths = {k: a.shape[0] if a.ndim else None for k, a in arrays.items()}
-    if not arrays or None in lengths.values() or len(set(lengths.values())) != 1:
+    n = next(iter(lengths.values()), None)
+    if n is None or None in lengths.values() or len(set(lengths.values())) != 1:
         raise InvalidRequest(f"every array needs the same leading dimension N, got {lengths}")
-    n = next(iter(lengths.values()))
     items = []
     for i in range(n):
         item = {}

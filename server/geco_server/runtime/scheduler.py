@@ -37,6 +37,8 @@ from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError
 log = logging.getLogger(__name__)
 
 BatchingMode = Literal["iteration", "batch", "none"]
+#: Seconds ``stop`` waits for the worker to fail what is left once the grace period is over.
+ABANDON_JOIN_S = 5.0
 
 
 @dataclass(eq=False)  # identity, not field equality: jobs are found in the queue by identity
@@ -95,6 +97,7 @@ class Scheduler:
         self._wake = threading.Condition()
         self._accepting = True
         self._stopping = False
+        self._abandon = False  # the grace period is over: answer what is left UNAVAILABLE
         self._thread = threading.Thread(target=self._run, name=f"scheduler-{name}", daemon=True)
         self._mean_compute_s = 0.05  # for the Retry-After hint; updated as jobs finish
 
@@ -157,6 +160,13 @@ class Scheduler:
             self._wake.notify()
         if self._thread.is_alive():
             self._thread.join(timeout)
+        if self._thread.is_alive():
+            # Grace over with rows still computing: they are failed at the worker's next step,
+            # so no thread runs torch while the interpreter shuts down (that aborts the process).
+            with self._wake:
+                self._abandon = True
+                self._wake.notify()
+            self._thread.join(ABANDON_JOIN_S)
 
     @property
     def queued(self) -> int:
@@ -180,6 +190,13 @@ class Scheduler:
                 while not self._pending and not running and not self._stopping:
                     self._wake.wait()
                 if self._stopping and not self._pending and not running:
+                    return
+                if self._abandon:
+                    left = [*self._pending, *running.values()]
+                    self._pending.clear()
+                    running.clear()
+                    for job in left:
+                        _fail(job, Unavailable("the server stopped before this was computed"))
                     return
                 if self.mode != "iteration" and not running and not idle:
                     # Batch mode, worker just finished a batch: give concurrent requests a

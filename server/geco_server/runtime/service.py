@@ -92,7 +92,7 @@ class InferenceService:
                 max_batch_size=self.settings.max_batch_size,
                 max_queue_delay_us=self.settings.max_queue_delay_us,
                 max_queue_size=self.settings.max_queue_size,
-                mode=self.settings.batching,  # type: ignore[arg-type]
+                mode=self.settings.batching,
                 observer=_MetricsObserver(
                     self.metrics, name, stops_early=policy.cfg.objective.kind == "geco"
                 ),

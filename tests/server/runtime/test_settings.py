@@ -42,3 +42,27 @@ def test_bad_flag_values_are_refused(capsys):
     with pytest.raises(SystemExit):
         _parse(["--batching", "sometimes"], {})
     assert "invalid choice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("changes", "words"),
+    [
+        ({"device": "tpu"}, "--device must be cpu, cuda or cuda:N"),
+        ({"max_batch_size": 0}, "--max-batch-size must be > 0"),
+        ({"batching": "sometimes"}, "--batching must be 'iteration', 'batch' or 'none'"),
+        ({"http_port": 70000}, "--http-port"),
+        ({"no_such_setting": 1}, "--no-such-setting"),
+    ],
+)
+def test_replace_validates_again_and_names_the_flag(changes, words):
+    settings = ServerSettings()
+    with pytest.raises(ValueError, match=words):
+        settings.replace(**changes)
+    assert settings == ServerSettings()  # unchanged
+
+
+def test_replace_returns_a_validated_copy_and_cuda_devices_are_accepted():
+    settings = ServerSettings().replace(max_batch_size=4, device="cuda:1")
+    assert (settings.max_batch_size, settings.device) == (4, "cuda:1")
+    with pytest.raises(ValueError):  # frozen: settings change only through replace
+        settings.max_batch_size = 2  # type: ignore[misc]
