@@ -22,15 +22,20 @@ $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PY) -m pip install --quiet --no-deps openpi-server==0.1.0
 	touch $@
 
+# What a maintainer relies on before the suite: formatting, lint, and the type check of
+# geco/, server/ and client/ ([tool.mypy] in pyproject.toml).
 lint: setup
+	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 
 test: lint
 	$(PY) -m pytest -q
 
-# The main job: serve every checkpoint under models/ (HTTP + WebSocket on 127.0.0.1:8000).
+# The main job: serve every checkpoint under models/ (HTTP + WebSocket on 127.0.0.1:8000,
+# gRPC on 8001).
 run: setup
-	$(VENV)/bin/geco serve --model-repository models
+	$(VENV)/bin/geco-serve --model-repository models
 
 # Rebuild the bundled toy checkpoint models/toy-multimodal from scratch (about a minute).
 toy-model: setup
@@ -48,7 +53,7 @@ toy-model: setup
 		>> models/toy-multimodal/README.md
 
 # The serving benchmark (overhead per transport, openpi-server, batching, adaptive compute,
-# footprint): about 10 minutes on 2 cores; writes benchmarks/serving/results/. The pip line
+# footprint): about 3 minutes on 2 cores; writes benchmarks/serving/results/. The pip line
 # brings an existing .venv the peer server. BENCH_FLAGS=--quick is the smoke test.
 BENCH_FLAGS ?=
 bench: setup

@@ -1,4 +1,4 @@
-"""``geco serve``: load the model repository, warm up, serve HTTP + WebSocket and gRPC
+"""``geco-serve`` (also ``geco serve``): load the model repository, warm up, serve HTTP + WebSocket and gRPC
 (one process, one event loop, the same schedulers) until SIGTERM.
 
 Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the

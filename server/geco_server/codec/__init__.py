@@ -1,0 +1,1 @@
+"""The one tensor codec (limits, refusals) and the body decoders every transport uses."""

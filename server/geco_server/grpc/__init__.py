@@ -1,0 +1,1 @@
+"""``geco.v1.PolicyService`` and the gRPC server: interceptors, streams, status mapping."""

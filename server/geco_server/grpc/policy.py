@@ -20,13 +20,9 @@ from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
 from geco_server.codec import tensors
 from geco_server.codec.bodies import encode_json
-from geco_server.grpc.common import (
-    StreamRegistry,
-    Undecodable,
-    ordered_stream,
-    remaining_s,
-    unary_handler,
-)
+from geco_server.grpc.common import remaining_s, unary_handler
+from geco_server.grpc.interceptors import Undecodable
+from geco_server.grpc.streams import StreamRegistry, ordered_stream
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.dataplane import InferRequest, InferResult
 from geco_server.runtime.errors import InvalidRequest, ServerError

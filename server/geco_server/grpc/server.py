@@ -38,12 +38,12 @@ from grpc_reflection.v1alpha import reflection
 from geco_client.proto.geco.v1 import policy_pb2_grpc
 from geco_client.proto.inference import grpc_inference_pb2_grpc
 from geco_server.grpc import policy as grpc_policy
-from geco_server.grpc.common import (
+from geco_server.grpc.interceptors import (
     ApiKeyInterceptor,
     CallLimitInterceptor,
-    StreamRegistry,
     StrictDecodingInterceptor,
 )
+from geco_server.grpc.streams import StreamRegistry
 from geco_server.oip import grpc as oip_grpc
 from geco_server.runtime.service import InferenceService
 from geco_server.runtime.settings import ServerSettings

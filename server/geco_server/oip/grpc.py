@@ -17,13 +17,9 @@ import grpc
 
 from geco_client.proto.inference import grpc_inference_pb2 as pb
 from geco_client.proto.inference import grpc_inference_pb2_grpc as pb_grpc
-from geco_server.grpc.common import (
-    StreamRegistry,
-    Undecodable,
-    ordered_stream,
-    remaining_s,
-    unary_handler,
-)
+from geco_server.grpc.common import remaining_s, unary_handler
+from geco_server.grpc.interceptors import Undecodable
+from geco_server.grpc.streams import StreamRegistry, ordered_stream
 from geco_server.oip import codec as oip
 from geco_server.oip import metadata as oip_metadata
 from geco_server.oip.dispatch import earliest, infer_rows, resolve_model, row_requests

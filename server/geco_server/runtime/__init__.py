@@ -1,0 +1,1 @@
+"""The server core: settings, models, schedulers, the typed data plane, metrics, counting."""

@@ -1,0 +1,1 @@
+"""openpi's WebSocket protocol (metadata frame, then lock-step msgpack-numpy)."""
