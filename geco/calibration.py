@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from geco.checkpoint import load_state_dict, model_card, save_checkpoint
+from geco.config import replace
 from geco.data import EpisodeDataset
 from geco.ood import calibrate
 from geco.policy import GeCOPolicy, InferenceRequest
@@ -47,18 +48,15 @@ def calibrate_checkpoint(
     cfg = policy.cfg
     if cfg.objective.kind == "rf":
         scores = np.array([o.ood_score for o in outputs])
-        ood = cfg.ood.model_copy(
-            update={
-                "score_threshold": float(np.quantile(scores, quantile)),
-                "calibration": {"quantile": quantile, "calls": len(outputs)},
-            }
+        ood = replace(
+            cfg.ood,
+            score_threshold=float(np.quantile(scores, quantile)),
+            calibration={"quantile": quantile, "calls": len(outputs)},
         )
     else:
         ood = calibrate([o.residual_norms for o in outputs], cfg.ood, quantile)
-    ood = ood.model_copy(
-        update={"calibration": {**ood.calibration, "data": str(dataset.path), "seed": seed}}
-    )
-    new_cfg = cfg.model_copy(update={"ood": ood})
+    ood = replace(ood, calibration={**ood.calibration, "data": str(dataset.path), "seed": seed})
+    new_cfg = replace(cfg, ood=ood)
     save_checkpoint(path, new_cfg, load_state_dict(path), model_card(new_cfg))
     return {
         "score_threshold": float(ood.score_threshold or 0.0),

@@ -1,4 +1,8 @@
-"""The ``geco`` command: train, finetune, calibrate, infer, toy-data."""
+"""The ``geco`` command: train, finetune, calibrate, infer, toy-data, collect, eval, ood.
+
+``geco serve`` and ``geco score`` are aliases of the server's ``geco-serve`` and the client's
+``geco-score``: the rest of the command line goes to them unchanged.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,8 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
+from importlib.metadata import entry_points
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import ValidationError
@@ -14,8 +20,13 @@ from geco.config import EncoderConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.errors import GeCOError
 from geco.recipe import NETWORK_DEFAULTS
-from geco.training import TrainConfig
 from geco_client.errors import ClientError
+
+if TYPE_CHECKING:
+    from geco.training import TrainConfig
+
+#: The console script ``geco serve`` hands its arguments to (the geco_server package's).
+SERVE_SCRIPT = "geco-serve"
 
 
 def _train_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,6 +49,8 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
+    from geco.training import TrainConfig
+
     return TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,
@@ -105,12 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
     infer.add_argument("--tolerance", type=float, default=None, help="τ override")
     infer.add_argument("--seed", type=int, default=0)
 
-    serve = sub.add_parser(
-        "serve", help="serve the checkpoints of a model repository (HTTP + WebSocket on 8000)"
+    sub.add_parser(
+        "serve",
+        help="serve the checkpoints of a model repository: HTTP + WebSocket on 8000, gRPC on "
+        f"8001 (the {SERVE_SCRIPT} command; see {SERVE_SCRIPT} --help)",
+        add_help=False,
     )
-    from geco_server.runtime.settings import add_arguments
-
-    add_arguments(serve)
 
     collect = sub.add_parser(
         "collect", help="Meta-World expert demonstrations with fresh layouts (successes only)"
@@ -317,17 +330,23 @@ def _run_ood(args: argparse.Namespace) -> None:
         print(f"written to {write_ood(args.out, report)}")
 
 
-def _run_serve(args: argparse.Namespace) -> None:
-    from geco_server.main import run
-    from geco_server.runtime.settings import settings_from
-
-    code = run(settings_from(args))
-    if code:
-        raise SystemExit(code)
+def serve(argv: Sequence[str]) -> int:
+    """``geco serve ARGS...``: the installed ``geco-serve`` console script with ARGS, found by
+    its entry point (geco/ imports nothing of the server)."""
+    found = list(entry_points(group="console_scripts", name=SERVE_SCRIPT))
+    if not found:
+        print(
+            f"geco serve: error: the server is not installed (no {SERVE_SCRIPT!r} console "
+            "script); install the geco-serve package, which provides geco_server",
+            file=sys.stderr,
+        )
+        return 2
+    server_main = found[0].load()
+    code = server_main(list(argv))
+    return code if isinstance(code, int) else int(code is not None)
 
 
 COMMANDS = {
-    "serve": _run_serve,
     "train": _run_train,
     "finetune": _run_finetune,
     "calibrate": _run_calibrate,
@@ -341,6 +360,8 @@ COMMANDS = {
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["serve"]:  # the server's own `geco-serve`
+        return serve(argv[1:])
     if argv[:1] == ["score"]:  # batch offline scoring is the client's `geco-score`
         from geco_client.score import main as score_main
 

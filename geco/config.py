@@ -2,20 +2,58 @@
 
 Every model field the network, objective, sampler, observation and action contracts need lives
 here, so a checkpoint folder is self-describing. Unknown fields are refused (a typo must not be
-silently ignored), and cross-field rules raise errors that quote the offending value.
+silently ignored), and cross-field rules raise errors that quote the offending value. Derive
+variants with ``replace(cfg, **changes)``: unlike pydantic's ``model_copy(update=...)``, it
+validates the result.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from collections.abc import Mapping
+from typing import Annotated, Any, Final, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-FORMAT_NAME = "geco-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_NAME: Final = "geco-checkpoint"
+FORMAT_VERSION: Final = 1
 
 #: The appendix schedule of the paper: η₁=0.1, η₂..₄=0.05, η₅..₁₆=0.02, η₁₇..₃₀=0.01.
 PAPER_STEP_SIZES: tuple[float, ...] = (0.1,) + (0.05,) * 3 + (0.02,) * 12 + (0.01,) * 14
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+def replace(model: ModelT, /, **changes: Any) -> ModelT:
+    """A copy of ``model`` with ``changes`` applied, validated as a new model would be.
+
+    ``model.model_copy(update=...)`` skips validation: it can build a config that breaks the
+    field constraints or the cross-field rules. Here the whole result is validated again, so a
+    bad value raises ``pydantic.ValidationError`` naming its field (``sampler.tolerance``).
+
+    A change to a field that holds a model may be a model instance (it replaces the value) or a
+    mapping, which updates the current value field by field, recursively:
+    ``replace(cfg, ood={"moving_average": {"window": 3}})`` keeps every other OOD setting. Any
+    other value, a ``dict`` field's included, replaces the old one. A name that is not a field
+    raises ``TypeError``. The original is left as it was.
+    """
+    return type(model).model_validate(_updated(model, changes))
+
+
+def _updated(model: BaseModel, changes: Mapping[str, Any]) -> dict[str, Any]:
+    """The data of ``model`` (nested models as plain data, so all of it is validated again)
+    with ``changes`` applied, mappings merged into the models they change."""
+    fields = type(model).model_fields
+    unknown = sorted(str(name) for name in changes if name not in fields)
+    if unknown:
+        raise TypeError(f"{type(model).__name__} has no field(s) {unknown}")
+    data = model.model_dump(round_trip=True)
+    for name, change in changes.items():
+        current = getattr(model, name)
+        if isinstance(change, Mapping) and isinstance(current, BaseModel):
+            data[name] = _updated(current, change)
+        else:
+            data[name] = change
+    return data
 
 
 class _Strict(BaseModel):

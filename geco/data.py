@@ -90,12 +90,12 @@ class DatasetWriter:
                     f"{feature.key}: expected {[length, *feature.shape]}, got {column.shape}"
                 )
             columns[feature.key] = column
-        for key, column in columns.items():
-            if isinstance(column, str):
-                if column not in self.prompts:
-                    self.prompts.append(column)
-                column = np.full(length, self.prompts.index(column), dtype=np.int64)
-            self._columns[key].append(column)
+        for key, entry in columns.items():
+            if isinstance(entry, str):
+                if entry not in self.prompts:
+                    self.prompts.append(entry)
+                entry = np.full(length, self.prompts.index(entry), dtype=np.int64)
+            self._columns[key].append(entry)
         self._actions.append(actions)
         self._ends.append((self._ends[-1] if self._ends else 0) + length)
 

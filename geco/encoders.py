@@ -97,7 +97,7 @@ class ObservationEncoder(nn.Module):
             if feature.kind == "state":
                 self.states[name] = StateEncoder(feature.shape[0], cfg.embed_dim)
             elif feature.kind == "image":
-                if cfg.shared_image_encoder:
+                if cfg.shared_image_encoder and shared is not None:
                     self.images[name] = shared
                 else:
                     self.images[name] = ImageEncoder(cfg.image_channels, cfg.embed_dim)

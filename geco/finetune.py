@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 from geco.checkpoint import load_model
-from geco.config import GeCOConfig, ObjectiveConfig
+from geco.config import GeCOConfig, ObjectiveConfig, replace
 from geco.data import EpisodeDataset
 from geco.errors import CheckpointError
 from geco.training import TrainConfig, Trainer
@@ -25,13 +25,12 @@ def plug_and_play_config(
             source or rf.name,
             f"plug-and-play needs a rectified-flow checkpoint, got objective {rf.objective.kind!r}",
         )
-    return rf.model_copy(
-        update={
-            "objective": ObjectiveConfig(kind="geco", scale=scale, alpha=alpha, fixed_time=0.0),
-            "name": f"{rf.name}-geco",
-            "ood": rf.ood.model_copy(update={"score_threshold": None, "calibration": {}}),
-            "provenance": {**rf.provenance, "finetuned_from": rf.name},
-        }
+    return replace(
+        rf,
+        objective=ObjectiveConfig(kind="geco", scale=scale, alpha=alpha, fixed_time=0.0),
+        name=f"{rf.name}-geco",
+        ood={"score_threshold": None, "calibration": {}},
+        provenance={**rf.provenance, "finetuned_from": rf.name},
     )
 
 

@@ -1,10 +1,16 @@
 """Validate raw observations against a model's spec and turn them into encoder tensors.
 
 Accepts per observation a mapping of key → numpy array (or nested lists) for states and
-images, and a ``str`` for the prompt. Refuses, naming the key: a missing key, a wrong shape,
-a dtype that is not numeric (object, complex, structured, strings where arrays belong),
-non-finite state values, and a prompt that is not a string. Extra keys are ignored, as openpi
-clients send e.g. both wrist and base images to policies that use one.
+images, and a ``str`` (or UTF-8 ``bytes``) for the prompt. Refuses with ``ObservationError``,
+naming the key: a missing key, a wrong shape, a dtype that is not integer or float (bool,
+object, complex, structured, strings where arrays belong), a state with NaN or Inf or too
+large to normalise, image pixels that are floats or integers outside [0, 255], and a prompt
+that is not a string, not UTF-8 or longer than ``MAX_PROMPT_CHARS``. A prompt the model does
+not know maps to the null prompt token.
+
+Only the keys the spec declares are read: this module ignores any other key. Refusing those is
+the caller's choice — the server refuses them before they get here (a typo must not pass
+silently); ``GeCOPolicy.infer`` in process does not.
 """
 
 from __future__ import annotations

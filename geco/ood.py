@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geco.config import LeakyBucketFilter, MovingAverageFilter, OODConfig
+from geco.config import LeakyBucketFilter, MovingAverageFilter, OODConfig, replace
 
 
 def moving_average_final(residuals: Sequence[float], window: int) -> float:
@@ -91,15 +91,14 @@ def calibrate(
     leak = cfg.leaky_bucket.leak
     buckets = np.array([leaky_bucket_peak(r, score_threshold, leak) for r in residuals])
     capacity = max(float(np.quantile(buckets, quantile)), 1e-6)
-    return cfg.model_copy(
-        update={
-            "score_threshold": score_threshold,
-            "moving_average": MovingAverageFilter(
-                window=window, threshold=float(np.quantile(ma, quantile))
-            ),
-            "leaky_bucket": LeakyBucketFilter(tau=score_threshold, leak=leak, capacity=capacity),
-            "calibration": {"quantile": quantile, "calls": len(residuals)},
-        }
+    return replace(
+        cfg,
+        score_threshold=score_threshold,
+        moving_average=MovingAverageFilter(
+            window=window, threshold=float(np.quantile(ma, quantile))
+        ),
+        leaky_bucket=LeakyBucketFilter(tau=score_threshold, leak=leak, capacity=capacity),
+        calibration={"quantile": quantile, "calls": len(residuals)},
     )
 
 

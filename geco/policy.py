@@ -1,9 +1,19 @@
 """The policy: a checkpoint behind ``infer(requests)``, in robot units.
 
-It owns normalisation, prompt lookup, seeded initial noise and the choice of sampler; the
-math lives in ``geco.sampler``. The pieces (``encode``, ``initial_noise``, ``optimization``,
-``finish``) are public so a server scheduler can interleave rows of many requests in one
-``GeCOOptimization`` while ``infer`` remains the simple path.
+This module holds ``InferenceRequest`` (one planning call: an observation and optional
+K_max, τ and seed), ``PolicyOutput`` (actions, NFE, convergence, OOD score and flag, the seed
+used, the residual trace and OOD signals) and ``GeCOPolicy``, built from a config and model or
+``from_checkpoint``. The policy validates and normalises observations (``ObservationPreparer``,
+prompt lookup included), draws each request's initial noise from its own seed, picks the
+sampler (the GeCO descent, its field replayed from CUDA graphs on a GPU, or rectified-flow
+Euler steps), unnormalises the actions and sets the OOD flag; the math lives in
+``geco.sampler`` and ``geco.ood``.
+
+``infer`` is the simple path. The pieces it is made of are public so a server scheduler can
+interleave rows of many requests in one ``GeCOOptimization``: ``prepare`` and
+``encode_prepared`` (or ``encode``, both at once), ``resolve`` (a request's K_max, τ, seed),
+``initial_noise``, ``optimization``, ``finish`` / ``finish_rows`` (finished rows to outputs),
+and ``sample_rf`` for rectified-flow checkpoints.
 """
 
 from __future__ import annotations

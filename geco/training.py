@@ -24,7 +24,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from geco.checkpoint import model_card, save_checkpoint
-from geco.config import GeCOConfig
+from geco.config import GeCOConfig, replace
 from geco.data import EpisodeDataset
 from geco.errors import CheckpointError
 from geco.model import GeCOModel
@@ -183,7 +183,7 @@ class Trainer:
             "code_revision": _code_revision(),
             "world_size": self.world,
         }
-        cfg = self.cfg.model_copy(update={"provenance": provenance})
+        cfg = replace(self.cfg, provenance=provenance)
         save_checkpoint(self.output, cfg, self.ema, model_card(cfg))
         state_dir = self.output / STATE_DIR
         state_dir.mkdir(parents=True, exist_ok=True)
@@ -211,9 +211,7 @@ class Trainer:
             raise CheckpointError(state_dir, "no training state to resume from")
         meta = json.loads(meta_file.read_text())
         saved = GeCOConfig.model_validate(meta["config"])
-        if saved.model_copy(update={"provenance": {}}) != self.cfg.model_copy(
-            update={"provenance": {}}
-        ):
+        if replace(saved, provenance={}) != replace(self.cfg, provenance={}):
             raise CheckpointError(meta_file, "was written for a different model config")
         tensors = load_file(str(tensor_file), device=str(self.device))
         self.model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})

@@ -34,12 +34,23 @@ from geco.training import TrainConfig, Trainer
 torch.set_num_threads(2)
 
 TESTS = Path(__file__).parent
-#: Folders whose tests start real servers or other processes (pyproject's ``slow`` marker), and
-#: whether their stock peers (openpi_client, plain websockets clients) may use websockets'
-#: deprecated non-context-manager ``connect()`` — our own client (``client/``) must not.
-SERVER_FOLDERS = {"integration": True, "reliability": True, "security": True, "client": False}
-#: Modules in those folders that start no server.
-UNIT_MODULES = {"test_fuzz_decoders.py", "test_package_scan.py"}
+#: Fixtures that start a real server process, a real Prometheus or other Python processes
+#: (here, in the folders' conftest files and in modules). A test whose fixture closure holds one
+#: is marked ``slow`` (pyproject's marker); a test that starts such processes itself carries
+#: ``@pytest.mark.slow`` explicitly. Static tools that answer in well under a second (openssl,
+#: hadolint, promtool, kubectl kustomize) do not make a test slow.
+PROCESS_FIXTURES = frozenset({
+    "server_factory", "module_server_factory",  # here
+    "session_factory", "server", "limits_server", "secure_server",  # tests/server
+    "default_server",  # tests/integration
+    "shared_server", "client_factory", "client_venv",  # tests/client
+    "prometheus", "traffic",  # tests/deploy (its `server` too)
+    "help_runs",  # tests/method/test_cli.py: `geco --help` in a process per subcommand
+})  # fmt: skip
+#: Folders whose stock peers (openpi_client, plain websockets clients) may use websockets'
+#: deprecated non-context-manager ``connect()``. Our own client (``client/``) must not: its
+#: folder is not here, so the warning fails its tests.
+STOCK_PEER_FOLDERS = frozenset({"integration", "reliability", "security"})
 WEBSOCKETS_CONNECT_WARNING = "ignore:connect\\(\\) must be used:DeprecationWarning"
 
 #: The settings ``tiny_checkpoint`` is trained with.
@@ -108,13 +119,8 @@ def module_server_factory(
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
-        path = Path(item.fspath)
-        if TESTS not in path.parents:
-            continue
-        folder = path.relative_to(TESTS).parts[0]
-        if folder not in SERVER_FOLDERS:
-            continue
-        if path.name not in UNIT_MODULES:
+        if PROCESS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)
-        if SERVER_FOLDERS[folder]:
+        path = Path(item.fspath)
+        if TESTS in path.parents and path.relative_to(TESTS).parts[0] in STOCK_PEER_FOLDERS:
             item.add_marker(pytest.mark.filterwarnings(WEBSOCKETS_CONNECT_WARNING))

@@ -1,6 +1,7 @@
 """The one way the tests run the REAL server: ``python -m geco_server.main`` as a subprocess on
 free loopback ports (HTTP + WebSocket, and gRPC), ready once ``GET /readyz`` answers 200,
-stopped with SIGTERM (then SIGKILL) at teardown. Every wait here is bounded in time.
+stopped with SIGTERM (then SIGKILL) at teardown. Every wait here is bounded in time and waits
+on something observable (``waiting.wait_for``): readiness, a metric, a log line.
 
     factory = ServerFactory(repository, tmp_path)
     server = factory("--batching", "none", tls=(cert, key), api_key="k")
@@ -18,6 +19,7 @@ share a process with ``tritonclient.grpc`` (both declare ``inference.ServerLiveR
 from __future__ import annotations
 
 import contextlib
+import difflib
 import os
 import shutil
 import signal
@@ -25,13 +27,14 @@ import socket
 import ssl
 import subprocess
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import httpx
+from prometheus_client.parser import text_string_to_metric_families
+from waiting import Unmet, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 30.0
@@ -41,9 +44,12 @@ CALL_TIMEOUT_S = 30.0
 #: text logs (readable in a failure report) and one torch thread (the CI box has two cores
 #: shared by the server and the test's client threads).
 BASE_FLAGS = {"--log-format": "text", "--threads": "1", "--log-level": "info"}
-#: Steps of a "long" request: with tolerance 0 it never converges and keeps the tiny toy
-#: model's worker busy for about half a second (~60 µs a step on the CI box); a server must be
-#: started with ``--max-steps-limit`` at least this to accept it.
+#: Steps of a "long" request: with tolerance 0 it never converges and uses all of them, which
+#: keeps the tiny test model's worker busy for a quarter to half a second (~30-70 µs a step,
+#: by machine; more under load). No test relies on that duration: a test that needs the long
+#: request to be running waits until the server shows it computing
+#: (:meth:`ServerProcess.wait_computing`) and checks afterwards that it was still running when
+#: it mattered. A server must be started with ``--max-steps-limit`` at least this to accept it.
 LONG_STEPS = 8000
 
 
@@ -83,6 +89,15 @@ def merge_flags(flags: Sequence[str], base: Mapping[str, str] = BASE_FLAGS) -> l
         if flag not in given:
             merged += [flag, value]
     return merged
+
+
+@dataclass(frozen=True)
+class WorkerProgress:
+    """A model's worker as ``/metrics`` shows it: scheduler steps run (``geco_batch_size``'s
+    count: one per step, whatever the batching mode) and answers computed (``geco_nfe``'s)."""
+
+    steps: float
+    answered: float
 
 
 @dataclass
@@ -168,27 +183,93 @@ class ServerProcess:
             return ""
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> ServerProcess:
-        deadline = time.monotonic() + timeout_s
-        last = "no answer yet"
         with self.client(timeout=2.0) as client:
-            while time.monotonic() < deadline:
+
+            def ready() -> bool | Unmet:
                 if self.process.poll() is not None:
                     raise ServerStartError(self, f"exited with {self.process.returncode}")
-                try:
-                    response = client.get("/readyz")
-                    if response.status_code == 200:
-                        return self
-                    last = f"/readyz {response.status_code}: {response.text[:200]}"
-                except httpx.HTTPError as exc:
-                    last = repr(exc)
-                time.sleep(0.05)
-        raise ServerStartError(self, f"not ready after {timeout_s:.0f} s ({last})")
+                response = client.get("/readyz")
+                return response.status_code == 200 or Unmet(
+                    f"/readyz {response.status_code}: {response.text[:200]}"
+                )
+
+            try:
+                wait_for(
+                    ready, timeout_s, "GET /readyz 200", interval_s=0.05, ignore=(httpx.HTTPError,)
+                )
+            except AssertionError as exc:
+                raise ServerStartError(self, f"not ready: {exc}") from None
+        return self
 
     def metrics_text(self) -> str:
         with self.client(timeout=10.0) as client:
             response = client.get("/metrics")
         response.raise_for_status()
         return response.text
+
+    def metric(self, name: str, *, default: float | None = None, **labels: str) -> float:
+        """One sample of this server's ``/metrics`` (see :func:`metric_value`)."""
+        return metric_value(self.metrics_text(), name, default=default, **labels)
+
+    def progress(self, model: str) -> WorkerProgress:
+        """How far ``model``'s worker has got: scheduler steps run and answers computed."""
+        text = self.metrics_text()
+        # Both histograms are exported from the start; before the first request has been
+        # computed (resp. stepped) for this model, its series has no sample yet: 0.
+        return WorkerProgress(
+            steps=metric_value(text, "geco_batch_size_count", model=model, default=0.0),
+            answered=metric_value(text, "geco_nfe_count", model=model, default=0.0),
+        )
+
+    def wait_computing(
+        self, before: WorkerProgress, model: str = "toy", timeout_s: float = 10.0
+    ) -> WorkerProgress:
+        """Wait until ``model``'s worker has run a step since ``before`` and answered nothing
+        since: the (long) request sent after reading ``before`` is being computed, on a server
+        that had nothing else to do. Fails at once if an answer came first (the request was
+        too short to be seen computing)."""
+
+        def computing() -> WorkerProgress | Unmet:
+            now = self.progress(model)
+            if now.answered != before.answered:
+                raise AssertionError(
+                    f"{model}: a request was answered before one was seen computing "
+                    f"({before} -> {now}); is LONG_STEPS too short for this machine?"
+                )
+            return now if now.steps > before.steps else Unmet(f"no step since {before}")
+
+        return wait_for(computing, timeout_s, f"the worker of {model} to compute a request")
+
+    def wait_idle(self, model: str = "toy", timeout_s: float = 10.0) -> WorkerProgress:
+        """Wait until nothing waits in ``model``'s queue and its worker runs no step between
+        two reads of ``/metrics``: every request sent before is answered."""
+        self.wait_queued(0, model, timeout_s)
+        last = [self.progress(model)]
+
+        def still() -> bool:
+            now = self.progress(model)
+            steady, last[0] = now == last[0], now
+            return steady
+
+        wait_for(still, timeout_s, f"the worker of {model} to be idle")
+        return last[0]
+
+    def wait_queued(self, depth: int, model: str = "toy", timeout_s: float = 10.0) -> None:
+        """Wait until exactly ``depth`` requests for ``model`` wait in the queue (its gauge;
+        it has no sample before the model's first request: none queued)."""
+        wait_for(
+            lambda: self.metric("geco_queue_depth", model=model, default=0.0) == depth,
+            timeout_s,
+            f"geco_queue_depth{{model={model!r}}} == {depth}",
+        )
+
+    def wait_log(self, text: str, timeout_s: float = 10.0) -> str:
+        """Wait until the server's log holds ``text``; the log up to then."""
+        return wait_for(
+            lambda: self.log() if text in self.log() else Unmet(self.log()[-500:]),
+            timeout_s,
+            f"the log line {text!r}",
+        )
 
     def signal(self, signum: int = signal.SIGTERM) -> None:
         if self.process.poll() is None:
@@ -328,12 +409,46 @@ def make_certificate(folder: Path) -> tuple[Path, Path]:
     return cert, key
 
 
-def metric_value(text: str, name: str, **labels: str) -> float:
-    """The value of one sample of the Prometheus exposition ``text`` (0 when absent)."""
-    for line in text.splitlines():
-        if not line.startswith(name + "{") and line.split(" ")[0] != name:
-            continue
-        head, _, value = line.rpartition(" ")
-        if all(f'{k}="{v}"' in head for k, v in labels.items()):
-            return float(value)
-    return 0.0
+#: The sample names a metric family of each type exposes.
+_SUFFIXES = {
+    "counter": ("_total", "_created"),
+    "gauge": ("",),
+    "histogram": ("_bucket", "_count", "_sum", "_created"),
+    "summary": ("", "_count", "_sum", "_created"),
+    "info": ("_info",),
+}
+
+
+def metric_value(text: str, name: str, *, default: float | None = None, **labels: str) -> float:
+    """The value of the one sample ``name`` whose labels include ``labels`` on the Prometheus
+    exposition ``text``.
+
+    A sample that is not there raises ``AssertionError`` naming the metric and the labels, so
+    a typo cannot read as 0. ``default`` is for the one legitimate absence: the family is
+    exported (its ``# TYPE`` line is on the page) but this labelled series has no sample yet,
+    e.g. a counter nothing has incremented. An unknown metric name raises even then, and so
+    does a ``labels`` that matches several samples.
+    """
+    families = list(text_string_to_metric_families(text))
+    found = [
+        sample
+        for family in families
+        for sample in family.samples
+        if sample.name == name and labels.items() <= sample.labels.items()
+    ]
+    if len(found) == 1:
+        return float(found[0].value)
+    if found:
+        raise AssertionError(f"{name}{labels} matches {len(found)} samples: {found}")
+    exported = {
+        family.name + suffix for family in families for suffix in _SUFFIXES.get(family.type, ("",))
+    }
+    if default is not None and name in exported:
+        return default
+    series = [
+        sample.labels for family in families for sample in family.samples if sample.name == name
+    ]
+    if name not in exported:
+        close = difflib.get_close_matches(name, sorted(exported), n=3)
+        raise AssertionError(f"no metric {name} on the page (close names: {close})")
+    raise AssertionError(f"no sample {name}{labels} on the page; its series: {series}")

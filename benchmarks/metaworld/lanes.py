@@ -18,7 +18,7 @@ import torch
 from profiles import Profile
 
 from geco.checkpoint import load_config
-from geco.config import EncoderConfig, GeCOConfig, MLPConfig, ObjectiveConfig
+from geco.config import EncoderConfig, GeCOConfig, MLPConfig, ObjectiveConfig, replace
 from geco.data import EpisodeDataset
 from geco.recipe import config_for_dataset
 from geco.training import STATE_DIR, TrainConfig, Trainer
@@ -78,7 +78,7 @@ def train_all(
             encoder=EncoderConfig(embed_dim=p.embed_dim),
             name=p.model_name if name == "geco" else f"{p.model_name}-{name}",
         )
-        cfg = cfg.model_copy(update={"provenance": {"command": command, "model": name}})
+        cfg = replace(cfg, provenance={"command": command, "model": name})
         train = TrainConfig(
             steps=p.train_steps,
             batch_size=p.batch_size,

@@ -28,6 +28,7 @@ from profiles import FULL, QUICK, Profile
 from report import write_model_card, write_results
 
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
+from geco.config import replace as replace_config
 from geco.sim.collect import collect
 from geco.sim.evaluate import EvalPool, evaluate, write_eval
 from geco.sim.ood import OODSettings, run_ood, write_ood
@@ -124,8 +125,7 @@ def _set_defaults(path: Path, tau: float, max_steps: int) -> None:
     """The served sampler defaults of the main checkpoint: τ* and the OOD experiment's K_max
     (so the thresholds calibrated there hold for a request that sets neither)."""
     cfg = load_config(path)
-    sampler = cfg.sampler.model_copy(update={"tolerance": tau, "max_steps": max_steps})
-    cfg = cfg.model_copy(update={"sampler": sampler})
+    cfg = replace_config(cfg, sampler={"tolerance": tau, "max_steps": max_steps})
     save_checkpoint(path, cfg, load_state_dict(path), model_card(cfg))
 
 

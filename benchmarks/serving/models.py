@@ -17,7 +17,7 @@ import torch
 from common import ROOT
 
 from geco.checkpoint import load_config, save_checkpoint
-from geco.config import GeCOConfig, ObservationFeature, ObservationSpec
+from geco.config import GeCOConfig, ObservationFeature, ObservationSpec, replace
 from geco.model import GeCOModel
 
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
@@ -42,9 +42,7 @@ def image_config(base: GeCOConfig) -> GeCOConfig:
     )
     features = views + base.observation.features
     spec = ObservationSpec(features=features, prompts=base.observation.prompts)
-    return base.model_copy(
-        update={"name": "geco-image-3cam", "observation": spec, "provenance": {"init": "random"}}
-    )
+    return replace(base, name="geco-image-3cam", observation=spec, provenance={"init": "random"})
 
 
 def image_repository(root: Path, seed: int = 0) -> Path:
@@ -63,8 +61,8 @@ def image_repository(root: Path, seed: int = 0) -> Path:
 def rf_model(seed: int = 0) -> tuple[GeCOConfig, GeCOModel]:
     """The bundled backbone with a time input: rectified flow's network, random weights."""
     base = load_config(BUNDLED)
-    network = base.network.model_copy(update={"time_conditioning": True})
-    objective = base.objective.model_copy(update={"kind": "rf"})
-    cfg = base.model_copy(update={"name": "rf-timing", "network": network, "objective": objective})
+    cfg = replace(
+        base, name="rf-timing", network={"time_conditioning": True}, objective={"kind": "rf"}
+    )
     torch.manual_seed(seed)
     return cfg, GeCOModel(cfg).eval()

@@ -20,18 +20,27 @@ ints before anything is allocated); arrays over ``max_array_bytes``.
 
 Decoded arrays are zero-copy, **read-only** views over the received bytes: copy before mutating.
 
+Structural limits (optional keywords of :func:`unpackb`, all off by default): ``max_map_len``,
+``max_array_len``, ``max_str_len``, ``max_bin_len`` and ``max_ext_len`` are msgpack's own,
+applied by its C decoder *while parsing*, so a map of a million keys is refused at its header
+without building one entry; ``max_containers`` bounds how many lists and maps are built in all
+(nested lists of lists multiply the per-container limits). A payload past any of them raises
+:class:`LimitError` (a ``CodecError``) naming the limit. A server derives them from what its
+model can take (``geco_server.codec.limits``).
+
 Why not pickle: unpickling runs code chosen by the sender; msgpack only ever builds plain data.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import msgpack
 import numpy as np
 
-__all__ = ["CodecError", "packb", "unpackb"]
+__all__ = ["CodecError", "LimitError", "decode_tree", "packb", "unpackb"]
 
 _ARRAY_KEYS = frozenset({b"__ndarray__", b"data", b"dtype", b"shape"})
 _SCALAR_KEYS = frozenset({b"__npgeneric__", b"data", b"dtype"})
@@ -42,6 +51,25 @@ _PLAIN = (type(None), bool, int, float, str, bytes)
 
 class CodecError(ValueError):
     """A value that cannot be encoded, or a payload that is refused on decode."""
+
+
+class LimitError(CodecError):
+    """A payload past a structural limit: ``what`` (``map``, ``array``, ``str``, ``bin``,
+    ``ext``, ``containers``) had ``size`` (entries, items, bytes, or containers) > ``limit``."""
+
+    def __init__(self, what: str, size: int, limit: int) -> None:
+        unit = {"map": "entries", "array": "items", "containers": "lists and maps"}
+        super().__init__(f"{what} of {size} {unit.get(what, 'bytes')} exceeds the limit of {limit}")
+        self.what, self.size, self.limit = what, size, limit
+
+
+#: msgpack's own message for a container or string past a ``max_*_len`` limit.
+_MSGPACK_LIMIT = re.compile(r"(\d+) exceeds max_(map|array|str|bin|ext)_len\((\d+)\)")
+_LIMIT_KEYS = ("max_map_len", "max_array_len", "max_str_len", "max_bin_len", "max_ext_len")
+
+
+class _TooManyContainers(Exception):
+    pass
 
 
 def _default(obj: Any) -> Any:
@@ -134,16 +162,68 @@ def _walk(obj: Any, depth: int, max_depth: int, max_bytes: int) -> Any:
     return obj
 
 
-def unpackb(data: bytes, *, max_depth: int = 32, max_array_bytes: int = 256 * 2**20) -> Any:
-    """Decode one msgpack-numpy message, refusing anything malformed with :class:`CodecError`."""
+def decode_tree(obj: Any, *, max_depth: int = 32, max_array_bytes: int = 256 * 2**20) -> Any:
+    """Turn the array/scalar maps of a plain msgpack tree (from ``msgpack.unpackb`` or an
+    ``Unpacker`` with ``raw=False``) into numpy values, with :func:`unpackb`'s checks."""
+    return _walk(obj, 1, max_depth, max_array_bytes)
+
+
+def _counting_hooks(limit: int) -> dict[str, Any]:
+    """msgpack hooks that stop the decoder once more than ``limit`` containers are built."""
+    built = [0]
+
+    def count(container: Any) -> Any:
+        built[0] += 1
+        if built[0] > limit:
+            raise _TooManyContainers
+        return container
+
+    return {"list_hook": count, "object_hook": count}
+
+
+def unpackb(
+    data: bytes,
+    *,
+    max_depth: int = 32,
+    max_array_bytes: int = 256 * 2**20,
+    max_map_len: int | None = None,
+    max_array_len: int | None = None,
+    max_str_len: int | None = None,
+    max_bin_len: int | None = None,
+    max_ext_len: int | None = None,
+    max_containers: int | None = None,
+) -> Any:
+    """Decode one msgpack-numpy message, refusing anything malformed with :class:`CodecError`.
+
+    The ``max_*`` keywords (None: msgpack's defaults, bounded by ``len(data)``) are refused
+    with :class:`LimitError` while parsing, before the container or string is built.
+    """
+    given = (max_map_len, max_array_len, max_str_len, max_bin_len, max_ext_len)
+    limits: dict[str, Any] = {
+        k: v for k, v in zip(_LIMIT_KEYS, given, strict=True) if v is not None
+    }
+    if max_containers is not None:
+        limits.update(_counting_hooks(max_containers))
     try:
         # msgpack's C decoder has a fixed-size stack (StackError past ~1024 levels), so a
         # depth bomb never recurses in Python; our own walk stops at max_depth before descending.
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **limits)
     except msgpack.ExtraData:
         raise CodecError("trailing bytes after the msgpack message") from None
     except msgpack.exceptions.StackError:
         raise CodecError(f"payload nests deeper than max_depth={max_depth}") from None
+    except _TooManyContainers:
+        raise LimitError("containers", max_containers + 1, max_containers) from None  # type: ignore[operator]
     except (ValueError, TypeError, RecursionError) as err:  # FormatError, incomplete input, ...
-        raise CodecError(f"not a valid msgpack message: {err or type(err).__name__}") from None
+        raise limit_error(err) or CodecError(
+            f"not a valid msgpack message: {err or type(err).__name__}"
+        ) from None
     return _walk(obj, 1, max_depth, max_array_bytes)
+
+
+def limit_error(err: BaseException) -> LimitError | None:
+    """The :class:`LimitError` that msgpack's ``err`` reports, if it is a ``max_*_len`` one."""
+    found = _MSGPACK_LIMIT.fullmatch(str(err)) if isinstance(err, ValueError) else None
+    if found is None:
+        return None
+    return LimitError(found.group(2), int(found.group(1)), int(found.group(3)))

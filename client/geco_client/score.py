@@ -172,7 +172,11 @@ def _writer(output: Path | None) -> tuple[Callable[[dict[str, Any]], None], Call
             writer.writerow(row)
 
         return write_csv, handle.close
-    return (lambda item: handle.write(json.dumps(item) + "\n")), handle.close
+
+    def write_json(item: dict[str, Any]) -> None:
+        handle.write(json.dumps(item) + "\n")
+
+    return write_json, handle.close
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -88,6 +88,7 @@ class DiT1dField(FieldNetwork):
         if self.time_embedding is not None:
             base = self.time_embedding(t)  # [B, D]
         else:
+            assert self.global_constant is not None  # __init__ sets it when there is no time
             base = self.global_constant.expand(x.shape[0], -1)  # [B, D]
         c = base + memory.mean(dim=1)  # [B, D]
         for block in self.blocks:

@@ -13,20 +13,17 @@ from geco.networks.common import FieldNetwork, SinusoidalTimeEmbedding
 class _ResidualBlock(nn.Module):
     def __init__(self, dim: int, dropout: float) -> None:
         super().__init__()
-        self.net = nn.Sequential(
-            nn.LayerNorm(dim),
-            nn.Linear(dim, dim),
-            nn.SiLU(),
-            nn.Dropout(dropout),
-            nn.Linear(dim, dim),
-        )
+        norm, fc1, fc2 = nn.LayerNorm(dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.net = nn.Sequential(norm, fc1, nn.SiLU(), nn.Dropout(dropout), fc2)
+        # The same modules, typed, for the inference path (a tuple: not registered twice).
+        self._kernels = (norm, fc1, fc2)
 
     def forward(self, h: Tensor) -> Tensor:
         if self.training:
             return h + self.net(h)
         # Inference calls the kernels directly: at batch 1 a field step is a few tiny matmuls,
         # and five nested module calls per block cost about as much as the matmuls themselves.
-        norm, fc1, _, _, fc2 = self.net  # Dropout is the identity in eval mode
+        norm, fc1, fc2 = self._kernels  # self.net without SiLU and Dropout (eval: identity)
         y = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         y = F.silu(F.linear(y, fc1.weight, fc1.bias))
         return h + F.linear(y, fc2.weight, fc2.bias)
@@ -45,7 +42,9 @@ class MLPField(FieldNetwork):
         self.blocks = nn.Sequential(
             *[_ResidualBlock(cfg.hidden_dim, cfg.dropout) for _ in range(cfg.depth)]
         )
-        self.output = nn.Sequential(nn.LayerNorm(cfg.hidden_dim), nn.Linear(cfg.hidden_dim, chunk))
+        out_norm, out_linear = nn.LayerNorm(cfg.hidden_dim), nn.Linear(cfg.hidden_dim, chunk)
+        self.output = nn.Sequential(out_norm, out_linear)
+        self._output_kernels = (out_norm, out_linear)  # typed, as _ResidualBlock._kernels
 
     def forward(self, x: Tensor, cond: Tensor, t: Tensor | None = None) -> Tensor:
         self._check_time(x, t)
@@ -55,6 +54,6 @@ class MLPField(FieldNetwork):
             h = h + self.time_embedding(t)
         for block in self.blocks:  # not Sequential.__call__: one module call fewer per step
             h = block(h)
-        norm, linear = self.output
+        norm, linear = self._output_kernels
         h = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         return F.linear(h, linear.weight, linear.bias).reshape(b, self.horizon, self.action_dim)

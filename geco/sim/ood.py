@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
-from geco.config import OODConfig
+from geco.config import OODConfig, replace
 from geco.ood import auroc, calibrate, leaky_bucket_peak, moving_average_final
 from geco.sim.evaluate import EvalPool, run_episodes
 from geco.sim.planner import PlannerSpec, make_planner
@@ -229,8 +229,8 @@ def _write(path: str, update: dict[str, Any], s: OODSettings) -> None:
         "max_steps": s.max_steps,
         "seed": s.seed,
     }
-    ood = OODConfig.model_validate({**cfg.ood.model_dump(), **update, "calibration": provenance})
-    new = cfg.model_copy(update={"ood": ood})
+    ood = replace(cfg.ood, **{**update, "calibration": provenance})
+    new = replace(cfg, ood=ood)
     save_checkpoint(path, new, load_state_dict(path), model_card(new))
 
 

@@ -29,11 +29,18 @@ class PlanParams:
 
 
 class PlanOutput(Protocol):
-    actions: np.ndarray  # [T_a, d_a] robot units
-    nfe: int
-    converged: bool
-    ood_score: float
-    residual_norms: tuple[float, ...]
+    """Read-only: ``PolicyOutput`` and ``RemoteOutput`` are frozen dataclasses."""
+
+    @property
+    def actions(self) -> np.ndarray: ...  # [T_a, d_a] robot units
+    @property
+    def nfe(self) -> int: ...
+    @property
+    def converged(self) -> bool: ...
+    @property
+    def ood_score(self) -> float: ...
+    @property
+    def residual_norms(self) -> tuple[float, ...]: ...
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
-"""``geco-serve`` (also ``geco serve``): load the model repository, warm up, serve HTTP + WebSocket and gRPC
-(one process, one event loop, the same schedulers) until SIGTERM.
+"""``geco-serve`` (also ``geco serve``): load the model repository, warm up, serve HTTP +
+WebSocket and gRPC (one process, one event loop, the same schedulers) until SIGTERM.
 
 Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the
 listeners stop taking new connections, in-flight requests finish (up to

@@ -12,11 +12,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = ROOT / "benchmarks" / "serving" / "run.py"
 TIMEOUT_S = 240
 
 
+@pytest.mark.slow  # real servers and clients in processes of their own
+@pytest.mark.timeout(TIMEOUT_S + 60)  # the script's own bound, then the checks
 def test_quick_run_writes_every_section(tmp_path: Path) -> None:
     done = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],

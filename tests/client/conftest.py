@@ -2,8 +2,8 @@
 
 ``shared_server`` serves the tiny ``toy`` checkpoint and the bundled Meta-World model (the
 default) with an API key, one request at a time and a queue of one (see ``support.py``);
-``client_factory`` starts servers for one test. Every test here is marked ``slow``
-(``tests/conftest.py``).
+``client_factory`` starts servers for one test. A test using one of them is marked ``slow``
+(``PROCESS_FIXTURES`` in ``tests/conftest.py``).
 """
 
 from __future__ import annotations

@@ -6,13 +6,12 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from integration.support import ROOT, ServerProcess
-from server_harness import LONG_STEPS, metric_value
+from server_harness import LONG_STEPS
 
 MT10_MODEL = "geco-metaworld-mt10"
 API_KEY = "client-test-key-0123"
@@ -22,16 +21,6 @@ SHARED_FLAGS = (
     "--batching", "none", "--max-batch-size", "1", "--max-queue-size", "1",
     "--max-steps-limit", str(LONG_STEPS), "--default-model", MT10_MODEL,
 )  # fmt: skip
-
-
-def wait_queued(server: ServerProcess, model: str, depth: int, timeout_s: float = 10.0) -> None:
-    """Wait until ``depth`` requests for ``model`` wait in the server's queue (its metric)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if metric_value(server.metrics_text(), "geco_queue_depth", model=model) >= depth:
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"the queue of {model} never held {depth} request(s)")
 
 
 def grpc_port(server: ServerProcess) -> int:

@@ -13,7 +13,7 @@ from integration.support import ServerProcess, free_port, observation
 import geco_client
 from geco_client import errors
 
-from .support import API_KEY, LONG_STEPS, urls, wait_queued
+from .support import API_KEY, LONG_STEPS, urls
 
 TRANSPORTS = ("ws", "http", "grpc")
 
@@ -85,10 +85,11 @@ def test_overloaded_with_the_retry_hint(shared_server: ServerProcess, transport:
     threads = [threading.Thread(target=p.infer, args=(long_request(),)) for p in busy]
     try:
         with geco_client.connect(url, API_KEY, timeout=20) as policy:
+            before = shared_server.wait_idle("toy")
             threads[0].start()
-            time.sleep(0.15)  # computing (the queue is empty again once the worker took it)
+            shared_server.wait_computing(before, "toy")
             threads[1].start()
-            wait_queued(shared_server, "toy", 1)
+            shared_server.wait_queued(1, "toy")
             with pytest.raises(errors.Overloaded, match="queued") as caught:
                 policy.infer(observation(0))
         if transport == "ws":  # openpi's text error frame has no room for it

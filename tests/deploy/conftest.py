@@ -13,17 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from .support import (
-    ROOT,
-    STOP_TIMEOUT_S,
-    Prometheus,
-    Server,
-    dead_target,
-    prometheus_config_for,
-    start_prometheus,
-    start_server,
-    stop_process,
-)
+from .processes import STOP_TIMEOUT_S, Server, dead_target, start_server, stop_process
+from .prometheus import Prometheus, prometheus_config_for, start_prometheus
+from .shipped import ROOT
 from .traffic import Traffic, send_traffic
 
 

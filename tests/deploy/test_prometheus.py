@@ -11,22 +11,18 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import time
 from collections.abc import Mapping
 
 import pytest
+from server_harness import wait_for
 
 from geco_server.runtime.metrics import OUTCOMES
 
-from .support import (
-    DASHBOARD,
-    PROMETHEUS_CONFIG,
-    PROMETHEUS_DIR,
+from .processes import Server
+from .prometheus import Prometheus, PromQLError
+from .promql import (
     PROMETHEUS_SERIES,
     TARGET_LABELS,
-    Prometheus,
-    PromQLError,
-    Server,
     dashboard_queries,
     grouping_labels,
     label_matchers,
@@ -38,6 +34,7 @@ from .support import (
     series_names,
     substitute_grafana,
 )
+from .shipped import DASHBOARD, PROMETHEUS_CONFIG, PROMETHEUS_DIR
 from .traffic import Traffic
 
 RULE_FILES = [PROMETHEUS_DIR / name for name in ("alerts.yml",)]
@@ -291,13 +288,13 @@ def test_prometheus_loads_and_evaluates_every_rule(
     prometheus: Prometheus, traffic: Traffic
 ) -> None:
     expected = {name for path in RULE_FILES for name, _ in rule_expressions(path)}
-    deadline = time.monotonic() + RULES_WAIT_S
-    while True:
+
+    def evaluated() -> list[dict] | None:
         rules = _rules(prometheus)
-        evaluated = all(not r.get("lastEvaluation", "").startswith("0001") for r in rules)
-        if evaluated or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
+        never = [r["name"] for r in rules if r.get("lastEvaluation", "").startswith("0001")]
+        return rules if rules and not never else None
+
+    rules = wait_for(evaluated, RULES_WAIT_S, "every rule to be evaluated once", interval_s=0.5)
     assert {r["name"] for r in rules} == expected
     bad = [
         (r["name"], r.get("health"), r.get("lastError")) for r in rules if r.get("health") != "ok"

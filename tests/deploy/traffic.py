@@ -4,16 +4,19 @@ and a bad request (outcome ``invalid``)."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import httpx
 import websockets.sync.client
+from prometheus_client.parser import text_string_to_metric_families
+from server_harness import wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state
 from geco_client import msgpack_numpy
 
-from .support import MODEL, Prometheus, Server
+from .processes import Server
+from .prometheus import Prometheus
+from .shipped import MODEL
 
 NUM_LABELS = 3
 #: A state far from the three training states (on the unit circle): the field does not
@@ -79,31 +82,49 @@ def _one_round(server: Server, traffic: Traffic, round_: int) -> None:
 
 
 def _scraped_total(prometheus: Prometheus) -> float:
+    """Requests counted in what Prometheus has scraped: 0 before its first scrape of a
+    ``geco_requests_total`` series (the query's result is empty until then)."""
     result = prometheus.query("sum(geco_requests_total)")
     return float(result[0]["value"][1]) if result else 0.0
 
 
 def _server_total(server: Server) -> float:
-    lines = server.metrics_text().splitlines()
-    return sum(
-        float(line.rsplit(" ", 1)[1]) for line in lines if line.startswith("geco_requests_total{")
-    )
+    """Requests the server has counted: the sum of its ``geco_requests_total`` samples."""
+    values = [
+        sample.value
+        for family in text_string_to_metric_families(server.metrics_text())
+        for sample in family.samples
+        if sample.name == "geco_requests_total"
+    ]
+    assert values, "the server's /metrics has no geco_requests_total sample"
+    return sum(values)
 
 
-def _wait_scraped(prometheus: Prometheus, total: float) -> None:
-    deadline = time.monotonic() + SCRAPE_WAIT_S
-    while time.monotonic() < deadline:
-        if _scraped_total(prometheus) >= total:
-            return
-        time.sleep(0.25)
-    raise TimeoutError(f"Prometheus has not scraped {total} requests in {SCRAPE_WAIT_S:.0f} s")
+def _scrapes(prometheus: Prometheus, server: Server) -> float:
+    """Scrapes of ``server`` Prometheus has stored (one ``up`` sample each)."""
+    instance = f"127.0.0.1:{server.http_port}"
+    result = prometheus.query(f'count_over_time(up{{instance="{instance}"}}[1h])')
+    return float(result[0]["value"][1]) if result else 0.0
 
 
 def send_traffic(server: Server, prometheus: Prometheus) -> Traffic:
     traffic = Traffic()
     for round_ in range(ROUNDS):
         _one_round(server, traffic, round_)
-        _wait_scraped(prometheus, _server_total(server))
-        time.sleep(2.5)  # two more scrapes at 1 s: each series has samples on both sides
+        total = _server_total(server)
+        wait_for(
+            lambda total=total: _scraped_total(prometheus) >= total,
+            SCRAPE_WAIT_S,
+            f"Prometheus to scrape {total} requests",
+            interval_s=0.25,
+        )
+        # Two more scrapes (1 s apart): each series has samples on both sides of the round.
+        scrapes = _scrapes(prometheus, server)
+        wait_for(
+            lambda scrapes=scrapes: _scrapes(prometheus, server) >= scrapes + 2,
+            SCRAPE_WAIT_S,
+            "two more scrapes",
+            interval_s=0.25,
+        )
     assert traffic.ood_flags > 0, "no answer was flagged OOD: the OOD panels would be empty"
     return traffic

@@ -10,7 +10,8 @@ here is bounded in time.
         srv = server_factory("--batching", "none", "--max-batch-size", "1")
         httpx.post(srv.url("/v1/models/toy/infer"), json=json_observation(0))
 
-Every test here is marked ``slow`` (multi-process; ``tests/conftest.py`` marks it).
+A test using one of these fixtures is marked ``slow`` (``PROCESS_FIXTURES`` in
+``tests/conftest.py``).
 """
 
 from __future__ import annotations

@@ -52,7 +52,8 @@ def json_observation(label: int = 0, **extra: Any) -> dict[str, Any]:
 
 
 def long_request(**extra: Any) -> dict[str, Any]:
-    """A JSON request that keeps the worker busy for ~0.5 s (needs ``LONG_STEPS_LIMIT``)."""
+    """A JSON request that keeps the worker busy for ``LONG_STEPS`` steps (needs
+    ``LONG_STEPS_LIMIT``); see ``server_harness.LONG_STEPS`` for how long that is."""
     return json_observation(0, max_steps=LONG_STEPS, tolerance=0.0, seed=1, **extra)
 
 

@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, field
 
 import httpx
-from prometheus_client.parser import text_string_to_metric_families
+from server_harness import metric_value
 
 from .support import (
     LONG_STEPS_LIMIT,
@@ -29,14 +29,6 @@ class Outcome:
     seconds: float = 0.0
     headers: dict[str, str] = field(default_factory=dict)
     body: dict = field(default_factory=dict)
-
-
-def _metric(text: str, name: str, **labels: str) -> float:
-    for family in text_string_to_metric_families(text):
-        for sample in family.samples:
-            if sample.name == name and sample.labels == labels:
-                return sample.value
-    return 0.0
 
 
 def _flood(base_url: str, n: int, body: dict) -> list[Outcome]:
@@ -96,11 +88,11 @@ def test_overload_answers_503_fast_with_retry_after_then_recovers(
             response = client.post(INFER, json=json_observation(label))
             assert response.status_code == 200, response.text
         text = client.get("/metrics").text
-    assert _metric(text, "geco_requests_total", model=MODEL, transport="http",
+    assert metric_value(text, "geco_requests_total", model=MODEL, transport="http",
                    outcome="overloaded") == len(refused)  # fmt: skip
-    assert _metric(text, "geco_requests_total", model=MODEL, transport="http",
+    assert metric_value(text, "geco_requests_total", model=MODEL, transport="http",
                    outcome="ok") == len(served) + 5  # fmt: skip
-    assert _metric(text, "geco_queue_depth", model=MODEL) == 0
+    assert metric_value(text, "geco_queue_depth", model=MODEL) == 0
 
 
 def test_request_past_its_deadline_is_504_and_never_computed(
@@ -113,9 +105,10 @@ def test_request_past_its_deadline_is_504_and_never_computed(
         with server.client() as client:
             results[name] = client.post(INFER, json=body, headers=headers)
 
+    before = server.progress(MODEL)
     occupant = threading.Thread(target=send, args=("occupant", long_request()), daemon=True)
     occupant.start()
-    time.sleep(0.15)  # the worker is busy with the long request now
+    server.wait_computing(before, MODEL)  # the worker is busy with the long request now
     late = [
         threading.Thread(
             target=send, args=("body", json_observation(0, timeout=0.01)), daemon=True
@@ -145,7 +138,7 @@ def test_request_past_its_deadline_is_504_and_never_computed(
         assert "deadline" in error["message"]
 
     text = server.metrics_text()
-    assert _metric(text, "geco_requests_total", model=MODEL, transport="http",
+    assert metric_value(text, "geco_requests_total", model=MODEL, transport="http",
                    outcome="deadline") == 2  # fmt: skip
     # Dropped before compute: only the occupant and the generous request were planned.
-    assert _metric(text, "geco_nfe_count", model=MODEL) == 2
+    assert metric_value(text, "geco_nfe_count", model=MODEL) == 2

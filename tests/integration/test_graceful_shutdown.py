@@ -14,6 +14,7 @@ from typing import Any
 
 import httpx
 import pytest
+from server_harness import WorkerProgress, wait_for
 
 from .support import (
     LONG_STEPS,
@@ -29,10 +30,11 @@ from .support import (
 INFER = f"/v1/models/{MODEL}/infer"
 GRACE_S = 20
 IN_FLIGHT_HTTP = 3
-POLL_S = 1.0
-LATE_S = 0.5  # well after SIGTERM, still well inside the drain
-# Twice the harness's long request: its ~0.5 s estimate is ~0.25 s now that the worker's
-# per-step overhead is lower, too close to the 0.3 s this scenario needs before SIGTERM.
+#: The drain lasts while the four long requests compute, one after the other. The polls after
+#: SIGTERM run back to back until it is over (at most this many).
+MAX_POLLS = 300
+#: Polls that must land inside the drain (a request still in flight after their answer).
+MIN_DRAIN_POLLS = 3
 DRAIN_STEPS = LONG_STEPS
 
 
@@ -42,12 +44,27 @@ class Drain:
     http: dict[str, httpx.Response] = field(default_factory=dict)
     websocket: dict[str, Any] | None = None
     errors: list[str] = field(default_factory=list)
-    # (seconds after SIGTERM, status); status 0 for a refused connection
-    ready_statuses: list[tuple[float, int]] = field(default_factory=list)
-    infer_outcomes: list[tuple[float, int, dict[str, Any]]] = field(default_factory=list)
+    # (seconds after SIGTERM, status, whether a request was still in flight after the answer);
+    # status 0 for a refused connection
+    ready_statuses: list[tuple[float, int, bool]] = field(default_factory=list)
+    infer_outcomes: list[tuple[float, int, dict[str, Any], bool]] = field(default_factory=list)
     idle_websocket: str = ""
     returncode: int | None = None
     exit_s: float = 0.0
+
+
+def _wait_held(server: ServerProcess, before: WorkerProgress, queued: int) -> None:
+    """Until one long request computes and ``queued`` wait behind it, none answered yet."""
+
+    def held() -> bool:
+        now = server.progress(MODEL)
+        if now.answered != before.answered:
+            raise AssertionError(f"a long request finished before SIGTERM ({before} -> {now})")
+        return now.steps > before.steps and server.metric(
+            "geco_queue_depth", model=MODEL, default=0.0
+        ) == (queued)
+
+    wait_for(held, 10, f"one long request computing and {queued} queued")
 
 
 @pytest.fixture(scope="module")
@@ -76,22 +93,25 @@ def drain(module_server_factory: ServerFactory) -> Drain:
             record.errors.append(f"websocket: {exc!r}")
 
     with openpi_policy(server) as busy_ws, openpi_policy(server) as idle_ws:
-        # ~2 s of queued work: one request at a time, each ~0.5 s; the WebSocket one last.
+        # Queued work: one request computes at a time; the WebSocket one waits last.
+        before = server.wait_idle(MODEL)
         threads = [
             threading.Thread(target=http_long, args=(f"http{i}",), daemon=True)
             for i in range(IN_FLIGHT_HTTP)
         ]
         for thread in threads:
             thread.start()
-        time.sleep(0.1)
+        _wait_held(server, before, IN_FLIGHT_HTTP - 1)
         threads.append(threading.Thread(target=websocket_long, args=(busy_ws,), daemon=True))
         threads[-1].start()
-        time.sleep(0.2)
-        assert all(t.is_alive() for t in threads), "a long request finished before SIGTERM"
+        _wait_held(server, before, IN_FLIGHT_HTTP)
+
+        def in_flight() -> bool:
+            return any(t.is_alive() for t in threads)
 
         sent = time.monotonic()
         server.signal(signal.SIGTERM)
-        time.sleep(0.05)
+        server.wait_log("received SIGTERM: draining")  # the server has noticed
         # A new request on an already open WebSocket connection, right after SIGTERM.
         try:
             idle_ws.infer(observation(2))
@@ -100,21 +120,27 @@ def drain(module_server_factory: ServerFactory) -> Drain:
             record.idle_websocket = str(exc)
         except Exception as exc:  # the server closed the connection
             record.idle_websocket = type(exc).__name__
-        # New connections during the drain, for up to POLL_S (the drain lasts ~1.5 s).
+        # New connections during the drain, back to back until it is over.
         with httpx.Client(base_url=server.base_url, timeout=10.0) as fresh:
-            while time.monotonic() - sent < POLL_S and any(t.is_alive() for t in threads):
+            for _ in range(MAX_POLLS):
+                if not in_flight():
+                    break
                 at = time.monotonic() - sent
                 try:
-                    record.ready_statuses.append((at, fresh.get("/readyz").status_code))
+                    status = fresh.get("/readyz").status_code
+                    record.ready_statuses.append((at, status, in_flight()))
                     response = fresh.post(INFER, json=json_observation(1))
-                    record.infer_outcomes.append((at, response.status_code, response.json()))
+                    record.infer_outcomes.append(
+                        (at, response.status_code, response.json(), in_flight())
+                    )
                 except httpx.TransportError as exc:  # the listener is closed
-                    record.infer_outcomes.append((at, 0, {"transport": type(exc).__name__}))
+                    record.infer_outcomes.append(
+                        (at, 0, {"transport": type(exc).__name__}, in_flight())
+                    )
                     break
-                time.sleep(0.05)
         for thread in threads:
             thread.join(timeout=GRACE_S)
-        assert not any(t.is_alive() for t in threads), "an in-flight request hung"
+        assert not in_flight(), "an in-flight request hung"
 
     try:
         record.returncode = server.wait(timeout_s=GRACE_S + 5)
@@ -140,26 +166,26 @@ def test_process_exits_0_within_the_grace_period(drain: Drain) -> None:
 
 
 def test_no_new_request_is_served_after_sigterm(drain: Drain) -> None:
-    # New work is refused: 503 or, once the listener closed, a refused connection. Only a
-    # request sent before the server noticed the signal (the very first poll) may be served.
+    # New work is refused: 503 or, once the listener closed, a refused connection. Every
+    # request here was sent after the server logged that it had noticed the signal.
     assert drain.infer_outcomes, "no request was sent after SIGTERM"
-    for _, status, body in drain.infer_outcomes[1:]:
+    for _, status, body, _ in drain.infer_outcomes:
         assert status in (0, 503), (status, body)
         if status == 503:
             assert body["error"]["code"] == "UNAVAILABLE"
-    assert all(status != 200 for _, status in drain.ready_statuses[1:]), drain.ready_statuses
+    assert all(status != 200 for _, status, _ in drain.ready_statuses), drain.ready_statuses
     assert drain.idle_websocket != "answered"
     assert "UNAVAILABLE" in drain.idle_websocket or "ConnectionClosed" in drain.idle_websocket
 
 
 def test_listener_answers_503_unavailable_for_the_whole_drain(drain: Drain) -> None:
-    # The in-flight requests need ~1.5 s more; LATE_S after SIGTERM the server still drains
-    # them, so a new connection must get readiness 503 and a 503 UNAVAILABLE answer.
-    late_ready = [status for at, status in drain.ready_statuses if at >= LATE_S]
-    assert late_ready and set(late_ready) == {503}, drain.ready_statuses
-    late = [(status, body) for at, status, body in drain.infer_outcomes if at >= LATE_S]
-    assert late, drain.infer_outcomes
-    for status, body in late:
+    # While a request is still in flight the listener stays open: a new connection gets
+    # readiness 503 and a 503 UNAVAILABLE answer, never a refused connection.
+    ready = [status for _, status, draining in drain.ready_statuses if draining]
+    assert len(ready) >= MIN_DRAIN_POLLS and set(ready) == {503}, drain.ready_statuses
+    during = [(status, body) for _, status, body, draining in drain.infer_outcomes if draining]
+    assert len(during) >= MIN_DRAIN_POLLS, drain.infer_outcomes
+    for status, body in during:
         assert status == 503, (status, body)
         assert body["error"]["code"] == "UNAVAILABLE"
 

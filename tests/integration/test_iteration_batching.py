@@ -1,11 +1,13 @@
 """Iteration-level batching: a short request joins a long one mid-optimisation and leaves first.
 
 The long request runs with tolerance 0 (never converges, so it uses all its steps). At the
-brief's 128 steps the tiny model finishes in ~17 ms, too short a window to send the second
-request "after the first started" reliably, so both servers take a ``--max-steps-limit`` of
-``LONG_STEPS`` and the long request runs that many steps (~0.5 s). In ``--batching iteration``
-the short one (1 step) joins at the next step and returns at once; in ``--batching batch`` it
-has to wait for the whole long batch.
+brief's 128 steps the tiny model finishes in a few milliseconds, too short a window to send the
+second request "after the first started" reliably, so both servers take a
+``--max-steps-limit`` of ``LONG_STEPS`` and the long request runs that many steps. The short
+request is sent once ``/metrics`` shows the worker computing the long one (not after a fixed
+head start), and the test checks the long one was still running then. In ``--batching
+iteration`` the short one (1 step) joins at the next step and returns at once; in ``--batching
+batch`` it has to wait for the whole long batch.
 """
 
 from __future__ import annotations
@@ -28,7 +30,6 @@ from .support import (
 )
 
 INFER = f"/v1/models/{MODEL}/infer"
-HEAD_START_S = 0.15  # the long request is surely computing by then
 
 
 @dataclass
@@ -61,15 +62,16 @@ def long_then_short(server: ServerProcess) -> tuple[Timed, Timed]:
         # Warm both connections so neither pays a connect inside the measured window.
         assert c1.get("/healthz").status_code == 200
         assert c2.get("/healthz").status_code == 200
+        before = server.wait_idle(MODEL)
         thread = threading.Thread(target=_post, args=(c1, long_request(), long), daemon=True)
         thread.start()
-        time.sleep(HEAD_START_S)
-        assert thread.is_alive(), "the long request finished before the short one was sent"
+        server.wait_computing(before, MODEL)
         _post(c2, json_observation(1, max_steps=1, seed=2), short)
         thread.join(timeout=60)
     assert not thread.is_alive()
     assert (long.status, short.status) == (200, 200)
     assert (long.nfe, short.nfe) == (LONG_STEPS, 1)
+    assert short.sent < long.done, "the long request was answered before the short one was sent"
     return long, short
 
 
@@ -87,7 +89,7 @@ def test_short_request_overtakes_a_long_one_with_iteration_batching(
     servers: dict[str, ServerProcess],
 ) -> None:
     long, short = long_then_short(servers["iteration"])
-    assert short.sent > long.sent + HEAD_START_S * 0.9
+    assert short.sent > long.sent
     assert short.done < long.done, "the short request waited for the long one"
     assert short.queue_s < 0.1 * (long.done - short.sent)
     assert short.latency < 0.5 * (long.done - short.sent), (short.latency, long.latency)

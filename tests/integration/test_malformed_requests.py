@@ -1,7 +1,8 @@
 """Malformed requests get the exact status, name the offending key, and disturb no one else.
 
 A good client (its own thread, its own WebSocket connection) keeps planning on the same server
-during the whole table; the last test checks it was answered every time and still is.
+during the whole table: every test gives it a few turns, which it plans while the test sends
+its malformed requests; the last test checks it was answered every time and still is.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from server_harness import wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -38,18 +40,25 @@ INFER = f"/v1/models/{MODEL}/infer"
 JSON = "application/json"
 MSGPACK = "application/msgpack"
 SMALL_LIMIT = 2048  # --max-request-bytes of the second server
+TURNS_PER_TEST = 3  # requests the good client sends during each test
 
 
 @dataclass
 class Background:
-    """A good openpi client planning in a loop until stopped (bounded in count and time)."""
+    """A good openpi client that plans once per turn it is given, until stopped (bounded in
+    count and time)."""
 
     server: ServerProcess
+    given: int = 0
     answered: int = 0
     failures: list[str] = field(default_factory=list)
-    last_answer: float = 0.0
     stop: threading.Event = field(default_factory=threading.Event)
+    turns: threading.Semaphore = field(default_factory=lambda: threading.Semaphore(0))
     thread: threading.Thread | None = None
+
+    def give(self, turns: int) -> None:
+        self.given += turns
+        self.turns.release(turns)
 
     def run(self) -> None:
         deadline = time.monotonic() + 120
@@ -58,11 +67,11 @@ class Background:
                 for i in range(100_000):
                     if self.stop.is_set() or time.monotonic() > deadline:
                         return
+                    if not self.turns.acquire(timeout=1.0):
+                        continue  # no turn yet: look at `stop` again
                     response = policy.infer(observation(i, seed=i))
                     assert_actions(response["actions"])
                     self.answered += 1
-                    self.last_answer = time.monotonic()
-                    time.sleep(0.005)
         except Exception as exc:
             self.failures.append(repr(exc))
 
@@ -87,6 +96,11 @@ def background(server: ServerProcess) -> Iterator[Background]:
     finally:
         good.stop.set()
         good.thread.join(timeout=10)
+
+
+@pytest.fixture(autouse=True)
+def _good_client_turns(background: Background) -> None:
+    background.give(TURNS_PER_TEST)  # planned while this test runs
 
 
 @pytest.fixture(scope="module")
@@ -365,14 +379,12 @@ def test_openpi_client_raises_runtime_error_naming_the_key(
 
 def test_zz_good_client_was_served_throughout(background: Background) -> None:
     assert background.thread is not None
-    mark = background.answered
-    # Still being answered after the whole table.
-    deadline = time.monotonic() + 10
-    while (
-        background.answered < mark + 5 and time.monotonic() < deadline and not (background.failures)
-    ):
-        time.sleep(0.01)
+    background.give(5)  # and still answered after the whole table
+    wait_for(
+        lambda: background.answered >= background.given or background.failures,
+        30,
+        "the good client to be answered on every turn",
+    )
     assert not background.failures, background.failures
     assert background.thread.is_alive()
-    assert background.answered >= mark + 5
-    assert background.answered >= 20, background.answered
+    assert background.answered == background.given >= 20, (background.answered, background.given)

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from geco import cli
 from geco.checkpoint import load_config, load_state_dict
 from geco.cli import main
 from geco.data import EpisodeDataset
@@ -20,6 +21,10 @@ from geco.training import STATE_DIR
 
 ROOT = Path(__file__).resolve().parents[2]
 SUBCOMMANDS = ["train", "finetune", "calibrate", "infer", "toy-data"]
+#: The server's console script, installed beside this interpreter (``pip install -e .``).
+GECO_SERVE = Path(sys.executable).with_name("geco-serve")
+#: Flags of the server that its help must list, under either name.
+SERVER_FLAGS = ["--model-repository", "--http-port", "--grpc-port", "--device", "--batching"]
 
 #: A model and a run small enough to take well under a second.
 TINY = [
@@ -48,12 +53,16 @@ def _train(data: Path, output: Path, *extra: str) -> int:
 
 @pytest.fixture(scope="module")
 def help_runs() -> dict[str, subprocess.CompletedProcess[str]]:
-    """``python -m geco.cli [SUB] --help`` for the top level and each subcommand, started
-    together (each process pays the torch import once; in parallel they cost about one)."""
-    commands = {"": [], **{sub: [sub] for sub in SUBCOMMANDS}}
+    """``python -m geco.cli [SUB] --help`` for the top level, each subcommand and ``serve``, and
+    ``geco-serve --help``, started together (each process pays the torch import once; in
+    parallel they cost about one)."""
+    geco = [sys.executable, "-m", "geco.cli"]
+    commands = {"": geco, **{sub: [*geco, sub] for sub in [*SUBCOMMANDS, "serve"]}}
+    if GECO_SERVE.is_file():
+        commands["geco-serve"] = [str(GECO_SERVE)]
     procs = {
         name: subprocess.Popen(
-            [sys.executable, "-m", "geco.cli", *args, "--help"],
+            [*args, "--help"],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -83,6 +92,60 @@ def test_subcommand_help(sub: str, help_runs: dict[str, subprocess.CompletedProc
     assert run.returncode == 0, run.stderr
     assert run.stdout.startswith(f"usage: geco {sub}")
     assert run.stderr == ""
+
+
+def test_serve_help_is_the_servers(
+    help_runs: dict[str, subprocess.CompletedProcess[str]],
+) -> None:
+    """``geco serve`` is an alias of the server's ``geco-serve``: the same help, flags and all."""
+    if "geco-serve" not in help_runs:
+        pytest.skip(f"no {GECO_SERVE} (the project is not installed in this environment)")
+    alias, script = help_runs["serve"], help_runs["geco-serve"]
+    for run in (alias, script):
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.startswith("usage: geco-serve"), run.stdout[:200]
+        for flag in SERVER_FLAGS:
+            assert flag in run.stdout
+    assert alias.stdout == script.stdout
+    assert "serve" in help_runs[""].stdout and "geco-serve" in help_runs[""].stdout
+
+
+class _EntryPoint:
+    def __init__(self, target: object) -> None:
+        self.target = target
+
+    def load(self) -> object:
+        return self.target
+
+
+def test_serve_passes_the_arguments_and_the_exit_code_through(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[list[str]] = []
+
+    def server_main(argv: list[str]) -> int:
+        calls.append(argv)
+        return 3
+
+    def entry_points(**select: str) -> list[_EntryPoint]:
+        assert select == {"group": "console_scripts", "name": "geco-serve"}
+        return [_EntryPoint(server_main)]
+
+    monkeypatch.setattr(cli, "entry_points", entry_points)
+    assert main(["serve", "--model-repository", "m", "--http-port", "0"]) == 3
+    assert calls == [["--model-repository", "m", "--http-port", "0"]]
+    # The server's own console script returns None for success (sys.exit semantics).
+    monkeypatch.setattr(cli, "entry_points", lambda **_: [_EntryPoint(lambda argv: None)])
+    assert main(["serve"]) == 0
+
+
+def test_serve_without_the_server_installed(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setattr(cli, "entry_points", lambda **_: [])
+    assert main(["serve", "--help"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("geco serve: error: ") and "geco-serve" in err and "install" in err
 
 
 def test_missing_required_argument_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:

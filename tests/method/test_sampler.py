@@ -93,8 +93,9 @@ def test_rows_joining_mid_optimisation_match_running_alone():
     opt.join([0], x0[:1], cond[:1], [30], [0.4])
     finished = opt.step() + opt.step()
     opt.join([1, 2], x0[1:], cond[1:], [30, 30], [0.4, 0.4])
-    while opt.active:
+    for _ in range(30):  # K_max: every row is done by then
         finished += opt.step()
+    assert not opt.active
     joined = sorted(finished, key=lambda r: r.row_id)
     for a, b in zip(alone, joined, strict=True):
         assert a.nfe == b.nfe

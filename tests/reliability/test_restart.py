@@ -14,6 +14,7 @@ from pathlib import Path
 
 import grpc
 import httpx
+import pytest
 import websockets.exceptions
 from server_harness import ROOT, ServerFactory, ServerProcess, server_env
 
@@ -88,6 +89,7 @@ def _corrupt_repository(tmp_path: Path, good: Path) -> Path:
     return repo
 
 
+@pytest.mark.slow  # starts the server process itself
 def test_corrupted_checkpoint_stops_the_start_naming_it(
     toy_repository: Path, tmp_path: Path
 ) -> None:
@@ -118,6 +120,7 @@ def test_skip_bad_models_serves_the_rest_and_reports_it(
     assert "skipping model broken" in server.log()
 
 
+@pytest.mark.slow  # the soak benchmark starts its own server and clients
 def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> None:
     """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost."""
     out = tmp_path / "soak"
@@ -128,8 +131,8 @@ def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> Non
     ]  # fmt: skip
     started = time.monotonic()
     done = subprocess.run(
-        command, cwd=ROOT, env=server_env(), capture_output=True, text=True, timeout=240
-    )
+        command, cwd=ROOT, env=server_env(), capture_output=True, text=True, timeout=150
+    )  # within pytest's 180 s (it must take under 120 s anyway)
     report = json.loads((out / "soak.json").read_text())
     assert done.returncode == 0, (done.stdout[-3000:], report["failed"])
     soak, burst = report["phases"]["soak"], report["phases"]["overload"]

@@ -67,10 +67,12 @@ def raw_ws_handshake(server: ServerProcess) -> socket.socket:
         ).encode()
     )
     head = b""
-    while b"\r\n\r\n" not in head:
+    for _ in range(64):  # a handshake answer is far shorter than 64 reads of 4 KiB
         chunk = sock.recv(4096)
         assert chunk, "closed during the handshake"
         head += chunk
+        if b"\r\n\r\n" in head:
+            break
     assert head.startswith(b"HTTP/1.1 101"), head[:100]
     return sock
 

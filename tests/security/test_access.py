@@ -8,7 +8,6 @@ client) and ``tests/server/grpc/test_grpc_ops.py`` (gRPC and OIP REST over TLS w
 from __future__ import annotations
 
 import ssl
-import time
 from collections.abc import Iterator
 from typing import Any
 

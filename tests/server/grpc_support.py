@@ -23,6 +23,7 @@ from server_harness import (  # noqa: F401  (re-exported: the gRPC tests import 
     make_certificate,
     metric_value,
     server_env,
+    wait_for,
 )
 
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state

@@ -57,7 +57,8 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float) -> Path:
     if path.suffix.lower() == ".mp4":
         import imageio.v2 as imageio
 
-        with imageio.get_writer(path, fps=fps, macro_block_size=1) as writer:
+        writer = imageio.get_writer(path, fps=fps, macro_block_size=1)
+        with writer:  # typed as the Writer it is (``__enter__`` is typed as its base class)
             for frame in frames:
                 writer.append_data(frame)
         return path

@@ -64,6 +64,7 @@ def test_layouts_are_fresh_per_episode(reach_demos: Path) -> None:
     assert dataset.meta.prompts == (PROMPTS["reach-v3"],)
 
 
+@pytest.mark.slow  # a pool of worker processes
 def test_collection_is_the_same_for_any_worker_count(tmp_path: Path) -> None:
     one = collect(["reach-v3", "push-v3"], 2, tmp_path / "a", workers=1, progress=False)
     two = collect(["reach-v3", "push-v3"], 2, tmp_path / "b", workers=2, progress=False)

@@ -111,6 +111,7 @@ def test_evaluation_is_deterministic_under_a_seed(checkpoints: dict[str, Path]) 
     assert max(n for r in ra for n in r.nfe) <= 6
 
 
+@pytest.mark.slow  # a pool of worker processes
 def test_two_processes_match_each_other(checkpoints: dict[str, Path]) -> None:
     spec = PlannerSpec(str(checkpoints["rf"]))
     settings = EvalSettings(**{**SMALL.__dict__, "workers": 2, "max_steps": 3})

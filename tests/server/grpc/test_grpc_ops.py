@@ -24,9 +24,9 @@ from grpc_support import (
     ServerProcess,
     code_of,
     infer_request,
-    metric_value,
     oip_request,
     server_env,
+    wait_for,
 )
 from tritonclient.utils import InferenceServerException
 
@@ -35,10 +35,13 @@ from geco_client.proto.inference import grpc_inference_pb2 as oip_pb
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
+#: The request that holds the drain open must still be computing after the drain's checks
+#: (a few calls): twice the long request, a margin for a loaded machine.
+DRAIN_HOLD_STEPS = 2 * LONG_STEPS
 
 
-def _long(request_id: str = "long") -> pb.InferRequest:
-    return infer_request(0, request_id=request_id, max_steps=LONG_STEPS, tolerance=0.0, seed=1)
+def _long(request_id: str = "long", steps: int = LONG_STEPS) -> pb.InferRequest:
+    return infer_request(0, request_id=request_id, max_steps=steps, tolerance=0.0, seed=1)
 
 
 def test_health_check_serving(server: ServerProcess) -> None:
@@ -66,42 +69,35 @@ def test_reflection_lists_the_services(server: ServerProcess) -> None:
     assert answer.file_descriptor_response.file_descriptor_proto
 
 
-def _occupy(stub, name: str = "long"):
-    """A long request on the worker (the limits server computes one at a time)."""
-    busy = stub.Infer.future(_long(name), timeout=60)
-    time.sleep(0.05)  # let it reach the worker
+def _occupy(server: ServerProcess, stub, name: str = "long", steps: int = LONG_STEPS):
+    """A long request on the worker (the limits server computes one at a time), seen computing."""
+    before = server.progress(MODEL)
+    busy = stub.Infer.future(_long(name, steps), timeout=60)
+    server.wait_computing(before, MODEL)
     return busy
 
 
-def _queue_empty(server: ServerProcess) -> None:
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline:
-        if metric_value(server.metrics_text(), "geco_queue_depth", model=MODEL) == 0:
-            return
-        time.sleep(0.02)
-    raise AssertionError("the queue did not empty")
-
-
 def _deadlines(server: ServerProcess, transport: str) -> float:
-    return metric_value(
-        server.metrics_text(), "geco_requests_total", transport=transport, outcome="deadline"
+    # No such series before the server's first deadline: none yet.
+    return server.metric(
+        "geco_requests_total", transport=transport, outcome="deadline", default=0.0
     )
 
 
 def test_deadline_exceeded_while_the_worker_is_busy(limits_server: ServerProcess) -> None:
     stub, oip = limits_server.policy_stub(), limits_server.oip_stub()
-    _queue_empty(limits_server)
+    limits_server.wait_idle(MODEL)
     before = _deadlines(limits_server, "grpc"), _deadlines(limits_server, "oip_grpc")
     # The server's own verdict: the timeout_s parameter passes while the request is queued,
     # long before the call's deadline, and the server answers DEADLINE_EXCEEDED itself.
-    busy = _occupy(stub)
+    busy = _occupy(limits_server, stub)
     with pytest.raises(grpc.RpcError) as info:
         stub.Infer(infer_request(1, timeout_s=0.05), timeout=30)
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
     assert "deadline" in info.value.details().lower()
     assert busy.result().nfe == LONG_STEPS
     # The Open Inference Protocol's timeout parameter (microseconds) does the same.
-    busy = _occupy(stub)
+    busy = _occupy(limits_server, stub)
     with pytest.raises(grpc.RpcError) as info:
         oip.ModelInfer(oip_request(1, timeout=50_000), timeout=30)
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
@@ -109,7 +105,7 @@ def test_deadline_exceeded_while_the_worker_is_busy(limits_server: ServerProcess
     assert _deadlines(limits_server, "grpc") >= before[0] + 1
     assert _deadlines(limits_server, "oip_grpc") >= before[1] + 1
     # The call's own short deadline: DEADLINE_EXCEEDED on time, the worker still busy.
-    busy = _occupy(stub)
+    busy = _occupy(limits_server, stub)
     started = time.monotonic()
     assert code_of(lambda: stub.Infer(infer_request(1), timeout=0.1)) == (
         grpc.StatusCode.DEADLINE_EXCEEDED
@@ -121,7 +117,7 @@ def test_deadline_exceeded_while_the_worker_is_busy(limits_server: ServerProcess
 
 def test_resource_exhausted_on_a_full_queue(limits_server: ServerProcess) -> None:
     stub = limits_server.policy_stub()
-    _queue_empty(limits_server)
+    limits_server.wait_idle(MODEL)
     started = time.monotonic()
     calls = [stub.Infer.future(_long(f"long-{i}"), timeout=60) for i in range(4)]
     codes = []
@@ -186,7 +182,7 @@ def test_api_key_over_tls(secure_server: ServerProcess) -> None:
 
 
 def test_drain_health_not_serving_streams_end_unavailable(server_factory: ServerFactory) -> None:
-    srv = server_factory("--batching", "none", "--max-steps-limit", str(LONG_STEPS))
+    srv = server_factory("--batching", "none", "--max-steps-limit", str(DRAIN_HOLD_STEPS))
     stub = srv.policy_stub()
     health = health_pb2_grpc.HealthStub(srv.channel())
     assert health.Check(health_pb2.HealthCheckRequest(), timeout=5).status == SERVING
@@ -199,23 +195,20 @@ def test_drain_health_not_serving_streams_end_unavailable(server_factory: Server
     stream = stub.StreamInfer(episode(), timeout=30)
     try:
         assert next(stream).id == "first"
-        busy = stub.Infer.future(_long(), timeout=60)  # holds the drain open for ~0.5 s
-        time.sleep(0.05)
+        busy = _occupy(srv, stub, steps=DRAIN_HOLD_STEPS)  # holds the drain open
         srv.signal(signal.SIGTERM)
-        status = None
-        deadline = time.monotonic() + 5
-        while time.monotonic() < deadline:
-            status = health.Check(health_pb2.HealthCheckRequest(), timeout=2).status
-            if status == NOT_SERVING:
-                break
-            time.sleep(0.01)
-        assert status == NOT_SERVING
+        wait_for(
+            lambda: health.Check(health_pb2.HealthCheckRequest(), timeout=2).status == NOT_SERVING,
+            5,
+            "gRPC health NOT_SERVING after SIGTERM",
+        )
         assert code_of(lambda: stub.Infer(infer_request(1), timeout=5)) == (
             grpc.StatusCode.UNAVAILABLE
         )
         # the idle stream is ended at once, telling the robot to reconnect elsewhere
         assert code_of(lambda: next(stream)) == grpc.StatusCode.UNAVAILABLE
-        assert busy.result().nfe == LONG_STEPS  # the in-flight request finished
+        assert not busy.done(), "the drain was over before its checks ran"
+        assert busy.result().nfe == DRAIN_HOLD_STEPS  # the in-flight request finished
     finally:
         release.set()
     assert srv.process.wait(timeout=20) == 0
@@ -238,6 +231,7 @@ def test_tritonclient_http_over_tls_with_the_api_key(secure_server: ServerProces
         client.close()
 
 
+@pytest.mark.slow  # starts the server process itself
 def test_tls_needs_both_files(toy_repository: Path, tls_files: tuple[Path, Path]) -> None:
     args = [sys.executable, "-m", "geco_server.main", "--model-repository", str(toy_repository)]
     done = subprocess.run(

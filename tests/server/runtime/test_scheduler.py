@@ -5,11 +5,14 @@ import time
 
 import numpy as np
 import pytest
+from waiting import async_wait_for
 
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco.toy import STATE_KEY, label_state
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, Unavailable
 from geco_server.runtime.scheduler import Job, Scheduler, SchedulerObserver
+
+WAIT_S = 10.0
 
 
 class Recorder(SchedulerObserver):
@@ -74,8 +77,7 @@ def test_a_short_request_joins_a_running_batch_and_leaves_first(policy):
         try:
             long_job = _job(policy, loop, max_steps=1000, tolerance=0.0)
             long_task = asyncio.ensure_future(scheduler.submit(long_job))
-            while not long_job.started:
-                await asyncio.sleep(0.001)
+            await async_wait_for(lambda: long_job.started, WAIT_S, "the long job to start")
             short = await scheduler.submit(_job(policy, loop, max_steps=1, seed=5))
             still_running = not long_task.done()
             await long_task
@@ -124,12 +126,12 @@ def test_request_past_its_deadline_is_dropped_before_compute(policy):
         scheduler = Scheduler(policy, "toy", max_batch_size=1, mode="none", observer=recorder)
         scheduler.start()
         try:
-            blocker = asyncio.ensure_future(
-                scheduler.submit(_job(policy, loop, max_steps=1000, tolerance=0.0))
-            )
-            await asyncio.sleep(0.005)
+            blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
+            blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
+            await async_wait_for(lambda: blocker_job.started, WAIT_S, "the blocker to start")
             with pytest.raises(DeadlineExceeded, match="deadline"):
                 await scheduler.submit(_job(policy, loop, timeout=0.001))
+            assert not blocker.done()  # it expired in the queue, behind the blocker
             await blocker
             return recorder.results
         finally:
@@ -143,10 +145,14 @@ def test_stop_finishes_in_flight_work_then_refuses(policy):
         loop = asyncio.get_running_loop()
         scheduler = Scheduler(policy, "toy")
         scheduler.start()
-        tasks = [
-            asyncio.ensure_future(scheduler.submit(_job(policy, loop, seed=i))) for i in range(4)
-        ]
-        await asyncio.sleep(0)
+        jobs = [_job(policy, loop, seed=i) for i in range(4)]
+        tasks = [asyncio.ensure_future(scheduler.submit(job)) for job in jobs]
+        # Every job submitted: each waits in the queue or the worker has taken it.
+        await async_wait_for(
+            lambda: scheduler.queued + sum(bool(job.started) for job in jobs) == len(jobs),
+            WAIT_S,
+            "all four jobs to be submitted",
+        )
         await asyncio.to_thread(scheduler.stop)
         results = await asyncio.gather(*tasks)
         with pytest.raises(Unavailable):
@@ -164,8 +170,7 @@ def test_a_queued_request_fails_at_its_deadline_not_when_reached(policy):
         try:
             blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
             blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
-            while not blocker_job.started:
-                await asyncio.sleep(0.001)
+            await async_wait_for(lambda: blocker_job.started, WAIT_S, "the blocker to start")
             started = time.perf_counter()
             with pytest.raises(DeadlineExceeded):
                 await scheduler.submit(_job(policy, loop, timeout=0.02))
@@ -188,14 +193,12 @@ def test_a_cancelled_request_frees_its_queue_slot(policy):
         try:
             blocker_job = _job(policy, loop, max_steps=8000, tolerance=0.0)
             blocker = asyncio.ensure_future(scheduler.submit(blocker_job))
-            while not blocker_job.started:
-                await asyncio.sleep(0.001)
+            await async_wait_for(lambda: blocker_job.started, WAIT_S, "the blocker to start")
             waiting = asyncio.ensure_future(scheduler.submit(_job(policy, loop)))
-            await asyncio.sleep(0.01)
-            assert scheduler.queued == 1
+            await async_wait_for(lambda: scheduler.queued == 1, WAIT_S, "one job queued")
             waiting.cancel()
-            await asyncio.sleep(0.01)
-            assert scheduler.queued == 0
+            await async_wait_for(lambda: scheduler.queued == 0, WAIT_S, "the queue to empty")
+            assert not blocker.done()  # the slot was freed by the cancel, not by the worker
             queued_again = asyncio.ensure_future(scheduler.submit(_job(policy, loop, seed=1)))
             await blocker
             return await queued_again

@@ -82,8 +82,9 @@ def test_finish_rows_equals_finish_row_by_row(policy: GeCOPolicy) -> None:
         opt = policy.optimization()
         opt.join(range(3), x0, cond, [3, 3, 3], [0.0, 0.0, 0.0])
         rows = []
-        while opt.active:
+        for _ in range(3):  # the budget: every row is done after its 3 steps
             rows += opt.step()
+        assert not opt.active
         together = policy.finish_rows(rows, seeds)
         alone_outputs = [policy.finish(row, seed) for row, seed in zip(rows, seeds, strict=True)]
     assert len(rows) == 3
