@@ -138,6 +138,10 @@ def _set_parameter(params: pb.InferParameters, key: str, value: Any) -> None:
             params.seed = int(value)
         elif key == "return_trace":
             params.return_trace = bool(value)
+        elif key == "prev_actions":
+            params.prev_actions.CopyFrom(_tensor(key, np.asarray(value, dtype=np.float32)))
+        elif key == "inference_delay":
+            params.inference_delay = int(value)
         else:
             params.timeout_s = float(value)
     except (TypeError, ValueError) as exc:  # protobuf range errors are ValueError
@@ -161,6 +165,7 @@ def _reply(reply: pb.InferResponse) -> dict[str, Any]:
         "ood_score": reply.ood_score,
         "ood": reply.ood,
         "converged": reply.converged,
+        "warm_started": reply.warm_started,
         "model": reply.model,
         "version": reply.version,
         "seed": reply.seed,

@@ -15,7 +15,15 @@ from geco_client.errors import ServerError, ServerUnavailable
 T = TypeVar("T")
 
 #: Per-request parameters the server takes besides the observation keys.
-PARAMETER_KEYS = ("max_steps", "tolerance", "seed", "return_trace", "timeout")
+PARAMETER_KEYS = (
+    "max_steps",
+    "tolerance",
+    "seed",
+    "return_trace",
+    "timeout",
+    "prev_actions",
+    "inference_delay",
+)
 
 
 class Dropped(ServerUnavailable):
@@ -97,6 +105,8 @@ def normalize_reply(raw: Mapping[str, Any]) -> dict[str, Any]:
         "ood_score": float(raw["ood_score"]),
         "ood": bool(raw["ood"]),
         "converged": bool(raw["converged"]),
+        # A server from before warm starts does not send it: no call of its was warm.
+        "warm_started": bool(raw.get("warm_started", False)),
         "model": str(raw["model"]),
         "version": str(raw["version"]),
         "seed": int(raw["seed"]),

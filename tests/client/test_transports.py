@@ -17,6 +17,7 @@ REPLY_TYPES = {
     "ood_score": float,
     "ood": bool,
     "converged": bool,
+    "warm_started": bool,
     "model": str,
     "version": str,
     "seed": int,

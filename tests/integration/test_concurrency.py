@@ -94,7 +94,8 @@ def test_sixteen_websocket_clients_are_served_batched_and_counted(
     text = server.metrics_text()
     ok_websocket = CLIENTS * REQUESTS
     labels = {"model": MODEL}
-    assert value(text, "geco_nfe_count", **labels) == ok_websocket + references
+    cold = {**labels, "start": "cold"}  # no request here sends prev_actions
+    assert value(text, "geco_nfe_count", **cold) == ok_websocket + references
     assert (
         value(text, "geco_requests_total", model=MODEL, transport="websocket", outcome="ok")
         == ok_websocket
@@ -104,7 +105,7 @@ def test_sixteen_websocket_clients_are_served_batched_and_counted(
         == references
     )
     nfe_sum = sum(r["nfe"] for got in answers.values() for r in got)
-    assert value(text, "geco_nfe_sum", **labels) >= nfe_sum
+    assert value(text, "geco_nfe_sum", **cold) >= nfe_sum
     # Batching happened: some scheduler steps computed more than one row.
     steps = value(text, "geco_batch_size_count", **labels)
     single = value(text, "geco_batch_size_bucket", model=MODEL, le="1.0")

@@ -9,6 +9,7 @@ for noise seed ``s * 1024 + j``, as ``geco eval`` does, so a run is reproducible
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from geco_client.broker import ActionChunkBroker
+from geco_client.policy import BasePolicy
 from geco_client.sim.envs import TaskEnv, observation
 from geco_client.watchdog import OODStop, OODWatchdog
 
@@ -52,6 +54,31 @@ class LoopSettings:
     render_every: int = 0  # keep a frame every this many steps (0: none)
     width: int = 320
     height: int = 240
+    # Seconds per control step in wall-clock time (0: as fast as the simulator runs). A robot
+    # runs at its control rate whatever the server does: with a period, a slow call costs
+    # control steps, which is what real-time chunking is for.
+    control_period_s: float = 0.0
+
+
+class SlowedPolicy(BasePolicy):
+    """A remote policy whose every call takes ``latency_s`` longer: a slow network, simulated."""
+
+    def __init__(self, policy: BasePolicy, latency_s: float) -> None:
+        self.policy, self.latency_s = policy, latency_s
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        reply = self.policy.infer(obs)
+        time.sleep(self.latency_s)  # the simulated link: the reply is late by this much
+        return reply
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def get_server_metadata(self) -> dict[str, Any]:
+        return self.policy.get_server_metadata()
+
+    def close(self) -> None:
+        self.policy.close()
 
 
 def run_episode(
@@ -71,7 +98,11 @@ def run_episode(
     state = env.reset(seed)
     replan = broker.replan_steps
     lead = broker.prefetch_lead if broker.prefetch else 0
+    tick = time.perf_counter()
     for step in range(settings.episode_steps):
+        if settings.control_period_s:  # hold the control rate, as a robot's controller does
+            tick += settings.control_period_s
+            time.sleep(max(0.0, tick - time.perf_counter()))
         call = (step + lead) // replan  # the planning call this step's observation may start
         request: dict[str, Any] = {
             **observation(state, env.task),

@@ -26,10 +26,18 @@ from geco_client.broker import ActionChunkBroker
 from geco_client.errors import ClientError
 from geco_client.remote import connect
 from geco_client.sim.envs import EVAL_SEED_BASE, SimulatorUnavailable, resolve_tasks
-from geco_client.sim.loop import CallRecord, EpisodeReport, LoopSettings, run_episode
+from geco_client.sim.loop import (
+    CallRecord,
+    EpisodeReport,
+    LoopSettings,
+    SlowedPolicy,
+    run_episode,
+)
 from geco_client.watchdog import OODWatchdog
 
 DEFAULT_TASKS = "drawer-close,button-press-topdown"
+#: Meta-World's control rate: 5 physics steps of 2.5 ms per action (``env.dt`` = 12.5 ms).
+CONTROL_HZ = 80.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,6 +55,24 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--connect-timeout", type=float, default=30.0, help="retry window")
     parser.add_argument("--replan-steps", type=int, default=None, help="default: the model's")
     parser.add_argument("--prefetch", action="store_true", help="plan the next chunk ahead")
+    parser.add_argument(
+        "--warm-start", action="store_true", help="send the unexecuted actions as prev_actions"
+    )
+    parser.add_argument(
+        "--real-time",
+        action="store_true",
+        help="real-time chunking: plan ahead by the measured delay, committing those actions",
+    )
+    parser.add_argument(
+        "--latency-ms", type=float, default=0.0, help="extra simulated latency per call"
+    )
+    parser.add_argument(
+        "--control-hz",
+        type=float,
+        default=None,
+        help=f"control rate in wall-clock time (default: as fast as possible; "
+        f"{CONTROL_HZ:g}, Meta-World's, with --real-time or --latency-ms)",
+    )
     parser.add_argument("--stop-on-ood", action="store_true", help="end at the first OOD call")
     parser.add_argument("--ood-threshold", type=float, default=None, help="client-side τ_ood")
     parser.add_argument("--render", type=Path, default=None, help="write a .gif (or .mp4)")
@@ -105,7 +131,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
         check_target(args.render)
         os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen; must precede importing mujoco
+    if args.latency_ms < 0:
+        raise ValueError(f"--latency-ms must be >= 0, got {args.latency_ms}")
+    hz = args.control_hz
+    if hz is None:
+        hz = CONTROL_HZ if (args.real_time or args.latency_ms) else 0.0
+    if hz < 0:
+        raise ValueError(f"--control-hz must be >= 0, got {hz}")
     settings = LoopSettings(
+        control_period_s=1.0 / hz if hz else 0.0,
         episode_steps=args.episode_steps,
         stop_on_ood=args.stop_on_ood,
         render_every=args.render_every if args.render else 0,
@@ -117,8 +151,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     remote = connect(
         args.url, args.api_key, args.timeout, model=args.model, connect_timeout=args.connect_timeout
     )
-    watchdog = OODWatchdog(remote, args.ood_threshold)
-    broker = ActionChunkBroker(watchdog, args.replan_steps, prefetch=args.prefetch)
+    link = SlowedPolicy(remote, args.latency_ms / 1e3) if args.latency_ms else remote
+    watchdog = OODWatchdog(link, args.ood_threshold)
+    broker = ActionChunkBroker(
+        watchdog,
+        args.replan_steps,
+        prefetch=args.prefetch,
+        warm_start=args.warm_start,
+        real_time=args.real_time,
+    )
     meta = remote.get_server_metadata()
     print(
         f"connected to {remote.url}: model {meta.get('model')} v{meta.get('version')}, "

@@ -2,9 +2,11 @@
 
 A request's tensors are decoded without a copy (``np.frombuffer``) once their byte length is
 checked against ``prod(shape) * itemsize`` in Python integers, so a shape claiming billions
-of elements costs nothing; the observation, the prompt and the parameters then go to the one
-data plane, ``InferenceService.infer``, which validates them against the model. ``Infer``
-records metrics under transport ``grpc``, ``StreamInfer`` under ``grpc_stream``.
+of elements costs nothing (a message is bounded by the receive limit the served models' specs
+derive, ``codec/limits.py``, and its tensors are counted before any is decoded); the
+observation, the prompt and the parameters then go to the one data plane,
+``InferenceService.infer``, which validates them against the model. ``Infer`` records metrics
+under transport ``grpc``, ``StreamInfer`` under ``grpc_stream``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
 from geco_server.codec import tensors
 from geco_server.codec.bodies import encode_json
+from geco_server.codec.limits import check_count, served_limits
 from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
@@ -73,6 +76,12 @@ def infer_request(
     service: InferenceService, request: pb.InferRequest, remaining: float | None
 ) -> InferRequest:
     """The data plane's typed request; the call's deadline caps the ``timeout_s`` parameter."""
+    name, _ = service.model(request.model or None)
+    limits = served_limits(service).of(name)
+    # protobuf has parsed the message (within the receive limit the specs derive); count
+    # before decoding: no more tensors than the model declares.
+    size = len(request.observation)
+    check_count("the request", "observation tensors", size, limits.features, name)
     observation: dict[str, Any] = {
         key: decode_tensor(key, tensor) for key, tensor in request.observation.items()
     }
@@ -91,6 +100,10 @@ def infer_request(
         raw["seed"] = params.seed
     if params.return_trace:
         raw["return_trace"] = True
+    if params.HasField("prev_actions"):
+        raw["prev_actions"] = decode_tensor("prev_actions", params.prev_actions)
+    if params.HasField("inference_delay"):
+        raw["inference_delay"] = params.inference_delay
     if params.HasField("timeout_s"):
         # The earlier of the parameter and the call's deadline wins; the data plane checks it.
         timeout = params.timeout_s
@@ -126,6 +139,7 @@ def response_message(
         residual_norms=list(result.residual_norms or ()),
         seed=result.seed,
         timing=timing,
+        warm_started=result.warm_started,
     )
 
 

@@ -67,10 +67,13 @@ OUTPUTS = {
     "ood_score": "FP32",
     "ood": "BOOL",
     "converged": "BOOL",
+    "warm_started": "BOOL",
 }
 TRACE_OUTPUT = "residual_norms"
 #: GeCO parameters passed to the data plane as they are.
-GECO_PARAMETERS = ("max_steps", "tolerance", "seed", "return_trace")
+GECO_PARAMETERS = ("max_steps", "tolerance", "seed", "return_trace", "inference_delay")
+#: The optional warm-start input: FP32 ``[B, n, action_dim]`` (or ``[n, action_dim]``), robot units.
+PREV_ACTIONS = "prev_actions"
 #: Triton's reserved request parameters: accepted, and without effect here (``timeout`` aside).
 TRITON_PARAMETERS = (
     "sequence_id",
@@ -148,6 +151,8 @@ def check_input(
 
     Returns the input's batch size, or None for an input without the batch dimension.
     """
+    if header.name == PREV_ACTIONS:
+        return _check_prev_actions(header)
     feature = features.get(header.name)
     if feature is None:
         raise InvalidRequest(
@@ -171,6 +176,22 @@ def check_input(
         f"input {header.name!r} has shape {list(shape)}, expected {[-1, *dims]} "
         f"(or {list(dims)} for one observation)",
         header.name,
+    )
+
+
+def _check_prev_actions(header: InputHeader) -> int | None:
+    if header.datatype != "FP32":
+        raise InvalidRequest(
+            f"input {PREV_ACTIONS!r} has datatype {header.datatype!r}, expected FP32", PREV_ACTIONS
+        )
+    if len(header.shape) == 3:
+        return header.shape[0]
+    if len(header.shape) == 2:
+        return None
+    raise InvalidRequest(
+        f"input {PREV_ACTIONS!r} has shape {list(header.shape)}, expected [-1, n, action_dim] "
+        "(or [n, action_dim] for one observation)",
+        PREV_ACTIONS,
     )
 
 
@@ -242,6 +263,7 @@ def output_arrays(results: Sequence[InferResult]) -> dict[str, np.ndarray]:
         "ood_score": np.array([r.ood_score for r in results], dtype="<f4"),
         "ood": np.array([r.ood for r in results], dtype=np.bool_),
         "converged": np.array([r.converged for r in results], dtype=np.bool_),
+        "warm_started": np.array([r.warm_started for r in results], dtype=np.bool_),
     }
     if any(r.residual_norms is not None for r in results):
         traces = [r.residual_norms or () for r in results]

@@ -12,7 +12,10 @@ from collections.abc import Mapping
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
+
 from geco.policy import GeCOPolicy
+from geco_server.oip.codec import PREV_ACTIONS
 from geco_server.runtime.dataplane import InferRequest, InferResult
 from geco_server.runtime.errors import ModelNotFound
 from geco_server.runtime.parameters import parse_parameters
@@ -29,7 +32,11 @@ def row_requests(
         row_params = parameters
         if i and parameters.seed is not None:
             row_params = replace(parameters, seed=parameters.seed + i)
-        requests.append(InferRequest(row, row_params))
+        observation = dict(row)
+        prev = observation.pop(PREV_ACTIONS, None)
+        if prev is not None:  # the warm-start input is a parameter of the data plane
+            row_params = replace(row_params, prev_actions=np.asarray(prev, dtype=np.float32))
+        requests.append(InferRequest(observation, row_params))
     return requests
 
 

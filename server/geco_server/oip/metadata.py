@@ -49,6 +49,8 @@ def model_properties(policy: GeCOPolicy) -> dict[str, str]:
         else str(cfg.ood.score_threshold),
         "prompts": "\n".join(cfg.observation.prompts),
         "residual_norms": "output only with the parameter return_trace",
+        "prev_actions": "optional FP32 input [B, n, action_dim] (robot units): warm start from "
+        "the robot's unexecuted actions; parameter inference_delay: how many execute meanwhile",
     }
 
 

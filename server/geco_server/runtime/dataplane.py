@@ -29,6 +29,10 @@ class RequestParameters:
     seed: int | None = None
     return_trace: bool = False
     timeout: float | None = None  # seconds
+    # Warm start: the robot's unexecuted actions, float32 [n, D] in robot units, and how many
+    # of them execute while this call runs (checked against the model by the service).
+    prev_actions: np.ndarray | None = None
+    inference_delay: int = 0
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,7 @@ class InferResult:
     seed: int
     timings: Timings
     residual_norms: tuple[float, ...] | None = None  # with ``return_trace`` only
+    warm_started: bool = False  # the descent started from ``prev_actions``, not noise
 
     def fields(self, prev_total_ms: float | None = None) -> dict[str, Any]:
         """The reply as a map, for the map-shaped encodings (msgpack-numpy, JSON).
@@ -81,6 +86,7 @@ class InferResult:
             "ood_score": self.ood_score,
             "ood": self.ood,
             "converged": self.converged,
+            "warm_started": self.warm_started,
             "model": self.model,
             "version": self.version,
             "seed": self.seed,

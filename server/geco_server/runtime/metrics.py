@@ -10,7 +10,8 @@ metric                               type       labels
 ``geco_request_duration_seconds``    histogram  model, transport   (end to end, every outcome)
 ``geco_queue_duration_seconds``      histogram  model              (submit → compute start)
 ``geco_compute_duration_seconds``    histogram  model              (the request's batch compute)
-``geco_nfe``                         histogram  model              (field evaluations used)
+``geco_nfe``                         histogram  model, start       (field evaluations used; start
+                                                                    ``cold`` or ``warm``)
 ``geco_ood_score``                   histogram  model
 ``geco_ood_flags_total``             counter    model              (responses with ``ood=True``)
 ``geco_budget_exhausted_total``      counter    model              (GeCO: K_max, unconverged)
@@ -122,8 +123,9 @@ class ServerMetrics:
         )
         self.nfe = Histogram(
             "geco_nfe",
-            "Field evaluations a request used before early exit or the step limit.",
-            ("model",),
+            "Field evaluations a request used before early exit or the step limit, by start kind "
+            "(cold: from noise; warm: from the robot's prev_actions).",
+            ("model", "start"),
             buckets=nfe_buckets(max_nfe),
             registry=reg,
         )
@@ -196,10 +198,11 @@ class ServerMetrics:
         queue_seconds: float,
         compute_seconds: float,
         budget_exhausted: bool = False,
+        warm: bool = False,
     ) -> None:
         """Record one computed answer: its NFE, OOD score and flag, whether it ran out of steps
         without converging (GeCO only), queue and compute time."""
-        self._child(self.nfe, model).observe(nfe)
+        self._child(self.nfe, model, "warm" if warm else "cold").observe(nfe)
         if budget_exhausted:
             self._child(self.budget_exhausted, model).inc()
         # A NaN would poison the histogram's _sum forever; the flag still counts.

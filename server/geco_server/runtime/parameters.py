@@ -2,7 +2,9 @@
 
 A request is flat, as openpi's are: the observation keys the model declares, plus optional
 parameters ``max_steps`` (K_max, 1 … the server's limit), ``tolerance`` (τ ≥ 0), ``seed``
-(0 … 2⁶³−1), ``return_trace`` (bool) and ``timeout`` (seconds > 0). Any other key is refused,
+(0 … 2⁶³−1), ``return_trace`` (bool), ``timeout`` (seconds > 0), and for a warm start
+``prev_actions`` (float32 ``[n, action_dim]``, robot units) with ``inference_delay`` (d ≥ 0;
+the model bounds both, see ``GeCOPolicy.check_warm_start``). Any other key is refused,
 naming it and listing what the model takes — a typo must not be silently ignored.
 """
 
@@ -18,7 +20,15 @@ from geco.config import ObservationSpec
 from geco_server.runtime.dataplane import InferRequest, RequestParameters
 from geco_server.runtime.errors import InvalidRequest
 
-PARAMETER_KEYS = ("max_steps", "tolerance", "seed", "return_trace", "timeout")
+PARAMETER_KEYS = (
+    "max_steps",
+    "tolerance",
+    "seed",
+    "return_trace",
+    "timeout",
+    "prev_actions",
+    "inference_delay",
+)
 MAX_SEED = 2**63 - 1
 
 
@@ -49,7 +59,36 @@ def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> RequestPar
         seed=_integer(raw, "seed", 0, MAX_SEED),
         return_trace=_boolean(raw, "return_trace"),
         timeout=_number(raw, "timeout", minimum=0.0, strict=True),
+        prev_actions=_actions(raw, "prev_actions"),
+        inference_delay=_integer(raw, "inference_delay", 0, MAX_SEED) or 0,
     )
+
+
+def _actions(raw: Mapping[str, Any], key: str) -> np.ndarray | None:
+    """A float32 matrix (an array, or nested lists from JSON); its shape is the model's to check."""
+    value = raw.get(key)
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise InvalidRequest(f"parameter {key!r} must be numbers, got dtype {value.dtype}", key)
+        array = value.astype(np.float32)
+    elif isinstance(value, list):
+        try:
+            array = np.asarray(value, dtype=np.float32)
+        except (TypeError, ValueError, OverflowError) as exc:
+            message = f"parameter {key!r} must be a matrix of numbers: {exc}"
+            raise InvalidRequest(message, key) from None
+    else:
+        raise InvalidRequest(
+            f"parameter {key!r} must be a [n, action_dim] array, got {type(value).__name__}", key
+        )
+    if array.ndim != 2:
+        raise InvalidRequest(
+            f"parameter {key!r} must be a [n, action_dim] matrix, got shape {list(array.shape)}",
+            key,
+        )
+    return array
 
 
 def _scalar(value: Any) -> Any:

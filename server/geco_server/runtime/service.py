@@ -13,6 +13,7 @@ import asyncio
 import logging
 import secrets
 import time
+from typing import Any
 
 from geco.errors import ObservationError
 from geco.policy import GeCOPolicy
@@ -58,6 +59,7 @@ class _MetricsObserver(SchedulerObserver):
             result.queue_s,
             result.compute_s,
             budget_exhausted=self.stops_early and not out.converged,
+            warm=bool(getattr(out, "warm_started", False)),
         )
 
 
@@ -183,6 +185,7 @@ class InferenceService:
                 compute_ms=result.compute_s * 1e3,
                 total_ms=(time.perf_counter() - started) * 1e3,
             ),
+            warm_started=bool(out.warm_started),
             residual_norms=(
                 tuple(float(r) for r in out.residual_norms)
                 if request.parameters.return_trace
@@ -193,11 +196,23 @@ class InferenceService:
     def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
         cfg = policy.cfg
         params = request.parameters
+        prev_actions = None
         try:
             batch = policy.prepare([dict(request.observation)])
+            if params.prev_actions is not None:
+                prev_actions = policy.check_warm_start(params.prev_actions, params.inference_delay)
         except ObservationError as exc:
             raise InvalidRequest(str(exc), key=exc.key) from exc
+        if prev_actions is None and params.inference_delay:
+            raise InvalidRequest(
+                "parameter 'inference_delay' needs 'prev_actions': the actions that execute "
+                "while this call runs",
+                key="inference_delay",
+            )
         timeout = params.timeout if params.timeout is not None else timeout_s
+        warm: dict[str, Any] = {}  # a cold job keeps the scheduler's defaults
+        if prev_actions is not None:
+            warm = {"prev_actions": prev_actions, "inference_delay": params.inference_delay}
         loop = asyncio.get_running_loop()
         return Job(
             batch=batch,
@@ -207,4 +222,5 @@ class InferenceService:
             deadline=None if timeout is None else time.monotonic() + timeout,
             loop=loop,
             future=loop.create_future(),
+            **warm,
         )

@@ -35,7 +35,7 @@ from tritonclient.utils import InferenceServerException
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client.proto.inference import grpc_inference_pb2 as oip_pb
 
-OUTPUTS = ["actions", "nfe", "ood_score", "ood", "converged"]
+OUTPUTS = ["actions", "nfe", "ood_score", "ood", "converged", "warm_started"]
 
 
 def _triton_inputs(label: int, binary: bool = True) -> list[th.InferInput]:

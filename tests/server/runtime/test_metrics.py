@@ -89,14 +89,14 @@ def test_observe_result_feeds_nfe_ood_queue_and_compute() -> None:
     assert value(metrics, "geco_queue_duration_seconds_bucket", model="toy", le="0.0001") == 1
     assert value(metrics, "geco_compute_duration_seconds_bucket", model="toy", le="0.005") == 1
     assert value(metrics, "geco_compute_duration_seconds_count", model="toy") == 2
-    assert value(metrics, "geco_nfe_sum", model="toy") == 13
+    assert value(metrics, "geco_nfe_sum", model="toy", start="cold") == 13
 
 
 def test_nan_ood_score_does_not_poison_the_histogram() -> None:
     metrics = ServerMetrics()
     metrics.observe_result("toy", 3, math.nan, True, 0.0, 0.0)
     assert value(metrics, "geco_ood_flags_total", model="toy") == 1
-    assert value(metrics, "geco_nfe_count", model="toy") == 1
+    assert value(metrics, "geco_nfe_count", model="toy", start="cold") == 1
     assert ("geco_ood_score_sum", frozenset({("model", "toy")})) not in samples(metrics)
 
 
@@ -107,13 +107,13 @@ def test_nfe_histogram_counts_each_integer_exactly() -> None:
         metrics.observe_result("toy", nfe, 0.1, False, 0.0, 0.0)
     for edge in range(1, 33):
         want = sum(n <= edge for n in observed)
-        assert value(metrics, "geco_nfe_bucket", model="toy", le=f"{edge}.0") == want, edge
-    assert value(metrics, "geco_nfe_bucket", model="toy", le="2.0") == 1
-    assert value(metrics, "geco_nfe_bucket", model="toy", le="3.0") == 3
-    assert value(metrics, "geco_nfe_bucket", model="toy", le="56.0") == 6
-    assert value(metrics, "geco_nfe_bucket", model="toy", le="64.0") == 7
-    assert value(metrics, "geco_nfe_bucket", model="toy", le="+Inf") == 7
-    assert value(metrics, "geco_nfe_count", model="toy") == 7
+        assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le=f"{edge}.0") == want, edge
+    assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="2.0") == 1
+    assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="3.0") == 3
+    assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="56.0") == 6
+    assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="64.0") == 7
+    assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="+Inf") == 7
+    assert value(metrics, "geco_nfe_count", model="toy", start="cold") == 7
 
 
 @pytest.mark.parametrize(
@@ -181,5 +181,16 @@ def test_budget_exhausted_counts_only_flagged_answers_and_capacity_is_published(
     metrics.observe_result("toy", 4, 0.1, False, 0.0, 0.01)
     metrics.observe_result("toy", 30, 2.0, False, 0.0, 0.01, budget_exhausted=True)
     assert value(metrics, "geco_budget_exhausted_total", model="toy") == 2
-    assert value(metrics, "geco_nfe_count", model="toy") == 3
+    assert value(metrics, "geco_nfe_count", model="toy", start="cold") == 3
     assert value(metrics, "geco_queue_capacity", model="toy") == 48
+
+
+def test_nfe_is_counted_by_start_kind() -> None:
+    metrics = ServerMetrics()
+    metrics.observe_result("toy", 7, 0.1, False, 0.0, 0.0)
+    metrics.observe_result("toy", 2, 0.1, False, 0.0, 0.0, warm=True)
+    metrics.observe_result("toy", 1, 0.1, False, 0.0, 0.0, warm=True)
+    assert value(metrics, "geco_nfe_count", model="toy", start="cold") == 1
+    assert value(metrics, "geco_nfe_sum", model="toy", start="cold") == 7
+    assert value(metrics, "geco_nfe_count", model="toy", start="warm") == 2
+    assert value(metrics, "geco_nfe_sum", model="toy", start="warm") == 3

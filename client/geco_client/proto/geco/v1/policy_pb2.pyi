@@ -17,18 +17,22 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class InferParameters(_message.Message):
-    __slots__ = ("max_steps", "tolerance", "seed", "return_trace", "timeout_s")
+    __slots__ = ("max_steps", "tolerance", "seed", "return_trace", "timeout_s", "prev_actions", "inference_delay")
     MAX_STEPS_FIELD_NUMBER: _ClassVar[int]
     TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_TRACE_FIELD_NUMBER: _ClassVar[int]
     TIMEOUT_S_FIELD_NUMBER: _ClassVar[int]
+    PREV_ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    INFERENCE_DELAY_FIELD_NUMBER: _ClassVar[int]
     max_steps: int
     tolerance: float
     seed: int
     return_trace: bool
     timeout_s: float
-    def __init__(self, max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., seed: _Optional[int] = ..., return_trace: _Optional[bool] = ..., timeout_s: _Optional[float] = ...) -> None: ...
+    prev_actions: Tensor
+    inference_delay: int
+    def __init__(self, max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., seed: _Optional[int] = ..., return_trace: _Optional[bool] = ..., timeout_s: _Optional[float] = ..., prev_actions: _Optional[_Union[Tensor, _Mapping]] = ..., inference_delay: _Optional[int] = ...) -> None: ...
 
 class InferRequest(_message.Message):
     __slots__ = ("id", "model", "observation", "prompt", "parameters")
@@ -64,7 +68,7 @@ class Timing(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., policy_infer_ms: _Optional[float] = ..., server_infer_ms: _Optional[float] = ..., prev_total_ms: _Optional[float] = ...) -> None: ...
 
 class InferResponse(_message.Message):
-    __slots__ = ("id", "actions", "nfe", "ood_score", "ood", "converged", "model", "version", "residual_norms", "seed", "timing")
+    __slots__ = ("id", "actions", "nfe", "ood_score", "ood", "converged", "model", "version", "residual_norms", "seed", "timing", "warm_started")
     ID_FIELD_NUMBER: _ClassVar[int]
     ACTIONS_FIELD_NUMBER: _ClassVar[int]
     NFE_FIELD_NUMBER: _ClassVar[int]
@@ -76,6 +80,7 @@ class InferResponse(_message.Message):
     RESIDUAL_NORMS_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     TIMING_FIELD_NUMBER: _ClassVar[int]
+    WARM_STARTED_FIELD_NUMBER: _ClassVar[int]
     id: str
     actions: Tensor
     nfe: int
@@ -87,7 +92,8 @@ class InferResponse(_message.Message):
     residual_norms: _containers.RepeatedScalarFieldContainer[float]
     seed: int
     timing: Timing
-    def __init__(self, id: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., ood_score: _Optional[float] = ..., ood: _Optional[bool] = ..., converged: _Optional[bool] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., residual_norms: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ...) -> None: ...
+    warm_started: bool
+    def __init__(self, id: _Optional[str] = ..., actions: _Optional[_Union[Tensor, _Mapping]] = ..., nfe: _Optional[int] = ..., ood_score: _Optional[float] = ..., ood: _Optional[bool] = ..., converged: _Optional[bool] = ..., model: _Optional[str] = ..., version: _Optional[str] = ..., residual_norms: _Optional[_Iterable[float]] = ..., seed: _Optional[int] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., warm_started: _Optional[bool] = ...) -> None: ...
 
 class Error(_message.Message):
     __slots__ = ("code", "message", "key")
