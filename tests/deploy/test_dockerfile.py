@@ -198,7 +198,7 @@ def test_dockerfile_install_and_start_steps_in_a_fresh_venv(
         },
     )
     argv = emulator.command(config.entrypoint + config.cmd, env)
-    assert Path(argv[0]) == venv / "bin" / "geco"
+    assert Path(argv[0]) == venv / "bin" / "geco-serve"
     log_path = tmp_path / "server.log"
     with open(log_path, "wb") as log:
         process = subprocess.Popen(

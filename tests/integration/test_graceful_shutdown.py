@@ -15,6 +15,7 @@ from typing import Any
 import httpx
 import pytest
 from server_harness import WorkerProgress, wait_for
+from waiting import Unmet
 
 from .support import (
     LONG_STEPS,
@@ -30,9 +31,10 @@ from .support import (
 INFER = f"/v1/models/{MODEL}/infer"
 GRACE_S = 20
 IN_FLIGHT_HTTP = 3
-#: The drain lasts while the four long requests compute, one after the other. The polls after
-#: SIGTERM run back to back until it is over (at most this many).
-MAX_POLLS = 300
+#: The drain lasts while the four long requests compute, one after the other. After SIGTERM a
+#: new client polls this many times at each stage of it: at once, then each time one more of
+#: the in-flight requests has been answered, until none is left.
+POLLS_PER_STAGE = 3
 #: Polls that must land inside the drain (a request still in flight after their answer).
 MIN_DRAIN_POLLS = 3
 DRAIN_STEPS = LONG_STEPS
@@ -120,11 +122,11 @@ def drain(module_server_factory: ServerFactory) -> Drain:
             record.idle_websocket = str(exc)
         except Exception as exc:  # the server closed the connection
             record.idle_websocket = type(exc).__name__
-        # New connections during the drain, back to back until it is over.
+        # New connections at every stage of the drain, until it is over.
         with httpx.Client(base_url=server.base_url, timeout=10.0) as fresh:
-            for _ in range(MAX_POLLS):
-                if not in_flight():
-                    break
+
+            def poll() -> bool:
+                """One readiness probe and one request; False once the listener is closed."""
                 at = time.monotonic() - sent
                 try:
                     status = fresh.get("/readyz").status_code
@@ -133,11 +135,31 @@ def drain(module_server_factory: ServerFactory) -> Drain:
                     record.infer_outcomes.append(
                         (at, response.status_code, response.json(), in_flight())
                     )
-                except httpx.TransportError as exc:  # the listener is closed
+                except httpx.TransportError as exc:
                     record.infer_outcomes.append(
                         (at, 0, {"transport": type(exc).__name__}, in_flight())
                     )
+                    return False
+                return True
+
+            def next_answer(answered: float) -> float | bool | Unmet:
+                """The server's answer count once past ``answered``; True once no request is
+                in flight any more (the drain is over)."""
+                if not in_flight():
+                    return True
+                now = server.progress(MODEL).answered
+                return now if now > answered else Unmet(f"{now:g} answered")
+
+            answered: float | bool = before.answered
+            for _ in range(len(threads)):  # one stage per in-flight request
+                if answered is True or not all(poll() for _ in range(POLLS_PER_STAGE)):
                     break
+                answered = wait_for(
+                    lambda a=answered: next_answer(a),
+                    GRACE_S,
+                    "one more in-flight request to be answered",
+                    ignore=(httpx.HTTPError,),  # the listener closes after the last one
+                )
         for thread in threads:
             thread.join(timeout=GRACE_S)
         assert not in_flight(), "an in-flight request hung"

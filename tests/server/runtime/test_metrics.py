@@ -107,7 +107,9 @@ def test_nfe_histogram_counts_each_integer_exactly() -> None:
         metrics.observe_result("toy", nfe, 0.1, False, 0.0, 0.0)
     for edge in range(1, 33):
         want = sum(n <= edge for n in observed)
-        assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le=f"{edge}.0") == want, edge
+        assert (
+            value(metrics, "geco_nfe_bucket", model="toy", start="cold", le=f"{edge}.0") == want
+        ), edge
     assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="2.0") == 1
     assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="3.0") == 3
     assert value(metrics, "geco_nfe_bucket", model="toy", start="cold", le="56.0") == 6

@@ -1,0 +1,110 @@
+"""Regenerate ``golden.json``: what the bundled checkpoints answer for fixed observations and
+seeds, in-process (``GeCOPolicy.from_checkpoint``, the CPU, float32).
+
+    .venv/bin/python tests/method/golden/make_golden.py
+
+Run it only when a change to the method or a checkpoint is meant to change the answers, and
+say so in the commit: ``tests/method/test_golden.py`` compares against the file it writes.
+
+Each case is one planning call at the checkpoint's own sampler defaults (K_max, τ): the
+model's neutral observation (the mean state of its normalisation statistics and its first
+prompt, as the server's warm-up uses) and an observation drawn from a seeded generator (the
+mean plus half a standard deviation of noise per dimension, another prompt). A case whose
+residual norm comes within ``MARGIN`` of τ, or whose OOD score within ``MARGIN`` of the
+threshold, is refused: its NFE or flag could flip on rounding, so pick another seed.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[3]
+GOLDEN = Path(__file__).with_name("golden.json")
+#: (model folder under models/, case name, observation seed or None for neutral, prompt
+#: index, sampler seed).
+CASES = [
+    ("geco-metaworld-mt10", "neutral", None, 0, 0),
+    ("geco-metaworld-mt10", "seeded", 20240, 3, 7),
+    ("toy-multimodal", "neutral", None, 0, 0),
+    ("toy-multimodal", "seeded", 20240, 2, 7),
+]
+MARGIN = 1e-3  # relative
+
+
+def observation(cfg: Any, seed: int | None, prompt: int) -> dict[str, Any]:
+    """A JSON-able observation: every state feature as a list of float32 values, the prompt."""
+    obs: dict[str, Any] = {}
+    for feature in cfg.observation.features:
+        if feature.kind == "state":
+            stats = cfg.normalization.state[feature.key]
+            state = np.asarray(stats.mean, dtype=np.float64)
+            if seed is not None:
+                noise = np.random.default_rng(seed).standard_normal(state.shape)
+                state = state + 0.5 * np.asarray(stats.std) * noise
+            obs[feature.key] = [float(v) for v in state.astype(np.float32)]
+        elif feature.kind == "prompt":
+            obs[feature.key] = cfg.observation.prompts[prompt]
+        else:
+            raise ValueError(f"{cfg.name}: feature kind {feature.kind!r} has no golden input yet")
+    return obs
+
+
+def as_input(cfg: Any, obs: dict[str, Any]) -> dict[str, Any]:
+    """The JSON observation as the policy takes it (float32 arrays)."""
+    kinds = {f.key: f.kind for f in cfg.observation.features}
+    return {
+        k: np.asarray(v, dtype=np.float32) if kinds[k] == "state" else v for k, v in obs.items()
+    }
+
+
+def main() -> None:
+    sys.path.insert(0, str(ROOT))
+    from geco.policy import GeCOPolicy, InferenceRequest
+
+    cases = []
+    for model, name, obs_seed, prompt, seed in CASES:
+        policy = GeCOPolicy.from_checkpoint(ROOT / "models" / model)
+        cfg = policy.cfg
+        obs = observation(cfg, obs_seed, prompt)
+        (out,) = policy.infer([InferenceRequest(as_input(cfg, obs), seed=seed)])
+        tau = cfg.sampler.tolerance
+        for norm in out.residual_norms:
+            if abs(norm - tau) < MARGIN * tau:
+                raise SystemExit(f"{model}/{name}: a norm {norm} is within {MARGIN:g} of τ {tau}")
+        threshold = cfg.ood.score_threshold
+        if threshold is not None and abs(out.ood_score - threshold) < MARGIN * threshold:
+            raise SystemExit(f"{model}/{name}: OOD score {out.ood_score} is at the threshold")
+        cases.append(
+            {
+                "model": model,
+                "case": name,
+                "observation": obs,
+                "seed": seed,
+                "expected": {
+                    "actions": out.actions.tolist(),
+                    "nfe": out.nfe,
+                    "converged": out.converged,
+                    "ood_score": out.ood_score,
+                    "ood": out.ood,
+                    "residual_norms": list(out.residual_norms),
+                },
+            }
+        )
+        print(f"{model}/{name}: nfe {out.nfe}, converged {out.converged}, ood {out.ood}")
+    text = json.dumps({"tolerance": 1e-5, "cases": cases}, indent=1)
+    # One line per innermost list of numbers (an action row, a state, the norms).
+    text = re.sub(
+        r"\[\s*([-0-9.e,\s]+?)\s*\]", lambda m: "[" + re.sub(r"\s+", " ", m[1]) + "]", text
+    )
+    GOLDEN.write_text(text + "\n")
+    print(f"wrote {GOLDEN}")
+
+
+if __name__ == "__main__":
+    main()
