@@ -58,8 +58,12 @@ class LimitError(CodecError):
     ``ext``, ``containers``) had ``size`` (entries, items, bytes, or containers) > ``limit``."""
 
     def __init__(self, what: str, size: int, limit: int) -> None:
-        unit = {"map": "entries", "array": "items", "containers": "lists and maps"}
-        super().__init__(f"{what} of {size} {unit.get(what, 'bytes')} exceeds the limit of {limit}")
+        if what == "containers":
+            message = f"more than {limit} lists and maps"
+        else:
+            unit = {"map": "entries", "array": "items"}.get(what, "bytes")
+            message = f"{what} of {size} {unit} exceeds the limit of {limit}"
+        super().__init__(message)
         self.what, self.size, self.limit = what, size, limit
 
 
@@ -108,16 +112,18 @@ def _dtype(name: Any, kinds: str, what: str) -> np.dtype:
     return dtype
 
 
-def _array(obj: dict, max_bytes: int) -> np.ndarray:
+def _array(obj: dict, max_bytes: int, max_dims: int = 32) -> np.ndarray:
     if obj.keys() != _ARRAY_KEYS or obj[b"__ndarray__"] is not True:
         raise CodecError(f"ndarray map must have exactly the fields {sorted(_ARRAY_KEYS)}")
     data, shape = obj[b"data"], obj[b"shape"]
     if not isinstance(data, bytes):
         raise CodecError(f"ndarray data must be bin, got {type(data).__name__}")
     dtype = _dtype(obj[b"dtype"], _ARRAY_KINDS, "ndarray")
-    ok = isinstance(shape, list) and len(shape) <= 32  # numpy's own ndim limit (v1)
+    ok = isinstance(shape, list) and len(shape) <= max_dims  # 32: numpy's own ndim limit (v1)
     if not ok or not all(type(d) is int and d >= 0 for d in shape):
-        raise CodecError(f"ndarray shape must be a list of <= 32 ints >= 0, got {shape!r:.80}")
+        raise CodecError(
+            f"ndarray shape must be a list of <= {max_dims} ints >= 0, got {shape!r:.80}"
+        )
     expected = math.prod(shape) * dtype.itemsize  # Python ints: no overflow, no allocation
     if max(expected, len(data)) > max_bytes:
         raise CodecError(f"ndarray of {max(expected, len(data))} bytes > limit {max_bytes}")
@@ -141,7 +147,7 @@ def _scalar(obj: dict) -> np.generic:
         raise CodecError(f"npgeneric {data!r:.40} does not fit dtype {dtype.str}: {err}") from None
 
 
-def _walk(obj: Any, depth: int, max_depth: int, max_bytes: int) -> Any:
+def _walk(obj: Any, depth: int, max_depth: int, max_bytes: int, max_dims: int = 32) -> Any:
     """Turn array/scalar maps into numpy values in place; ``depth`` is that of ``obj``."""
     if isinstance(obj, _PLAIN):
         return obj
@@ -151,21 +157,23 @@ def _walk(obj: Any, depth: int, max_depth: int, max_bytes: int) -> Any:
         raise CodecError(f"payload nests deeper than max_depth={max_depth}")
     if isinstance(obj, list):
         for i, item in enumerate(obj):
-            obj[i] = _walk(item, depth + 1, max_depth, max_bytes)
+            obj[i] = _walk(item, depth + 1, max_depth, max_bytes, max_dims)
         return obj
     if b"__ndarray__" in obj:
-        return _array(obj, max_bytes)
+        return _array(obj, max_bytes, max_dims)
     if b"__npgeneric__" in obj:
         return _scalar(obj)
     for key, value in obj.items():  # replacing values (not keys) while iterating is safe
-        obj[key] = _walk(value, depth + 1, max_depth, max_bytes)
+        obj[key] = _walk(value, depth + 1, max_depth, max_bytes, max_dims)
     return obj
 
 
-def decode_tree(obj: Any, *, max_depth: int = 32, max_array_bytes: int = 256 * 2**20) -> Any:
+def decode_tree(
+    obj: Any, *, max_depth: int = 32, max_array_bytes: int = 256 * 2**20, max_dims: int = 32
+) -> Any:
     """Turn the array/scalar maps of a plain msgpack tree (from ``msgpack.unpackb`` or an
     ``Unpacker`` with ``raw=False``) into numpy values, with :func:`unpackb`'s checks."""
-    return _walk(obj, 1, max_depth, max_array_bytes)
+    return _walk(obj, 1, max_depth, max_array_bytes, max_dims)
 
 
 def _counting_hooks(limit: int) -> dict[str, Any]:
@@ -192,11 +200,15 @@ def unpackb(
     max_bin_len: int | None = None,
     max_ext_len: int | None = None,
     max_containers: int | None = None,
+    read_size: int | None = None,
+    max_dims: int = 32,
 ) -> Any:
     """Decode one msgpack-numpy message, refusing anything malformed with :class:`CodecError`.
 
     The ``max_*`` keywords (None: msgpack's defaults, bounded by ``len(data)``) are refused
     with :class:`LimitError` while parsing, before the container or string is built.
+    ``read_size``: parse in pieces of that many bytes (msgpack's streaming ``Unpacker``), so a
+    long decode in a worker thread hands the GIL back between pieces; the result is the same.
     """
     given = (max_map_len, max_array_len, max_str_len, max_bin_len, max_ext_len)
     limits: dict[str, Any] = {
@@ -204,21 +216,51 @@ def unpackb(
     }
     if max_containers is not None:
         limits.update(_counting_hooks(max_containers))
+    options = {"raw": False, "strict_map_key": True, "use_list": True, **limits}
     try:
         # msgpack's C decoder has a fixed-size stack (StackError past ~1024 levels), so a
         # depth bomb never recurses in Python; our own walk stops at max_depth before descending.
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True, **limits)
+        if read_size is None or len(data) <= read_size:
+            obj = msgpack.unpackb(data, **options)
+        else:
+            obj = _unpack_in_pieces(data, read_size, options)
     except msgpack.ExtraData:
         raise CodecError("trailing bytes after the msgpack message") from None
     except msgpack.exceptions.StackError:
         raise CodecError(f"payload nests deeper than max_depth={max_depth}") from None
+    except msgpack.OutOfData:
+        raise CodecError("not a valid msgpack message: incomplete input") from None
     except _TooManyContainers:
-        raise LimitError("containers", max_containers + 1, max_containers) from None  # type: ignore[operator]
+        limit = max_containers or 0
+        raise LimitError("containers", limit + 1, limit) from None
     except (ValueError, TypeError, RecursionError) as err:  # FormatError, incomplete input, ...
         raise limit_error(err) or CodecError(
             f"not a valid msgpack message: {err or type(err).__name__}"
         ) from None
-    return _walk(obj, 1, max_depth, max_array_bytes)
+    return _walk(obj, 1, max_depth, max_array_bytes, max_dims)
+
+
+class _Pieces:
+    """``data`` as a file msgpack's ``Unpacker`` reads ``read_size`` bytes at a time."""
+
+    def __init__(self, data: bytes) -> None:
+        self._view, self._offset = memoryview(data), 0
+
+    def read(self, size: int) -> bytes:
+        piece = self._view[self._offset : self._offset + size]
+        self._offset += len(piece)
+        return bytes(piece)
+
+
+def _unpack_in_pieces(data: bytes, read_size: int, options: dict[str, Any]) -> Any:
+    size = len(data)
+    unpacker = msgpack.Unpacker(
+        _Pieces(data), read_size=max(1, read_size), max_buffer_size=size, **options
+    )
+    obj = unpacker.unpack()
+    if unpacker.tell() != size:
+        raise msgpack.ExtraData(obj, b"")
+    return obj
 
 
 def limit_error(err: BaseException) -> LimitError | None:

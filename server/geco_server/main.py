@@ -3,7 +3,8 @@ WebSocket and gRPC (one process, one event loop, the same schedulers) until SIGT
 
 Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the
 listeners stop taking new connections, in-flight requests finish (up to
-``--shutdown-grace-s``), then the schedulers drain and the process exits 0.
+``--shutdown-grace-s``), then the schedulers drain and the process exits 0. A WebSocket
+session is closed with 1012 once it owes no answer (``DrainingWebSockets``).
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import uvicorn
 
+from geco_server.codec.limits import served_limits
 from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
 from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
@@ -62,6 +65,94 @@ class RedactCredentials(logging.Filter):
         return True
 
 
+class DrainingWebSockets:
+    """ASGI middleware: while the server drains, a WebSocket session ends with close code 1012
+    (service restart) at its next request boundary, instead of answering its next requests
+    UNAVAILABLE: an idle session at once, a busy one right after the answer it owes. A session
+    is held to one replica (a load balancer cannot move it), so the client must reconnect
+    — to another replica — and send again; a closed connection tells every client to (the
+    openpi protocol has no error code a client could retry on). A new session while draining
+    is refused 503 at its handshake, which a load balancer retries elsewhere."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+        self.draining = asyncio.Event()
+
+    def begin_drain(self) -> None:
+        self.draining.set()
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "websocket":
+            await self.app(scope, receive, send)
+            return
+        if self.draining.is_set():  # a new session while draining: 503, as any new request
+            await self._refuse(scope, receive, send)
+            return
+        busy = accepted = closed = False
+        drained = self.draining
+
+        async def close() -> dict[str, Any]:
+            nonlocal closed
+            if not closed:
+                closed = True
+                await send({"type": "websocket.close", "code": 1012, "reason": "draining"})
+            return {"type": "websocket.disconnect", "code": 1012}
+
+        async def guarded_receive() -> Any:
+            nonlocal busy
+            if closed:
+                return {"type": "websocket.disconnect", "code": 1012}
+            if not accepted or busy:
+                return await receive()
+            message_task = asyncio.ensure_future(receive())
+            drain_task = asyncio.ensure_future(drained.wait())
+            await asyncio.wait({message_task, drain_task}, return_when=asyncio.FIRST_COMPLETED)
+            drain_task.cancel()
+            if not message_task.done():  # idle when the drain began: end the session now
+                message_task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await message_task
+                return await close()
+            message = message_task.result()
+            if message["type"] == "websocket.receive":
+                if drained.is_set():  # a request after the drain began: not ours to answer
+                    return await close()
+                busy = True
+            return message
+
+        async def guarded_send(message: Any) -> None:
+            nonlocal accepted, busy
+            if closed:
+                return
+            await send(message)
+            if message["type"] == "websocket.accept":
+                accepted = True
+            elif message["type"] == "websocket.send" and busy:
+                busy = False  # the answer it owed
+                if drained.is_set():
+                    await close()
+
+        await self.app(scope, guarded_receive, guarded_send)
+
+    @staticmethod
+    async def _refuse(scope: Any, receive: Any, send: Any) -> None:
+        """The handshake answered 503 (a load balancer retries it on another replica)."""
+        if (await receive())["type"] != "websocket.connect":
+            return
+        if "websocket.http.response" not in scope.get("extensions", {}):
+            await send({"type": "websocket.close", "code": 1012})
+            return
+        body = b"UNAVAILABLE: the server is shutting down; retry on another replica\n"
+        await send(
+            {
+                "type": "websocket.http.response.start",
+                "status": 503,
+                "headers": [(b"content-type", b"text/plain"), (b"retry-after", b"1")],
+            }
+        )
+        await send({"type": "websocket.http.response.body", "body": body})
+
+
 def configure_logging(settings: ServerSettings) -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.addFilter(RedactCredentials())
@@ -102,13 +193,16 @@ async def serve(settings: ServerSettings) -> None:
     except BaseException:
         await asyncio.to_thread(service.stop)
         raise
+    websockets = DrainingWebSockets(create_app(service))
     config = uvicorn.Config(
-        create_app(service),
+        websockets,
         host=settings.host,
         port=settings.http_port,
         log_config=None,
         access_log=False,
-        ws_max_size=settings.ws_max_size,
+        # The largest frame any served model can take (codec/limits.py), at most the flag's:
+        # a bigger frame is refused at its header, before it is received and unmasked.
+        ws_max_size=served_limits(service).ws_message_bytes,
         # uvicorn answers 503 once this many connections are open (it counts the asking one).
         limit_concurrency=settings.max_connections + 1,
         http=slow_client_protocol(settings.client_timeout_s),
@@ -131,6 +225,7 @@ async def serve(settings: ServerSettings) -> None:
     async def drain_then_exit(signum: int) -> None:
         log.info("received %s: draining in-flight requests", signal.Signals(signum).name)
         service.begin_drain()
+        websockets.begin_drain()
         await grpc_server.begin_drain()
         if not await service.drained(settings.shutdown_grace_s):
             log.warning("grace period over with %d requests in flight", service.in_flight)

@@ -179,7 +179,8 @@ def test_unknown_model_names_do_not_become_metric_labels(client: httpx.Client) -
 def test_metrics_count_answers_that_ran_out_of_steps(default_server: ServerProcess) -> None:
     with default_server.client() as client:
         exhausted = "geco_budget_exhausted_total"
-        before = metric_value(client.get("/metrics").text, exhausted, model=MODEL)
+        # No series until the server's first exhausted budget: none yet.
+        before = metric_value(client.get("/metrics").text, exhausted, model=MODEL, default=0.0)
         # tolerance 0 never converges: the answer uses its whole budget of 3 steps.
         body = client.post(INFER, json=json_observation(0, max_steps=3, tolerance=0.0)).json()
         assert (body["nfe"], body["converged"]) == (3, False)

@@ -22,7 +22,7 @@ from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
 from geco_server.codec import tensors
 from geco_server.codec.bodies import encode_json
-from geco_server.codec.limits import check_count, served_limits
+from geco_server.codec.limits import check_count, refusal_delay, served_limits
 from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
@@ -194,7 +194,8 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self, request: pb.InferRequest, remaining: float | None, count: RequestCount
     ) -> InferResult:
         count.model = request.model or self.service.repository.default
-        typed = infer_request(self.service, request, remaining)
+        async with refusal_delay():
+            typed = infer_request(self.service, request, remaining)
         return await self.service.infer(typed, model=request.model or None, timeout_s=remaining)
 
     @unary_handler

@@ -6,8 +6,10 @@ the one ``InferenceService`` (so the same schedulers batch gRPC, HTTP and WebSoc
 
 - **Health** follows readiness: SERVING once every model is warmed up, NOT_SERVING for good
   from the moment a drain begins (for the whole server, ``""``, and each service by name).
-- **Messages** up to ``--max-request-bytes`` (64 MiB by default) both ways, instead of gRPC's
-  4 MiB receive default: several camera images do not fit in 4 MiB.
+- **Messages** received up to what the served models' largest request can need (their specs
+  times ``--max-batch-size`` rows, ``codec/limits.py``), at most ``--max-request-bytes``;
+  sent up to ``--max-request-bytes`` (64 MiB by default). protobuf parses a whole message
+  before our code sees it, so the receive limit is what bounds that cost.
 - **Keepalive** made for robots that hold a connection open between episodes: the server
   pings an idle connection every minute to find dead peers, and accepts client pings as often
   as every 5 s, with or without calls in flight, never answering them with GOAWAY
@@ -37,7 +39,9 @@ from grpc_reflection.v1alpha import reflection
 
 from geco_client.proto.geco.v1 import policy_pb2_grpc
 from geco_client.proto.inference import grpc_inference_pb2_grpc
+from geco_server.codec.limits import served_limits
 from geco_server.grpc import policy as grpc_policy
+from geco_server.grpc.bounds import WireBoundsInterceptor, request_shapes
 from geco_server.grpc.interceptors import (
     ApiKeyInterceptor,
     CallLimitInterceptor,
@@ -73,10 +77,15 @@ class GrpcStartError(RuntimeError):
     """The gRPC server cannot start (bad TLS files, a port that cannot be bound)."""
 
 
-def server_options(settings: ServerSettings) -> list[tuple[str, int]]:
+def server_options(
+    settings: ServerSettings, receive_bytes: int | None = None
+) -> list[tuple[str, int]]:
+    """``receive_bytes``: the largest request message, what the served models' specs can need
+    (``codec.limits.ServedLimits.grpc_message_bytes``); ``--max-request-bytes`` without it."""
     limit = settings.max_request_bytes
+    receive = limit if receive_bytes is None else min(limit, receive_bytes)
     return [
-        ("grpc.max_receive_message_length", limit),
+        ("grpc.max_receive_message_length", receive),
         ("grpc.max_send_message_length", limit),
         ("grpc.keepalive_time_ms", 60_000),
         ("grpc.keepalive_timeout_ms", 20_000),
@@ -115,14 +124,17 @@ class GrpcServer:
         self.port: int | None = None
         self.credentials = server_credentials(settings)
         self._watcher: asyncio.Task[None] | None = None
+        limits = served_limits(service)  # what the served models' requests can need
         self.server = grpc.aio.server(
             interceptors=[
                 # Outermost first: calls beyond the cap are refused (and counted) before the key.
                 CallLimitInterceptor(service, settings.max_grpc_calls),
                 ApiKeyInterceptor(service, open_methods(settings)),
+                # A request's fields counted on the wire (the models' bounds), then parsed.
+                WireBoundsInterceptor(request_shapes(limits)),
                 StrictDecodingInterceptor(f"/{name}/" for name in SERVICES),
             ],
-            options=server_options(settings),
+            options=server_options(settings, limits.grpc_message_bytes),
         )
         policy_pb2_grpc.add_PolicyServiceServicer_to_server(
             grpc_policy.PolicyServicer(service, self.streams), self.server

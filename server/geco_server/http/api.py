@@ -1,8 +1,10 @@
 """The HTTP API on port 8000: models, infer (msgpack or JSON), health, readiness, metrics.
 
-Batch offline scoring lives in ``scoring.py``. Request bodies are read with a hard size cap
-before decoding; every error is a JSON ``{"error": {"code", "message", "key"?}}`` body with the
-status of ``geco_server.runtime.errors``.
+Batch offline scoring lives in ``scoring.py``. Request bodies are read with a hard size cap,
+and the model's own cap (``codec/limits.py``), before decoding; a large one decodes off the
+event loop (``codec/offload.py``); every error is a JSON
+``{"error": {"code", "message", "key"?}}`` body with the status of
+``geco_server.runtime.errors``.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from geco_server.codec.bodies import MSGPACK, decode_body, is_msgpack
-from geco_server.http.body import read_body, respond, timeout_from
+from geco_server.codec.limits import refusal_delay, served_limits
+from geco_server.codec.offload import decoder_for
+from geco_server.http.body import connection_of, read_body, respond, timeout_from
 from geco_server.runtime.errors import Unavailable
 from geco_server.runtime.parameters import split_request
 from geco_server.runtime.service import InferenceService
@@ -21,6 +25,8 @@ from geco_server.runtime.service import InferenceService
 
 def http_router(service: InferenceService) -> APIRouter:
     router = APIRouter()
+    limits = served_limits(service)  # once, at start: what each model's requests may hold
+    decoder = decoder_for(service)
 
     def require_key(request: Request) -> None:
         service.check_key(request.headers.get("authorization"))
@@ -86,11 +92,15 @@ def http_router(service: InferenceService) -> APIRouter:
             if not service.ready:
                 raise Unavailable("the server is not ready")
             content_type = request.headers.get("content-type")
-            body = await read_body(request, service.settings.max_request_bytes)
+            model_limits = limits.of(name)
+            cap = model_limits.body_cap(msgpack=is_msgpack(content_type))
+            async with refusal_delay():
+                body = await read_body(request, service.settings.max_request_bytes, cap)
+                payload = await decoder.run(
+                    len(body), connection_of(request), decode_body, body, content_type, model_limits
+                )
             infer_request = split_request(
-                decode_body(body, content_type),
-                policy.cfg.observation,
-                service.settings.max_steps_limit,
+                payload, policy.cfg.observation, service.settings.max_steps_limit
             )
             result = await service.infer(infer_request, model=name, timeout_s=timeout_from(request))
             return respond(request, result.fields(), is_msgpack(content_type))

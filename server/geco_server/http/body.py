@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Hashable
 from typing import Any
 
 from fastapi import Request
@@ -11,20 +12,31 @@ from fastapi.responses import Response
 from starlette.requests import ClientDisconnect
 
 from geco_server.codec.bodies import MSGPACK, encode_json, encode_msgpack, is_msgpack
+from geco_server.codec.limits import ByteCap
 from geco_server.runtime.errors import BodyTimeout, InvalidRequest, PayloadTooLarge
 
 TIMEOUT_HEADER = "x-request-timeout"
 
 
-async def read_body(request: Request, limit: int) -> bytes:
+async def read_body(request: Request, limit: int, cap: ByteCap | None = None) -> bytes:
     """The body, refused with 413 as soon as it passes ``limit`` bytes (never buffered past it),
-    and with 408 if it has not all arrived within ``--client-timeout-s`` (a stalled sender)."""
+    and with 408 if it has not all arrived within ``--client-timeout-s`` (a stalled sender).
+
+    ``cap``: a smaller bound derived from the model's spec (``codec/limits.py``); a body past
+    it is refused 400 naming that limit, as soon as it is declared or read past it.
+    """
     declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > limit:
+    size = int(declared) if declared is not None and declared.isdigit() else None
+    if size is not None and size > limit:
         raise PayloadTooLarge(f"body of {declared} bytes exceeds the limit of {limit} bytes")
+    if cap is not None and cap.limit < limit:
+        if size is not None and size > cap.limit:
+            raise cap.error(size)
+    else:
+        cap = None
     timeout_s = request.app.state.service.settings.client_timeout_s
     try:
-        return await asyncio.wait_for(_read_capped(request, limit), timeout_s)
+        return await asyncio.wait_for(_read_capped(request, limit, cap), timeout_s)
     except asyncio.TimeoutError:
         raise BodyTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
     except ClientDisconnect:
@@ -33,14 +45,21 @@ async def read_body(request: Request, limit: int) -> bytes:
         raise InvalidRequest("the client disconnected before its body arrived") from None
 
 
-async def _read_capped(request: Request, limit: int) -> bytes:
+async def _read_capped(request: Request, limit: int, cap: ByteCap | None) -> bytes:
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
             raise PayloadTooLarge(f"body exceeds the limit of {limit} bytes")
+        if cap is not None and size > cap.limit:
+            raise cap.error(size)
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+def connection_of(request: Request) -> Hashable:
+    """The connection a request came on, for the per-connection decode budget."""
+    return ("http", request.scope.get("client") or id(request))
 
 
 def timeout_from(request: Request) -> float | None:

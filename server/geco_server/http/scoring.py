@@ -14,15 +14,15 @@ one ``{"index", "nfe", "ood_score", "ood", "converged"}`` per item in order (or
 ``{"index", "error"}`` for an item that fails validation, without stopping the rest), then one
 ``{"summary": {count, errors, nfe mean/p50/p90/p99/max, ood rate, score histogram}}``.
 Items go through the same scheduler as live traffic, at most ``max_batch_size`` at a time, so a
-big scoring job batches well without starving robots.
+big scoring job batches well without starving robots. The body is decoded item by item, each
+item within the model's limits (``codec/items.py``), a chunk at a time in the decode pool, so
+a 64 MiB upload never holds the event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
-import io
-import json
-import zipfile
+import time
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -30,73 +30,42 @@ import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
-from geco_client import msgpack_numpy
-from geco_server.codec.bodies import encode_json, is_msgpack
-from geco_server.http.body import read_body
+from geco_server.codec.bodies import encode_json
+from geco_server.codec.items import CHUNK_BYTES, NDJSON, item_source
+from geco_server.codec.limits import refusal_delay, served_limits
+from geco_server.codec.offload import decoder_for
+from geco_server.http.body import connection_of, read_body
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.errors import InvalidRequest, ServerError, Unavailable
 from geco_server.runtime.parameters import split_request
 from geco_server.runtime.service import InferenceService
 
-NDJSON = "application/x-ndjson"
-NPZ_TYPES = ("application/x-npz", "application/npz")
+#: The share of time a scoring upload may spend decoding (the rest it waits).
+DECODE_DUTY = 0.5
 HISTOGRAM_EDGES = (0.0, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4, 12.8, float("inf"))
 
 
-def parse_items(body: bytes, content_type: str | None) -> list[dict[str, Any]]:
-    kind = (content_type or "").split(";")[0].strip().lower()
-    if kind in (NDJSON, "application/jsonl", "application/json-lines"):
-        items = []
-        for number, line in enumerate(body.splitlines(), start=1):
-            if not line.strip():
-                continue
-            try:
-                items.append(json.loads(line))
-            except RecursionError as exc:
-                raise InvalidRequest(f"line {number} is nested too deeply") from exc
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise InvalidRequest(f"line {number} is not valid JSON: {exc}") from exc
-        return items
-    if is_msgpack(content_type):
-        try:
-            data = msgpack_numpy.unpackb(body)
-        except msgpack_numpy.CodecError as exc:
-            raise InvalidRequest(f"body is not valid msgpack-numpy: {exc}") from exc
-        if isinstance(data, list):
-            return data
-        if isinstance(data, dict):
-            return _unstack(data)
-        raise InvalidRequest("msgpack body must be a list of observations or a map of arrays")
-    if kind in NPZ_TYPES:
-        try:
-            loaded = np.load(io.BytesIO(body), allow_pickle=False)
-            if not isinstance(loaded, np.lib.npyio.NpzFile):
-                raise InvalidRequest("body is a single .npy array; send an .npz archive of arrays")
-            with loaded as archive:
-                return _unstack({k: archive[k] for k in archive.files})
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-            raise InvalidRequest(f"body is not a readable .npz archive (no pickle): {exc}") from exc
-    raise InvalidRequest(
-        f"unsupported Content-Type {content_type!r} for scoring; use {NDJSON}, "
-        f"application/msgpack or application/x-npz"
+async def decode_items(
+    service: InferenceService, name: str, body: bytes, content_type: str | None, connection: Any
+) -> list[Any]:
+    """Every item of a scoring body, decoded a chunk at a time (``codec/items.py``): in the
+    decode pool when the body is large, yielding to the event loop between chunks, each item
+    within the model's limits. Any undecodable item refuses the whole body (400)."""
+    source = item_source(
+        body, content_type, served_limits(service).of(name), service.settings.max_request_bytes
     )
-
-
-def _unstack(columns: dict[str, Any]) -> list[dict[str, Any]]:
-    """A map of arrays with a common leading dimension N → N observation maps."""
-    arrays = {k: np.asarray(v) for k, v in columns.items()}
-    lengths = {k: a.shape[0] if a.ndim else None for k, a in arrays.items()}
-    n = next(iter(lengths.values()), None)
-    if n is None or None in lengths.values() or len(set(lengths.values())) != 1:
-        raise InvalidRequest(f"every array needs the same leading dimension N, got {lengths}")
-    items = []
-    for i in range(n):
-        item = {}
-        for key, array in arrays.items():
-            value = array[i]
-            item[key] = str(value) if array.dtype.kind in "US" else value
-        items.append(item)
-    return items
+    decoder = decoder_for(service)
+    items: list[Any] = []
+    while True:
+        size = min(len(body), CHUNK_BYTES)
+        started = time.perf_counter()
+        chunk = await decoder.run(size, connection, source.take)
+        if not chunk:
+            return items
+        items.extend(chunk)
+        # A bounded rate: decoding at most half the time, so the pool's thread (which holds
+        # the GIL while it decodes) leaves the loop and the model's worker theirs.
+        await asyncio.sleep((time.perf_counter() - started) * (1 - DECODE_DUTY) / DECODE_DUTY)
 
 
 def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
@@ -167,8 +136,11 @@ def scoring_router(service: InferenceService) -> APIRouter:
                 raise Unavailable("the server is not ready")
             name, _ = service.model(model)  # 404 before reading the body
             count.model = name
-            body = await read_body(request, service.settings.max_request_bytes)
-            items = parse_items(body, request.headers.get("content-type"))
+            content_type = request.headers.get("content-type")
+            async with refusal_delay():
+                body = await read_body(request, service.settings.max_request_bytes)
+                connection = connection_of(request)
+                items = await decode_items(service, name, body, content_type, connection)
             if not items:
                 raise InvalidRequest("no observations to score")
             extra = {

@@ -5,11 +5,15 @@ How a GeCO model maps onto the protocol (inputs, outputs, parameters, batches) i
 ``oip_codec``. Outputs always go back in ``raw_output_contents`` (``tritonclient``'s
 ``as_numpy`` reads nothing else for numbers); inputs may come raw or as typed contents.
 ``ModelInfer`` and ``ModelStreamInfer`` record metrics under transport ``oip_grpc``.
+A message is bounded by the gRPC receive limit (what the largest model can take,
+``codec/limits.py``); its counts of inputs, parameters and outputs, and each typed input's
+element count, are checked before anything is decoded, and a large one decodes off the loop.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import AsyncIterator, Mapping
 from typing import Any
 
@@ -17,6 +21,9 @@ import grpc
 
 from geco_client.proto.inference import grpc_inference_pb2 as pb
 from geco_client.proto.inference import grpc_inference_pb2_grpc as pb_grpc
+from geco_server.codec import tensors
+from geco_server.codec.limits import DecodeLimits, check_count, refusal_delay, served_limits
+from geco_server.codec.offload import decoder_for
 from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
@@ -74,14 +81,35 @@ def decode_input(tensor: pb.ModelInferRequest.InferInputTensor, shape: tuple[int
             f"input {tensor.name!r}: {tensor.datatype} data must be sent in raw_input_contents",
             tensor.name,
         )
-    return oip.decode_list(tensor.name, tensor.datatype, shape, getattr(tensor.contents, field))
+    values = getattr(tensor.contents, field)
+    count = math.prod(shape)  # the shape is checked against the model's: this is bounded
+    if len(values) != count:  # before a Python list of them is built
+        raise tensors.Refusal.ELEMENT_COUNT.error(
+            tensor.name, got=len(values), shape=list(shape), expected=count
+        )
+    return oip.decode_list(tensor.name, tensor.datatype, shape, values)
+
+
+def check_counts(request: pb.ModelInferRequest, limits: DecodeLimits) -> None:
+    """Refuse more inputs, raw contents, parameters or outputs than the model can take, before
+    any tensor is looked at (protobuf has parsed the message; nothing is decoded yet)."""
+    what, model = "the inference request", limits.model
+    check_count(what, "inputs", len(request.inputs), limits.inputs, model)
+    check_count(what, "raw_input_contents", len(request.raw_input_contents), limits.inputs, model)
+    check_count(what, "parameters", len(request.parameters), limits.oip_max_parameters, model)
+    check_count(what, "outputs", len(request.outputs), limits.oip_max_outputs, model)
 
 
 def decode_request(
-    service: InferenceService, request: pb.ModelInferRequest, model: str
+    service: InferenceService,
+    request: pb.ModelInferRequest,
+    model: str,
+    limits: DecodeLimits | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any], float | None]:
     """(observation rows, GeCO parameters, the ``timeout`` parameter in seconds)."""
     _, policy = service.model(model)
+    if limits is not None:
+        check_counts(request, limits)
     features = {f.key: f for f in policy.cfg.observation.features}
     raw = request.raw_input_contents
     if raw and len(raw) != len(request.inputs):
@@ -152,14 +180,25 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     def __init__(self, service: InferenceService, streams: StreamRegistry) -> None:
         self.service = service
         self.streams = streams
+        self.limits = served_limits(service)  # once, at start
+        self.decoder = decoder_for(service)
 
     async def _infer(
-        self, request: pb.ModelInferRequest, remaining: float | None, count: RequestCount
+        self,
+        request: pb.ModelInferRequest,
+        remaining: float | None,
+        count: RequestCount,
+        peer: str = "",
     ) -> pb.ModelInferResponse:
         service = self.service
         name, policy = resolve_model(service, request.model_name, request.model_version)
         count.model = name
-        rows, params, timeout_s = decode_request(service, request, name)
+        limits = self.limits.of(name)
+        async with refusal_delay():
+            check_counts(request, limits)
+            rows, params, timeout_s = await self.decoder.run(
+                request.ByteSize(), ("grpc", peer), decode_request, service, request, name, limits
+            )
         names = oip.requested_outputs(
             [o.name for o in request.outputs], params.get("return_trace") is True
         )
@@ -221,7 +260,7 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
         self, request: pb.ModelInferRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelInferResponse:
         with self.service.count(TRANSPORT) as count:
-            return await self._infer(request, remaining_s(context), count)
+            return await self._infer(request, remaining_s(context), count, context.peer())
 
     async def ModelStreamInfer(
         self,
@@ -235,7 +274,9 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
                     count.refused(error)
                     return pb.ModelStreamInferResponse(error_message=error.text())
                 try:
-                    response = await self._infer(request, remaining_s(context), count)
+                    response = await self._infer(
+                        request, remaining_s(context), count, context.peer()
+                    )
                 except ServerError as exc:
                     error = exc
                 except Exception:

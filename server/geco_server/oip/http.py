@@ -12,6 +12,8 @@ order (each input's ``parameters.binary_data_size`` says how many are its own). 
 back binary when the request's ``binary_data_output`` parameter or an output's ``binary_data``
 parameter asks, otherwise as JSON ``data``. Content-Type is not relied on (tritonclient sends
 none). Errors are ``{"error": "<message>"}`` with the status of ``geco_server.runtime.errors``.
+Bodies are bounded by what ``--max-batch-size`` rows of the model can hold (``codec/limits.py``)
+before they are parsed, and a large one decodes off the event loop (``codec/offload.py``).
 How a model maps to tensors and parameters: ``oip_codec``. Metrics: transport ``oip_http``.
 """
 
@@ -29,7 +31,16 @@ import numpy as np
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 
-from geco_server.http.body import read_body
+from geco_server.codec.bodies import check_json, loads
+from geco_server.codec.limits import (
+    ByteCap,
+    DecodeLimits,
+    check_count,
+    refusal_delay,
+    served_limits,
+)
+from geco_server.codec.offload import decoder_for
+from geco_server.http.body import connection_of, read_body
 from geco_server.oip import codec as oip
 from geco_server.oip import metadata as oip_metadata
 from geco_server.oip.dispatch import infer_rows, resolve_model, row_requests
@@ -68,25 +79,36 @@ def oip_errors(
 # --- request and response bodies ------------------------------------------------------------
 
 
-def decompress(body: bytes, encoding: str | None, limit: int) -> bytes:
-    """``Content-Encoding`` gzip or deflate (tritonclient's options), capped at ``limit``."""
+def decompress(body: bytes, encoding: str | None, limit: int, cap: ByteCap | None = None) -> bytes:
+    """``Content-Encoding`` gzip or deflate (tritonclient's options), capped at ``limit`` (413)
+    or at the model's smaller ``cap`` (400 naming it); inflating stops there."""
     kind = (encoding or "identity").strip().lower()
     if kind == "identity":
         return body
     if kind not in ("gzip", "deflate"):
         raise InvalidRequest(f"unsupported Content-Encoding {encoding!r}; use gzip or deflate")
+    bound = min(limit, cap.limit) if cap is not None else limit
     inflater = zlib.decompressobj(wbits=31 if kind == "gzip" else 15)
     try:
-        out = inflater.decompress(body, limit + 1)
+        out = inflater.decompress(body, bound + 1)
     except zlib.error as exc:
         raise InvalidRequest(f"body is not valid {kind} data: {exc}") from exc
-    if len(out) > limit:
+    if len(out) > bound:
+        if cap is not None and cap.limit < limit:
+            raise ByteCap(cap.limit, cap.model, "the inflated body").error(len(out))
         raise PayloadTooLarge(f"body inflates past the limit of {limit} bytes")
     return out
 
 
-def split_body(body: bytes, header_length: str | None) -> tuple[Any, memoryview]:
-    """The JSON header (parsed) and the binary part after it."""
+def split_body(
+    body: bytes, header_length: str | None, limits: DecodeLimits | None = None
+) -> tuple[Any, memoryview]:
+    """The JSON header (parsed) and the binary part after it.
+
+    With ``limits`` (the model's), the JSON is bounded in bytes and separators by what
+    ``--max-batch-size`` rows of the model can hold before it is parsed: a pure-JSON body's
+    ``data`` included, so 3 M numbers for a ``[1, 39]`` tensor are refused unread.
+    """
     if header_length is None:
         json_part, binary = body, memoryview(b"")
     else:
@@ -105,10 +127,10 @@ def split_body(body: bytes, header_length: str | None) -> tuple[Any, memoryview]
                 f"Inference-Header-Content-Length {length} exceeds the body's {len(body)} bytes"
             )
         json_part, binary = body[:length], memoryview(body)[length:]
-    try:
-        header = json.loads(json_part)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InvalidRequest(f"the inference request is not valid JSON: {exc}") from exc
+    if limits is not None:
+        what = "the inference request" if header_length is None else "the inference header"
+        check_json(json_part, what, limits.oip_json_bytes, limits.oip_json_separators, limits.model)
+    header = loads(json_part, "the inference request")
     if not isinstance(header, dict):
         raise InvalidRequest("the inference request must be a JSON object")
     return header, binary
@@ -122,7 +144,11 @@ def _field(entry: Mapping[str, Any], key: str, kind: type, where: str) -> Any:
 
 
 def decode_request(
-    service: InferenceService, model: str, header: Mapping[str, Any], binary: memoryview
+    service: InferenceService,
+    model: str,
+    header: Mapping[str, Any],
+    binary: memoryview,
+    limits: DecodeLimits | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any], float | None]:
     """(observation rows, GeCO parameters, the ``timeout`` parameter in seconds)."""
     _, policy = service.model(model)
@@ -130,6 +156,18 @@ def decode_request(
     inputs = header.get("inputs")
     if not isinstance(inputs, list) or not inputs:
         raise InvalidRequest("'inputs' must be a non-empty list of input tensors")
+    if limits is not None:
+        check_count("the inference request", "inputs", len(inputs), limits.inputs, model)
+        params = header.get("parameters")
+        if isinstance(params, dict):
+            count = len(params)
+            check_count(
+                "the inference request", "parameters", count, limits.oip_max_parameters, model
+            )
+        outputs = header.get("outputs")
+        if isinstance(outputs, list):
+            count = len(outputs)
+            check_count("the inference request", "outputs", count, limits.oip_max_outputs, model)
     sizes: dict[str, int | None] = {}
     arrays: dict[str, Any] = {}
     offset = 0
@@ -170,6 +208,24 @@ def decode_request(
         raise InvalidRequest("'parameters' must be an object")
     geco, timeout_s = oip.parameter_payload(params)
     return rows, geco, timeout_s
+
+
+def decode_body(
+    service: InferenceService,
+    model: str,
+    body: bytes,
+    encoding: str | None,
+    header_length: str | None,
+    limits: DecodeLimits,
+) -> tuple[Any, list[dict[str, Any]], dict[str, Any], float | None, list[str], dict[str, bool]]:
+    """A whole infer body, inflated, split and decoded within the model's limits (in the decode
+    pool when it is large): (header, rows, GeCO parameters, timeout, outputs, binary outputs)."""
+    body = decompress(body, encoding, service.settings.max_request_bytes, limits.oip_body_cap())
+    header, binary = split_body(body, header_length, limits)
+    rows, params, timeout_s = decode_request(service, model, header, binary, limits)
+    names, binary_outputs = requested(header)
+    names = oip.requested_outputs(names, params.get("return_trace") is True)
+    return header, rows, params, timeout_s, names, binary_outputs
 
 
 def requested(header: Mapping[str, Any]) -> tuple[list[str], dict[str, bool]]:
@@ -243,6 +299,8 @@ def response_body(
 
 def oip_router(service: InferenceService) -> APIRouter:
     router = APIRouter(tags=["open inference protocol"])
+    limits = served_limits(service)  # once, at start: what each model's requests may hold
+    decoder = decoder_for(service)
 
     def require_key(request: Request) -> None:
         service.check_key(request.headers.get("authorization"))
@@ -328,12 +386,22 @@ def oip_router(service: InferenceService) -> APIRouter:
             name, policy = resolve_model(service, model, version)
             count.model = name
             limit = service.settings.max_request_bytes
-            body = await read_body(request, limit)
-            body = decompress(body, request.headers.get("content-encoding"), limit)
-            header, binary = split_body(body, request.headers.get(HEADER_LENGTH))
-            rows, params, timeout_s = decode_request(service, name, header, binary)
-            names, binary_outputs = requested(header)
-            names = oip.requested_outputs(names, params.get("return_trace") is True)
+            model_limits = limits.of(name)
+            encoding = request.headers.get("content-encoding")
+            compressed = (encoding or "identity").strip().lower() != "identity"
+            async with refusal_delay():
+                body = await read_body(request, limit, model_limits.oip_body_cap(compressed))
+                header, rows, params, timeout_s, names, binary_outputs = await decoder.run(
+                    len(body),
+                    connection_of(request),
+                    decode_body,
+                    service,
+                    name,
+                    body,
+                    encoding,
+                    request.headers.get(HEADER_LENGTH),
+                    model_limits,
+                )
             requests = row_requests(rows, params, service.settings.max_steps_limit)
             results = await infer_rows(service, name, requests, timeout_s)
             # Responses go uncompressed whatever Accept-Encoding says: a few hundred bytes.

@@ -186,11 +186,23 @@ def test_unknown_model_is_not_found(server: ServerProcess) -> None:
     assert code_of(lambda: stub.Infer(request, timeout=5)) == grpc.StatusCode.NOT_FOUND
 
 
-def test_messages_above_grpc_default_4mib_are_accepted(server: ServerProcess) -> None:
-    big = np.zeros(1_500_000, np.float32)  # 6 MB: over gRPC's default receive limit
+def test_messages_beyond_what_the_models_can_need_are_refused_unparsed(
+    server: ServerProcess,
+) -> None:
+    # The receive limit is what the served models' specs can need (codec/limits.py: here a
+    # [2] state and a prompt, times --max-batch-size OIP rows), not --max-request-bytes: a
+    # 6 MB message is refused by size before protobuf parses it. A camera model's limit is
+    # larger (tests/server/codec/test_limits.py).
+    big = np.zeros(1_500_000, np.float32)
     request = pb.InferRequest(model=MODEL, observation={STATE_KEY: tensor(big)}, prompt=prompt(0))
     stub = server.policy_stub()
-    # read in full and refused for its shape, not by the transport's size limit
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Infer(request, timeout=CALL_TIMEOUT_S)
+    assert info.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, info.value.details()
+    assert "larger than max" in info.value.details()
+    # Within the limit, a wrong shape is read and refused for its shape.
+    wrong = np.zeros(64, np.float32)
+    request = pb.InferRequest(model=MODEL, observation={STATE_KEY: tensor(wrong)}, prompt=prompt(0))
     with pytest.raises(grpc.RpcError) as info:
         stub.Infer(request, timeout=CALL_TIMEOUT_S)
     assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT, info.value.details()
