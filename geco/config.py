@@ -229,6 +229,10 @@ class SamplerConfig(_Strict):
     rf_proxy_time: float = Field(
         1.0, ge=0.0, le=1.0, description="t of the flow-matching-loss OOD proxy (paper: 1)."
     )
+    warm_start: WarmStartConfig = Field(
+        default_factory=lambda: WarmStartConfig(),
+        description="How a call with `prev_actions` starts (older checkpoints: the defaults).",
+    )
 
     @field_validator("step_sizes")
     @classmethod
@@ -291,6 +295,83 @@ class OODConfig(_Strict):
     )
 
 
+class ProbeConfig(_Strict):
+    """The cold probe row of a warm call (``WarmStartConfig.ood_score = "probe"``): a second row
+    of the same call, started from the request's noise like a cold call, whose residuals give
+    the OOD score. It runs beside the warm row, so its budget bounds the call's steps."""
+
+    max_steps: int | None = Field(
+        5,
+        gt=0,
+        description="The probe's budget; None: the call's own K_max and τ, i.e. exactly the "
+        "cold call's score (and the checkpoint's `ood` thresholds apply).",
+    )
+    tolerance: float = Field(
+        0.0, ge=0.0, description="The probe's τ when max_steps is set (0: all its steps)."
+    )
+
+
+class WarmStartConfig(_Strict):
+    """A call with ``prev_actions`` (the robot's unexecuted actions, n of them) and
+    ``inference_delay`` d: its first d actions are exactly ``prev_actions[:d]``; the descent
+    starts from the previous actions instead of noise. Defaults chosen by measurement
+    (``benchmarks/metaworld/WARM.md``)."""
+
+    extension: Literal["repeat", "zero", "noise"] = Field(
+        "repeat",
+        description="The initial iterate past the n given actions: the last one repeated, the "
+        "zero action (robot units), or the request's noise.",
+    )
+    offset: int = Field(0, ge=0, description="Schedule index of the warm descent's first step.")
+    step_sizes: tuple[float, ...] | None = Field(
+        None, min_length=1, description="The warm descent's own η schedule (None: the cold one)."
+    )
+    secant: tuple[float, float] | None = Field(
+        (0.02, 0.25),
+        description="(η_min, η_max): after its first step a warm row takes the secant "
+        "(Barzilai–Borwein) step clipped to these bounds. None: the schedule.",
+    )
+    overlap: Literal["free", "soft", "hard"] = Field(
+        "free",
+        description="prev_actions after the held d: only the start (free), pulled towards "
+        "with RTC's decaying weights times soft_weight (soft), or held as the prefix (hard).",
+    )
+    soft_weight: float = Field(10.0, ge=0.0, description="Gain of the soft pull (field units).")
+    hold: Literal["frozen", "output"] = Field(
+        "frozen",
+        description="The d executing actions: frozen at prev_actions[:d] during the descent "
+        "(constrained descent), or descended freely and replaced in the output only.",
+    )
+    rf_start_time: float = Field(
+        0.4,
+        gt=0.0,
+        le=1.0,
+        description="Rectified flow (SDEdit-style): start at t₀ from (1−t₀)·prev + t₀·ε and "
+        "integrate the remaining Euler steps.",
+    )
+    ood_score: Literal["first_residual", "probe", "final_residual"] = Field(
+        "first_residual",
+        description="A warm call's OOD score: ‖f‖ at the warm iterate (its first evaluation, "
+        "free part; no extra cost), the final residual of a cold probe row (`probe`), or the "
+        "warm row's own final residual (next to a zero of the field by construction: weak).",
+    )
+    ood: OODConfig | None = Field(
+        None,
+        description="Thresholds for warm calls' OOD score, calibrated on warm calls. None: "
+        "uncalibrated (never flags), except a probe that is the cold call (probe.max_steps "
+        "None), which takes the checkpoint's `ood`.",
+    )
+    probe: ProbeConfig = Field(default_factory=lambda: ProbeConfig())
+
+    @field_validator("step_sizes")
+    @classmethod
+    def _positive(cls, value: tuple[float, ...] | None) -> tuple[float, ...] | None:
+        bad = [v for v in value or () if not v > 0]
+        if bad:
+            raise ValueError(f"step sizes must be positive, got {bad}")
+        return value
+
+
 class GeCOConfig(_Strict):
     """The whole of a checkpoint's ``config.json``."""
 
@@ -342,3 +423,6 @@ class GeCOConfig(_Strict):
                 f"needs network.time_conditioning={needs_time}"
             )
         return self
+
+
+SamplerConfig.model_rebuild()

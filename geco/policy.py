@@ -14,6 +14,15 @@ interleave rows of many requests in one ``GeCOOptimization``: ``prepare`` and
 ``encode_prepared`` (or ``encode``, both at once), ``resolve`` (a request's K_max, τ, seed),
 ``initial_noise``, ``optimization``, ``finish`` / ``finish_rows`` (finished rows to outputs),
 and ``sample_rf`` for rectified-flow checkpoints.
+
+Warm starts (``InferenceRequest.prev_actions`` / ``inference_delay``, checked by
+``check_warm_start``): ``warm_start`` turns the robot's unexecuted actions into the row's
+initial iterate and its ``WarmRow`` (schedule offset, frozen prefix, soft prior) as the
+checkpoint's ``sampler.warm_start`` says. A warm call's OOD score is, by ``ood_score``, the
+field norm at the warm iterate (its first evaluation: the default, free), the final residual
+of a cold probe row (``probe_row``) or its own final residual (which starts next to a zero of
+the field and separates little); ``finish_rows`` copies ``prev_actions[:d]`` into the output
+bit for bit after unnormalisation.
 """
 
 from __future__ import annotations
@@ -29,13 +38,21 @@ import torch
 from torch import Tensor
 
 from geco.checkpoint import load_model
-from geco.config import GeCOConfig
+from geco.config import GeCOConfig, OODConfig
+from geco.errors import ObservationError
 from geco.model import GeCOModel
 from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
 from geco.ood import OODSignals, is_ood, ood_signals
-from geco.sampler import GeCOOptimization, RowResult, fm_loss_proxy, rf_euler_sample
+from geco.sampler import (
+    GeCOOptimization,
+    RowResult,
+    WarmRow,
+    fm_loss_proxy,
+    rf_euler_sample,
+    rf_euler_warm,
+)
 
 MAX_SEED = 2**63 - 1
 
@@ -48,6 +65,24 @@ class InferenceRequest:
     max_steps: int | None = None
     tolerance: float | None = None
     seed: int | None = None
+    #: The robot's current chunk's actions not yet executed when ``observation`` was taken
+    #: (``[n, D]`` robot units, 1 ≤ n ≤ horizon): the prior for the new chunk's first n.
+    prev_actions: np.ndarray | None = None
+    #: d: how many of ``prev_actions`` execute while this call runs; the output's first d
+    #: actions are exactly ``prev_actions[:d]``.
+    inference_delay: int = 0
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """A checked warm start, ready for the sampler: ``x0`` ``[T, D]`` normalised (GeCO's
+    initial iterate; rectified flow's clean prior), ``row`` (``WarmRow`` for GeCO, ``None``
+    for rectified flow), and what ``finish_rows`` needs."""
+
+    prev_actions: np.ndarray  # [n, D] float32, robot units (a private copy)
+    inference_delay: int
+    x0: Tensor  # prev_actions normalised and extended to the horizon
+    row: WarmRow | None
 
 
 @dataclass(frozen=True)
@@ -60,6 +95,11 @@ class PolicyOutput:
     seed: int
     residual_norms: tuple[float, ...] = field(default=())
     signals: OODSignals | None = None
+    warm_started: bool = False  # the descent started from prev_actions, not from noise
+    #: Field evaluations of the cold probe row of a warm call (0: none). Not in ``nfe``: the
+    #: probe runs beside the warm row in the same batch; ``ood_score`` and ``signals`` are its.
+    probe_nfe: int = 0
+    probe_residual_norms: tuple[float, ...] = field(default=())  # the probe row's r_k
 
 
 class GeCOPolicy:
@@ -131,29 +171,165 @@ class GeCOPolicy:
         seed = request.seed if request.seed is not None else secrets.randbelow(MAX_SEED)
         return max_steps, tolerance, seed
 
+    def check_warm_start(self, prev_actions: Any, inference_delay: int = 0) -> np.ndarray:
+        """``prev_actions`` as a float32 ``[n, D]`` copy, or ``ObservationError`` naming
+        ``prev_actions`` or ``inference_delay`` (0 ≤ d ≤ min(n, steps_per_call))."""
+        horizon, dim = self.cfg.action.horizon, self.cfg.action.dim
+        spc = self.cfg.action.steps_per_call
+        key = "prev_actions"
+        try:
+            raw = np.asarray(prev_actions)
+        except Exception as exc:  # ragged lists and the like
+            raise ObservationError(key, f"not a numeric array ({type(exc).__name__})") from exc
+        if raw.dtype == object or not (
+            np.issubdtype(raw.dtype, np.number) or raw.dtype == np.bool_
+        ):
+            raise ObservationError(key, f"expected a numeric [n, {dim}] array, got {raw.dtype}")
+        if raw.dtype == np.bool_ or np.issubdtype(raw.dtype, np.complexfloating):
+            raise ObservationError(key, f"expected real numbers, got {raw.dtype}")
+        if raw.ndim != 2:
+            raise ObservationError(
+                key, f"expected a 2-D array [n, {dim}] (n ≤ horizon {horizon}), got {raw.shape}"
+            )
+        n, d_a = raw.shape
+        if d_a != dim:
+            raise ObservationError(key, f"expected {dim} values per action, got shape {raw.shape}")
+        if not 1 <= n <= horizon:
+            raise ObservationError(key, f"expected 1 ≤ n ≤ horizon {horizon} actions, got n = {n}")
+        actions = np.array(raw, dtype=np.float32)  # a copy: the caller's buffer may change
+        if not np.isfinite(actions).all():
+            raise ObservationError(key, "contains non-finite values (NaN or ±inf)")
+        if isinstance(inference_delay, bool) or not isinstance(inference_delay, (int, np.integer)):
+            raise ObservationError(
+                "inference_delay", f"expected an integer, got {type(inference_delay).__name__}"
+            )
+        d = int(inference_delay)
+        if d < 0:
+            raise ObservationError("inference_delay", f"must be ≥ 0, got {d}")
+        if d > n:
+            raise ObservationError(
+                "inference_delay", f"must be ≤ n = {n} (the prev_actions given), got {d}"
+            )
+        if d > spc:
+            raise ObservationError("inference_delay", f"must be ≤ steps_per_call = {spc}, got {d}")
+        return actions
+
+    def warm_start(self, prev_actions: np.ndarray, inference_delay: int, seed: int) -> WarmStart:
+        """The initial iterate and sampler settings of a warm row (``prev_actions`` checked).
+
+        ``x0[:n]`` is ``prev_actions`` normalised; past n it is extended as
+        ``sampler.warm_start.extension`` says (for rectified flow this is the clean prior of
+        its SDEdit start, see ``sample_rf``)."""
+        ws = self.cfg.sampler.warm_start
+        horizon = self.cfg.action.horizon
+        prev = torch.from_numpy(np.ascontiguousarray(prev_actions, dtype=np.float32))
+        n, d = prev.shape[0], int(inference_delay)
+        noise = self.initial_noise(seed).cpu()
+        x0 = torch.empty(horizon, self.cfg.action.dim)
+        x0[:n] = self.normalizer.normalize_actions(prev)
+        if n < horizon:
+            if ws.extension == "repeat":
+                x0[n:] = x0[n - 1]
+            elif ws.extension == "zero":
+                x0[n:] = self.normalizer.normalize_actions(torch.zeros(1, prev.shape[1]))
+            else:
+                x0[n:] = noise[n:]
+        if self.cfg.objective.kind == "rf":
+            return WarmStart(prev_actions, d, x0.to(self.device), None)
+        frozen = d if ws.hold == "frozen" else 0
+        prior = weights = None
+        if ws.overlap == "hard":
+            frozen = max(d, min(n, horizon - 1))
+        elif ws.overlap == "soft" and n > d and ws.soft_weight > 0:
+            weights = torch.zeros(horizon)
+            weights[d:n] = ws.soft_weight * soft_mask(n - d)
+            if ws.hold == "output":  # the prefix descends too: pull it as hard as the first
+                weights[:d] = ws.soft_weight
+            prior = x0.clone()
+        row = WarmRow(
+            offset=ws.offset,
+            frozen=frozen,
+            prior=prior,
+            weights=weights,
+            step_sizes=ws.step_sizes,
+            secant=ws.secant,
+            measure_from=d,
+        )
+        return WarmStart(prev_actions, d, x0.to(self.device), row)
+
+    def probe_row(self, max_steps: int, tolerance: float) -> tuple[int, float] | None:
+        """(K_max, τ) of a warm call's cold probe row, or None without one. The probe starts
+        from the request's own noise (``initial_noise(seed)``), as the cold call would."""
+        ws = self.cfg.sampler.warm_start
+        if ws.ood_score != "probe" or self.cfg.objective.kind == "rf":
+            return None
+        if ws.probe.max_steps is None:
+            return max_steps, tolerance
+        return ws.probe.max_steps, ws.probe.tolerance
+
+    @property
+    def warm_ood(self) -> OODConfig:
+        """The thresholds that judge a warm call's OOD score (``sampler.warm_start.ood``)."""
+        ws = self.cfg.sampler.warm_start
+        if ws.ood is not None:
+            return ws.ood
+        cold_probe = ws.ood_score == "probe" and ws.probe.max_steps is None
+        return self.cfg.ood if cold_probe else OODConfig()
+
+    def warm_residuals(self, row: RowResult, probe: RowResult | None) -> tuple[float, ...]:
+        """The residual trace a warm call's OOD signals are read from (see ``ood_score``)."""
+        kind = self.cfg.sampler.warm_start.ood_score
+        if kind == "probe" and probe is not None:
+            return probe.residual_norms
+        if kind == "first_residual":
+            return row.residual_norms[:1]
+        return row.residual_norms
+
     def finish(self, row: RowResult, seed: int) -> PolicyOutput:
         return self.finish_rows([row], [seed])[0]
 
-    def finish_rows(self, rows: Sequence[RowResult], seeds: Sequence[int]) -> list[PolicyOutput]:
+    def finish_rows(
+        self,
+        rows: Sequence[RowResult],
+        seeds: Sequence[int],
+        warm: Sequence[WarmStart | None] | None = None,
+        probes: Sequence[RowResult | None] | None = None,
+    ) -> list[PolicyOutput]:
         """Outputs of finished rows: one unnormalisation and one host copy for all of them
-        (a server's worker finishes several rows per step; each torch op is a GIL hand-off)."""
+        (a server's worker finishes several rows per step; each torch op is a GIL hand-off).
+
+        ``warm[i]``: row i was warm-started; its first d actions become ``prev_actions[:d]``
+        exactly and its OOD signals come from ``warm_residuals`` (``probes[i]``: its cold
+        probe row, if it had one), judged by ``warm_ood``."""
         if not rows:
             return []
         stacked = torch.stack([row.actions for row in rows]).float()
         robot = self.normalizer.unnormalize_actions(stacked).cpu().numpy().astype(np.float32)
+        warm = warm if warm is not None else [None] * len(rows)
+        probes = probes if probes is not None else [None] * len(rows)
         outputs = []
-        for row, seed, actions in zip(rows, seeds, robot, strict=True):
-            signals = ood_signals(row.residual_norms, self.cfg.ood)
+        for row, seed, actions, w, probe in zip(rows, seeds, robot, warm, probes, strict=True):
+            if w is not None and w.inference_delay:
+                actions[: w.inference_delay] = w.prev_actions[: w.inference_delay]
+            if w is not None:
+                cfg = self.warm_ood
+                signals = ood_signals(self.warm_residuals(row, probe), cfg)
+            else:
+                cfg = self.cfg.ood
+                signals = ood_signals(row.residual_norms, cfg)
             outputs.append(
                 PolicyOutput(
                     actions=actions,
                     nfe=row.nfe,
                     converged=row.converged,
                     ood_score=signals.score,
-                    ood=is_ood(signals, self.cfg.ood),
+                    ood=is_ood(signals, cfg),
                     seed=seed,
                     residual_norms=row.residual_norms,
                     signals=signals,
+                    warm_started=w is not None,
+                    probe_nfe=probe.nfe if probe is not None else 0,
+                    probe_residual_norms=probe.residual_norms if probe is not None else (),
                 )
             )
         return outputs
@@ -162,39 +338,99 @@ class GeCOPolicy:
 
     @torch.inference_mode()
     def infer(self, requests: Sequence[InferenceRequest]) -> list[PolicyOutput]:
-        """Plan for a batch of requests; rows keep their own K_max, τ and seed."""
+        """Plan for a batch of requests; rows keep their own K_max, τ, seed and warm start.
+
+        A request with ``prev_actions`` is warm-started (``warm_start``); its cold probe row
+        (``probe_row``) joins the same optimisation, so warm, cold and probe rows share every
+        field evaluation."""
+        prev: list[np.ndarray | None] = []
+        for r in requests:
+            if r.prev_actions is None and r.inference_delay:
+                raise ObservationError("inference_delay", "needs prev_actions")
+            checked = None
+            if r.prev_actions is not None:
+                checked = self.check_warm_start(r.prev_actions, r.inference_delay)
+            prev.append(checked)
         cond = self.encode([r.observation for r in requests])
         resolved = [self.resolve(r) for r in requests]
-        x0 = torch.stack([self.initial_noise(seed) for _, _, seed in resolved])
+        warm = [
+            None if p is None else self.warm_start(p, r.inference_delay, seed)
+            for p, r, (_, _, seed) in zip(prev, requests, resolved, strict=True)
+        ]
+        noise = [self.initial_noise(seed) for _, _, seed in resolved]
+        x0 = torch.stack([w.x0 if w is not None else e for w, e in zip(warm, noise, strict=True)])
         if self.cfg.objective.kind == "rf":
             steps = [r.max_steps or self.default_max_steps for r in requests]
-            return self.sample_rf(x0, cond, steps, [seed for *_, seed in resolved])
+            return self.sample_rf(x0, cond, steps, [seed for *_, seed in resolved], warm)
+        b = len(requests)
         opt = self.optimization()
         opt.join(
-            range(len(requests)), x0, cond, [k for k, _, _ in resolved], [t for _, t, _ in resolved]
+            range(b),
+            x0,
+            cond,
+            [k for k, _, _ in resolved],
+            [t for _, t, _ in resolved],
+            [w.row if w is not None else None for w in warm],
         )
-        rows: list[RowResult] = []
+        probe_ids: dict[int, int] = {}  # probe row id → request index
+        probe_x0, probe_k, probe_tau = [], [], []
+        for i, w in enumerate(warm):
+            settings = None if w is None else self.probe_row(resolved[i][0], resolved[i][1])
+            if settings is not None:
+                probe_ids[b + len(probe_ids)] = i
+                probe_x0.append(noise[i])
+                probe_k.append(settings[0])
+                probe_tau.append(settings[1])
+        if probe_ids:
+            opt.join(list(probe_ids), torch.stack(probe_x0), cond[list(probe_ids.values())],
+                     probe_k, probe_tau)  # fmt: skip
+        rows: dict[int, RowResult] = {}
         while opt.active:
-            rows += opt.step()
+            rows.update((r.row_id, r) for r in opt.step())
         self.rows_evaluated += opt.rows_evaluated
-        rows.sort(key=lambda r: r.row_id)
-        return self.finish_rows(rows, [resolved[row.row_id][2] for row in rows])
+        probes: list[RowResult | None] = [None] * b
+        for pid, i in probe_ids.items():
+            probes[i] = rows[pid]
+        return self.finish_rows(
+            [rows[i] for i in range(b)], [seed for *_, seed in resolved], warm, probes
+        )
 
     @torch.inference_mode()
     def sample_rf(
-        self, x0: Tensor, cond: Tensor, steps: Sequence[int], seeds: Sequence[int]
+        self,
+        x0: Tensor,
+        cond: Tensor,
+        steps: Sequence[int],
+        seeds: Sequence[int],
+        warm: Sequence[WarmStart | None] | None = None,
     ) -> list[PolicyOutput]:
         """Rectified-flow baseline for prepared rows: Euler over each row's fixed step count.
 
         Every row of one Euler pass takes the same N, so rows asking for different counts are
         sampled in groups. The OOD score is the flow-matching-loss proxy (one more evaluation).
+        A warm row (``warm[i]``, SDEdit-style; ``x0[i]`` its clean prior p) starts at
+        t₀ = ``rf_start_time`` rounded to the N-step grid, from ``(1−t₀)·p + t₀·ε``, and runs
+        the remaining steps; its held prefix is re-imposed at each step's noise level
+        (replacement inpainting) and copied exactly at the end.
         """
+        warm = warm if warm is not None else [None] * len(steps)
+        t0 = self.cfg.sampler.warm_start.rf_start_time
+        groups: dict[tuple[int, int], list[int]] = {}
+        for i, (n, w) in enumerate(zip(steps, warm, strict=True)):
+            skip = 0 if w is None else min(n - 1, max(0, round(n * (1.0 - t0))))
+            groups.setdefault((n, skip), []).append(i)
         outputs: dict[int, PolicyOutput] = {}
-        for n in sorted(set(steps)):
-            index = [i for i, s in enumerate(steps) if s == n]
+        for (n, skip), index in sorted(groups.items()):
             sel = torch.tensor(index, device=self.device)
-            actions = rf_euler_sample(self.model.rf_field, x0[sel], cond[sel], n)
-            self.rows_evaluated += n * len(index)
+            if skip == 0 and all(warm[i] is None for i in index):
+                actions = rf_euler_sample(self.model.rf_field, x0[sel], cond[sel], n)
+            else:
+                noise = torch.stack([self.initial_noise(seeds[i]) for i in index])
+                held = [w.inference_delay if (w := warm[i]) is not None else 0 for i in index]
+                actions = rf_euler_warm(
+                    self.model.rf_field, x0[sel], cond[sel], n, skip, noise, held
+                )
+            self.rows_evaluated += (n - skip) * len(index)
             proxy_noise = torch.stack([self.initial_noise(seeds[i] ^ 0x5EED) for i in index])
             proxy = fm_loss_proxy(
                 self.model.rf_field, actions, cond[sel], proxy_noise, self.cfg.sampler.rf_proxy_time
@@ -202,12 +438,24 @@ class GeCOPolicy:
             robot = self.normalizer.unnormalize_actions(actions).cpu().numpy().astype(np.float32)
             threshold = self.cfg.ood.score_threshold
             for j, i in enumerate(index):
+                w = warm[i]
+                if w is not None and w.inference_delay:
+                    robot[j, : w.inference_delay] = w.prev_actions[: w.inference_delay]
                 outputs[i] = PolicyOutput(
                     actions=robot[j],
-                    nfe=n,
+                    nfe=n - skip,
                     converged=False,
                     ood_score=float(proxy[j]),
                     ood=threshold is not None and proxy[j] > threshold,
                     seed=seeds[i],
+                    warm_started=w is not None,
                 )
         return [outputs[i] for i in range(len(steps))]
+
+
+def soft_mask(length: int) -> Tensor:
+    """RTC's soft-mask weights over the ``length`` overlap actions after the held prefix:
+    ``c_i (e^{c_i} − 1)/(e − 1)`` with ``c_i = (length − i)/(length + 1)``, decaying from
+    near 1 to near 0 (real-time chunking, Black et al., 2025, arXiv 2506.07339)."""
+    c = (length - torch.arange(length, dtype=torch.float32)) / (length + 1)
+    return c * torch.expm1(c) / float(np.e - 1)

@@ -8,6 +8,7 @@ A planner answers a batch of planning calls with objects shaped like ``geco.poli
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -26,6 +27,8 @@ class PlanParams:
     seed: int
     max_steps: int | None = None  # K_max for GeCO, the Euler step count for rectified flow
     tolerance: float | None = None  # τ (GeCO only)
+    prev_actions: np.ndarray | None = None  # [n, D] robot units: warm start (chunking.py)
+    inference_delay: int = 0  # d: the reply's first d actions are prev_actions[:d]
 
 
 class PlanOutput(Protocol):
@@ -62,12 +65,19 @@ class Planner(Protocol):
 
 
 class LocalPlanner:
-    """A checkpoint in this process: one ``GeCOPolicy.infer`` call per batch."""
+    """A checkpoint in this process: one ``GeCOPolicy.infer`` call per batch. ``sampler``:
+    changes to the checkpoint's sampler config (``geco.config.replace`` style), for
+    experiments with settings a request cannot carry (e.g. the warm-start sub-config)."""
 
-    def __init__(self, checkpoint: str, device: str = "cpu") -> None:
+    def __init__(
+        self, checkpoint: str, device: str = "cpu", sampler: Mapping[str, Any] | None = None
+    ) -> None:
+        from geco.config import replace
         from geco.policy import GeCOPolicy
 
         self.policy = GeCOPolicy.from_checkpoint(checkpoint, device)
+        if sampler:
+            self.policy.cfg = replace(self.policy.cfg, sampler=dict(sampler))
         cfg = self.policy.cfg
         self.info = PlannerInfo(
             name=cfg.name,
@@ -84,7 +94,14 @@ class LocalPlanner:
         from geco.policy import InferenceRequest
 
         requests = [
-            InferenceRequest(obs, max_steps=p.max_steps, tolerance=p.tolerance, seed=p.seed)
+            InferenceRequest(
+                obs,
+                max_steps=p.max_steps,
+                tolerance=p.tolerance,
+                seed=p.seed,
+                prev_actions=p.prev_actions,
+                inference_delay=p.inference_delay,
+            )
             for obs, p in zip(observations, params, strict=True)
         ]
         return self.policy.infer(requests)
@@ -98,6 +115,7 @@ class RemoteOutput:
     ood_score: float
     ood: bool
     residual_norms: tuple[float, ...]
+    warm_started: bool = False
 
 
 class RemotePlanner:
@@ -137,6 +155,9 @@ class RemotePlanner:
                     request["max_steps"] = p.max_steps
                 if p.tolerance is not None:
                     request["tolerance"] = p.tolerance
+                if p.prev_actions is not None:
+                    request["prev_actions"] = np.asarray(p.prev_actions, dtype=np.float32)
+                    request["inference_delay"] = p.inference_delay
                 reply = self.policies[lane].infer(request)
                 out.append((i, _output(reply)))
             return out
@@ -160,6 +181,7 @@ def _output(reply: Mapping[str, Any]) -> RemoteOutput:
         ood_score=float(reply["ood_score"]),
         ood=bool(reply["ood"]),
         residual_norms=tuple(float(r) for r in reply["residual_norms"]),
+        warm_started=bool(reply.get("warm_started", False)),
     )
 
 
@@ -169,9 +191,13 @@ class PlannerSpec:
 
     target: str  # a checkpoint folder, or a server URL (scheme://…)
     device: str = "cpu"
+    sampler: str | None = None  # JSON: changes to a local checkpoint's sampler config
 
 
 def make_planner(spec: PlannerSpec) -> Planner:
     if "://" in spec.target:
+        if spec.sampler:
+            raise ValueError("sampler changes apply to a local checkpoint, not to a server")
         return RemotePlanner(spec.target)
-    return LocalPlanner(spec.target, spec.device)
+    sampler = json.loads(spec.sampler) if spec.sampler else None
+    return LocalPlanner(spec.target, spec.device, sampler)

@@ -27,6 +27,34 @@ _ENVS: dict[str, list[TaskEnv]] = {}  # idle envs of this process, reused across
 
 
 @dataclass(frozen=True)
+class Chunking:
+    """How a new chunk takes over from the one executing (``geco.sim.chunking``).
+
+    ``delay`` d: the robot executes d more actions of its current chunk while a call computes
+    (the reply is aligned to the observation's step, so the new chunk starts at its index d).
+    ``mode``: ``naive`` switches to the new chunk; ``average`` blends the overlap as LeRobot's
+    async ``weighted_average`` (``old_weight``·old + (1 − old_weight)·new); ``warm`` sends the
+    unexecuted actions as ``prev_actions`` with ``inference_delay = d`` (GeCO's held prefix;
+    rectified flow's SDEdit start)."""
+
+    mode: str = "naive"  # "naive" | "average" | "warm"
+    delay: int = 0
+    old_weight: float = 0.3
+    #: K_max the robot asks for on its warm calls (``max_steps`` with ``prev_actions``);
+    #: None: the evaluation's (or the checkpoint's) budget, as on cold calls.
+    warm_max_steps: int | None = None
+    warm_tolerance: float | None = None  # τ the robot asks for on its warm calls
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("naive", "average", "warm"):
+            raise ValueError(f"mode must be naive, average or warm, got {self.mode!r}")
+        if self.delay < 0 or not 0.0 <= self.old_weight <= 1.0:
+            raise ValueError("delay must be ≥ 0 and old_weight in [0, 1]")
+        if self.warm_max_steps is not None and self.warm_max_steps < 1:
+            raise ValueError(f"warm_max_steps must be ≥ 1, got {self.warm_max_steps}")
+
+
+@dataclass(frozen=True)
 class EvalSettings:
     tasks: tuple[str, ...]
     episodes: int = 10  # per task
@@ -38,6 +66,7 @@ class EvalSettings:
     workers: int = 1  # evaluation processes (each with one torch thread when > 1)
     trace: bool = False  # keep every call's residual norms (the OOD experiment needs them)
     progress: bool = True
+    chunking: Chunking | None = None  # None: the plain loop below (naive switching, d = 0)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.batch < 1 or self.workers < 1 or self.seed < 0:
@@ -67,6 +96,13 @@ class EpisodeResult:
     converged: int = 0  # calls whose ‖f‖ fell below τ
     residuals: list[list[float]] | None = None  # per call: r_k (with trace=True)
     seconds: float = 0.0  # its share of planning time plus its own env stepping
+    # With ``EvalSettings.chunking`` (geco.sim.chunking):
+    jumps: list[float] = field(default_factory=list)  # per chunk boundary, robot units
+    probe_nfe: list[int] = field(default_factory=list)  # per call: the probe row's NFE
+    warm: int = 0  # calls answered warm-started
+    inner_jump_sum: float = 0.0  # Σ ‖a_{t+1} − a_t‖ over consecutive actions of one chunk
+    inner_pairs: int = 0  # how many such pairs (the smoothness the boundary jump compares to)
+    probe_residuals: list[list[float]] | None = None  # per call: the probe's r_k (trace=True)
 
 
 def episode_specs(
@@ -93,6 +129,10 @@ def rollout(
     tick: Callable[[EpisodeResult], None] = lambda _: None,
 ) -> list[EpisodeResult]:
     """Run ``specs`` to completion, ``settings.batch`` at a time; results in ``specs`` order."""
+    if settings.chunking is not None:
+        from geco.sim.chunking import rollout_chunked
+
+        return rollout_chunked(planner, specs, settings, settings.chunking, tick)
     steps_per_call = planner.info.steps_per_call
     pending = deque(enumerate(specs))
     active: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []

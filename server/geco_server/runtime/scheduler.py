@@ -7,7 +7,11 @@ Batching modes:
 
 - ``iteration`` (default, GeCO only): because the field has no time input, a request that
   arrives while a batch is mid-optimisation joins it at the next step, and converged rows leave
-  at once (per-row early exit). Rows keep their own K_max, τ and seed.
+  at once (per-row early exit). Rows keep their own K_max, τ and seed. A warm job (one with
+  ``prev_actions``) joins as its warm row (its own initial iterate, schedule offset and frozen
+  prefix) plus, when the checkpoint's ``sampler.warm_start.ood_score`` is ``probe``, a cold
+  probe row for the same observation whose residuals give the reply's OOD score; the job is
+  answered when both have finished. Warm, probe and cold rows of any jobs share every step.
 - ``batch``: a batch runs to completion before the next starts; the next gathers up to
   ``max_batch_size`` queued requests, waiting at most ``max_queue_delay_us`` for stragglers.
 - ``none``: one request at a time (what openpi's server does), for comparison.
@@ -27,11 +31,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from geco.policy import GeCOPolicy, PolicyOutput
-from geco.sampler import GeCOOptimization
+from geco.policy import GeCOPolicy, PolicyOutput, WarmStart
+from geco.sampler import GeCOOptimization, RowResult
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unavailable
 
 log = logging.getLogger(__name__)
@@ -54,6 +59,25 @@ class Job:
     future: asyncio.Future[JobResult]
     enqueued: float = field(default_factory=time.perf_counter)
     started: float = 0.0
+    #: The robot's unexecuted actions ``[n, D]`` robot units, already checked by
+    #: ``GeCOPolicy.check_warm_start``; None: a cold start.
+    prev_actions: np.ndarray | None = None
+    inference_delay: int = 0  # the reply's first d actions are prev_actions[:d]
+
+
+@dataclass(eq=False)
+class _Flight:
+    """A job in the optimisation: its warm start and the rows it still waits for."""
+
+    job: Job
+    warm: WarmStart | None
+    probe: bool  # a probe row was joined for it
+    row: RowResult | None = None
+    probe_row: RowResult | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.row is not None and (not self.probe or self.probe_row is not None)
 
 
 @dataclass(frozen=True)
@@ -182,58 +206,95 @@ class Scheduler:
 
     def _loop(self) -> None:
         opt = self.policy.optimization()
-        running: dict[int, Job] = {}
+        rows: dict[int, tuple[_Flight, bool]] = {}  # row id → (its job's flight, is the probe)
+        flights: list[_Flight] = []  # jobs in the optimisation, in joining order
         next_id = 0
         while True:
             with self._wake:
-                idle = not self._pending and not running
-                while not self._pending and not running and not self._stopping:
+                idle = not self._pending and not flights
+                while not self._pending and not flights and not self._stopping:
                     self._wake.wait()
-                if self._stopping and not self._pending and not running:
+                if self._stopping and not self._pending and not flights:
                     return
                 if self._abandon:
-                    left = [*self._pending, *running.values()]
+                    left = [*self._pending, *(f.job for f in flights)]
                     self._pending.clear()
-                    running.clear()
+                    flights.clear()
                     for job in left:
                         _fail(job, Unavailable("the server stopped before this was computed"))
                     return
-                if self.mode != "iteration" and not running and not idle:
+                if self.mode != "iteration" and not flights and not idle:
                     # Batch mode, worker just finished a batch: give concurrent requests a
                     # moment to fill the next one. An idle worker starts at once (DESIGN §6).
                     self._gather_stragglers()
-                capacity = self.max_batch_size - len(running)
-                if self.mode != "iteration" and running:
-                    capacity = 0
-                taken = [self._pending.popleft() for _ in range(min(capacity, len(self._pending)))]
+                taken = self._take(len(rows), bool(flights))
                 if taken:  # the gauge changes only when jobs leave the queue
                     self.observer.queue_depth(len(self._pending))
             jobs = self._drop_expired(taken)
-            finishing: list[Job] = []  # left ``running`` this step, not yet answered
+            finishing: list[Job] = []  # left the optimisation this step, not yet answered
             try:
                 if self.policy.cfg.objective.kind == "rf":
                     self._run_rf(jobs)
                     continue
                 if jobs:
-                    ids = list(range(next_id, next_id + len(jobs)))
-                    next_id += len(jobs)
-                    self._join(opt, ids, jobs)
-                    running.update(zip(ids, jobs, strict=True))
-                if running:
-                    self.observer.batch(len(running))
-                    done = [(running.pop(r.row_id), r) for r in opt.step()]
+                    joined = self._join(opt, next_id, jobs)
+                    next_id += len(joined)
+                    rows.update(joined)
+                    flights += list(dict.fromkeys(f for f, _ in joined.values()))
+                if flights:
+                    self.observer.batch(opt.active)
+                    done: list[_Flight] = []
+                    for r in opt.step():
+                        flight, is_probe = rows.pop(r.row_id)
+                        if is_probe:
+                            flight.probe_row = r
+                        else:
+                            flight.row = r
+                        if flight.complete:
+                            done.append(flight)
                     if done:
-                        finishing = [job for job, _ in done]
+                        gone = {id(f) for f in done}
+                        flights = [f for f in flights if id(f) not in gone]
+                        finishing = [f.job for f in done]
                         outputs = self.policy.finish_rows(
-                            [r for _, r in done], [job.seed for job in finishing]
+                            [f.row for f in done if f.row is not None],
+                            [f.job.seed for f in done],
+                            [f.warm for f in done],
+                            [f.probe_row for f in done],
                         )
                         self._resolve_all(list(zip(finishing, outputs, strict=True)))
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
-                for job in [*jobs, *finishing, *running.values()]:
+                for job in dict.fromkeys([*jobs, *finishing, *(f.job for f in flights)]):
                     _fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
-                running.clear()
+                flights.clear()
+                rows.clear()
                 opt = self.policy.optimization()
+
+    def _rows_needed(self, job: Job) -> int:
+        """Rows of the optimisation a job takes: its own, plus a warm job's probe row."""
+        if job.prev_actions is None or self.policy.cfg.objective.kind == "rf":
+            return 1
+        return 2 if self.policy.cfg.sampler.warm_start.ood_score == "probe" else 1
+
+    def _take(self, active_rows: int, running: bool) -> list[Job]:
+        """Jobs to start now (lock held): as many as fit in ``max_batch_size`` rows; batch
+        modes only between batches. A batch that is empty takes at least one job."""
+        if self.mode != "iteration" and running:
+            return []
+        if self.mode != "iteration":
+            # Batch modes count requests, as before warm starts (a probe row rides along).
+            count = min(self.max_batch_size, len(self._pending))
+            return [self._pending.popleft() for _ in range(count)]
+        taken: list[Job] = []
+        free = self.max_batch_size - active_rows
+        while self._pending:
+            need = self._rows_needed(self._pending[0])
+            if need > free and (taken or active_rows):
+                break
+            taken.append(self._pending.popleft())
+            free -= need
+        return taken
 
     def _gather_stragglers(self) -> None:
         # Batch mode only: give concurrent requests a moment to fill the batch (lock held).
@@ -262,27 +323,73 @@ class Scheduler:
                 alive.append(job)
         return alive
 
-    def _prepare(self, jobs: list[Job]) -> tuple[Tensor, Tensor]:
+    def _prepare(self, jobs: list[Job]) -> tuple[Tensor, Tensor, list[WarmStart | None]]:
         keys = jobs[0].batch.keys()
         if len(jobs) == 1:
             batch = jobs[0].batch  # nothing to concatenate: no copy of the camera frames
         else:
             batch = {k: torch.cat([j.batch[k] for j in jobs]) for k in keys}
         cond = self.policy.encode_prepared(batch)  # once per planning call
-        x0 = torch.stack([self.policy.initial_noise(j.seed) for j in jobs])
-        return x0, cond
+        warm = [
+            None
+            if j.prev_actions is None
+            else self.policy.warm_start(j.prev_actions, j.inference_delay, j.seed)
+            for j in jobs
+        ]
+        x0 = torch.stack(
+            [
+                self.policy.initial_noise(j.seed) if w is None else w.x0
+                for j, w in zip(jobs, warm, strict=True)
+            ]
+        )
+        return x0, cond, warm
 
-    def _join(self, opt: GeCOOptimization, ids: list[int], jobs: list[Job]) -> None:
-        x0, cond = self._prepare(jobs)
-        opt.join(ids, x0, cond, [j.max_steps for j in jobs], [j.tolerance for j in jobs])
+    def _join(
+        self, opt: GeCOOptimization, first_id: int, jobs: list[Job]
+    ) -> dict[int, tuple[_Flight, bool]]:
+        """Join the jobs' rows (and their probe rows); returns row id → (flight, is probe)."""
+        x0, cond, warm = self._prepare(jobs)
+        flights = []
+        probes: list[int] = []  # index into jobs
+        probe_settings: list[tuple[int, float]] = []
+        for i, (job, w) in enumerate(zip(jobs, warm, strict=True)):
+            settings = None if w is None else self.policy.probe_row(job.max_steps, job.tolerance)
+            flights.append(_Flight(job, w, probe=settings is not None))
+            if settings is not None:
+                probes.append(i)
+                probe_settings.append(settings)
+        ids = list(range(first_id, first_id + len(jobs)))
+        opt.join(
+            ids,
+            x0,
+            cond,
+            [j.max_steps for j in jobs],
+            [j.tolerance for j in jobs],
+            [w.row if w is not None else None for w in warm],
+        )
+        joined = {row_id: (flight, False) for row_id, flight in zip(ids, flights, strict=True)}
+        if probes:
+            probe_ids = list(range(first_id + len(jobs), first_id + len(jobs) + len(probes)))
+            noise = torch.stack([self.policy.initial_noise(jobs[i].seed) for i in probes])
+            opt.join(
+                probe_ids,
+                noise,
+                cond[probes],
+                [k for k, _ in probe_settings],
+                [t for _, t in probe_settings],
+            )
+            joined.update(
+                (pid, (flights[i], True)) for pid, i in zip(probe_ids, probes, strict=True)
+            )
+        return joined
 
     def _run_rf(self, jobs: list[Job]) -> None:
         if not jobs:
             return
-        x0, cond = self._prepare(jobs)
+        x0, cond, warm = self._prepare(jobs)
         self.observer.batch(len(jobs))
         outputs = self.policy.sample_rf(
-            x0, cond, [j.max_steps for j in jobs], [j.seed for j in jobs]
+            x0, cond, [j.max_steps for j in jobs], [j.seed for j in jobs], warm
         )
         self._resolve_all(list(zip(jobs, outputs, strict=True)))
 

@@ -206,3 +206,107 @@ def test_a_cancelled_request_frees_its_queue_slot(policy):
             scheduler.stop()
 
     assert _run(main()).output.nfe >= 1
+
+
+def _prev(policy, n, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(-0.5, 0.5, size=(n, policy.cfg.action.dim)).astype(np.float32)
+
+
+def _warm_job(policy, loop, prev, delay=0, **kwargs):
+    job = _job(policy, loop, **kwargs)
+    job.prev_actions = policy.check_warm_start(prev, delay)
+    job.inference_delay = delay
+    return job
+
+
+def test_warm_and_cold_jobs_share_steps_and_match_the_policy_alone(policy):
+    """Warm rows (own iterate, offset, held prefix), their probe rows and cold rows in one
+    iteration-level batch; each reply as if the request had been alone."""
+    horizon = policy.cfg.action.horizon
+    # Warm rows at the served budget (K_max 10): their secant steps depend on differences of
+    # successive field values, so 30 steps on this unconverged tiny field would let the float
+    # rounding of different batch sizes grow past 1e-5.
+    specs = [
+        dict(label=0, seed=1),
+        dict(label=1, seed=2, prev=_prev(policy, horizon - 1, 1), delay=1, max_steps=10),
+        dict(label=2, seed=3, max_steps=4),
+        dict(label=0, seed=4, prev=_prev(policy, 1, 2), delay=0, max_steps=10),
+        dict(label=1, seed=5, prev=_prev(policy, horizon, 3), delay=2, max_steps=10),
+    ]
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        recorder = Recorder()
+        scheduler = Scheduler(policy, "toy", observer=recorder)
+        scheduler.start()
+        try:
+            jobs = []
+            for s in specs:
+                kw = {k: v for k, v in s.items() if k not in ("prev", "delay")}
+                if "prev" in s:
+                    jobs.append(_warm_job(policy, loop, s["prev"], s["delay"], **kw))
+                else:
+                    jobs.append(_job(policy, loop, **kw))
+            return await asyncio.gather(*(scheduler.submit(j) for j in jobs)), recorder.batches
+        finally:
+            scheduler.stop()
+
+    results, batches = _run(main())
+    assert max(batches) > 1
+    for s, result in zip(specs, results, strict=True):
+        label = s["label"]
+        obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
+        request = InferenceRequest(
+            obs,
+            max_steps=s.get("max_steps", 30),
+            tolerance=0.4,
+            seed=s["seed"],
+            prev_actions=s.get("prev"),
+            inference_delay=s.get("delay", 0),
+        )
+        (direct,) = policy.infer([request])
+        out = result.output
+        assert out.warm_started == ("prev" in s) == direct.warm_started
+        assert out.nfe == direct.nfe and out.probe_nfe == direct.probe_nfe
+        assert np.allclose(out.actions, direct.actions, atol=1e-5)
+        assert out.ood_score == pytest.approx(direct.ood_score, rel=1e-5, abs=1e-5)
+        if s.get("delay"):
+            d = s["delay"]
+            assert out.actions[:d].tobytes() == s["prev"][:d].tobytes()
+
+
+def test_a_warm_job_takes_two_rows_with_its_probe(policy):
+    from geco.config import replace
+
+    cfg = replace(policy.cfg, sampler={"warm_start": {"ood_score": "probe"}})
+    probed = GeCOPolicy(cfg, policy.model)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        recorder = Recorder()
+        scheduler = Scheduler(probed, "toy", max_batch_size=2, observer=recorder)
+        scheduler.start()
+        try:
+            job = _warm_job(policy, loop, _prev(policy, 2), max_steps=3, tolerance=0.0)
+            result = await scheduler.submit(job)
+            return result, recorder.batches
+        finally:
+            scheduler.stop()
+
+    result, batches = _run(main())
+    probe = probed.cfg.sampler.warm_start.probe
+    assert result.output.warm_started and result.output.probe_nfe == probe.max_steps
+    assert batches[0] == 2  # the warm row and its probe row in one step
+    (direct,) = probed.infer(
+        [
+            InferenceRequest(
+                {STATE_KEY: label_state(0, 3), "prompt": "go to target 0"},
+                max_steps=3,
+                tolerance=0.0,
+                seed=0,
+                prev_actions=_prev(policy, 2),
+            )
+        ]
+    )
+    assert result.output.ood_score == pytest.approx(direct.ood_score, rel=1e-5)
