@@ -42,6 +42,30 @@ def test_episodes_of_two_mt10_tasks(
         assert len(calls) == -(-episode["steps"] // 8)
 
 
+@pytest.mark.parametrize(
+    ("transport", "flags"),
+    [("ws", ["--warm-start"]), ("grpc", ["--real-time", "--latency-ms", "20"])],
+)
+def test_warm_start_and_real_time_modes_succeed(
+    shared_server: ServerProcess, transport: str, flags: list[str], tmp_path: Path
+) -> None:
+    out = tmp_path / "robot.json"
+    result = robot(urls(shared_server)[transport], "--task", TASKS, "--episodes", "3",
+                   "--json", str(out), "--quiet", *flags)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    for task in report["per_task"].values():
+        assert task["episodes"] == 3 and task["success"] >= 2 / 3  # card: 1.0 (warm too)
+    calls = [c for episode in report["episodes_detail"] for c in episode["calls"]]
+    first = {episode["calls"][0]["step"] for episode in report["episodes_detail"]}
+    assert first == {0}
+    later = [c for episode in report["episodes_detail"] for c in episode["calls"][1:]]
+    assert later and all(c["warm_started"] for c in later)  # every replanning call is warm
+    if "--real-time" in flags:
+        # 20 ms of extra latency at 80 Hz control is about two control steps per call.
+        assert max(c["inference_delay"] for c in calls) >= 1
+
+
 def test_watchdog_stops_an_out_of_distribution_task(
     shared_server: ServerProcess, tmp_path: Path
 ) -> None:

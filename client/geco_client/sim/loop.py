@@ -31,6 +31,8 @@ class CallRecord:
     latency_ms: float  # the client's round trip
     ood_score: float
     ood: bool
+    warm_started: bool = False  # the server started from the chunk's unexecuted actions
+    inference_delay: int = 0  # real-time mode: the actions committed while it computed
 
 
 @dataclass
@@ -116,6 +118,8 @@ def run_episode(
                 float(reply["client_timing"]["round_trip_ms"]),
                 float(reply["ood_score"]),
                 bool(reply["ood"]),
+                bool(reply.get("warm_started", False)),
+                int(reply.get("inference_delay", 0)),
             )
             report.calls.append(record)
             on_call(report, record)
