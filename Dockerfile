@@ -3,9 +3,18 @@
 # GeCO Serve: `geco-serve` of the bundled model repository, HTTP + WebSocket on 8000 and
 # gRPC on 8001 (DESIGN.md §5), as a non-root user.
 #
+#   make image                                                           # CPU, any engine
 #   docker build -t geco-serve:0.1.0 .                                   # CPU (default)
 #   docker build -t geco-serve:0.1.0-cuda --build-arg VARIANT=cuda .     # CUDA
 #   docker run --rm -p 8000:8000 -p 8001:8001 geco-serve:0.1.0 [geco-serve flags…]
+#
+# Build arguments: PYTHON_IMAGE (a Debian bookworm base with Python 3.11 as `python`), and the
+# index the CPU torch wheel comes from, TORCH_INDEX_URL (PyTorch's CPU index) plus
+# TORCH_EXTRA_INDEX_URL (space-separated, none by default) — point them at a mirror on a
+# machine without a route to PyTorch's index. Every other `pip install` reads pip's own
+# configuration: `make image` (deploy/image/build.py) mounts the host's into the build (podman)
+# and builds the base image with debootstrap where no registry provides one. The same file
+# builds under Docker (BuildKit) and podman/buildah.
 #
 # Every `geco-serve` flag is also a GECO_* environment variable (`geco-serve --help`); the
 # arguments of `docker run` are appended to `geco-serve`. `docker stop` sends SIGTERM straight
@@ -15,19 +24,26 @@
 # `docker run --init` (compose: init: true) also forwards a SIGTERM that arrives while the
 # models are still loading, before the server's handler is installed.
 #
+# tests/deploy/test_container.py builds and runs the image for real (`make image`); and
 # tests/deploy/test_dockerfile.py runs this file's install and start steps in a fresh virtual
-# environment (no Docker engine on CI machines): keep its RUN steps plain commands.
+# environment: keep its RUN steps plain commands (`a && b`, a leading PIP_*=value).
 
 ARG PYTHON_IMAGE=python:3.11-slim-bookworm
 # cpu: the CPU-only torch wheel (small image). cuda: PyPI's Linux torch wheel, which bundles
 # the CUDA runtime libraries; the host needs only the NVIDIA driver and container toolkit.
 ARG VARIANT=cpu
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG TORCH_EXTRA_INDEX_URL=
 
 # --- torch, one stage per variant (only the selected one is built) ------------------------
 FROM ${PYTHON_IMAGE} AS torch-cpu
+ARG TORCH_INDEX_URL
+ARG TORCH_EXTRA_INDEX_URL
 RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
+# pip reads PIP_EXTRA_INDEX_URL as a space-separated list (empty: none).
+RUN PIP_EXTRA_INDEX_URL="${TORCH_EXTRA_INDEX_URL}" \
+    pip install --no-cache-dir --index-url "${TORCH_INDEX_URL}" torch==2.13.0
 
 FROM ${PYTHON_IMAGE} AS torch-cuda
 RUN python -m venv /opt/venv

@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/demo
 
-.PHONY: setup lint test run toy-model bench clean
+.PHONY: setup lint test run toy-model bench clean image
 
 setup: $(VENV)/.installed
 
@@ -68,3 +68,12 @@ clean:
 .PHONY: proto
 proto: setup
 	$(PY) protos/generate.py
+
+# The container image, tagged geco-serve:latest and geco-serve:<version of pyproject.toml>,
+# with whichever of Docker (its daemon answers `docker info`) or podman works here; where no
+# registry provides the base image, a Debian bookworm one is made with debootstrap (once,
+# then cached in the engine's image store). The build's pip sees the host's pip settings.
+# Prints the image size. IMAGE_FLAGS: e.g. --variant cuda, --engine podman, --no-host-pip.
+IMAGE_FLAGS ?=
+image:
+	$(PYTHON) deploy/image/build.py $(IMAGE_FLAGS)

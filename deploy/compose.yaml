@@ -1,5 +1,7 @@
 # GeCO Serve with Prometheus and Grafana on one machine:
 #
+#   make image && docker compose -f deploy/compose.yaml up           # CPU image (make image
+#                                                     # builds it where no registry answers)
 #   docker compose -f deploy/compose.yaml up --build                 # CPU image
 #   docker compose -f deploy/compose.yaml -f deploy/compose.gpu.yaml up --build   # CUDA image,
 #                                                     # one GPU (needs the NVIDIA container toolkit)
@@ -17,7 +19,7 @@ services:
       args:
         VARIANT: cpu
     image: geco-serve:0.1.0
-    # The image's command is `geco serve` with GECO_HOST=0.0.0.0; settings go in as GECO_* env.
+    # The image's command is `geco-serve` with GECO_HOST=0.0.0.0; settings go in as GECO_* env.
     environment:
       GECO_LOG_FORMAT: json
       GECO_SHUTDOWN_GRACE_S: "30"
@@ -25,9 +27,12 @@ services:
       # API keys: put one key per line in deploy/secrets/api-keys and uncomment both blocks.
       # GECO_API_KEY_FILE: /run/secrets/geco_api_keys
     # secrets: [geco_api_keys]
+    # Published on every interface by default (robots on other machines); set
+    # GECO_PUBLISH_ADDRESS=127.0.0.1 to keep the server to this machine, and the two
+    # GECO_PUBLISH_*_PORT variables to publish on other host ports.
     ports:
-      - "8000:8000"
-      - "8001:8001"
+      - "${GECO_PUBLISH_ADDRESS:-0.0.0.0}:${GECO_PUBLISH_HTTP_PORT:-8000}:8000"
+      - "${GECO_PUBLISH_ADDRESS:-0.0.0.0}:${GECO_PUBLISH_GRPC_PORT:-8001}:8001"
     # SIGTERM drains for up to GECO_SHUTDOWN_GRACE_S; Docker's default 10 s would cut it short.
     stop_grace_period: 40s
     # A tiny init as PID 1 forwards SIGTERM to the server, even while it is still loading

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from .containers import BuiltImage, build_image, engine
 from .processes import STOP_TIMEOUT_S, Server, dead_target, start_server, stop_process
 from .prometheus import Prometheus, prometheus_config_for, start_prometheus
 from .shipped import ROOT
@@ -74,3 +75,29 @@ def traffic(server: Server, prometheus: Prometheus) -> Traffic:
     """Requests over HTTP, WebSocket and the OIP REST API, in two rounds a few scrapes apart
     (so every rate() has a before and an after), waited on until Prometheus has scraped all."""
     return send_traffic(server, prometheus)
+
+
+# --- the image and its containers (tests/deploy/test_container.py, test_compose.py) ---------
+
+
+@pytest.fixture(scope="session")
+def container_engine():  # type: ignore[no-untyped-def]
+    """Docker where its daemon answers, else podman (.ci/run installs podman and runc)."""
+    found = engine()
+    if found is None:
+        pytest.skip(
+            "no container engine answers here (`docker info` and `podman info` fail): "
+            "install podman and runc (apt-get install podman runc; .ci/run does)"
+        )
+    return found
+
+
+@pytest.fixture(scope="session")
+def image(container_engine, tmp_path_factory: pytest.TempPathFactory) -> BuiltImage:  # type: ignore[no-untyped-def]
+    """The image ``make image`` builds, built once per session (then from the layer cache)."""
+    log = tmp_path_factory.mktemp("image") / "build.log"
+    built = build_image(container_engine, log)
+    print(
+        f"image {built.tag}: {built.size_bytes / 1e9:.2f} GB, make image took {built.build_s:.0f} s"
+    )
+    return built

@@ -28,8 +28,11 @@ BASE_IMAGE_PATH = os.pathsep.join(
 RUNNABLE = {"python", "pip"}
 SKIPPABLE = {"groupadd", "useradd"}
 #: PyTorch's CPU wheel index: this machine has no route to it, but its pip is configured to
-#: find the same torch==2.13.0 CPU build on local disk, so `--index-url` of it is dropped.
+#: find the same torch==2.13.0 CPU build on local disk, so `--index-url` of it is dropped
+#: (the emulation's default build arguments point TORCH_INDEX_URL there, as the Dockerfile).
 LOCAL_INDEXES = {"https://download.pytorch.org/whl/cpu"}
+#: Variables a RUN step may set for its one command (``KEY=value cmd``): pip's own settings.
+STEP_VARIABLES = ("PIP_",)
 
 
 @dataclass
@@ -185,10 +188,16 @@ class DockerBuildEmulator:
                 steps.append([])
             else:
                 steps[-1].append(token)
-        env = self.run_env(config)
-        for step in steps:
+        for original in steps:
+            step, env = list(original), self.run_env(config)
+            while step and "=" in step[0] and step[0].split("=", 1)[0].startswith(STEP_VARIABLES):
+                key, _, value = step.pop(0).partition("=")
+                if value or key not in ("PIP_EXTRA_INDEX_URL",):
+                    env[key] = value
+                else:  # empty: none of the Dockerfile's, the host's pip settings stay
+                    env.pop(key, None)
             if step[0] in SKIPPABLE:
-                self.log.skipped.append(step)
+                self.log.skipped.append(original)
                 continue
             if step[0] not in RUNNABLE:
                 raise ValueError(f"RUN step {step}: not emulated (add it to RUNNABLE or SKIPPABLE)")
@@ -216,7 +225,7 @@ class DockerBuildEmulator:
                     f"RUN {' '.join(step)} exited {done.returncode}:\n"
                     f"{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
                 )
-            self.log.ran.append(step)
+            self.log.ran.append(original)
 
     @staticmethod
     def _pip_mapped(step: list[str]) -> list[str]:

@@ -72,7 +72,14 @@ def test_dockerfile_builds_a_small_cpu_image_and_a_cuda_variant() -> None:
     cpu_pip = " ".join(
         i.value for i in dockerfile.stage("torch-cpu").instructions if i.keyword == "RUN"
     )
-    assert "download.pytorch.org/whl/cpu" in cpu_pip and "torch==2.13.0" in cpu_pip
+    # the CPU index by build argument, PyTorch's by default (a mirror's where given)
+    assert '--index-url "${TORCH_INDEX_URL}"' in cpu_pip and "torch==2.13.0" in cpu_pip
+    assert 'PIP_EXTRA_INDEX_URL="${TORCH_EXTRA_INDEX_URL}"' in cpu_pip
+    assert dockerfile.global_args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
+    assert dockerfile.global_args["TORCH_EXTRA_INDEX_URL"] == ""
+    stage_args = {i.value for i in dockerfile.stage("torch-cpu").instructions if i.keyword == "ARG"}
+    assert {"TORCH_INDEX_URL", "TORCH_EXTRA_INDEX_URL"} <= stage_args
+    assert dockerfile.global_args["PYTHON_IMAGE"] == "python:3.11-slim-bookworm"
     assert _final_env()["GECO_DEVICE"] == "cpu"
     assert _final_env({"VARIANT": "cuda"})["GECO_DEVICE"] == "cuda"
     # the runtime stage installs nothing: no compilers, caches or build inputs in the image
@@ -171,7 +178,8 @@ def test_dockerfile_install_and_start_steps_in_a_fresh_venv(
     ran = [" ".join(step) for step in emulator.log.ran]
     assert ran == [
         "python -m venv /opt/venv",
-        "pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0",
+        "PIP_EXTRA_INDEX_URL= pip install --no-cache-dir --index-url "
+        "https://download.pytorch.org/whl/cpu torch==2.13.0",
         "pip install --no-cache-dir ./client .",
     ], ran
     assert {step[0] for step in emulator.log.skipped} == {"groupadd", "useradd"}

@@ -388,3 +388,21 @@ def test_hpa_custom_metrics_are_exported(server: Server) -> None:
             if metric["type"] == "Pods":
                 name = metric["pods"]["metric"]["name"]
                 assert metric_names(name) <= known, (overlay, name)
+
+
+@pytest.mark.parametrize("overlay", ["base", *K8S_OVERLAYS])
+def test_rollout_takes_pods_out_of_rotation_before_the_drain(overlay: str) -> None:
+    """What benchmarks/rolling taught (tests/deploy/test_rolling.py): a pod leaves the
+    endpoints while preStop sleeps, before SIGTERM makes it refuse work; the next old pod
+    goes only once a new one is Ready and has had time to reach the proxies."""
+    deployment = _one(rendered()[overlay], "Deployment")
+    spec = deployment["spec"]
+    rolling_update = spec["strategy"]["rollingUpdate"]
+    assert spec["strategy"]["type"] == "RollingUpdate"
+    assert (rolling_update["maxUnavailable"], rolling_update["maxSurge"]) == (0, 1)
+    (container,) = spec["template"]["spec"]["containers"]
+    pre_stop = container["lifecycle"]["preStop"]["sleep"]["seconds"]
+    assert pre_stop >= 5  # endpoint removal reaches kube-proxy and ingresses in seconds
+    assert spec["minReadySeconds"] >= pre_stop
+    readiness = container["readinessProbe"]
+    assert readiness["periodSeconds"] * readiness["failureThreshold"] <= 10

@@ -1,6 +1,18 @@
-# Stateless replicas of `geco serve` (the image's command), spread over nodes.
+# Stateless replicas of `geco-serve` (the image's command), spread over nodes.
 # Probes: startup = gRPC health on 8001 (SERVING once every model is loaded and warmed up),
 # readiness = GET /readyz (false while loading or draining), liveness = GET /healthz.
+#
+# Rollouts lose no request (benchmarks/rolling: 3 replicas behind a load balancer, 16 robots
+# on every transport, each replica drained and restarted in turn: 0 lost, 0 errors) when:
+# - a pod leaves the endpoints BEFORE it refuses anything: the server refuses new work the
+#   moment SIGTERM arrives (503 / UNAVAILABLE / a 503 WebSocket handshake), and a refused gRPC
+#   call is not retried by the proxies in between. A terminating pod leaves the Service's
+#   endpoints while preStop sleeps, so SIGTERM comes after kube-proxy/ingress stopped routing.
+# - the next old pod goes only once the new one takes traffic: maxUnavailable 0, one surge
+#   pod, and minReadySeconds for the new endpoint to reach every proxy.
+# - WebSocket clients reconnect: a session is pinned to its pod, and the drain closes it with
+#   1012 once it owes no answer (geco_client reconnects and resends; the stock openpi client
+#   raises ConnectionClosed: robots on it need their own reconnect).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -12,6 +24,9 @@ metadata:
 spec:
   replicas: 2
   revisionHistoryLimit: 5
+  # A new pod counts as available (and the next old one may go) 5 s after it is Ready: the
+  # time for its endpoint to reach the proxies, as the preStop sleep is for leaving them.
+  minReadySeconds: 5
   selector:
     matchLabels:
       app.kubernetes.io/name: geco-serve
@@ -28,7 +43,8 @@ spec:
         app.kubernetes.io/part-of: geco
     spec:
       # preStop sleep 5 s (Service endpoints drop the pod before the drain starts) + drain
-      # GECO_SHUTDOWN_GRACE_S 30 s (in-flight requests finish) + 5 s to stop = 40 s.
+      # GECO_SHUTDOWN_GRACE_S 30 s (in-flight requests finish) + 5 s to stop = 40 s. A drain
+      # takes ~1-4 s in practice (the rolling benchmark); the rest is headroom for slow calls.
       terminationGracePeriodSeconds: 40
       automountServiceAccountToken: false
       securityContext:
@@ -64,12 +80,14 @@ spec:
               port: 8001
             periodSeconds: 2
             failureThreshold: 90
+          # Ready within 2 s of the startup probe's success (a restarted replica is ready in
+          # ~5 s on 2 cores); unready after 2 failed probes for any other reason.
           readinessProbe:
             httpGet:
               path: /readyz
               port: http
-            periodSeconds: 5
-            timeoutSeconds: 3
+            periodSeconds: 2
+            timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
             httpGet:

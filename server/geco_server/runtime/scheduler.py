@@ -28,73 +28,29 @@ import collections
 import logging
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Literal
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from geco.policy import GeCOPolicy, PolicyOutput, WarmStart
-from geco.sampler import GeCOOptimization, RowResult
+from geco.sampler import GeCOOptimization
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unavailable
+from geco_server.runtime.jobs import (
+    Flight,
+    Job,
+    JobResult,
+    SchedulerObserver,
+    fail,
+    set_exception,
+    set_results,
+)
 
 log = logging.getLogger(__name__)
 
 BatchingMode = Literal["iteration", "batch", "none"]
 #: Seconds ``stop`` waits for the worker to fail what is left once the grace period is over.
 ABANDON_JOIN_S = 5.0
-
-
-@dataclass(eq=False)  # identity, not field equality: jobs are found in the queue by identity
-class Job:
-    """A validated request waiting for, or in, compute."""
-
-    batch: dict[str, Tensor]  # prepared observation, leading dimension 1
-    max_steps: int
-    tolerance: float
-    seed: int
-    deadline: float | None  # time.monotonic() value, or None
-    loop: asyncio.AbstractEventLoop
-    future: asyncio.Future[JobResult]
-    enqueued: float = field(default_factory=time.perf_counter)
-    started: float = 0.0
-    #: The robot's unexecuted actions ``[n, D]`` robot units, already checked by
-    #: ``GeCOPolicy.check_warm_start``; None: a cold start.
-    prev_actions: np.ndarray | None = None
-    inference_delay: int = 0  # the reply's first d actions are prev_actions[:d]
-
-
-@dataclass(eq=False)
-class _Flight:
-    """A job in the optimisation: its warm start and the rows it still waits for."""
-
-    job: Job
-    warm: WarmStart | None
-    probe: bool  # a probe row was joined for it
-    row: RowResult | None = None
-    probe_row: RowResult | None = None
-
-    @property
-    def complete(self) -> bool:
-        return self.row is not None and (not self.probe or self.probe_row is not None)
-
-
-@dataclass(frozen=True)
-class JobResult:
-    output: PolicyOutput
-    queue_s: float
-    compute_s: float
-
-
-class SchedulerObserver:
-    """What the scheduler reports as it works (the metrics hook); methods may be no-ops."""
-
-    def queue_depth(self, depth: int) -> None: ...
-
-    def batch(self, rows: int) -> None: ...
-
-    def result(self, result: JobResult) -> None: ...
 
 
 class Scheduler:
@@ -172,7 +128,7 @@ class Scheduler:
     def _expire(self, job: Job) -> None:
         if self._withdraw(job):
             waited_ms = (time.perf_counter() - job.enqueued) * 1e3
-            _set_exception(
+            set_exception(
                 job.future, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue")
             )
 
@@ -206,8 +162,8 @@ class Scheduler:
 
     def _loop(self) -> None:
         opt = self.policy.optimization()
-        rows: dict[int, tuple[_Flight, bool]] = {}  # row id → (its job's flight, is the probe)
-        flights: list[_Flight] = []  # jobs in the optimisation, in joining order
+        rows: dict[int, tuple[Flight, bool]] = {}  # row id → (its job's flight, is the probe)
+        flights: list[Flight] = []  # jobs in the optimisation, in joining order
         next_id = 0
         while True:
             with self._wake:
@@ -221,7 +177,7 @@ class Scheduler:
                     self._pending.clear()
                     flights.clear()
                     for job in left:
-                        _fail(job, Unavailable("the server stopped before this was computed"))
+                        fail(job, Unavailable("the server stopped before this was computed"))
                     return
                 if self.mode != "iteration" and not flights and not idle:
                     # Batch mode, worker just finished a batch: give concurrent requests a
@@ -243,7 +199,7 @@ class Scheduler:
                     flights += list(dict.fromkeys(f for f, _ in joined.values()))
                 if flights:
                     self.observer.batch(opt.active)
-                    done: list[_Flight] = []
+                    done: list[Flight] = []
                     for r in opt.step():
                         flight, is_probe = rows.pop(r.row_id)
                         if is_probe:
@@ -266,7 +222,7 @@ class Scheduler:
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
                 for job in dict.fromkeys([*jobs, *finishing, *(f.job for f in flights)]):
-                    _fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
+                    fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
                 flights.clear()
                 rows.clear()
                 opt = self.policy.optimization()
@@ -317,7 +273,7 @@ class Scheduler:
                 continue  # the client went away while its request was queued
             if job.deadline is not None and now > job.deadline:
                 waited_ms = (time.perf_counter() - job.enqueued) * 1e3
-                _fail(job, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue"))
+                fail(job, DeadlineExceeded(f"deadline passed after {waited_ms:.1f} ms in queue"))
             else:
                 job.started = time.perf_counter()
                 alive.append(job)
@@ -346,7 +302,7 @@ class Scheduler:
 
     def _join(
         self, opt: GeCOOptimization, first_id: int, jobs: list[Job]
-    ) -> dict[int, tuple[_Flight, bool]]:
+    ) -> dict[int, tuple[Flight, bool]]:
         """Join the jobs' rows (and their probe rows); returns row id → (flight, is probe)."""
         x0, cond, warm = self._prepare(jobs)
         flights = []
@@ -354,7 +310,7 @@ class Scheduler:
         probe_settings: list[tuple[int, float]] = []
         for i, (job, w) in enumerate(zip(jobs, warm, strict=True)):
             settings = None if w is None else self.policy.probe_row(job.max_steps, job.tolerance)
-            flights.append(_Flight(job, w, probe=settings is not None))
+            flights.append(Flight(job, w, probe=settings is not None))
             if settings is not None:
                 probes.append(i)
                 probe_settings.append(settings)
@@ -406,19 +362,4 @@ class Scheduler:
             self.observer.result(result)
             by_loop.setdefault(job.loop, []).append((job.future, result))
         for loop, results in by_loop.items():
-            loop.call_soon_threadsafe(_set_results, results)
-
-
-def _set_results(results: list[tuple[asyncio.Future[JobResult], JobResult]]) -> None:
-    for future, result in results:
-        if not future.done():
-            future.set_result(result)
-
-
-def _set_exception(future: asyncio.Future[JobResult], exc: BaseException) -> None:
-    if not future.done():
-        future.set_exception(exc)
-
-
-def _fail(job: Job, exc: BaseException) -> None:
-    job.loop.call_soon_threadsafe(_set_exception, job.future, exc)
+            loop.call_soon_threadsafe(set_results, results)
