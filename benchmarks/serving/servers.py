@@ -6,10 +6,8 @@ memory are its own; ``Started.ready_s`` is process start to the first 200 from i
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -19,6 +17,7 @@ from pathlib import Path
 
 import httpx
 from common import ROOT
+from trees import free_ports
 
 READY_TIMEOUT_S = 120.0
 HERE = Path(__file__).resolve().parent
@@ -35,16 +34,6 @@ class Started:
     @property
     def pid(self) -> int:
         return self.process.pid
-
-
-def free_ports(n: int) -> list[int]:
-    with contextlib.ExitStack() as stack:
-        ports = []
-        for _ in range(n):
-            s = stack.enter_context(socket.socket())
-            s.bind(("127.0.0.1", 0))
-            ports.append(s.getsockname()[1])
-        return ports
 
 
 def _env() -> dict[str, str]:

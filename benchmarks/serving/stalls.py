@@ -43,13 +43,11 @@ and ``results/stalls.md`` (``--append``: add to the runs there, by label).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import multiprocessing as mp
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -60,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from trees import free_ports, tree_env
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -82,23 +81,6 @@ ATTACKS = (
     "grpc_small_invalid",
 )
 TARGET_FACTOR, TARGET_MS = 3.0, 50.0
-
-
-def free_ports(n: int) -> list[int]:
-    with contextlib.ExitStack() as stack:
-        ports = []
-        for _ in range(n):
-            s = stack.enter_context(socket.socket())
-            s.bind(("127.0.0.1", 0))
-            ports.append(s.getsockname()[1])
-        return ports
-
-
-def tree_env(tree: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
-    env["PYTHONPATH"] = os.pathsep.join(str(tree / sub) for sub in ("", "server", "client"))
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
 
 
 # --- payloads -------------------------------------------------------------------------------

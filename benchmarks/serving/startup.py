@@ -23,12 +23,10 @@ machine hits them alike. Medians over ``--runs``:
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import platform
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -38,6 +36,8 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Any
+
+from trees import free_ports, tree_env
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results" / "startup.json"
@@ -62,22 +62,6 @@ atexit.register(_report)
 sys.argv = ["geco_server.main", *argv]
 runpy.run_module("geco_server.main", run_name="__main__", alter_sys=True)
 """
-
-
-def free_ports(n: int) -> list[int]:
-    with contextlib.ExitStack() as stack:
-        ports = []
-        for _ in range(n):
-            s = stack.enter_context(socket.socket())
-            s.bind(("127.0.0.1", 0))
-            ports.append(s.getsockname()[1])
-        return ports
-
-
-def tree_env(tree: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
-    env["PYTHONPATH"] = os.pathsep.join(str(tree / sub) for sub in ("", "server", "client"))
-    return env
 
 
 def proc_status(pid: int) -> dict[str, float]:
