@@ -288,22 +288,28 @@ def test_big_decodes_run_in_the_pool_small_ones_on_the_loop() -> None:
     assert small == threading.current_thread().name and big.startswith("geco-decode")
 
 
+async def settle() -> None:
+    """Let every ready task run until it blocks: yields to the loop, no time passes."""
+    for _ in range(20):
+        await asyncio.sleep(0)
+
+
 def test_the_decode_budget_is_global_and_one_big_decode_per_connection() -> None:
     async def main() -> None:
         budget = DecodeBudget(total_bytes=100, wait_s=0.2)
         await budget.acquire(60, "a")
         # The same connection waits for its first decode, even with room left.
         second = asyncio.ensure_future(budget.acquire(10, "a"))
-        await asyncio.sleep(0.01)
+        await settle()
         assert not second.done()
         # Another connection fits beside it; a third would pass the budget and waits.
         await budget.acquire(40, "b")
         third = asyncio.ensure_future(budget.acquire(55, "c"))
-        await asyncio.sleep(0.01)
+        await settle()
         assert not third.done()
         budget.release(60, "a")  # room for the second (same connection), not the third
-        await asyncio.sleep(0.01)
-        assert second.done() and not third.done()
+        await asyncio.wait_for(second, 1.0)
+        assert not third.done()
         with pytest.raises(Overloaded, match="more than the server's budget of 100 bytes"):
             await third  # still no room after wait_s: 503
         budget.release(10, "a")
