@@ -4,7 +4,7 @@ WebSocket and gRPC (one process, one event loop, the same schedulers) until SIGT
 Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the
 listeners stop taking new connections, in-flight requests finish (up to
 ``--shutdown-grace-s``), then the schedulers drain and the process exits 0. A WebSocket
-session is closed with 1012 once it owes no answer (``DrainingWebSockets``).
+session is closed with 1012 once it owes no answer (``websocket/draining.py``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from typing import Any
 
 import uvicorn
 
@@ -32,6 +31,7 @@ from geco_server.runtime.metrics import ServerMetrics
 from geco_server.runtime.repository import RepositoryError, load_repository
 from geco_server.runtime.service import InferenceService
 from geco_server.runtime.settings import ServerSettings, parse_settings
+from geco_server.websocket.draining import DrainingWebSockets
 from geco_server.websocket.protocol import LockstepWebSocketProtocol
 
 log = logging.getLogger("geco_server")
@@ -63,94 +63,6 @@ class RedactCredentials(logging.Filter):
         if "uthorization" in message or "UTHORIZATION" in message:
             record.msg, record.args = _CREDENTIAL.sub(r"\1[redacted]", message), None
         return True
-
-
-class DrainingWebSockets:
-    """ASGI middleware: while the server drains, a WebSocket session ends with close code 1012
-    (service restart) at its next request boundary, instead of answering its next requests
-    UNAVAILABLE: an idle session at once, a busy one right after the answer it owes. A session
-    is held to one replica (a load balancer cannot move it), so the client must reconnect
-    — to another replica — and send again; a closed connection tells every client to (the
-    openpi protocol has no error code a client could retry on). A new session while draining
-    is refused 503 at its handshake, which a load balancer retries elsewhere."""
-
-    def __init__(self, app: Any) -> None:
-        self.app = app
-        self.draining = asyncio.Event()
-
-    def begin_drain(self) -> None:
-        self.draining.set()
-
-    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        if scope["type"] != "websocket":
-            await self.app(scope, receive, send)
-            return
-        if self.draining.is_set():  # a new session while draining: 503, as any new request
-            await self._refuse(scope, receive, send)
-            return
-        busy = accepted = closed = False
-        drained = self.draining
-
-        async def close() -> dict[str, Any]:
-            nonlocal closed
-            if not closed:
-                closed = True
-                await send({"type": "websocket.close", "code": 1012, "reason": "draining"})
-            return {"type": "websocket.disconnect", "code": 1012}
-
-        async def guarded_receive() -> Any:
-            nonlocal busy
-            if closed:
-                return {"type": "websocket.disconnect", "code": 1012}
-            if not accepted or busy:
-                return await receive()
-            message_task = asyncio.ensure_future(receive())
-            drain_task = asyncio.ensure_future(drained.wait())
-            await asyncio.wait({message_task, drain_task}, return_when=asyncio.FIRST_COMPLETED)
-            drain_task.cancel()
-            if not message_task.done():  # idle when the drain began: end the session now
-                message_task.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await message_task
-                return await close()
-            message = message_task.result()
-            if message["type"] == "websocket.receive":
-                if drained.is_set():  # a request after the drain began: not ours to answer
-                    return await close()
-                busy = True
-            return message
-
-        async def guarded_send(message: Any) -> None:
-            nonlocal accepted, busy
-            if closed:
-                return
-            await send(message)
-            if message["type"] == "websocket.accept":
-                accepted = True
-            elif message["type"] == "websocket.send" and busy:
-                busy = False  # the answer it owed
-                if drained.is_set():
-                    await close()
-
-        await self.app(scope, guarded_receive, guarded_send)
-
-    @staticmethod
-    async def _refuse(scope: Any, receive: Any, send: Any) -> None:
-        """The handshake answered 503 (a load balancer retries it on another replica)."""
-        if (await receive())["type"] != "websocket.connect":
-            return
-        if "websocket.http.response" not in scope.get("extensions", {}):
-            await send({"type": "websocket.close", "code": 1012})
-            return
-        body = b"UNAVAILABLE: the server is shutting down; retry on another replica\n"
-        await send(
-            {
-                "type": "websocket.http.response.start",
-                "status": 503,
-                "headers": [(b"content-type", b"text/plain"), (b"retry-after", b"1")],
-            }
-        )
-        await send({"type": "websocket.http.response.body", "body": body})
 
 
 def configure_logging(settings: ServerSettings) -> None:

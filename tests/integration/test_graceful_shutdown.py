@@ -120,8 +120,9 @@ def drain(module_server_factory: ServerFactory) -> Drain:
             record.idle_websocket = "answered"
         except RuntimeError as exc:  # an error text frame
             record.idle_websocket = str(exc)
-        except Exception as exc:  # the server closed the connection
-            record.idle_websocket = type(exc).__name__
+        except Exception as exc:  # the server closed the connection: with which code
+            code = getattr(getattr(exc, "rcvd", None), "code", None)
+            record.idle_websocket = f"{type(exc).__name__} {code}"
         # New connections at every stage of the drain, until it is over.
         with httpx.Client(base_url=server.base_url, timeout=10.0) as fresh:
 
@@ -196,8 +197,11 @@ def test_no_new_request_is_served_after_sigterm(drain: Drain) -> None:
         if status == 503:
             assert body["error"]["code"] == "UNAVAILABLE"
     assert all(status != 200 for _, status, _ in drain.ready_statuses), drain.ready_statuses
-    assert drain.idle_websocket != "answered"
-    assert "UNAVAILABLE" in drain.idle_websocket or "ConnectionClosed" in drain.idle_websocket
+    # An open session idle at SIGTERM is closed 1012 (service restart), not answered an error:
+    # the client reconnects elsewhere and sends again.
+    assert drain.idle_websocket.startswith("ConnectionClosed") and drain.idle_websocket.endswith(
+        " 1012"
+    ), drain.idle_websocket
 
 
 def test_listener_answers_503_unavailable_for_the_whole_drain(drain: Drain) -> None:

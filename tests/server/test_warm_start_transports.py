@@ -21,7 +21,6 @@ from server_harness import ServerFactory, ServerProcess
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
-from geco_client.proto.geco.v1 import policy_pb2 as pb
 
 HORIZON, DIM, STEPS_PER_CALL = 4, 2, 2
 
@@ -207,4 +206,3 @@ def test_grpc_error_key_trailer_names_prev_actions(server: ServerProcess) -> Non
         server.policy_stub().Infer(request, timeout=30)
     assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert dict(refused.value.trailing_metadata())["geco-error-key"] == "prev_actions"
-    assert pb.InferParameters.DESCRIPTOR.fields_by_name["inference_delay"]

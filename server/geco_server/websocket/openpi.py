@@ -48,15 +48,16 @@ def websocket_router(service: InferenceService) -> APIRouter:
 
     async def serve(websocket: WebSocket, model: str | None) -> None:
         nonlocal sessions
+        name: str | None = None
         try:
-            with service.count(TRANSPORT) as count:  # a refused handshake is one request
-                service.check_key(websocket.headers.get("authorization"))
-                name, policy = service.model(model)
-                count.model = name
-                if sessions >= limit:
-                    raise Overloaded(f"{sessions} WebSocket sessions are open, the most served")
-                count.detach()  # accepted: each frame is counted on its own from here
+            service.check_key(websocket.headers.get("authorization"))
+            name, policy = service.model(model)
+            if sessions >= limit:
+                raise Overloaded(f"{sessions} WebSocket sessions are open, the most served")
         except ServerError as exc:
+            with service.count(TRANSPORT) as count:  # a refused handshake is one request;
+                count.model = name  # an accepted session's frames are counted one by one
+                count.refused(exc)
             await _deny(websocket, exc)
             return
         host = (websocket.scope.get("client") or ("", 0))[0]
