@@ -92,8 +92,8 @@ def main() -> None:
         with lock:
             latencies.append((time.perf_counter() - started) * 1e3)
             outcomes[outcome] = outcomes.get(outcome, 0) + 1
-            if not first:
-                first.append(text[:300])
+            if not first and text:  # the first refusal that says why (a WebSocket may be
+                first.append(text[:300])  # dropped without a close frame: no reason to read)
         if not ready.is_set():
             ready.set()
             print("ready", flush=True)

@@ -167,7 +167,7 @@ def test_a_good_client_keeps_its_latency_and_the_attack_is_refused_naming_the_li
     )
     assert report["latencies"], report
     assert set(report["outcomes"]) <= refusals, report["outcomes"]
-    assert named in report["first"][0], report["first"]
+    assert report["first"] and named in report["first"][0], report["first"]
 
 
 def test_structures_under_the_byte_caps_are_refused_while_parsing_naming_the_limit(
