@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/demo
 
-.PHONY: setup lint test run toy-model bench clean image
+.PHONY: setup lint test run toy-model bench clean image lerobot-venv lerobot-fixture lerobot-check
 
 setup: $(VENV)/.installed
 
@@ -13,7 +13,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml client/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet torch==2.13.0
-	$(PY) -m pip install --quiet -e ./client -e '.[test,metaworld]'
+	$(PY) -m pip install --quiet -e ./client -e '.[test,metaworld,lerobot]'
 	# The stock openpi client, as the interop tests' peer. It pins numpy<2, so it goes in
 	# without its dependencies (what it imports, msgpack and websockets, we already have).
 	$(PY) -m pip install --quiet --no-deps openpi-client==0.1.2
@@ -77,3 +77,30 @@ proto: setup
 IMAGE_FLAGS ?=
 image:
 	$(PYTHON) deploy/image/build.py $(IMAGE_FLAGS)
+
+# LeRobot's own code, in a side environment (.venv-lerobot, git-ignored): lerobot 0.4.4 and its
+# dataset dependencies, pinned in tests/fixtures/lerobot/requirements.txt and installed without
+# their declared dependencies (lerobot asks for torch<2.11; its dataset code runs on the CPU
+# build of 2.13.0 on this machine's disk). A few minutes; not part of `make test`.
+LEROBOT_VENV ?= .venv-lerobot
+$(LEROBOT_VENV)/.installed: tests/fixtures/lerobot/requirements.txt
+	$(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet torch==2.13.0
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet --no-deps -r tests/fixtures/lerobot/requirements.txt
+	touch $@
+lerobot-venv: $(LEROBOT_VENV)/.installed
+
+# Rewrite tests/fixtures/lerobot/v3 (and v3_decoded.npz) with LeRobot's own LeRobotDataset.
+lerobot-fixture: lerobot-venv
+	$(LEROBOT_VENV)/bin/python tests/fixtures/lerobot/make_fixture.py
+
+# LeRobot's own reader on what `geco collect --format lerobot` writes (state and a camera),
+# frame by frame against ours; then the LeRobot copy of the Meta-World benchmark's demos
+# (QUICK profile, reading and decoding timed; LEROBOT_FLAGS= for the full MT10 run).
+LEROBOT_FLAGS ?= --quick
+lerobot-check: setup lerobot-venv
+	rm -rf $(RUN_DIR)/lerobot-collect
+	$(VENV)/bin/geco collect --output $(RUN_DIR)/lerobot-collect --tasks reach-v3,drawer-close-v3 \
+		--episodes 2 --format lerobot --cameras corner --image-size 32 --no-progress
+	$(LEROBOT_VENV)/bin/python benchmarks/metaworld/lerobot_check.py $(RUN_DIR)/lerobot-collect
+	$(PY) benchmarks/metaworld/from_lerobot.py $(LEROBOT_FLAGS)

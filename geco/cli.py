@@ -21,6 +21,7 @@ from geco.data import EpisodeDataset
 from geco.errors import GeCOError
 from geco.recipe import NETWORK_DEFAULTS
 from geco_client.errors import ClientError
+from geco_client.lerobot.mapping import KeyMapping
 
 if TYPE_CHECKING:
     from geco.training import TrainConfig
@@ -30,7 +31,9 @@ SERVE_SCRIPT = "geco-serve"
 
 
 def _train_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset folder (see geco.data)")
+    parser.add_argument(
+        "--data", required=True, help="dataset folder: geco (see geco.data) or LeRobot"
+    )
     parser.add_argument("--output", required=True, help="checkpoint folder to write")
     parser.add_argument("--steps", type=int, default=2000, help="optimiser steps (default 2000)")
     parser.add_argument("--batch-size", type=int, default=256, help="global batch (default 256)")
@@ -76,6 +79,44 @@ def _sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+def _lerobot_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "LeRobot datasets",
+        "--data may be a LeRobot dataset folder (meta/info.json; v3.0 or v2.1). By default "
+        "observation.state → observation/state, observation.images.<cam> → "
+        "observation/images/<cam>, action → the actions, the task text → prompt "
+        "(see geco_client.lerobot.mapping). These flags change that mapping.",
+    )
+    group.add_argument(
+        "--state-key", action="append", default=None, metavar="KEY",
+        help="LeRobot state feature(s) to use (repeat for several; default observation.state)",
+    )  # fmt: skip
+    group.add_argument("--action-key", default=None, help="LeRobot action feature (action)")
+    group.add_argument(
+        "--cameras", default=None,
+        help="comma list of cameras to use, by key or name (default all; '' for none)",
+    )  # fmt: skip
+    group.add_argument(
+        "--rename", action="append", default=[], metavar="LEROBOT_KEY=KEY",
+        help="observation key for a LeRobot key (repeatable), e.g. "
+        "observation.images.top=observation/image; 'task=KEY' names the prompt",
+    )  # fmt: skip
+    group.add_argument("--no-prompt", action="store_true", help="leave the task text out")
+
+
+def _lerobot_mapping(args: argparse.Namespace) -> KeyMapping | None:
+    """The mapping the flags ask for (None: no flag given, the default)."""
+    given = args.state_key or args.action_key or args.cameras is not None or args.rename
+    if not given and not args.no_prompt:
+        return None
+    cameras = None
+    if args.cameras is not None:
+        cameras = [c.strip() for c in args.cameras.split(",") if c.strip()]
+    return KeyMapping.from_flags(
+        args.state_key, args.action_key, cameras, args.rename, prompt=not args.no_prompt
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="geco", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -94,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--embed-dim", type=int, default=128, help="condition token width E")
     train.add_argument("--prompt-dropout", type=float, default=0.1)
     train.add_argument("--name", default="geco-policy", help="model name in config.json")
+    _lerobot_arguments(train)
 
     finetune = sub.add_parser(
         "finetune", help="plug-and-play: turn a rectified-flow checkpoint into a GeCO field"
@@ -135,6 +177,15 @@ def build_parser() -> argparse.ArgumentParser:
     collect.add_argument("--workers", type=int, default=1, help="collection processes")
     collect.add_argument("--max-steps", type=int, default=500, help="steps per attempt")
     collect.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    collect.add_argument(
+        "--format", choices=["geco", "lerobot"], default="geco",
+        help="geco (see geco.data) or a LeRobot v3.0 dataset (needs geco-serve[lerobot])",
+    )  # fmt: skip
+    collect.add_argument(
+        "--cameras", default="",
+        help="comma list of Meta-World cameras to render each step (corner, topview, …)",
+    )  # fmt: skip
+    collect.add_argument("--image-size", type=int, default=64, help="rendered pixels, square")
 
     evaluate = sub.add_parser(
         "eval", help="closed-loop Meta-World evaluation of a checkpoint or a policy server"
@@ -153,21 +204,46 @@ def build_parser() -> argparse.ArgumentParser:
         help="batch offline scoring of a recorded file on a server (see geco-score --help)",
         add_help=False,
     )
-    ood = sub.add_parser("ood", help="the OOD experiment: ID tasks vs held-out tasks (§4.3)")
+    ood = sub.add_parser(
+        "ood",
+        help="the OOD benchmark: per call and per episode, over task, layout, sensor and "
+        "instruction shifts (--per-call: the paper's §4.3 per-call experiment)",
+    )
     ood.add_argument("checkpoint", help="GeCO checkpoint folder")
     _sim_arguments(ood)
     ood.add_argument("--baseline", default=None, help="rectified-flow checkpoint (FM-loss score)")
     ood.add_argument("--id-tasks", default="mt10")
     ood.add_argument("--ood-tasks", default="held-out")
     ood.add_argument("--episodes", type=int, default=20, help="ID test episodes per task")
-    ood.add_argument("--calibration-episodes", type=int, default=10, help="per ID task")
+    ood.add_argument(
+        "--calibration-episodes", type=int, default=None,
+        help="ID calibration episodes per task (default 30; --per-call: 10)",
+    )  # fmt: skip
     ood.add_argument("--ood-episodes", type=int, default=20, help="per held-out task")
-    ood.add_argument("--max-steps", type=int, default=10, help="K_max (default 10, as the paper)")
-    ood.add_argument("--calls-per-episode", type=int, default=20, help="J (default 20)")
+    ood.add_argument(
+        "--shifts", default="task,layout,sensor,instruction",
+        help="comma list of task, layout, sensor, instruction (geco.sim.shifts)",
+    )  # fmt: skip
+    ood.add_argument("--shift-episodes", type=int, default=10, help="per MT10 task and shift")
+    ood.add_argument("--budget", type=float, default=0.05, help="per-episode false-alarm budget")
+    ood.add_argument("--drift", type=float, default=0.5, help="the episode test's CUSUM k")
+    ood.add_argument(
+        "--quick", action="store_true",
+        help="a smoke run of every shift kind: 2 tasks, 2 held-out tasks, 2 episodes each",
+    )  # fmt: skip
+    ood.add_argument(
+        "--write", action="store_true",
+        help="serve the calibration: the contrast score, its per-call thresholds and the "
+        "episode test go into the checkpoint's config.json",
+    )  # fmt: skip
+    ood.add_argument("--per-call", action="store_true", help="the §4.3 per-call experiment")
+    ood.add_argument("--max-steps", type=int, default=10, help="--per-call: K_max (default 10)")
+    ood.add_argument("--calls-per-episode", type=int, default=20, help="--per-call: J")
     ood.add_argument("--quantile", type=float, default=0.9, help="ID calibration quantile")
     ood.add_argument(
-        "--write-thresholds", action="store_true", help="store the thresholds in the checkpoints"
-    )
+        "--write-thresholds", action="store_true",
+        help="--per-call: store its thresholds in the checkpoints",
+    )  # fmt: skip
 
     toy = sub.add_parser("toy-data", help="write the toy multimodal dataset (for demos, tests)")
     toy.add_argument("--output", required=True)
@@ -182,7 +258,7 @@ def _run_train(args: argparse.Namespace) -> None:
     from geco.recipe import config_for_dataset
     from geco.training import Trainer
 
-    dataset = EpisodeDataset(args.data)
+    dataset = EpisodeDataset(args.data, _lerobot_mapping(args))
     objective = ObjectiveConfig(kind=args.objective, scale=args.scale, alpha=args.alpha)
     try:
         overrides = json.loads(args.network_config)
@@ -271,6 +347,9 @@ def _run_collect(args: argparse.Namespace) -> None:
         workers=args.workers,
         max_steps=args.max_steps,
         progress=not args.no_progress,
+        fmt=args.format,
+        cameras=[c.strip() for c in args.cameras.split(",") if c.strip()],
+        image_size=args.image_size,
     )
     print(json.dumps(summary, indent=2))
 
@@ -303,6 +382,65 @@ def _run_eval(args: argparse.Namespace) -> None:
 
 
 def _run_ood(args: argparse.Namespace) -> None:
+    if args.per_call:
+        _run_ood_per_call(args)
+        return
+    from geco.sim.envs import resolve_tasks
+    from geco.sim.shift_bench import (
+        ShiftSettings,
+        markdown,
+        run_shift_benchmark,
+        write_report,
+        write_served,
+    )
+
+    shifts = tuple(s.strip() for s in args.shifts.split(",") if s.strip())
+    if args.quick:
+        settings = ShiftSettings(
+            id_tasks=resolve_tasks("reach,push"),
+            ood_tasks=resolve_tasks("faucet-open,hammer"),
+            shifts=shifts,
+            calibration_episodes=3,
+            episodes=2,
+            ood_episodes=2,
+            shift_episodes=2,
+            budget=args.budget,
+            drift=args.drift,
+            quantile=args.quantile,
+            episode_steps=min(args.episode_steps, 40),
+            seed=args.seed,
+            batch=args.batch,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
+    else:
+        settings = ShiftSettings(
+            id_tasks=resolve_tasks(args.id_tasks),
+            ood_tasks=resolve_tasks(args.ood_tasks),
+            shifts=shifts,
+            calibration_episodes=args.calibration_episodes or 30,
+            episodes=args.episodes,
+            ood_episodes=args.ood_episodes,
+            shift_episodes=args.shift_episodes,
+            budget=args.budget,
+            drift=args.drift,
+            quantile=args.quantile,
+            episode_steps=args.episode_steps,
+            seed=args.seed,
+            batch=args.batch,
+            workers=args.workers,
+            progress=not args.no_progress,
+        )
+    report = run_shift_benchmark(args.checkpoint, args.baseline, settings)
+    print(markdown(report), end="")
+    if args.out:
+        print(f"written to {write_report(args.out, report)}")
+    if args.write:
+        write_served(args.checkpoint, report)
+        print(f"calibration written to {args.checkpoint}/config.json")
+
+
+def _run_ood_per_call(args: argparse.Namespace) -> None:
     from geco.sim.envs import resolve_tasks
     from geco.sim.ood import OODSettings, markdown_table, run_ood, write_ood
     from geco.sim.planner import PlannerSpec
@@ -311,7 +449,7 @@ def _run_ood(args: argparse.Namespace) -> None:
         id_tasks=resolve_tasks(args.id_tasks),
         ood_tasks=resolve_tasks(args.ood_tasks),
         episodes=args.episodes,
-        calibration_episodes=args.calibration_episodes,
+        calibration_episodes=args.calibration_episodes or 10,
         ood_episodes=args.ood_episodes,
         max_steps=args.max_steps,
         tolerance=args.tolerance,

@@ -190,6 +190,35 @@ class EncoderConfig(_Strict):
     prompt_dropout: float = Field(
         0.1, ge=0.0, le=1.0, description="Training probability of replacing a prompt by null."
     )
+    prompt_encoder: Literal["table", "hashed"] = Field(
+        "table",
+        description="'table': one learned embedding per known instruction (index i+1, 0 is "
+        "null). 'hashed': hashed word uni-/bigrams and character 3-grams through an "
+        "EmbeddingBag and an MLP, so every instruction, a new one included, has its own "
+        "embedding; only an empty prompt (or dropout) gives the learned null vector.",
+    )
+    unknown_prompt: Literal["null", "separate"] = Field(
+        "null",
+        description="Table encoder only: where an unknown instruction goes. 'null': the null "
+        "token (index 0), which training also sees through prompt dropout; 'separate': one "
+        "extra row (index len(prompts) + 1) that training never uses.",
+    )
+    hash_buckets: int = Field(4096, gt=0, description="Hashed encoder: n-gram buckets.")
+    prompt_max_ngrams: int = Field(
+        256,
+        gt=0,
+        description="Hashed encoder: n-gram ids per prompt (words, then word bigrams, then "
+        "character 3-grams, cut at this many); prompts are padded to it so a batch stacks.",
+    )
+
+    @model_validator(mode="after")
+    def _unknown_prompt_needs_table(self) -> EncoderConfig:
+        if self.unknown_prompt == "separate" and self.prompt_encoder != "table":
+            raise ValueError(
+                "unknown_prompt 'separate' needs prompt_encoder 'table' (the hashed encoder "
+                f"embeds every instruction), got prompt_encoder {self.prompt_encoder!r}"
+            )
+        return self
 
 
 # --- objective, sampler, normalisation, OOD ---------------------------------------------------
@@ -283,13 +312,57 @@ class LeakyBucketFilter(_Strict):
     capacity: float | None = Field(None, description="B; None until calibrated.")
 
 
+class Standardisation(_Strict):
+    mean: float
+    std: float = Field(gt=0.0)
+
+
+class ContrastScore(_Strict):
+    """The served OOD score as a contrast of an early and a late residual of the descent
+    (``geco.ood.contrast_score``): an in-distribution condition pulls *harder* early and
+    settles *lower* late, so ``z(log r_late) − z(log r_early)`` separates better than either.
+    Cold calls read both from their own trace; warm calls the early one from their cold probe
+    row and the late one at the warm iterate (``WarmStartConfig.ood_score = "contrast"``)."""
+
+    early_step: int = Field(2, ge=0, description="k of the early residual r_k.")
+    early: Standardisation = Field(description="Of log r_early on in-distribution calls.")
+    late: Standardisation = Field(description="Of log r_late on in-distribution calls.")
+
+
+class EpisodeTestConfig(_Strict):
+    """The episode-level test (``geco_client.episode``): a CUSUM over an episode's calls on
+    the served score, standardised per start kind and per known prompt."""
+
+    kind: Literal["cusum"] = "cusum"
+    threshold: float = Field(gt=0.0, description="h: the test fires when S exceeds it.")
+    drift: float = Field(1.0, ge=0.0, description="k: the evidence per call allowed.")
+    transform: Literal["log", "identity"] = "identity"
+    cold: Standardisation = Field(description="Of g(score) on cold calls (all prompts).")
+    warm: Standardisation = Field(description="Of g(score) on warm calls (all prompts).")
+    prompts: dict[str, dict[str, Standardisation]] = Field(
+        default_factory=dict,
+        description="Per known prompt: {'cold': …, 'warm': …} (a missing kind or an unknown "
+        "prompt takes the all-prompt statistics).",
+    )
+    budget: float = Field(0.05, gt=0.0, lt=1.0, description="Per-episode false-alarm budget.")
+    calibration: dict[str, float | int | str] = Field(default_factory=dict)
+
+
 class OODConfig(_Strict):
     detector: Literal["score", "moving_average", "leaky_bucket"] = Field(
         "score", description="Which signal sets the served `ood` flag."
     )
-    score_threshold: float | None = Field(None, description="τ_OOD on ‖f(â, s)‖₂.")
+    score_threshold: float | None = Field(
+        None, description="τ_OOD on the score (‖f(â, s)‖₂, or the contrast if configured)."
+    )
     moving_average: MovingAverageFilter = MovingAverageFilter()
     leaky_bucket: LeakyBucketFilter = LeakyBucketFilter()
+    contrast: ContrastScore | None = Field(
+        None, description="Serve the early/late contrast as the score (None: the final norm)."
+    )
+    episode: EpisodeTestConfig | None = Field(
+        None, description="The calibrated episode-level test, served in metadata."
+    )
     calibration: dict[str, float | int | str] = Field(
         default_factory=dict, description="Provenance of the thresholds (data, quantile, n)."
     )
@@ -349,11 +422,13 @@ class WarmStartConfig(_Strict):
         description="Rectified flow (SDEdit-style): start at t₀ from (1−t₀)·prev + t₀·ε and "
         "integrate the remaining Euler steps.",
     )
-    ood_score: Literal["first_residual", "probe", "final_residual"] = Field(
+    ood_score: Literal["first_residual", "probe", "final_residual", "contrast"] = Field(
         "first_residual",
         description="A warm call's OOD score: ‖f‖ at the warm iterate (its first evaluation, "
-        "free part; no extra cost), the final residual of a cold probe row (`probe`), or the "
-        "warm row's own final residual (next to a zero of the field by construction: weak).",
+        "free part; no extra cost), the final residual of a cold probe row (`probe`), the "
+        "warm row's own final residual (next to a zero of the field by construction: weak), "
+        "or `contrast`: the probe row's early residual against the one at the warm iterate "
+        "(`ood.contrast` of `ood` here).",
     )
     ood: OODConfig | None = Field(
         None,

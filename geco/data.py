@@ -10,6 +10,8 @@ A dataset is a folder holding
   ``prompts`` when there is a prompt feature, and ``episode_ends [E]`` int64, the exclusive end
   step of each episode (episodes are stored back to back).
 
+A LeRobot dataset folder (``meta/info.json``) loads too: see ``geco.lerobot``.
+
 Training samples step i of an episode and the chunk ``actions[i : i + T_a]``; a chunk running
 past the episode's end is padded by repeating the episode's last action (the robot holds still).
 """
@@ -29,6 +31,8 @@ from safetensors.numpy import load_file, save_file
 
 from geco.config import ObservationFeature, ObservationSpec
 from geco.errors import DatasetError
+from geco_client.lerobot.format import is_lerobot_dataset
+from geco_client.lerobot.mapping import KeyMapping
 
 META_FILE = "dataset.json"
 DATA_FILE = "data.safetensors"
@@ -122,14 +126,40 @@ class DatasetWriter:
 
 
 class EpisodeDataset:
-    """The loaded dataset; ``chunks(index, horizon)`` cuts training windows."""
+    """The loaded dataset; ``chunks(index, horizon)`` cuts training windows.
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    ``path`` is a geco dataset folder or a LeRobot one (``meta/info.json``: v3.0, v2.1), read
+    through ``mapping`` (default :class:`geco_client.lerobot.KeyMapping`; see
+    ``geco.lerobot.dataset``).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], mapping: KeyMapping | None = None) -> None:
         folder = Path(path)
+        if not (folder / META_FILE).exists() and is_lerobot_dataset(folder):
+            from geco.lerobot.dataset import read_lerobot
+
+            features, action_dim, prompts, arrays, info = read_lerobot(folder, mapping)
+            ends = arrays["episode_ends"]
+            self.meta = DatasetMeta(
+                features=tuple(features),
+                action_dim=action_dim,
+                prompts=prompts,
+                num_episodes=len(ends),
+                num_steps=int(ends[-1]) if len(ends) else 0,
+                info=info,
+            )
+            self._setup(folder, arrays, folder / "data")
+            return
+        if mapping is not None:
+            raise DatasetError(folder, "is not a LeRobot dataset (no meta/info.json), so a "
+                               "LeRobot key mapping does not apply")  # fmt: skip
         meta_file, data_file = folder / META_FILE, folder / DATA_FILE
         for file in (meta_file, data_file):
             if not file.is_file():
-                raise DatasetError(file, "missing; see geco.data for the dataset format")
+                raise DatasetError(
+                    file, "missing; see geco.data for the dataset format (or give a LeRobot "
+                    "dataset folder, with meta/info.json)"
+                )  # fmt: skip
         try:
             self.meta = DatasetMeta.model_validate_json(meta_file.read_text())
         except ValidationError as exc:
@@ -138,6 +168,9 @@ class EpisodeDataset:
             arrays = load_file(str(data_file))
         except (SafetensorError, OSError) as exc:
             raise DatasetError(data_file, f"unreadable ({exc})") from exc
+        self._setup(folder, arrays, data_file)
+
+    def _setup(self, folder: Path, arrays: Mapping[str, np.ndarray], data_file: Path) -> None:
         self.path = folder
         for name in ("actions", "episode_ends"):
             if name not in arrays:

@@ -1,5 +1,9 @@
 """Observation encoders: state vectors, camera images and the prompt → condition tokens.
 
+The prompt goes through a table of learned embeddings (``EncoderConfig.prompt_encoder =
+"table"``: one row per known instruction, a null row, optionally a separate unknown row) or
+the hashed n-gram encoder (``"hashed"``, ``geco.prompts``), which embeds any instruction.
+
 Each observation feature becomes one token of width E, so the condition is ``[B, N, E]`` with
 N the number of features, in the order the observation spec lists them. The condition is
 computed once per planning call and reused by every optimisation step.
@@ -11,11 +15,18 @@ from math import gcd
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional as F
 
-from geco.config import EncoderConfig, ObservationFeature, ObservationSpec
+from geco.config import EncoderConfig, GeCOConfig, ObservationFeature, ObservationSpec, replace
+from geco.prompts import PAD_NGRAM, ngram_table
 
-#: Index of the null prompt: unknown or dropped instructions map here (known ones are i + 1).
+#: Index of the null prompt: dropped instructions map here, and unknown ones unless the table
+#: has a separate unknown row (``EncoderConfig.unknown_prompt``); known ones are i + 1.
 NULL_PROMPT = 0
+#: The seed of the separate unknown-prompt row: drawn like ``nn.Embedding``'s init, N(0, 1).
+UNKNOWN_ROW_SEED = 15
+#: The state-dict key of the table encoder's separate unknown-prompt row ``[1, E]``.
+UNKNOWN_ROW_KEY = "encoder.prompt.unknown"
 
 
 class StateEncoder(nn.Module):
@@ -61,26 +72,71 @@ class PromptEncoder(nn.Module):
 
     During training a prompt is replaced by null with probability ``dropout``, so the null token
     learns the prompt-marginal behaviour and an unknown instruction at inference maps to it
-    instead of failing.
+    instead of failing. With ``separate_unknown`` one more row, index ``num_prompts + 1``, is
+    reserved for unknown instructions: a buffer, not a parameter, so training (which only sees
+    indices ``0 … num_prompts``) never changes it — not even through weight decay.
     """
 
-    def __init__(self, num_prompts: int, embed_dim: int, dropout: float) -> None:
+    def __init__(
+        self, num_prompts: int, embed_dim: int, dropout: float, separate_unknown: bool = False
+    ) -> None:
         super().__init__()
         self.embedding = nn.Embedding(num_prompts + 1, embed_dim)
         self.dropout = dropout
+        self.unknown: Tensor | None
+        self.register_buffer("unknown", unknown_row(embed_dim) if separate_unknown else None)
 
     def forward(self, index: Tensor, generator: torch.Generator | None = None) -> Tensor:
         if self.training and self.dropout > 0:
             drop = torch.rand(index.shape, generator=generator, device=index.device) < self.dropout
             index = torch.where(drop, torch.full_like(index, NULL_PROMPT), index)
-        return self.embedding(index)
+        if self.unknown is None:
+            return self.embedding(index)
+        return F.embedding(index, torch.cat((self.embedding.weight, self.unknown)))
+
+
+class HashedPromptEncoder(nn.Module):
+    """Every instruction its own embedding: the mean of its hashed n-grams' embeddings
+    (``geco.prompts``) through a small MLP. The null prompt — dropped in training, or a
+    prompt with no n-grams — is a learned vector instead.
+
+    Input: prompt indices ``[B]`` (0 null, ``i + 1`` the spec's prompt ``i``: the training
+    data), looked up in a precomputed n-gram table, or n-gram ids ``[B, M]`` padded with 0
+    (``ObservationPreparer`` at inference, where a new instruction has no index).
+    """
+
+    def __init__(self, prompts: tuple[str, ...], cfg: EncoderConfig) -> None:
+        super().__init__()
+        self.bag = nn.EmbeddingBag(
+            cfg.hash_buckets + 1, cfg.embed_dim, mode="mean", padding_idx=PAD_NGRAM
+        )
+        self.project = nn.Sequential(
+            nn.Linear(cfg.embed_dim, cfg.embed_dim),
+            nn.SiLU(),
+            nn.Linear(cfg.embed_dim, cfg.embed_dim),
+        )
+        self.null = nn.Parameter(torch.randn(cfg.embed_dim))
+        self.dropout = cfg.prompt_dropout
+        # A function of the config: rebuilt on load, so not in the state dict.
+        self.table: Tensor
+        self.register_buffer("table", torch.from_numpy(ngram_table(prompts, cfg)), persistent=False)
+
+    def forward(self, prompt: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        ids = self.table[prompt] if prompt.dim() == 1 else prompt  # [B, M]
+        null = (ids == PAD_NGRAM).all(dim=1)  # [B]
+        if self.training and self.dropout > 0:
+            drop = torch.rand(ids.shape[:1], generator=generator, device=ids.device)
+            null = null | (drop < self.dropout)
+        tokens = self.project(self.bag(ids))  # [B, E]
+        return torch.where(null[:, None], self.null.to(tokens.dtype), tokens)
 
 
 class ObservationEncoder(nn.Module):
     """Encodes a prepared observation batch into condition tokens ``[B, N, E]``.
 
     The batch maps each feature key to a tensor: states ``[B, S]`` float (already
-    standardised), images ``[B, H, W, 3]`` uint8, the prompt ``[B]`` long indices.
+    standardised), images ``[B, H, W, 3]`` uint8, the prompt ``[B]`` long indices (or, for the
+    hashed prompt encoder, ``[B, M]`` n-gram ids).
     """
 
     def __init__(self, spec: ObservationSpec, cfg: EncoderConfig) -> None:
@@ -89,7 +145,7 @@ class ObservationEncoder(nn.Module):
         self.embed_dim = cfg.embed_dim
         self.states = nn.ModuleDict()
         self.images = nn.ModuleDict()
-        self.prompt: PromptEncoder | None = None
+        self.prompt: PromptEncoder | HashedPromptEncoder | None = None
         image_keys = [f.key for f in spec.of_kind("image")]
         shared = ImageEncoder(cfg.image_channels, cfg.embed_dim) if image_keys else None
         for feature in spec.features:
@@ -101,8 +157,15 @@ class ObservationEncoder(nn.Module):
                     self.images[name] = shared
                 else:
                     self.images[name] = ImageEncoder(cfg.image_channels, cfg.embed_dim)
+            elif cfg.prompt_encoder == "hashed":
+                self.prompt = HashedPromptEncoder(spec.prompts, cfg)
             else:
-                self.prompt = PromptEncoder(len(spec.prompts), cfg.embed_dim, cfg.prompt_dropout)
+                self.prompt = PromptEncoder(
+                    len(spec.prompts),
+                    cfg.embed_dim,
+                    cfg.prompt_dropout,
+                    separate_unknown=cfg.unknown_prompt == "separate",
+                )
         # A learned per-feature embedding tells a shared image encoder's views apart.
         self.feature_embedding = nn.Parameter(torch.zeros(len(spec.features), cfg.embed_dim))
 
@@ -142,3 +205,30 @@ class ObservationEncoder(nn.Module):
 def _module_name(feature: ObservationFeature) -> str:
     # ModuleDict keys may not contain dots; observation keys such as "observation/state" may.
     return feature.key.replace(".", "_")
+
+
+def unknown_row(embed_dim: int) -> Tensor:
+    """The separate unknown-prompt row ``[1, E]``: N(0, 1) like ``nn.Embedding``'s default
+    init, from a fixed seed (the same row whether trained from scratch or converted)."""
+    generator = torch.Generator().manual_seed(UNKNOWN_ROW_SEED)
+    return torch.randn(1, embed_dim, generator=generator)
+
+
+def to_separate_unknown(
+    cfg: GeCOConfig, state_dict: dict[str, Tensor]
+) -> tuple[GeCOConfig, dict[str, Tensor]]:
+    """A ``unknown_prompt="null"`` table checkpoint as ``"separate"``: the config switched and
+    the unknown-prompt row added (index ``len(prompts) + 1``); every other tensor is the same
+    object, so known prompts and the null token embed exactly as before."""
+    enc = cfg.encoder
+    if enc.prompt_encoder != "table" or enc.unknown_prompt != "null":
+        raise ValueError(
+            "only a table encoder with unknown_prompt 'null' converts, got "
+            f"prompt_encoder {enc.prompt_encoder!r}, unknown_prompt {enc.unknown_prompt!r}"
+        )
+    if not any(f.kind == "prompt" for f in cfg.observation.features):
+        raise ValueError("the checkpoint has no prompt feature")
+    table = state_dict["encoder.prompt.embedding.weight"]
+    converted = dict(state_dict)
+    converted[UNKNOWN_ROW_KEY] = unknown_row(table.shape[1]).to(table.dtype)
+    return replace(cfg, encoder={"unknown_prompt": "separate"}), converted

@@ -5,8 +5,10 @@ images, and a ``str`` (or UTF-8 ``bytes``) for the prompt. Refuses with ``Observ
 naming the key: a missing key, a wrong shape, a dtype that is not integer or float (bool,
 object, complex, structured, strings where arrays belong), a state with NaN or Inf or too
 large to normalise, image pixels that are floats or integers outside [0, 255], and a prompt
-that is not a string, not UTF-8 or longer than ``MAX_PROMPT_CHARS``. A prompt the model does
-not know maps to the null prompt token.
+that is not a string, not UTF-8 or longer than ``MAX_PROMPT_CHARS``. With the table prompt
+encoder a prompt becomes an index ``[B]``: a known one its own, one the model does not know the
+null token's (or, with ``unknown_prompt="separate"``, the reserved last row's). With the hashed
+encoder it becomes its n-gram ids ``[B, M]`` (``geco.prompts``), a new instruction included.
 
 Only the keys the spec declares are read: this module ignores any other key. Refusing those is
 the caller's choice — the server refuses them before they get here (a typo must not pass
@@ -22,21 +24,32 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from geco.config import ObservationFeature, ObservationSpec
+from geco.config import EncoderConfig, ObservationFeature, ObservationSpec
 from geco.encoders import NULL_PROMPT
 from geco.errors import ObservationError
 from geco.normalization import Normalizer
+from geco.prompts import prompt_ngram_ids
 
 MAX_PROMPT_CHARS = 2048
 
 
 class ObservationPreparer:
-    """``prepare(observations) -> {key: tensor [B, ...]}`` for ``GeCOModel.encode``."""
+    """``prepare(observations) -> {key: tensor [B, ...]}`` for ``GeCOModel.encode``.
 
-    def __init__(self, spec: ObservationSpec, normalizer: Normalizer) -> None:
+    ``encoder``: the model's encoder config, which says how a prompt is read (the default,
+    ``None``, is the default config: a table with unknown instructions on the null token).
+    """
+
+    def __init__(
+        self, spec: ObservationSpec, normalizer: Normalizer, encoder: EncoderConfig | None = None
+    ) -> None:
         self.spec = spec
         self.normalizer = normalizer
+        self.encoder = encoder if encoder is not None else EncoderConfig()
         self.prompt_index = {p: i + 1 for i, p in enumerate(spec.prompts)}
+        separate = self.encoder.unknown_prompt == "separate"
+        self.unknown_prompt = len(spec.prompts) + 1 if separate else NULL_PROMPT
+        self.hashed_prompt = self.encoder.prompt_encoder == "hashed"
         # The state statistics as float32 numpy: a server prepares requests on its event loop,
         # and each torch op there hands the GIL to the model's worker thread and waits for it
         # back. numpy's float32 ``(x - mean) / std`` rounds exactly as torch's does.
@@ -52,7 +65,7 @@ class ObservationPreparer:
         for feature in self.spec.features:
             values = [self._value(obs, feature) for obs in observations]
             if feature.kind == "prompt":
-                batch[feature.key] = torch.from_numpy(np.array(values, dtype=np.int64))
+                batch[feature.key] = torch.from_numpy(np.array(values, dtype=np.int64))  # [B(, M)]
             elif feature.kind == "state":
                 mean, std = self._state_stats[feature.key]
                 with np.errstate(over="ignore", invalid="ignore"):
@@ -68,8 +81,16 @@ class ObservationPreparer:
         return batch
 
     def prompt_id(self, prompt: str) -> int:
-        """Known instructions map to their embedding; any other maps to the null token."""
-        return self.prompt_index.get(prompt.strip(), NULL_PROMPT)
+        """The table index: a known instruction its own; any other the null token's (or the
+        separate unknown row's, ``len(prompts) + 1``, with ``unknown_prompt="separate"``)."""
+        return self.prompt_index.get(prompt.strip(), self.unknown_prompt)
+
+    def prompt_input(self, prompt: str) -> int | np.ndarray:
+        """What the prompt encoder reads: the table index, or the hashed n-gram ids ``[M]``."""
+        if self.hashed_prompt:
+            cfg = self.encoder
+            return prompt_ngram_ids(prompt, cfg.hash_buckets, cfg.prompt_max_ngrams)
+        return self.prompt_id(prompt)
 
     def _value(self, obs: Mapping[str, Any], feature: ObservationFeature) -> Any:
         if feature.key not in obs:
@@ -89,7 +110,7 @@ class ObservationPreparer:
                 raise ObservationError(
                     feature.key, f"prompt has {len(value)} characters, at most {MAX_PROMPT_CHARS}"
                 )
-            return self.prompt_id(value)
+            return self.prompt_input(value)
         if isinstance(value, str | bytes):
             raise ObservationError(feature.key, f"expected {_describe(feature)}, got a string")
         try:

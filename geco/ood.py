@@ -16,12 +16,20 @@ paper's "TPR ≈ 90 %" operating point for q = 0.9).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from geco.config import LeakyBucketFilter, MovingAverageFilter, OODConfig, replace
+from geco.config import (
+    ContrastScore,
+    LeakyBucketFilter,
+    MovingAverageFilter,
+    OODConfig,
+    Standardisation,
+    replace,
+)
 
 
 def moving_average_final(residuals: Sequence[float], window: int) -> float:
@@ -49,9 +57,40 @@ class OODSignals:
     leaky_bucket: float  # peak bucket level
 
 
-def ood_signals(residuals: Sequence[float], cfg: OODConfig) -> OODSignals:
+def early_residual(trace: Sequence[float], step: int) -> float:
+    """r_step of a trace, or its last residual when the descent stopped sooner."""
+    if len(trace) == 0:
+        raise ValueError("no residual norms")
+    return float(trace[min(step, len(trace) - 1)])
+
+
+def contrast_score(early: float, late: float, c: ContrastScore) -> float:
+    """``z(log r_late) − z(log r_early)``, each standardised on in-distribution calls."""
+    return _z(late, c.late) - _z(early, c.early)
+
+
+def _z(r: float, s: Standardisation) -> float:
+    return (math.log(max(r, 1e-12)) - s.mean) / s.std
+
+
+def fit_contrast(early: Sequence[float], late: Sequence[float], step: int) -> ContrastScore:
+    """The contrast's standardisations from in-distribution calls' (r_early, r_late)."""
+    if len(early) < 2 or len(early) != len(late):
+        raise ValueError("the contrast needs at least 2 in-distribution calls, paired")
+    return ContrastScore(early_step=step, early=_fit(early), late=_fit(late))
+
+
+def _fit(values: Sequence[float]) -> Standardisation:
+    logs = np.log(np.maximum(np.asarray(values, dtype=np.float64), 1e-12))
+    return Standardisation(mean=float(logs.mean()), std=max(float(logs.std()), 1e-6))
+
+
+def ood_signals(
+    residuals: Sequence[float], cfg: OODConfig, score: float | None = None
+) -> OODSignals:
+    """The signals of one call's trace; ``score`` replaces the final norm (the contrast)."""
     return OODSignals(
-        score=float(residuals[-1]),
+        score=float(residuals[-1]) if score is None else float(score),
         moving_average=moving_average_final(residuals, cfg.moving_average.window),
         leaky_bucket=leaky_bucket_peak(residuals, cfg.leaky_bucket.tau, cfg.leaky_bucket.leak),
     )

@@ -44,7 +44,7 @@ from geco.model import GeCOModel
 from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
-from geco.ood import OODSignals, is_ood, ood_signals
+from geco.ood import OODSignals, contrast_score, early_residual, is_ood, ood_signals
 from geco.sampler import (
     GeCOOptimization,
     RowResult,
@@ -261,7 +261,7 @@ class GeCOPolicy:
         """(K_max, τ) of a warm call's cold probe row, or None without one. The probe starts
         from the request's own noise (``initial_noise(seed)``), as the cold call would."""
         ws = self.cfg.sampler.warm_start
-        if ws.ood_score != "probe" or self.cfg.objective.kind == "rf":
+        if ws.ood_score not in ("probe", "contrast") or self.cfg.objective.kind == "rf":
             return None
         if ws.probe.max_steps is None:
             return max_steps, tolerance
@@ -281,9 +281,26 @@ class GeCOPolicy:
         kind = self.cfg.sampler.warm_start.ood_score
         if kind == "probe" and probe is not None:
             return probe.residual_norms
-        if kind == "first_residual":
+        if kind in ("first_residual", "contrast"):
             return row.residual_norms[:1]
         return row.residual_norms
+
+    def contrast(
+        self, cfg: OODConfig, row: RowResult, probe: RowResult | None, warm: bool
+    ) -> float | None:
+        """The served contrast score (``ood.contrast``), or None when the model serves the
+        plain norm. A cold call reads r_early and r_final from its own trace; a warm call
+        r_early from its cold probe row and r_late at the warm iterate."""
+        c = cfg.contrast
+        if c is None:
+            return None
+        if not warm:
+            trace = row.residual_norms
+            return contrast_score(early_residual(trace, c.early_step), trace[-1], c)
+        if probe is None or self.cfg.sampler.warm_start.ood_score != "contrast":
+            return None
+        early = early_residual(probe.residual_norms, c.early_step)
+        return contrast_score(early, row.residual_norms[0], c)
 
     def finish(self, row: RowResult, seed: int) -> PolicyOutput:
         return self.finish_rows([row], [seed])[0]
@@ -313,10 +330,12 @@ class GeCOPolicy:
                 actions[: w.inference_delay] = w.prev_actions[: w.inference_delay]
             if w is not None:
                 cfg = self.warm_ood
-                signals = ood_signals(self.warm_residuals(row, probe), cfg)
+                score = self.contrast(cfg, row, probe, warm=True)
+                signals = ood_signals(self.warm_residuals(row, probe), cfg, score)
             else:
                 cfg = self.cfg.ood
-                signals = ood_signals(row.residual_norms, cfg)
+                score = self.contrast(cfg, row, None, warm=False)
+                signals = ood_signals(row.residual_norms, cfg, score)
             outputs.append(
                 PolicyOutput(
                     actions=actions,

@@ -1,9 +1,19 @@
-"""``OODWatchdog``: stop an episode at the first out-of-distribution planning call.
+"""``OODWatchdog``: stop an episode when it leaves the policy's distribution.
 
-The paper's early reporting (§4.3): the field norm at the returned actions, ``ood_score``, is
-flagged by the server against the model's calibrated threshold (``ood``). The watchdog follows
-that flag, or a threshold of its own on ``ood_score``, over an episode, and records the first
-flagged call: its index (0-based, counting this episode's calls) and score.
+Two rules over the planning calls of an episode:
+
+- ``mode="episode"`` (the default when the model serves one): the model's calibrated
+  episode-level test (``geco_client.episode``, parameters from the server's metadata,
+  ``ood.episode``): a CUSUM over the calls' ``ood_score``, calibrated so that at most its budget
+  (5 % by default) of in-distribution episodes are ever stopped;
+- ``mode="call"``: the paper's early reporting (§4.3) — the first call the server flags
+  (``ood``), or whose ``ood_score`` exceeds ``score_threshold`` when one is given. Its
+  false-alarm rate is per call (``ood.call_false_alarm_rate``, 10 % by default), so over an
+  episode of many calls it stops many good episodes: keep it for dashboards and experiments.
+
+``stop`` records the call (0-based, in this episode), its control step (``call × replan_steps``
+unless the loop that runs the episode knows better), the score and, in episode mode, the test
+statistic at the alarm.
 """
 
 from __future__ import annotations
@@ -11,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from geco_client.episode import EpisodeDetector, EpisodeTest
 from geco_client.policy import BasePolicy
 
 __all__ = ["OODStop", "OODWatchdog"]
@@ -18,20 +29,42 @@ __all__ = ["OODStop", "OODWatchdog"]
 
 @dataclass(frozen=True)
 class OODStop:
-    call: int  # the flagged call's index in the episode
+    call: int  # the index of the call at which the episode was stopped
     score: float  # its ood_score
-    threshold: float | None  # the client-side threshold, None when the server's flag decided
+    threshold: float | None  # call mode: the client-side threshold (None: the server's flag)
+    step: int | None = None  # the control step of that call
+    statistic: float | None = None  # episode mode: the test statistic S at the alarm
+    mode: str = "call"  # "episode" or "call"
 
 
 class OODWatchdog(BasePolicy):
     """Wraps a chunk policy (put it inside an ``ActionChunkBroker`` to watch planning calls).
 
-    Each reply gains ``ood_stop`` (whether the episode should stop); ``stop`` holds the first
-    flagged call until ``reset()``. ``score_threshold`` replaces the server's flag."""
+    Each reply gains ``ood_stop`` (whether the episode should stop); ``stop`` holds the alarm
+    until ``reset()``. With no arguments it runs the model's episode test, or, for a model
+    without one, follows the server's per-call flag. ``score_threshold`` implies the per-call
+    rule on ``ood_score``; ``test`` supplies an episode test of the caller's own."""
 
-    def __init__(self, policy: BasePolicy, score_threshold: float | None = None) -> None:
+    def __init__(
+        self,
+        policy: BasePolicy,
+        score_threshold: float | None = None,
+        mode: str | None = None,
+        test: EpisodeTest | None = None,
+        replan_steps: int | None = None,
+    ) -> None:
+        if mode not in (None, "episode", "call"):
+            raise ValueError(f"mode must be 'episode' or 'call', got {mode!r}")
+        if mode == "episode" and score_threshold is not None:
+            raise ValueError("score_threshold belongs to the per-call rule (mode='call')")
         self.policy = policy
         self.score_threshold = score_threshold
+        self._mode = "call" if score_threshold is not None else mode
+        self._test = test
+        self._replan_steps = replan_steps
+        self._prompt_key: str | None = None
+        self._detector: EpisodeDetector | None = None
+        self._resolved = False
         self.calls = 0
         self.stop: OODStop | None = None
 
@@ -39,21 +72,72 @@ class OODWatchdog(BasePolicy):
     def should_stop(self) -> bool:
         return self.stop is not None
 
+    @property
+    def mode(self) -> str:
+        """The rule in force ("episode" or "call"), from the server's metadata if need be."""
+        self._resolve()
+        return str(self._mode)
+
+    @property
+    def test(self) -> EpisodeTest | None:
+        self._resolve()
+        return self._test
+
+    def _resolve(self) -> None:
+        if self._resolved:
+            return
+        meta = self.policy.get_server_metadata()
+        self._prompt_key = next(
+            (f["key"] for f in meta.get("observation_spec", ()) if f.get("kind") == "prompt"),
+            None,
+        )
+        if self._replan_steps is None:
+            self._replan_steps = int(meta.get("action_spec", {}).get("steps_per_call", 0)) or None
+        if self._mode != "call" and self._test is None:
+            spec = (meta.get("ood") or {}).get("episode")
+            self._test = EpisodeTest.from_wire(spec) if spec else None
+            if self._test is None and self._mode == "episode":
+                raise ValueError(
+                    f"model {meta.get('model')!r} serves no episode-level OOD test "
+                    "(ood.episode in its metadata); use mode='call'"
+                )
+        if self._mode is None:
+            self._mode = "episode" if self._test is not None else "call"
+        if self._mode == "episode" and self._test is not None:
+            self._detector = EpisodeDetector(self._test)
+        self._resolved = True
+
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        self._resolve()
         reply = self.policy.infer(obs)
         score = float(reply["ood_score"])
-        if self.score_threshold is None:
+        statistic: float | None = None
+        if self._detector is not None:
+            prompt = obs.get(self._prompt_key) if self._prompt_key else None
+            if isinstance(prompt, bytes):
+                prompt = prompt.decode("utf-8", "replace")
+            warm = bool(reply.get("warm_started", False))
+            flagged = self._detector.update(
+                score, warm, prompt if isinstance(prompt, str) else None
+            )
+            statistic = self._detector.statistic
+        elif self.score_threshold is None:
             flagged = bool(reply["ood"])
         else:
             flagged = score > self.score_threshold
         if flagged and self.stop is None:
-            self.stop = OODStop(self.calls, score, self.score_threshold)
+            step = self.calls * self._replan_steps if self._replan_steps else None
+            self.stop = OODStop(
+                self.calls, score, self.score_threshold, step, statistic, str(self._mode)
+            )
         self.calls += 1
         reply["ood_stop"] = self.stop is not None
         return reply
 
     def reset(self) -> None:
         self.calls, self.stop = 0, None
+        if self._detector is not None:
+            self._detector.reset()
         self.policy.reset()
 
     def get_server_metadata(self) -> dict[str, Any]:

@@ -52,9 +52,14 @@ groups:
             excluded) has been above 250 ms for 10 minutes. Robots replan late.
 
       - alert: GecoOODRateSpike
+        # Relative to the model's calibrated per-call false-alarm rate (geco_ood_false_alarm_rate,
+        # 1 - the calibration quantile: 0.1 for the bundled model): in-distribution traffic
+        # flags at about that rate, so only a share 2.5 times higher (and at least 25%) on at
+        # least 20 answers fires. Uncalibrated models never flag and have no such series.
         expr: >-
-          geco:ood_flag_ratio:rate5m > 0.25
-          and geco:ood_flag_ratio:rate5m > 2 * geco:ood_flag_ratio:rate1d
+          geco:ood_flag_ratio:rate5m
+          > on (model) (2.5 * max by (model) (geco_ood_false_alarm_rate))
+          and geco:ood_flag_ratio:rate5m > 0.25
           and sum by (model) (increase(geco_nfe_count[5m])) >= 20
         for: 5m
         labels:
@@ -62,8 +67,9 @@ groups:
         annotations:
           summary: "{{ $value | humanizePercentage }} of model {{ $labels.model }}'s answers are flagged OOD"
           description: >-
-            More than 25% of answers (and twice the day's share) carry ood=true over the last
-            5 minutes, on at least 20 answers: robots see observations unlike the training data.
+            Over the last 5 minutes more than 2.5 times the model's calibrated false-alarm rate
+            (and over 25%) of at least 20 answers carry ood=true: robots see observations unlike
+            the training data.
 
       - alert: GecoQueueSaturated
         # The server exports its queue size (GECO_MAX_QUEUE_SIZE) as geco_queue_capacity.

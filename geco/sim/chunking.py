@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geco.sim.envs import TaskEnv, observation
+from geco.sim.envs import TaskEnv
 from geco.sim.planner import Planner, PlanParams
 from geco.sim.rollout import (
     _ENVS,
@@ -40,6 +40,7 @@ from geco.sim.rollout import (
     EvalSettings,
     _env,
 )
+from geco.sim.shifts import observe, reset
 
 
 @dataclass
@@ -77,8 +78,9 @@ def rollout_chunked(
                 spec.seed,
                 residuals=trace,
                 probe_residuals=[] if trace is not None else None,
+                shift=spec.shift,
             )
-            active.append(_Episode(index, result, env, env.reset(spec.seed)))
+            active.append(_Episode(index, result, env, reset(env, spec.seed, spec.shift)))
         started = time.perf_counter()
         params = []
         for e in active:
@@ -98,7 +100,9 @@ def rollout_chunked(
                     inference_delay=d if warm else 0,
                 )
             )
-        outputs = planner.plan([observation(e.state, e.result.task) for e in active], params)
+        outputs = planner.plan(
+            [observe(e.state, e.result.task, e.result.shift) for e in active], params
+        )
         share = (time.perf_counter() - started) / len(active)
         still: list[_Episode] = []
         for e, out in zip(active, outputs, strict=True):

@@ -5,23 +5,47 @@ of successes (or ``attempts_factor ×`` that many tries). Every episode is a pur
 seed, so the kept set — the successes with the smallest seeds — is the same for any number of
 worker processes. A demonstration ends at the first step whose ``info["success"]`` is set;
 evaluation stops there too.
+
+``fmt="lerobot"`` writes a LeRobot v3.0 dataset instead (``geco.lerobot.writer``):
+``observation.state``, ``action``, the prompt as the task, at :data:`CONTROL_FPS`. ``cameras``
+renders each step from those Meta-World cameras (``corner``, ``topview``, …) at ``image_size``
+pixels square, as ``observation.images.<camera>`` (videos) in LeRobot's format and as image
+features ``observation/images/<camera>`` in ours. Rendering is offscreen (``MUJOCO_GL``, egl by
+default, set before the simulator is imported).
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import os
+import sys
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from geco.config import ObservationFeature
 from geco.data import DatasetWriter
-from geco.sim.envs import ACTION_DIM, EVAL_SEED_BASE, PROMPTS, TaskEnv, expert, features
+from geco.sim.envs import (
+    ACTION_DIM,
+    EVAL_SEED_BASE,
+    PROMPTS,
+    STATE_DIM,
+    STATE_KEY,
+    TaskEnv,
+    expert,
+    features,
+)
 
 BLOCK = 5  # episodes per job: the granularity of work sharing and of the progress bar
+#: Meta-World's control rate: frame_skip 5 × MuJoCo timestep 2.5 ms = 12.5 ms per step.
+CONTROL_FPS = 80
+FORMATS = ("geco", "lerobot")
 _ENVS: dict[str, TaskEnv] = {}
 
 
@@ -31,9 +55,12 @@ class Demo:
     seed: int
     states: np.ndarray  # [L, 39] float32, the state before each action
     actions: np.ndarray  # [L, 4] float32, clipped to the action space
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera → [L, S, S, 3] uint8
 
 
-def _attempt_block(task: str, seeds: Sequence[int], max_steps: int) -> tuple[list[Demo], int]:
+def _attempt_block(
+    task: str, seeds: Sequence[int], max_steps: int, cameras: Sequence[str] = (), size: int = 64
+) -> tuple[list[Demo], int]:
     """Run the expert on each seed; the successful demos and the steps simulated."""
     from geco.sim.envs import quiet_experts
 
@@ -45,28 +72,52 @@ def _attempt_block(task: str, seeds: Sequence[int], max_steps: int) -> tuple[lis
     for seed in seeds:
         state = env.reset(seed)
         states, actions, success = [], [], False
+        frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         for _ in range(min(max_steps, env.max_path_length)):
             action = np.clip(policy.get_action(state), -1.0, 1.0).astype(np.float32)
             states.append(state.astype(np.float32))
+            for camera in cameras:
+                frames[camera].append(env.render(size, size, camera))
             actions.append(action)
             state, success = env.step(action)
             if success:
                 break
         steps += len(actions)
         if success:
-            demos.append(Demo(task, int(seed), np.stack(states), np.stack(actions)))
+            images = {c: np.stack(f) for c, f in frames.items()}
+            demos.append(Demo(task, int(seed), np.stack(states), np.stack(actions), images))
     return demos, steps
 
 
-def _job(args: tuple[str, tuple[int, ...], int]) -> tuple[str, list[Demo], int, int]:
-    task, seeds, max_steps = args
-    demos, steps = _attempt_block(task, seeds, max_steps)
+#: MUJOCO_GL as it was when this process first imported mujoco (None: not imported yet).
+_GL_AT_IMPORT: str | None = None
+
+
+def _offscreen() -> None:
+    """Offscreen rendering (egl unless MUJOCO_GL says otherwise), noted before mujoco loads."""
+    global _GL_AT_IMPORT
+    os.environ.setdefault("MUJOCO_GL", "egl")  # here, and in spawned workers
+    if "mujoco" not in sys.modules:
+        _GL_AT_IMPORT = os.environ["MUJOCO_GL"]
+
+
+Job = tuple[str, tuple[int, ...], int, tuple[str, ...], int]
+
+
+def _job(args: Job) -> tuple[str, list[Demo], int, int]:
+    task, seeds, max_steps, cameras, size = args
+    demos, steps = _attempt_block(task, seeds, max_steps, cameras, size)
     return task, demos, len(seeds), steps
 
 
-def _run_jobs(
-    jobs: list[tuple[str, tuple[int, ...], int]], workers: int
-) -> Iterator[tuple[str, list[Demo], int, int]]:
+def _run_jobs(jobs: list[Job], workers: int) -> Iterator[tuple[str, list[Demo], int, int]]:
+    rendering = any(job[3] for job in jobs)
+    if rendering and "mujoco" in sys.modules and os.environ.get("MUJOCO_GL") != _GL_AT_IMPORT:
+        # MuJoCo picked its GL backend when this process imported it: render in a fresh one.
+        workers = max(workers, 1)
+        with mp.get_context("spawn").Pool(workers) as pool:
+            yield from pool.imap_unordered(_job, jobs)
+        return
     if workers <= 1:
         yield from map(_job, jobs)
         return
@@ -83,8 +134,18 @@ def collect(
     max_steps: int = 500,
     attempts_factor: int = 3,
     progress: bool = True,
+    fmt: str = "geco",
+    cameras: Sequence[str] = (),
+    image_size: int = 64,
 ) -> dict[str, object]:
-    """Collect ``episodes`` successful demos per task into the dataset folder ``output``."""
+    """Collect ``episodes`` successful demos per task into the dataset folder ``output``
+    (``fmt``: ``geco`` or ``lerobot``; ``cameras``: Meta-World cameras to render)."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
+    if cameras and image_size < 16:
+        raise ValueError(f"image_size must be at least 16 pixels, got {image_size}")
+    if cameras:
+        _offscreen()
     if episodes < 1:
         raise ValueError(f"episodes must be ≥ 1, got {episodes}")
     if not 0 <= seed < EVAL_SEED_BASE - attempts_factor * episodes:
@@ -101,7 +162,7 @@ def collect(
     steps = dict.fromkeys(tasks, 0)
     bar = tqdm(total=episodes * len(tasks), desc="collect", unit="demo", disable=not progress)
     while True:
-        jobs = []
+        jobs: list[Job] = []
         for task in tasks:
             need = episodes - len(kept[task])
             budget = attempts_factor * episodes - tried[task]
@@ -109,7 +170,7 @@ def collect(
             count = min(need, budget)
             for start in range(0, count, BLOCK):
                 block = range(first + start, first + min(start + BLOCK, count))
-                jobs.append((task, tuple(block), max_steps))
+                jobs.append((task, tuple(block), max_steps, tuple(cameras), image_size))
             tried[task] += max(count, 0)
         if not jobs:
             break
@@ -118,7 +179,7 @@ def collect(
             steps[task] += simulated
             bar.update(min(len(demos), episodes - (len(kept[task]) - len(demos))))
     bar.close()
-    writer = DatasetWriter(features(), action_dim=ACTION_DIM)
+    add, save = _writer(fmt, cameras, image_size)
     per_task: dict[str, dict[str, float | int]] = {}
     seeds: dict[str, list[int]] = {}
     for task in tasks:
@@ -126,9 +187,7 @@ def collect(
         if not demos:
             raise ValueError(f"{task}: the expert succeeded on none of {tried[task]} layouts")
         for demo in demos:
-            writer.add_episode(
-                {"observation/state": demo.states, "prompt": PROMPTS[task]}, demo.actions
-            )
+            add(demo)
         seeds[task] = [d.seed for d in demos]
         per_task[task] = {
             "episodes": len(demos),
@@ -145,13 +204,60 @@ def collect(
         "max_steps": max_steps,
         "seeds": seeds,
         "per_task": per_task,
+        "format": fmt,
+        "cameras": list(cameras),
     }
-    folder = writer.save(output, info=info)
+    folder = save(output, info)
     return {
         "output": str(folder),
+        "format": fmt,
         "episodes": sum(int(v["episodes"]) for v in per_task.values()),
         "steps_simulated": total_steps,
         "seconds": round(seconds, 2),
         "steps_per_second": round(total_steps / max(seconds, 1e-9), 1),
         "per_task": per_task,
     }
+
+
+def _writer(
+    fmt: str, cameras: Sequence[str], size: int
+) -> tuple[Callable[[Demo], None], Callable[[str | os.PathLike[str], dict[str, Any]], Path]]:
+    """(add a demo, save with provenance ``info``) for the dataset format ``fmt``."""
+    if fmt == "lerobot":
+        from geco.lerobot.writer import LeRobotWriter
+
+        keys = {c: f"observation.images.{c}" for c in cameras}
+        robot = LeRobotWriter(
+            CONTROL_FPS,
+            {"observation.state": STATE_DIM, "action": ACTION_DIM},
+            {keys[c]: (size, size) for c in cameras},
+            robot_type="sawyer",
+        )
+
+        def add_lerobot(demo: Demo) -> None:
+            vectors = {"observation.state": demo.states, "action": demo.actions}
+            images = {keys[c]: demo.images[c] for c in cameras}
+            robot.add_episode(vectors, PROMPTS[demo.task], images)
+
+        def save_lerobot(output: str | os.PathLike[str], info: dict[str, Any]) -> Path:
+            folder = robot.save(output)
+            (folder / "meta" / "geco_collect.json").write_text(json.dumps(info, indent=2) + "\n")
+            return folder
+
+        return add_lerobot, save_lerobot
+    image_features = [
+        ObservationFeature(key=f"observation/images/{c}", kind="image", dtype="uint8",
+                           shape=(size, size, 3))
+        for c in cameras
+    ]  # fmt: skip
+    writer = DatasetWriter([*features(), *image_features], action_dim=ACTION_DIM)
+
+    def add_geco(demo: Demo) -> None:
+        observations: dict[str, np.ndarray | str] = {
+            STATE_KEY: demo.states,
+            "prompt": PROMPTS[demo.task],
+        }
+        observations |= {f"observation/images/{c}": demo.images[c] for c in cameras}
+        writer.add_episode(observations, demo.actions)
+
+    return add_geco, lambda output, info: writer.save(output, info=info)

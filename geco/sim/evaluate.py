@@ -91,8 +91,8 @@ class EvalPool:
                 parts[worker] = payload
             else:
                 raise RuntimeError(f"evaluation process {worker} failed:\n{payload}")
-        by_seed = {(r.task, r.seed): r for part in parts.values() for r in part}
-        return [by_seed[(s.task, s.seed)] for s in specs]
+        by_spec = {(r.task, r.seed, r.shift): r for part in parts.values() for r in part}
+        return [by_spec[(s.task, s.seed, s.shift)] for s in specs]
 
     def close(self) -> None:
         for jobs in self._jobs:

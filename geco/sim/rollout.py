@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from geco.sim.envs import EVAL_SEED_BASE, TaskEnv, observation
+from geco.sim.envs import EVAL_SEED_BASE, TaskEnv
 from geco.sim.planner import Planner, PlanParams
+from geco.sim.shifts import check_shift, observe, reset
 
 CALL_SEED_STRIDE = 1024  # > the most planning calls an episode can make (500 / 1)
 _ENVS: dict[str, list[TaskEnv]] = {}  # idle envs of this process, reused across rollouts
@@ -83,6 +84,7 @@ class EvalSettings:
 class EpisodeSpec:
     task: str
     seed: int  # the layout seed
+    shift: str = "none"  # geco.sim.shifts: how the scene or the observation is shifted
 
 
 @dataclass
@@ -103,15 +105,19 @@ class EpisodeResult:
     inner_jump_sum: float = 0.0  # Σ ‖a_{t+1} − a_t‖ over consecutive actions of one chunk
     inner_pairs: int = 0  # how many such pairs (the smoothness the boundary jump compares to)
     probe_residuals: list[list[float]] | None = None  # per call: the probe's r_k (trace=True)
+    shift: str = "none"  # the spec's shift (geco.sim.shifts)
 
 
 def episode_specs(
-    tasks: Sequence[str], episodes: int, seed: int = 0, first: int = 0
+    tasks: Sequence[str], episodes: int, seed: int = 0, first: int = 0, shift: str = "none"
 ) -> list[EpisodeSpec]:
     """Episodes ``first … first + episodes − 1`` of each task, interleaved across tasks (so a
     batch mixes tasks and each process needs only about ``batch`` envs)."""
+    for task in tasks:
+        if shift != "none":
+            check_shift(shift, task)
     return [
-        EpisodeSpec(task, EVAL_SEED_BASE + seed + first + i)
+        EpisodeSpec(task, EVAL_SEED_BASE + seed + first + i, shift)
         for i in range(episodes)
         for task in tasks
     ]
@@ -141,8 +147,10 @@ def rollout(
         while pending and len(active) < settings.batch:
             index, spec = pending.popleft()
             env = _env(spec.task)
-            result = EpisodeResult(spec.task, spec.seed, residuals=[] if settings.trace else None)
-            active.append((index, result, env, env.reset(spec.seed)))
+            result = EpisodeResult(
+                spec.task, spec.seed, residuals=[] if settings.trace else None, shift=spec.shift
+            )
+            active.append((index, result, env, reset(env, spec.seed, spec.shift)))
         started = time.perf_counter()
         params = [
             PlanParams(
@@ -152,7 +160,7 @@ def rollout(
             )
             for _, r, _, _ in active
         ]
-        outputs = planner.plan([observation(s, r.task) for _, r, _, s in active], params)
+        outputs = planner.plan([observe(s, r.task, r.shift) for _, r, _, s in active], params)
         share = (time.perf_counter() - started) / len(active)
         still: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []
         for (index, result, env, state), out in zip(active, outputs, strict=True):

@@ -69,17 +69,41 @@ def test_warm_start_and_real_time_modes_succeed(
 def test_watchdog_stops_an_out_of_distribution_task(
     shared_server: ServerProcess, tmp_path: Path
 ) -> None:
+    """By default ``--stop-on-ood`` runs the model's calibrated episode test: it fires at the
+    call where the CUSUM over the episode's served scores first exceeds h, recomputed here
+    from the calls' scores and the metadata's parameters."""
+    from geco_client import connect
+    from geco_client.episode import Call, EpisodeTest, first_alarm
+    from geco_client.sim.envs import PROMPTS
+
+    url = urls(shared_server)["ws"]
+    with connect(url, API_KEY) as policy:
+        test = EpisodeTest.from_wire(policy.get_server_metadata()["ood"]["episode"])
     out = tmp_path / "ood.json"
-    result = robot(urls(shared_server)["ws"], "--task", "hammer,dial-turn", "--episodes", "2",
+    result = robot(url, "--task", "hammer,dial-turn", "--episodes", "2", "--warm-start",
                    "--stop-on-ood", "--json", str(out), "--quiet")  # fmt: skip
     assert result.returncode == 0, result.stderr
     for episode in json.loads(out.read_text())["episodes_detail"]:
         stop, calls = episode["ood_stop"], episode["calls"]
-        assert stop is not None, episode["task"]
-        flagged = [i for i, c in enumerate(calls) if c["ood"]]
-        assert stop["call"] == flagged[0] == len(calls) - 1  # stopped at the first flag
-        assert stop["score"] == calls[-1]["ood_score"] and stop["threshold"] is None
-        assert episode["steps"] == 8 * stop["call"] and not episode["success"]
+        assert stop is not None and stop["mode"] == "episode", episode["task"]
+        seen = [Call(c["ood_score"], c["warm_started"], PROMPTS[episode["task"]]) for c in calls]
+        assert first_alarm(seen, test) == stop["call"] == len(calls) - 1
+        assert stop["statistic"] > test.threshold and stop["threshold"] is None
+        assert stop["step"] == calls[-1]["step"] == episode["steps"]  # stopped before executing
+        assert not episode["success"]
+
+
+def test_the_episode_test_leaves_in_distribution_episodes_running(
+    shared_server: ServerProcess, tmp_path: Path
+) -> None:
+    # Budget 5 % of ID episodes: over 6 episodes at most one stop (0.3 expected, + 1 tolerance).
+    out = tmp_path / "id.json"
+    result = robot(urls(shared_server)["grpc"], "--task", TASKS, "--episodes", "3",
+                   "--warm-start", "--stop-on-ood", "--json", str(out), "--quiet")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(out.read_text())
+    assert sum(t["ood_stops"] for t in report["per_task"].values()) <= 1
+    assert report["success"] >= 2 / 3
 
 
 def test_client_threshold_replaces_the_server_flag(
@@ -99,15 +123,15 @@ def test_client_threshold_replaces_the_server_flag(
         "--episodes",
         "1",
         "--stop-on-ood",
-        "--ood-threshold",
-        "0",
+        "--ood-threshold=-1e9",  # any score (a contrast score may be negative) is above it
         "--json",
         str(out),
         "--quiet",
     )
     episode = json.loads(out.read_text())["episodes_detail"][0]
-    assert episode["ood_stop"]["call"] == 0 and episode["ood_stop"]["threshold"] == 0
-    assert episode["steps"] == 0
+    stop = episode["ood_stop"]
+    assert stop["call"] == 0 and stop["threshold"] == -1e9 and stop["mode"] == "call"
+    assert episode["steps"] == 0 and stop["step"] == 0
 
 
 def test_errors_are_reported_without_a_traceback(shared_server: ServerProcess) -> None:

@@ -308,3 +308,46 @@ def test_a_warm_start_from_the_converged_chunk_of_the_same_observation_is_quick(
         )
         assert warm.converged and warm.nfe <= 2
         assert np.allclose(warm.actions, cold.actions, atol=0.05)
+
+
+def test_the_contrast_score_reads_early_and_late_residuals(policy):
+    """``ood.contrast``: a cold call scores its own r₂ against its final residual; a warm call
+    its 3-step cold probe's r₂ against ‖f‖ at the warm iterate (the first evaluation)."""
+    import math
+
+    contrast = {
+        "early_step": 2,
+        "early": {"mean": 1.0, "std": 0.5},
+        "late": {"mean": -1.0, "std": 2.0},
+    }
+    cfg = replace(
+        policy.cfg,
+        ood={"contrast": contrast, "score_threshold": 0.25},
+        sampler={
+            "warm_start": {
+                "ood_score": "contrast",
+                "probe": {"max_steps": 3, "tolerance": 0.0},
+                "ood": {"contrast": contrast, "score_threshold": 1e9},
+            }
+        },
+    )
+    served = GeCOPolicy(cfg, policy.model)
+
+    def expected(early: float, late: float) -> float:
+        return (math.log(late) + 1.0) / 2.0 - (math.log(early) - 1.0) / 0.5
+
+    (cold,) = served.infer([InferenceRequest(_obs(1), seed=3)])
+    r = cold.residual_norms
+    assert cold.ood_score == pytest.approx(expected(r[2], r[-1]), rel=1e-6)
+    assert cold.ood == (cold.ood_score > 0.25)
+    (warm,) = served.infer([InferenceRequest(_obs(1), seed=3, prev_actions=_prev(served, 4))])
+    assert warm.warm_started and warm.probe_nfe == 3 and len(warm.probe_residual_norms) == 3
+    probe, own = warm.probe_residual_norms, warm.residual_norms
+    assert warm.ood_score == pytest.approx(expected(probe[2], own[0]), rel=1e-6)
+    assert not warm.ood  # judged by the warm threshold
+    # The probe starts from the request's noise, as the cold call does: the same first steps.
+    assert probe == pytest.approx(r[:3], rel=1e-5)
+    # A cold call that stops before r₂ reads its last residual as the early one.
+    (short,) = served.infer([InferenceRequest(_obs(1), seed=3, max_steps=1)])
+    s = short.residual_norms
+    assert short.ood_score == pytest.approx(expected(s[-1], s[-1]), rel=1e-6)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -123,6 +123,8 @@ def run_episode(
             )
             report.calls.append(record)
             on_call(report, record)
+        if reply["ood_stop"] and report.ood_stop is None and watchdog.stop is not None:
+            report.ood_stop = replace(watchdog.stop, step=step)  # the step it was seen at
         if settings.stop_on_ood and reply["ood_stop"]:  # before executing the flagged chunk
             break
         state, success = env.step(reply["actions"])
@@ -138,5 +140,4 @@ def run_episode(
         if success:
             report.success = True
             break
-    report.ood_stop = watchdog.stop
     return report

@@ -73,8 +73,22 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"control rate in wall-clock time (default: as fast as possible; "
         f"{CONTROL_HZ:g}, Meta-World's, with --real-time or --latency-ms)",
     )
-    parser.add_argument("--stop-on-ood", action="store_true", help="end at the first OOD call")
-    parser.add_argument("--ood-threshold", type=float, default=None, help="client-side τ_ood")
+    parser.add_argument(
+        "--stop-on-ood",
+        action="store_true",
+        help="end an episode when the OOD watchdog fires (by default the model's calibrated "
+        "episode-level test; see --ood-rule)",
+    )
+    parser.add_argument(
+        "--ood-rule",
+        choices=["episode", "call"],
+        default=None,
+        help="episode: the model's episode test (the default when it serves one); call: the "
+        "first call the server flags",
+    )
+    parser.add_argument(
+        "--ood-threshold", type=float, default=None, help="per-call rule on ood_score > this"
+    )
     parser.add_argument("--render", type=Path, default=None, help="write a .gif (or .mp4)")
     parser.add_argument("--render-every", type=int, default=2, help="frame every N steps")
     parser.add_argument("--size", default="320x240", help="frame WIDTHxHEIGHT")
@@ -152,7 +166,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.url, args.api_key, args.timeout, model=args.model, connect_timeout=args.connect_timeout
     )
     link = SlowedPolicy(remote, args.latency_ms / 1e3) if args.latency_ms else remote
-    watchdog = OODWatchdog(link, args.ood_threshold)
+    watchdog = OODWatchdog(link, args.ood_threshold, mode=args.ood_rule)
+    if args.stop_on_ood and not (args.warm_start or args.real_time) and watchdog.mode == "episode":
+        print(
+            "note: the model's episode test is calibrated on warm-started replanning; without "
+            "--warm-start every replanning call is cold and the false-alarm rate is not the "
+            "calibrated one",
+            file=sys.stderr,
+        )
     broker = ActionChunkBroker(
         watchdog,
         args.replan_steps,
@@ -204,7 +225,8 @@ def _print_episode(report: EpisodeReport) -> None:
     outcome = "success" if report.success else "failure"
     stop = ""
     if report.ood_stop is not None:
-        stop = f", OOD at call {report.ood_stop.call} (score {report.ood_stop.score:.2f})"
+        o = report.ood_stop
+        stop = f", OOD ({o.mode} rule) at call {o.call}, step {o.step} (score {o.score:.2f})"
     print(
         f"{report.task} seed {report.seed}: {outcome} after {report.steps} steps, "
         f"{len(report.calls)} calls, mean NFE {report.mean_nfe:.2f}{stop}",

@@ -47,8 +47,10 @@ spec:
           The 5-minute p99 of end-to-end request time (WebSocket, HTTP and gRPC, batch scoring excluded)
           has been above 250 ms for 10 minutes. Robots replan late.
     - alert: GecoOODRateSpike
+      # Relative to the model's calibrated per-call false-alarm rate (see deploy/prometheus).
       expr: >-
-        geco:ood_flag_ratio:rate5m > 0.25 and geco:ood_flag_ratio:rate5m > 2 * geco:ood_flag_ratio:rate1d
+        geco:ood_flag_ratio:rate5m > on (model) (2.5 * max by (model) (geco_ood_false_alarm_rate))
+        and geco:ood_flag_ratio:rate5m > 0.25
         and sum by (model) (increase(geco_nfe_count[5m])) >= 20
       for: 5m
       labels:
@@ -57,8 +59,9 @@ spec:
         summary: >-
           {{ $value | humanizePercentage }} of model {{ $labels.model }}'s answers are flagged OOD
         description: >-
-          More than 25% of answers (and twice the day's share) carry ood=true over the last 5 minutes,
-          on at least 20 answers: robots see observations unlike the training data.
+          Over the last 5 minutes more than 2.5 times the model's calibrated false-alarm rate (and
+          over 25%) of at least 20 answers carry ood=true: robots see observations unlike the
+          training data.
     - alert: GecoQueueSaturated
       expr: max by (model) (geco_queue_depth / geco_queue_capacity) > 0.8
       for: 2m

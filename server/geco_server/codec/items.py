@@ -15,6 +15,8 @@ Each item is bounded like a live request of the model (``limits.py``):
   ``max_bin_len`` and container count, :data:`~geco_server.codec.bodies.READ_SIZE` bytes at a
   time; a map of arrays (a recorded episode): at most the model's keys, each column an ndarray
   or a list of per-item values bounded the same way;
+- **parquet** (a LeRobot data file, ``codec/parquet.py``): its uncompressed size, rows,
+  columns and row widths from its footer and schema, then read a record batch at a time;
 - **npz**: at most the model's keys as members, their inflated sizes in all at most
   ``--max-request-bytes`` (checked from the archive's directory before anything is inflated),
   each member's ``.npy`` header checked (rows, elements and bytes per row, no object dtype)
@@ -27,7 +29,7 @@ import io
 import math
 import struct
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import msgpack
@@ -36,6 +38,7 @@ import numpy as np
 from geco_client import msgpack_numpy
 from geco_server.codec.bodies import MSGPACK_TYPES, READ_SIZE, check_json, loads
 from geco_server.codec.limits import MSGPACK_LIMITS, DecodeLimits, Limit
+from geco_server.codec.parquet import PARQUET_TYPES, parquet_items
 from geco_server.codec.tensors import MAX_DIMS
 from geco_server.runtime.errors import InvalidRequest
 
@@ -71,10 +74,22 @@ class ItemSource:
 
 
 def item_source(
-    body: bytes, content_type: str | None, limits: DecodeLimits, max_body_bytes: int
+    body: bytes,
+    content_type: str | None,
+    limits: DecodeLimits,
+    max_body_bytes: int,
+    tasks: Sequence[str] | None = None,
+    prompt_key: str | None = "prompt",
+    keys: Sequence[str] | None = None,
 ) -> ItemSource:
-    """The decoder of ``body`` by its Content-Type (400 for one scoring does not take)."""
+    """The decoder of ``body`` by its Content-Type (400 for one scoring does not take).
+    ``tasks``, ``prompt_key`` and ``keys``: a parquet table's task texts, where they go, and the
+    model's observation keys (``codec/parquet.py``)."""
     kind = (content_type or "").split(";")[0].strip().lower()
+    if kind in PARQUET_TYPES:
+        source = ItemSource(iter(()), len(body))
+        source._items = parquet_items(source, body, limits, max_body_bytes, tasks, prompt_key, keys)
+        return source
     if kind in NDJSON_TYPES:
         factory = _json_lines
     elif kind in MSGPACK_TYPES:
@@ -84,7 +99,7 @@ def item_source(
     else:
         raise InvalidRequest(
             f"unsupported Content-Type {content_type!r} for scoring; use {NDJSON}, "
-            f"application/msgpack or application/x-npz"
+            f"application/msgpack, application/x-npz or {PARQUET_TYPES[0]}"
         )
     source = ItemSource(iter(()), len(body))
     source._items = factory(source, body, limits, max_body_bytes)

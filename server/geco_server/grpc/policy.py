@@ -76,7 +76,7 @@ def infer_request(
     service: InferenceService, request: pb.InferRequest, remaining: float | None
 ) -> InferRequest:
     """The data plane's typed request; the call's deadline caps the ``timeout_s`` parameter."""
-    name, _ = service.model(request.model or None)
+    name, policy = service.model(request.model or None)
     limits = served_limits(service).of(name)
     # protobuf has parsed the message (within the receive limit the specs derive); count
     # before decoding: no more tensors than the model declares.
@@ -86,7 +86,7 @@ def infer_request(
         key: decode_tensor(key, tensor) for key, tensor in request.observation.items()
     }
     if request.HasField("prompt"):
-        key = service.metadata(request.model or None).prompt_key or "prompt"
+        key = service.repository.metadata[name].prompt_key or "prompt"
         if key in observation:
             raise InvalidRequest(f"{key!r} is given both as a tensor and as the prompt", key)
         observation[key] = request.prompt
@@ -108,10 +108,8 @@ def infer_request(
         # The earlier of the parameter and the call's deadline wins; the data plane checks it.
         timeout = params.timeout_s
         raw["timeout"] = remaining if remaining is not None and 0 < remaining < timeout else timeout
-    _, policy = service.model(request.model or None)
     spec, limit = policy.cfg.observation, service.settings.max_steps_limit
-    unknown = set(observation) - {f.key for f in spec.features}
-    if unknown:
+    if not observation.keys() <= {f.key for f in spec.features}:
         # The same refusal as a flat request's (it names the key and what the model takes).
         split_request({**observation, **raw}, spec, limit)
     return InferRequest(observation, parse_parameters(raw, limit))
@@ -120,27 +118,34 @@ def infer_request(
 def response_message(
     request_id: str, result: InferResult, prev_total_ms: float | None = None
 ) -> pb.InferResponse:
-    timing = pb.Timing(
-        queue_ms=result.timings.queue_ms,
-        policy_infer_ms=result.timings.compute_ms,
-        server_infer_ms=result.timings.total_ms,
-    )
-    if prev_total_ms is not None:
-        timing.prev_total_ms = prev_total_ms
-    return pb.InferResponse(
+    """The reply, its sub-messages filled in place (no intermediate messages to copy in)."""
+    response = pb.InferResponse(
         id=request_id,
-        actions=encode_tensor(np.asarray(result.actions, dtype=np.float32)),
         nfe=result.nfe,
         ood_score=result.ood_score,
         ood=result.ood,
         converged=result.converged,
         model=result.model,
         version=result.version,
-        residual_norms=list(result.residual_norms or ()),
         seed=result.seed,
-        timing=timing,
         warm_started=result.warm_started,
     )
+    actions = np.asarray(result.actions, dtype=np.float32)
+    little = np.ascontiguousarray(actions, dtype=actions.dtype.newbyteorder("<"))
+    tensor = response.actions
+    tensor.SetInParent()
+    tensor.dtype, tensor.data = "float32", little.tobytes()
+    tensor.shape.extend(actions.shape)
+    if result.residual_norms:
+        response.residual_norms.extend(result.residual_norms)
+    timing, timings = response.timing, result.timings
+    timing.SetInParent()  # present even when every figure is 0
+    timing.queue_ms = timings.queue_ms
+    timing.policy_infer_ms = timings.compute_ms
+    timing.server_infer_ms = timings.total_ms
+    if prev_total_ms is not None:
+        timing.prev_total_ms = prev_total_ms
+    return response
 
 
 def metadata_message(service: InferenceService, model: str | None) -> pb.ModelMetadata:
@@ -168,13 +173,20 @@ def metadata_message(service: InferenceService, model: str | None) -> pb.ModelMe
             tolerance=meta.sampler.tolerance,
             step_sizes=list(meta.sampler.step_sizes),
         ),
-        ood=pb.OodSetup(detector=meta.ood.detector, calibrated=meta.ood.calibrated),
+        ood=pb.OodSetup(
+            detector=meta.ood.detector,
+            calibrated=meta.ood.calibrated,
+            score=meta.ood.score,
+            episode_test=meta.ood.episode is not None,
+        ),
         models=sorted(service.repository.policies),
         default_model=service.repository.default,
         json=encode_json(meta.wire()).decode(),
     )
     if meta.ood.score_threshold is not None:
         message.ood.score_threshold = meta.ood.score_threshold
+    if meta.ood.call_false_alarm_rate is not None:
+        message.ood.call_false_alarm_rate = meta.ood.call_false_alarm_rate
     return message
 
 

@@ -7,12 +7,18 @@ The body holds N observations, by ``Content-Type``:
   dimension N (a recorded episode);
 - ``application/x-npz``: a NumPy ``.npz`` archive of arrays with leading dimension N (loaded
   without pickle; a prompt is a string array).
+- ``application/vnd.apache.parquet``: a table of one observation per row, such as a LeRobot
+  dataset's ``data/…/*.parquet`` file (``codec/parquet.py``: ``observation.state`` is read as
+  ``observation/state``; ``task_index`` values look up the ``tasks`` query parameter, a JSON
+  list of the dataset's task texts).
 
 Query parameters ``max_steps``, ``tolerance`` apply to every item; item i gets ``seed + i``
 when ``seed`` is given; ``return_actions=true`` adds each chunk. The reply streams JSON lines:
-one ``{"index", "nfe", "ood_score", "ood", "converged"}`` per item in order (or
+one ``{"index", "nfe", "ood_score", "ood", "converged"}`` per item in order, with the item's
+``episode_index`` and ``frame_index`` when it carries them (a parquet row does) (or
 ``{"index", "error"}`` for an item that fails validation, without stopping the rest), then one
-``{"summary": {count, errors, nfe mean/p50/p90/p99/max, ood rate, score histogram}}``.
+``{"summary": {count, errors, nfe mean/p50/p90/p99/max, ood rate, score histogram}}``
+(``geco_client.summary``), with a per-episode table ``episodes`` when items carry an episode.
 Items go through the same scheduler as live traffic, at most ``max_batch_size`` at a time, so a
 big scoring job batches well without starving robots. The body is decoded item by item, each
 item within the model's limits (``codec/items.py``), a chunk at a time in the decode pool, so
@@ -22,6 +28,7 @@ a 64 MiB upload never holds the event loop.
 from __future__ import annotations
 
 import asyncio
+import json
 import time
 from collections.abc import AsyncIterator
 from typing import Any
@@ -30,6 +37,7 @@ import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
+from geco_client.summary import episode_stop_call, summarize
 from geco_server.codec.bodies import encode_json
 from geco_server.codec.items import CHUNK_BYTES, NDJSON, item_source
 from geco_server.codec.limits import refusal_delay, served_limits
@@ -42,17 +50,30 @@ from geco_server.runtime.service import InferenceService
 
 #: The share of time a scoring upload may spend decoding (the rest it waits).
 DECODE_DUTY = 0.5
-HISTOGRAM_EDGES = (0.0, 0.1, 0.2, 0.4, 0.8, 1.6, 3.2, 6.4, 12.8, float("inf"))
+#: Item keys echoed in the item's result, not given to the model (a LeRobot frame's place).
+CARRIED_KEYS = ("episode_index", "frame_index")
 
 
 async def decode_items(
-    service: InferenceService, name: str, body: bytes, content_type: str | None, connection: Any
+    service: InferenceService,
+    name: str,
+    body: bytes,
+    content_type: str | None,
+    connection: Any,
+    tasks: list[str] | None = None,
 ) -> list[Any]:
     """Every item of a scoring body, decoded a chunk at a time (``codec/items.py``): in the
     decode pool when the body is large, yielding to the event loop between chunks, each item
     within the model's limits. Any undecodable item refuses the whole body (400)."""
+    metadata = service.metadata(name)
     source = item_source(
-        body, content_type, served_limits(service).of(name), service.settings.max_request_bytes
+        body,
+        content_type,
+        served_limits(service).of(name),
+        service.settings.max_request_bytes,
+        tasks,
+        metadata.prompt_key,
+        [f.key for f in metadata.observation],
     )
     decoder = decoder_for(service)
     items: list[Any] = []
@@ -66,37 +87,6 @@ async def decode_items(
         # A bounded rate: decoding at most half the time, so the pool's thread (which holds
         # the GIL while it decodes) leaves the loop and the model's worker theirs.
         await asyncio.sleep((time.perf_counter() - started) * (1 - DECODE_DUTY) / DECODE_DUTY)
-
-
-def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
-    good = [r for r in results if "error" not in r]
-    summary: dict[str, Any] = {"count": len(results), "errors": len(results) - len(good)}
-    if not good:
-        return summary
-    nfe = np.array([r["nfe"] for r in good], dtype=np.float64)
-    scores = np.array([r["ood_score"] for r in good], dtype=np.float64)
-    counts, _ = np.histogram(scores, bins=np.array(HISTOGRAM_EDGES))
-    summary |= {
-        "nfe": {
-            "mean": float(nfe.mean()),
-            "p50": float(np.percentile(nfe, 50)),
-            "p90": float(np.percentile(nfe, 90)),
-            "p99": float(np.percentile(nfe, 99)),
-            "max": int(nfe.max()),
-        },
-        "converged_rate": float(np.mean([r["converged"] for r in good])),
-        "ood_rate": float(np.mean([r["ood"] for r in good])),
-        "ood_score": {
-            "mean": float(scores.mean()),
-            "p50": float(np.percentile(scores, 50)),
-            "p99": float(np.percentile(scores, 99)),
-            "histogram": {
-                "edges": [e if np.isfinite(e) else None for e in HISTOGRAM_EDGES],
-                "counts": counts.tolist(),
-            },
-        },
-    }
-    return summary
 
 
 def scoring_router(service: InferenceService) -> APIRouter:
@@ -128,6 +118,9 @@ def scoring_router(service: InferenceService) -> APIRouter:
         tolerance: float | None = Query(None, ge=0),
         seed: int | None = Query(None, ge=0),
         return_actions: bool = Query(False),
+        tasks: str | None = Query(
+            None, description="parquet bodies: the JSON list of task texts task_index indexes"
+        ),
     ) -> StreamingResponse:
         """Score many observations; streams one JSON line per item, then a summary line."""
         with service.count("http_score") as count:
@@ -137,10 +130,13 @@ def scoring_router(service: InferenceService) -> APIRouter:
             name, _ = service.model(model)  # 404 before reading the body
             count.model = name
             content_type = request.headers.get("content-type")
+            task_texts = _task_list(tasks)
             async with refusal_delay():
                 body = await read_body(request, service.settings.max_request_bytes)
                 connection = connection_of(request)
-                items = await decode_items(service, name, body, content_type, connection)
+                items = await decode_items(
+                    service, name, body, content_type, connection, task_texts
+                )
             if not items:
                 raise InvalidRequest("no observations to score")
             extra = {
@@ -153,6 +149,22 @@ def scoring_router(service: InferenceService) -> APIRouter:
             return StreamingResponse(stream, media_type=NDJSON)
 
     return router
+
+
+def _is_index(value: Any) -> bool:
+    return isinstance(value, int | np.integer) and not isinstance(value, bool) and bool(value >= 0)
+
+
+def _task_list(tasks: str | None) -> list[str] | None:
+    if tasks is None:
+        return None
+    try:
+        value = json.loads(tasks)
+    except json.JSONDecodeError:
+        value = None
+    if not isinstance(value, list) or not all(isinstance(t, str) for t in value):
+        raise InvalidRequest("tasks must be a JSON list of strings (the dataset's task texts)")
+    return value
 
 
 async def _stream(
@@ -168,6 +180,9 @@ async def _stream(
     limiter = asyncio.Semaphore(window)
     _, policy = service.model(model)
     spec, limit = policy.cfg.observation, service.settings.max_steps_limit
+    metadata = service.metadata(model)
+    stop_call = episode_stop_call(getattr(metadata.ood, "episode", None))
+    prompts: dict[int, str] = {}  # an episode's prompt, for the episode-level test
 
     async def one(index: int, item: Any) -> dict[str, Any]:
         async with limiter:
@@ -176,15 +191,24 @@ async def _stream(
                     f"item must be an observation map, got {type(item).__name__}"
                 )
                 return {"index": index, **error.body()}
+            where = {k: item.pop(k) for k in CARRIED_KEYS if k in item}
+            if not all(_is_index(v) for v in where.values()):
+                error = InvalidRequest(f"{', '.join(where)} must be non-negative integers")
+                return {"index": index, **error.body()}
+            where = {k: int(v) for k, v in where.items()}
+            prompt = item.get(metadata.prompt_key) if metadata.prompt_key else None
+            if "episode_index" in where and isinstance(prompt, str):
+                prompts.setdefault(where["episode_index"], prompt)
             payload = {**item, **extra}
             if seed is not None:
                 payload["seed"] = seed + index
             try:
                 response = await service.infer(split_request(payload, spec, limit), model=model)
             except ServerError as exc:
-                return {"index": index, **exc.body()}
+                return {"index": index, **where, **exc.body()}
             result: dict[str, Any] = {
                 "index": index,
+                **where,
                 "nfe": response.nfe,
                 "ood_score": response.ood_score,
                 "ood": response.ood,
@@ -202,7 +226,7 @@ async def _stream(
                 result = await task
                 results.append(result)
                 yield encode_json(result) + b"\n"
-            yield encode_json({"summary": summarize(results)}) + b"\n"
+            yield encode_json({"summary": summarize(results, stop_call, prompts)}) + b"\n"
         finally:
             for task in tasks:
                 task.cancel()

@@ -47,6 +47,8 @@ def model_properties(policy: GeCOPolicy) -> dict[str, str]:
         "ood_score_threshold": ""
         if cfg.ood.score_threshold is None
         else str(cfg.ood.score_threshold),
+        "ood_score": "contrast" if cfg.ood.contrast is not None else "norm",
+        "ood_episode_test": "" if cfg.ood.episode is None else cfg.ood.episode.model_dump_json(),
         "prompts": "\n".join(cfg.observation.prompts),
         "residual_norms": "output only with the parameter return_trace",
         "prev_actions": "optional FP32 input [B, n, action_dim] (robot units): warm start from "

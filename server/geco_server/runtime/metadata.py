@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from geco.config import OODConfig
 from geco.policy import GeCOPolicy
 
 
@@ -42,10 +43,29 @@ class SamplerDefaults:
 class OodSetup:
     detector: str
     score_threshold: float | None
+    score: str = "norm"  # "norm" (‖f‖) or "contrast" (geco.ood.contrast_score)
+    #: The nominal per-call false-alarm rate of the ``ood`` flag (1 − calibration quantile).
+    call_false_alarm_rate: float | None = None
+    #: The calibrated episode-level test (``geco_client.episode``), or None.
+    episode: dict[str, Any] | None = None
 
     @property
     def calibrated(self) -> bool:
         return self.score_threshold is not None
+
+    @classmethod
+    def of(cls, cfg: OODConfig) -> OodSetup:
+        quantile = cfg.calibration.get("quantile")
+        rate = None
+        if cfg.score_threshold is not None and isinstance(quantile, int | float):
+            rate = round(1.0 - float(quantile), 6)
+        return cls(
+            detector=cfg.detector,
+            score_threshold=cfg.score_threshold,
+            score="contrast" if cfg.contrast is not None else "norm",
+            call_false_alarm_rate=rate,
+            episode=cfg.episode.model_dump(mode="json") if cfg.episode is not None else None,
+        )
 
 
 @dataclass(frozen=True)
@@ -81,7 +101,7 @@ class ModelMetadata:
             sampler=SamplerDefaults(
                 policy.default_max_steps, cfg.sampler.tolerance, tuple(cfg.sampler.step_sizes)
             ),
-            ood=OodSetup(cfg.ood.detector, cfg.ood.score_threshold),
+            ood=OodSetup.of(cfg.ood),
         )
 
     @property
@@ -119,5 +139,8 @@ class ModelMetadata:
                 "detector": self.ood.detector,
                 "score_threshold": self.ood.score_threshold,
                 "calibrated": self.ood.calibrated,
+                "score": self.ood.score,
+                "call_false_alarm_rate": self.ood.call_false_alarm_rate,
+                "episode": self.ood.episode,
             },
         }

@@ -19,6 +19,8 @@ metric                               type       labels
 ``geco_queue_depth``                 gauge      model
 ``geco_queue_capacity``              gauge      model              (``--max-queue-size``)
 ``geco_model_info``                  gauge      model, version, objective   (always 1)
+``geco_ood_false_alarm_rate``        gauge      model              (the ``ood`` flag's calibrated
+                                                                    per-call rate on ID traffic)
 ===================================  =========  ===============================================
 
 Label values are bounded: ``outcome`` is one of :data:`OUTCOMES`; ``model`` must be a model the
@@ -69,7 +71,11 @@ LATENCY_BUCKETS = (
     0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
 )  # fmt: skip
 #: OOD scores are field norms ‖f(a_K, s)‖₂: log-spaced 1-2-5 steps from 0.01 to 100.
-OOD_SCORE_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
+#: Field norms are ≥ 0; a contrast score (``ood.contrast``) is in ID standard deviations and
+#: may be negative, hence the buckets below zero.
+OOD_SCORE_BUCKETS = (
+    -5.0, -2.0, -1.0, 0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0
+)  # fmt: skip
 BATCH_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 
@@ -131,7 +137,8 @@ class ServerMetrics:
         )
         self.ood_score = Histogram(
             "geco_ood_score",
-            "OOD score (final field norm) of each answered request.",
+            "OOD score of each answered request (the final field norm, or the model's contrast "
+            "score in ID standard deviations).",
             ("model",),
             buckets=OOD_SCORE_BUCKETS,
             registry=reg,
@@ -168,6 +175,13 @@ class ServerMetrics:
             "geco_model_info",
             "Served model; always 1, the labels carry the information.",
             ("model", "version", "objective"),
+            registry=reg,
+        )
+        self.ood_false_alarm_rate = Gauge(
+            "geco_ood_false_alarm_rate",
+            "The ood flag's calibrated per-call false-alarm rate on in-distribution traffic "
+            "(1 - its calibration quantile); absent for an uncalibrated model.",
+            ("model",),
             registry=reg,
         )
         self._info_labels: dict[str, tuple[str, str, str]] = {}
@@ -233,6 +247,10 @@ class ServerMetrics:
             self.model_info.remove(*previous)
         self.model_info.labels(*labels).set(1)
         self._info_labels[model] = labels
+
+    def set_ood_false_alarm_rate(self, model: str, rate: float | None) -> None:
+        if rate is not None:
+            self.ood_false_alarm_rate.labels(model).set(rate)
 
     def render(self) -> tuple[bytes, str]:
         """The exposition text and its content type, for the ``/metrics`` response."""

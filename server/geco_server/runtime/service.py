@@ -26,7 +26,7 @@ from geco_server.runtime.errors import (
     Unauthenticated,
     Unavailable,
 )
-from geco_server.runtime.metadata import ModelMetadata
+from geco_server.runtime.metadata import ModelMetadata, OodSetup
 from geco_server.runtime.metrics import ServerMetrics
 from geco_server.runtime.parameters import MAX_SEED
 from geco_server.runtime.repository import Repository
@@ -104,6 +104,7 @@ class InferenceService:
             self.schedulers[name] = scheduler
             cfg = policy.cfg
             self.metrics.set_model_info(name, cfg.version, cfg.objective.kind)
+            self.metrics.set_ood_false_alarm_rate(name, OodSetup.of(cfg.ood).call_false_alarm_rate)
         self.ready = True
 
     def begin_drain(self) -> None:

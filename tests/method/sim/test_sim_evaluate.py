@@ -149,7 +149,7 @@ def test_ood_command_writes_tables_and_thresholds(
     geco, rf = tmp_path / "geco", tmp_path / "rf"
     shutil.copytree(checkpoints["geco"], geco)
     shutil.copytree(checkpoints["rf"], rf)
-    args = ["ood", str(geco), "--baseline", str(rf), "--id-tasks", "reach", "--ood-tasks",
+    args = ["ood", str(geco), "--per-call", "--baseline", str(rf), "--id-tasks", "reach", "--ood-tasks",
             "faucet-open", "--episodes", "2", "--calibration-episodes", "2", "--ood-episodes", "2",
             "--max-steps", "4", "--episode-steps", "24", "--calls-per-episode", "3",
             "--write-thresholds", "--no-progress", "--out", str(tmp_path / "ood")]  # fmt: skip
@@ -169,3 +169,36 @@ def test_ood_command_writes_tables_and_thresholds(
     assert load_config(geco).ood.leaky_bucket.capacity is not None
     assert load_config(rf).ood.score_threshold is not None
     assert main(["ood", str(rf), "--id-tasks", "reach", "--ood-tasks", "faucet-open"]) == 2
+
+
+def test_ood_benchmark_quick_runs_every_shift_kind_and_serves_its_calibration(
+    checkpoints: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from geco.policy import GeCOPolicy, InferenceRequest
+    from geco.sim.envs import MT10, observation
+    from geco.sim.shifts import SHIFTS
+
+    geco = tmp_path / "geco"
+    shutil.copytree(checkpoints["geco"], geco)
+    args = ["ood", str(geco), "--quick", "--baseline", str(checkpoints["rf"]), "--write",
+            "--no-progress", "--out", str(tmp_path / "shifts")]  # fmt: skip
+    assert main(args) == 0
+    assert "instruction mismatch" in capsys.readouterr().out
+    report = json.loads((tmp_path / "shifts" / "ood-shifts.json").read_text())
+    shifts = [s for s in SHIFTS if s != "none"]
+    for name in ("contrast", "norm", "nfe", "early"):
+        assert set(report["per_call_auroc"][name]) == set(shifts)
+    assert set(report["baseline"]["per_call_auroc"]) == set(shifts)
+    for detector in report["per_episode"].values():
+        assert set(detector) == {"none", *shifts}
+        assert all(0.0 <= row["stopped"] <= 1.0 for row in detector.values())
+    # --write: the checkpoint now serves the contrast, its flags and the episode test.
+    cfg = load_config(geco)
+    assert cfg.ood.contrast is not None and cfg.ood.episode is not None
+    assert cfg.ood.score_threshold == report["served"]["thresholds"]["cold"]
+    assert cfg.sampler.warm_start.ood_score == "contrast"
+    assert cfg.sampler.warm_start.probe.max_steps == 3
+    policy = GeCOPolicy.from_checkpoint(geco)
+    state = np.zeros(39, dtype=np.float32)
+    (out,) = policy.infer([InferenceRequest(observation(state, next(iter(MT10))), seed=1)])
+    assert out.ood == (out.ood_score > cfg.ood.score_threshold)

@@ -100,6 +100,10 @@ def test_get_metadata(server: ServerProcess) -> None:
     assert keys[STATE_KEY].dtype == "float32" and list(keys[STATE_KEY].shape) == [2]
     assert keys[PROMPT_KEY].kind == "prompt"
     assert json.loads(meta.json)["action_horizon"] == HORIZON
+    # The toy model: the plain norm, no episode test (the bundled MT10 model's is checked in
+    # tests/server/runtime/test_repository.py).
+    assert meta.ood.score == "norm" and not meta.ood.episode_test
+    assert json.loads(meta.json)["ood"]["episode"] is None
     missing = server.policy_stub().GetMetadata
     assert code_of(lambda: missing(pb.GetMetadataRequest(model="nope"), timeout=5)) == (
         grpc.StatusCode.NOT_FOUND

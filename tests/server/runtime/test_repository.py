@@ -1,3 +1,4 @@
+import json
 import shutil
 from pathlib import Path
 
@@ -47,3 +48,26 @@ def test_the_bundled_model_repository_loads():
     repository = load_repository(Path(__file__).resolve().parents[3] / "models")
     assert "toy-multimodal" in repository.policies
     assert repository.policies["toy-multimodal"].cfg.ood.score_threshold is not None
+
+
+def test_the_bundled_mt10_model_serves_its_ood_calibration():
+    """Metadata carries the contrast score, the per-call rate and the episode test, on the
+    map (WebSocket, HTTP, gRPC's json) and OIP's properties."""
+    from geco_client.episode import EpisodeTest
+    from geco_server.oip.metadata import model_properties
+
+    models = Path(__file__).resolve().parents[3] / "models"
+    repository = load_repository(models)
+    policy = repository.policies["geco-metaworld-mt10"]
+    meta = ModelMetadata.of("geco-metaworld-mt10", policy)
+    ood = meta.wire()["ood"]
+    assert ood["score"] == "contrast" and ood["call_false_alarm_rate"] == pytest.approx(0.1)
+    test = EpisodeTest.from_wire(ood["episode"])
+    assert test.threshold == policy.cfg.ood.episode.threshold and test.budget == 0.05
+    assert set(test.prompts) == set(policy.cfg.observation.prompts)
+    properties = model_properties(policy)
+    assert properties["ood_score"] == "contrast"
+    assert EpisodeTest.from_wire(json.loads(properties["ood_episode_test"])) == test
+    # A model without a calibrated episode test says so.
+    toy = ModelMetadata.of("toy-multimodal", repository.policies["toy-multimodal"]).wire()
+    assert toy["ood"]["episode"] is None and toy["ood"]["score"] == "norm"

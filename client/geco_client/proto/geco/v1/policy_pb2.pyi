@@ -158,14 +158,20 @@ class SamplerDefaults(_message.Message):
     def __init__(self, max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., step_sizes: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class OodSetup(_message.Message):
-    __slots__ = ("detector", "score_threshold", "calibrated")
+    __slots__ = ("detector", "score_threshold", "calibrated", "score", "call_false_alarm_rate", "episode_test")
     DETECTOR_FIELD_NUMBER: _ClassVar[int]
     SCORE_THRESHOLD_FIELD_NUMBER: _ClassVar[int]
     CALIBRATED_FIELD_NUMBER: _ClassVar[int]
+    SCORE_FIELD_NUMBER: _ClassVar[int]
+    CALL_FALSE_ALARM_RATE_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_TEST_FIELD_NUMBER: _ClassVar[int]
     detector: str
     score_threshold: float
     calibrated: bool
-    def __init__(self, detector: _Optional[str] = ..., score_threshold: _Optional[float] = ..., calibrated: _Optional[bool] = ...) -> None: ...
+    score: str
+    call_false_alarm_rate: float
+    episode_test: bool
+    def __init__(self, detector: _Optional[str] = ..., score_threshold: _Optional[float] = ..., calibrated: _Optional[bool] = ..., score: _Optional[str] = ..., call_false_alarm_rate: _Optional[float] = ..., episode_test: _Optional[bool] = ...) -> None: ...
 
 class ModelMetadata(_message.Message):
     __slots__ = ("model", "name", "version", "objective", "network", "observation", "prompts", "action", "sampler", "ood", "models", "default_model", "json")

@@ -1,0 +1,196 @@
+"""The OOD benchmark of issue 15 on Meta-World: ``geco ood`` over every shift kind for the
+bundled model (with the rectified-flow baseline), the prompt-handling comparison and the
+sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
+
+    python benchmarks/metaworld/ood.py --md benchmarks/metaworld/OOD.md [--apply] [--resume]
+
+- **main**: ``geco.sim.shift_bench.run_shift_benchmark`` on the bundled checkpoint's weights
+  against RF (``runs/warm-rf/checkpoints/rf``, the same demonstrations and backbone);
+- **prompt handling** (task shift and ID success): the trained null token (the bundled model),
+  an untrained separately marked unknown-prompt row (``--separate``: the bundled weights plus
+  one N(0, 1) row, ``geco.prompts``), a hashed word/character n-gram prompt encoder trained on
+  the same data and budget (``--hashed``);
+- **sharper field**: the same network trained twice as long (``--long``).
+
+Variants missing on disk are reported as not run. ``--apply`` writes the main run's calibration
+(contrast score, per-call thresholds, episode test) into ``models/geco-metaworld-mt10``.
+``--quick`` is the smoke test: every shift kind at a tiny scale on a copy of the checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from geco.sim.envs import HELD_OUT, MT10  # noqa: E402
+from geco.sim.shift_bench import (  # noqa: E402
+    SHIFT_NAMES,
+    ShiftSettings,
+    markdown,
+    run_shift_benchmark,
+    write_report,
+    write_served,
+)
+
+BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
+RF = ROOT / "runs" / "warm-rf" / "checkpoints" / "rf"
+COMMAND = "python benchmarks/metaworld/ood.py --md benchmarks/metaworld/OOD.md --apply"
+
+
+def _settings(quick: bool, shifts: tuple[str, ...], workers: int) -> ShiftSettings:
+    if quick:
+        return ShiftSettings(
+            id_tasks=("reach-v3", "push-v3"),
+            ood_tasks=("faucet-open-v3", "hammer-v3"),
+            shifts=shifts,
+            calibration_episodes=3,
+            episodes=2,
+            ood_episodes=2,
+            shift_episodes=2,
+            episode_steps=40,
+            workers=1,
+            progress=False,
+        )
+    return ShiftSettings(
+        id_tasks=tuple(MT10), ood_tasks=tuple(HELD_OUT), shifts=shifts, workers=workers,
+        progress=False,
+    )  # fmt: skip
+
+
+def _run(
+    name: str,
+    checkpoint: Path,
+    baseline: Path | None,
+    settings: ShiftSettings,
+    out: Path,
+    resume: bool,
+) -> dict[str, Any] | None:
+    cached = out / name / "ood-shifts.json"
+    if resume and cached.is_file():
+        return json.loads(cached.read_text())
+    if not (checkpoint / "config.json").is_file():
+        print(f"{name}: no checkpoint at {checkpoint}, not run", flush=True)
+        return None
+    started = time.perf_counter()
+    report = run_shift_benchmark(
+        str(checkpoint), str(baseline) if baseline and baseline.is_dir() else None, settings
+    )
+    report["wall_s"] = round(time.perf_counter() - started, 1)
+    write_report(out / name, report)
+    print(f"{name}: {report['wall_s']} s", flush=True)
+    return report
+
+
+def _variant_row(label: str, r: dict[str, Any] | None) -> str:
+    if r is None:
+        return f"| {label} | not run | | | | |"
+    ep = r["per_episode"]["episode test (contrast)"]
+    return (
+        f"| {label} | {r['success']['none']:.3f} | {r['per_call_auroc']['contrast']['task']:.3f} "
+        f"| {100 * ep['none']['stopped']:.1f} | {100 * ep['task']['stopped']:.0f} "
+        f"| {100 * ep['task']['time_saved']:.0f} |"
+    )
+
+
+def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick: bool) -> str:
+    s = main["settings"]
+    lines = [
+        "# OOD detection over several kinds of shift (Meta-World MT10)",
+        "",
+        f"Command: `{COMMAND}`" + (" (`--quick`: a smoke run)" if quick else "") + ".",
+        "",
+        f"Policy: the bundled `geco-metaworld-mt10` weights, served as robots run it by default "
+        f"(warm-started replanning, K_max 10, τ 2). Calibration: {s['calibration_episodes']} "
+        f"MT10 episodes per task on layouts no table reports (seeds EVAL_SEED_BASE + 700000 on); "
+        f"ID test: {s['episodes']} per task (the Table 1 layouts); task shift: "
+        f"{s['ood_episodes']} per held-out task; layout, sensor and instruction shifts: "
+        f"{s['shift_episodes']} per MT10 task each (`geco.sim.shifts`). Episode test: CUSUM "
+        f"k = {s['drift']}, budget {100 * s['budget']:.0f} % of ID episodes at "
+        f"{100 * s['confidence']:.0f} % confidence; per-call flag at the ID quantile "
+        f"{s['quantile']}. Wall time {main.get('wall_s', 0)} s.",
+        "",
+        markdown(main),
+        "## Prompt handling (task shift; ID success of warm rollouts on the test layouts)",
+        "",
+        "| prompt encoder | ID success | per-call AUROC, task shift | ID episodes stopped (%) "
+        "| task-shift episodes stopped (%) | Time Saved (%) |",
+        "|---|---:|---:|---:|---:|---:|",
+        _variant_row("trained null token (today)", main),
+        _variant_row("untrained, separately marked unknown-prompt row", variants.get("separate")),
+        _variant_row("hashed word/character n-grams, trained", variants.get("hashed")),
+        "",
+        "## Sharper field",
+        "",
+        "| field | ID success | "
+        + " | ".join(SHIFT_NAMES[k] for k in main["per_call_auroc"]["contrast"])
+        + " |",
+        "|---|---:|" + "---:|" * len(main["per_call_auroc"]["contrast"]),
+    ]
+    for label, r in (
+        ("bundled (20,000 steps)", main),
+        ("twice as long (40,000 steps)", variants.get("long")),
+    ):
+        if r is None:
+            lines.append(f"| {label} | not run |")
+            continue
+        aurocs = " | ".join(f"{v:.3f}" for v in r["per_call_auroc"]["contrast"].values())
+        lines.append(f"| {label} | {r['success']['none']:.3f} | {aurocs} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "ood-bench")
+    parser.add_argument("--md", type=Path, default=None)
+    parser.add_argument("--apply", action="store_true", help="write into the bundled model")
+    parser.add_argument("--resume", action="store_true", help="reuse finished runs in --out")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--variants", default="separate,hashed,long", help="which comparisons to run ('' none)"
+    )
+    parser.add_argument("--separate", type=Path, default=ROOT / "runs" / "prompt" / "separate")
+    parser.add_argument(
+        "--hashed", type=Path, default=ROOT / "runs" / "prompt" / "hashed" / "checkpoints" / "geco"
+    )
+    parser.add_argument(
+        "--long", type=Path, default=ROOT / "runs" / "ood-field" / "long" / "checkpoints" / "geco"
+    )
+    args = parser.parse_args()
+    shifts = ("task", "layout", "sensor", "instruction")
+    settings = _settings(args.quick, shifts, args.workers)
+    args.out.mkdir(parents=True, exist_ok=True)
+    target = BUNDLED
+    if args.quick or not args.apply:  # never rewrite the bundled model unless asked
+        target = args.out / "bundled-copy"
+        shutil.rmtree(target, ignore_errors=True)
+        shutil.copytree(BUNDLED, target)
+    report = _run("bundled", target, RF, settings, args.out, args.resume)
+    assert report is not None
+    variants: dict[str, dict[str, Any] | None] = {}
+    if not args.quick:
+        task_only = _settings(False, ("task",), args.workers)
+        variants["separate"] = _run(
+            "separate", args.separate, None, task_only, args.out, args.resume
+        )
+        variants["hashed"] = _run("hashed", args.hashed, None, task_only, args.out, args.resume)
+        variants["long"] = _run("long", args.long, None, settings, args.out, args.resume)
+    text = page(report, variants, args.quick)
+    print(text)
+    if args.md:
+        args.md.write_text(text)
+    if args.apply:
+        write_served(target, report)
+        print(f"calibration written to {target}/config.json")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,97 @@
+"""Distribution shifts of the OOD benchmark: how an episode's scene or observation departs from
+what the MT10 policy was trained on.
+
+- ``none``: an MT10 task, a fresh layout from the demonstrated ranges, its own instruction;
+- ``task``: a held-out task (``HELD_OUT``) under its own, never-seen instruction;
+- ``layout``: an MT10 task under its known instruction, objects and goal placed *outside* the
+  ranges its demonstrations were drawn from (every varying coordinate of Meta-World's layout
+  vector pushed beyond its range by ``LAYOUT_MARGIN`` of the range's width, at least
+  ``LAYOUT_MIN_OFFSET`` metres, on a side drawn per coordinate);
+- ``sensor``: an MT10 task whose first object's position reads ``SENSOR_OFFSET`` metres off
+  (a miscalibrated tracker: the current and the previous frame of the 39-D state), the scene
+  itself unchanged;
+- ``instruction``: an MT10 scene under another MT10 task's instruction (``MISMATCH``: each task
+  gets the next one's).
+
+A shift is part of an episode's spec, so worker processes apply it the same way and an episode
+stays a pure function of (task, layout seed, shift).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from geco.sim.envs import MT10, PROMPT_KEY, PROMPTS, STATE_KEY, observation
+
+SHIFTS = ("none", "task", "layout", "sensor", "instruction")
+#: The shift kinds that run MT10 scenes (``task`` runs the held-out tasks).
+MT10_SHIFTS = ("layout", "sensor", "instruction")
+
+LAYOUT_MARGIN = (0.25, 0.75)  # how far past the range, in units of its width (uniform)
+LAYOUT_MIN_OFFSET = 0.03  # metres: a narrow range is still left by a visible distance
+MIN_SEPARATION = 0.16  # metres in the plane (the resets' loops ask ≥ 0.15 and ≥ 0.1)
+SENSOR_DIMS = (4, 5, 6, 22, 23, 24)  # object 1's position, current and previous frame
+SENSOR_OFFSET = np.array([0.05, -0.05, 0.0, 0.05, -0.05, 0.0], dtype=np.float32)
+
+_TASKS = list(MT10)
+MISMATCH: dict[str, str] = {t: _TASKS[(i + 1) % len(_TASKS)] for i, t in enumerate(_TASKS)}
+
+
+def check_shift(shift: str, task: str) -> None:
+    if shift not in SHIFTS:
+        raise ValueError(f"unknown shift {shift!r}; choose from {', '.join(SHIFTS)}")
+    if shift in MT10_SHIFTS and task not in MT10:
+        raise ValueError(f"shift {shift!r} runs MT10 tasks, got {task!r}")
+    if shift == "task" and task in MT10:
+        raise ValueError(f"shift 'task' runs tasks outside MT10, got {task!r}")
+
+
+def outside_layout(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A layout vector with every varying coordinate outside ``[low, high]``, whose object and
+    goal (the first two 3-vectors) lie ``MIN_SEPARATION`` apart in the plane: Meta-World's
+    resets redraw until they do, which a fixed vector would turn into an endless loop."""
+    for _ in range(1000):
+        vec = _outside(low, high, rng)
+        if vec.size < 6 or np.linalg.norm(vec[:2] - vec[3:5]) >= MIN_SEPARATION:
+            return vec
+    raise ValueError("no outside layout with separated object and goal")  # pragma: no cover
+
+
+def _outside(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    vec = rng.uniform(low, high)
+    width = high - low
+    varying = width > 1e-9
+    side = rng.choice([-1.0, 1.0], size=low.shape)
+    offset = np.maximum(rng.uniform(*LAYOUT_MARGIN, size=low.shape) * width, LAYOUT_MIN_OFFSET)
+    edge = np.where(side > 0, high, low)
+    return np.where(varying, edge + side * offset, vec)
+
+
+def reset(env: Any, seed: int, shift: str) -> np.ndarray:
+    """``env.reset(seed)``, with the layout moved outside the demonstrated ranges for the
+    ``layout`` shift (drawn from the same seed, so the episode is reproducible)."""
+    if shift != "layout":
+        return np.asarray(env.reset(seed))
+    inner = env.env
+    space = inner._random_reset_space
+    vec = outside_layout(space.low, space.high, np.random.default_rng(seed))
+    inner._last_rand_vec = vec
+    inner._freeze_rand_vec = True  # reset() takes the vector set here ...
+    try:
+        return np.asarray(env.reset(seed))
+    finally:
+        inner._freeze_rand_vec = False  # ... and the next episode draws its own again
+
+
+def observe(state: np.ndarray, task: str, shift: str) -> dict[str, Any]:
+    """The observation the policy receives for the true env state under ``shift``."""
+    obs = observation(state, task)
+    if shift == "sensor":
+        seen = np.array(obs[STATE_KEY], dtype=np.float32)
+        seen[list(SENSOR_DIMS)] += SENSOR_OFFSET
+        obs[STATE_KEY] = seen
+    elif shift == "instruction":
+        obs[PROMPT_KEY] = PROMPTS[MISMATCH[task]]
+    return obs
