@@ -117,7 +117,7 @@ class GeCOPolicy:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.normalizer = Normalizer(cfg.normalization)
-        self.preparer = ObservationPreparer(cfg.observation, self.normalizer)
+        self.preparer = ObservationPreparer(cfg.observation, self.normalizer, cfg.encoder)
         self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
         use_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
         self._field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field

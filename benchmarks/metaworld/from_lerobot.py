@@ -16,7 +16,7 @@
    compare the normalisation, the losses and the weights (all must be identical);
 6. train the main GeCO model of the profile on the copy (``lanes.py``'s recipe, the bundled
    checkpoint's for the full profile: 20 000 steps, about 40 minutes on 2 cores) and evaluate
-   it as Table 1 does (K_max 30, τ of the bundled model, the profile's episodes per task), next
+   it as Table 1 does (the checkpoint's K_max 10 and τ, the profile's episodes per task), next
    to the bundled checkpoint (full) on the same layouts.
 
 Writes ``OUT/lerobot.json`` and prints it.
@@ -175,7 +175,7 @@ def main() -> int:
         report["train"] = train(p, dataset, out / "checkpoints" / "geco-lerobot")
         tau = json.loads((BUNDLED / "config.json").read_text())["sampler"]["tolerance"]
         settings = EvalSettings(
-            tasks=p.tasks, episodes=p.episodes, max_steps=30, tolerance=tau,
+            tasks=p.tasks, episodes=p.episodes, max_steps=None, tolerance=tau,
             episode_steps=p.episode_steps, batch=p.batch, workers=p.workers,
         )  # fmt: skip
         models = {"lerobot": out / "checkpoints" / "geco-lerobot"}

@@ -76,9 +76,11 @@ def _run(
     cached = out / name / "ood-shifts.json"
     if resume and cached.is_file():
         return json.loads(cached.read_text())
-    if not (checkpoint / "config.json").is_file():
-        print(f"{name}: no checkpoint at {checkpoint}, not run", flush=True)
+    if not _finished(checkpoint):
+        print(f"{name}: no finished checkpoint at {checkpoint}, not run", flush=True)
         return None
+    if checkpoint != BUNDLED and "bundled" not in name:
+        checkpoint = _sampled_like_bundled(checkpoint, out / name / "checkpoint")
     started = time.perf_counter()
     report = run_shift_benchmark(
         str(checkpoint), str(baseline) if baseline and baseline.is_dir() else None, settings
@@ -87,6 +89,28 @@ def _run(
     write_report(out / name, report)
     print(f"{name}: {report['wall_s']} s", flush=True)
     return report
+
+
+def _finished(checkpoint: Path) -> bool:
+    """A checkpoint folder whose training (if its state is there) ran all its steps."""
+    if not (checkpoint / "config.json").is_file():
+        return False
+    state = checkpoint / "train_state" / "state.json"
+    if not state.is_file():
+        return True
+    saved = json.loads(state.read_text())
+    return int(saved["step"]) >= int(saved["train"]["steps"])
+
+
+def _sampled_like_bundled(checkpoint: Path, copy: Path) -> Path:
+    """A copy of a variant with the bundled model's sampler settings (K_max 10, τ 2, its
+    warm-start design), so a comparison differs in the weights and the prompt encoder only."""
+    from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
+    from geco.config import replace
+
+    cfg = replace(load_config(checkpoint), sampler=load_config(BUNDLED).sampler.model_dump())
+    save_checkpoint(copy, cfg, load_state_dict(checkpoint), model_card(cfg))
+    return copy
 
 
 def _variant_row(label: str, r: dict[str, Any] | None) -> str:
@@ -176,13 +200,18 @@ def main() -> None:
     report = _run("bundled", target, RF, settings, args.out, args.resume)
     assert report is not None
     variants: dict[str, dict[str, Any] | None] = {}
-    if not args.quick:
-        task_only = _settings(False, ("task",), args.workers)
-        variants["separate"] = _run(
-            "separate", args.separate, None, task_only, args.out, args.resume
-        )
-        variants["hashed"] = _run("hashed", args.hashed, None, task_only, args.out, args.resume)
-        variants["long"] = _run("long", args.long, None, settings, args.out, args.resume)
+    wanted = {v.strip() for v in args.variants.split(",") if v.strip()}
+    task_only = _settings(False, ("task",), args.workers)
+    runs = (
+        ("separate", args.separate, task_only),
+        ("hashed", args.hashed, task_only),
+        ("long", args.long, settings),
+    )
+    for name, path, s in runs:
+        if name in wanted and not args.quick:
+            variants[name] = _run(name, path, None, s, args.out, args.resume)
+        elif args.resume and (args.out / name / "ood-shifts.json").is_file():
+            variants[name] = json.loads((args.out / name / "ood-shifts.json").read_text())
     text = page(report, variants, args.quick)
     print(text)
     if args.md:

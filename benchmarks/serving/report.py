@@ -11,6 +11,9 @@ TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
 TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model
 TARGET_PEER_SPEEDUP = 4.0  # our throughput / openpi-server's at 16 clients
 TARGET_CLIENTS = 16
+# Issue 19, one robot (section 6): ours over WebSocket vs openpi-server, added p50 per transport.
+TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, stock client
+TARGET_ONE_ROBOT_ADDED_MS = {"websocket": 0.3, "grpc_unary": 0.5, "http_msgpack": 1.0}
 
 
 def _overhead_table(section: dict[str, Any]) -> list[str]:
@@ -36,9 +39,39 @@ def _clients_at(table: dict[str, Any], n: int) -> str | None:
     return keys[-1] if keys else None
 
 
+def one_robot_targets(section: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """Issue 19's one-robot rows: throughput and p99 against openpi-server, added p50s."""
+    ws, peer, floor = section["websocket"], section["openpi_server"], section["in_process"]
+    speed = section["websocket_vs_openpi"]["throughput_ratio"]
+    out = [
+        (
+            f"1 robot, WebSocket throughput ≥ {TARGET_ONE_ROBOT_THROUGHPUT} × openpi-server",
+            speed >= TARGET_ONE_ROBOT_THROUGHPUT,
+            f"{speed}× ({ws['throughput_rps']} vs {peer['throughput_rps']} req/s)",
+        ),
+        (
+            "1 robot, WebSocket p99 ≤ openpi-server's",
+            ws["p99_ms"] <= peer["p99_ms"],
+            f"{ws['p99_ms']} vs {peer['p99_ms']} ms",
+        ),
+    ]
+    for t, limit in TARGET_ONE_ROBOT_ADDED_MS.items():
+        a = section[t]["added_p50_ms"]
+        out.append(
+            (
+                f"1 robot, {t} added p50 ≤ {limit} ms over in-process",
+                a <= limit,
+                f"+{a} ms ({section[t]['p50_ms']} vs {floor['p50_ms']} ms)",
+            )
+        )
+    return out
+
+
 def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     """(target, met, the measured figures) for each of the issue's targets."""
     out = []
+    if "one_robot" in results:
+        out += one_robot_targets(results["one_robot"])
     state, image = results["overhead"]["state"], results["overhead"]["image"]
     for t in ("websocket", "grpc_unary", "grpc_stream"):
         r = state[t]["ratio_p50"]
@@ -127,6 +160,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ["", f"## 1. Overhead vs in-process: {title} (`{section['model']}`)", ""]
         lines += _overhead_table(section)
         lines += ["", f"{section['requests']} requests per path, one client, same seeds."]
+    if "one_robot" in results:
+        lines += _one_robot_section(results["one_robot"])
     op = results["openpi"]
     lines += ["", "## 2. openpi-server 0.1.0 vs ours (same policy, stock openpi-client)", ""]
     lines += [
@@ -195,6 +230,35 @@ def markdown(results: dict[str, Any]) -> str:
         f"Section wall times (s): {results.get('seconds')}.",
     ]
     return "\n".join(lines) + "\n"
+
+
+ONE_ROBOT_LABELS = {**LABELS, "openpi_server": "openpi-server 0.1.0 (same policy, same client)"}
+
+
+def _one_robot_section(section: dict[str, Any]) -> list[str]:
+    lines = [
+        "",
+        f"## 6. One robot: the floor, every transport and openpi-server (`{section['model']}`)",
+        "",
+        "| path | req/s | p50 ms | p99 ms | added p50 ms |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name in ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary"):
+        s = section[name]
+        added = s.get("added_p50_ms", "")
+        lines.append(
+            f"| {ONE_ROBOT_LABELS[name]} | {s['throughput_rps']} | {s['p50_ms']} | "
+            f"{s['p99_ms']} | {added} |"
+        )
+    vs = section["websocket_vs_openpi"]
+    lines += [
+        "",
+        f"{section['requests']} requests per path, one lock-step client each, taking turns in "
+        f"blocks on the same seeds (req/s = requests / Σ latency). Ours over WebSocket vs "
+        f"openpi-server: throughput {vs['throughput_ratio']}×, p50 {vs['p50_ratio']}×, "
+        f"p99 {vs['p99_ratio']}×.",
+    ]
+    return lines
 
 
 def plot(results: dict[str, Any], path: Any) -> None:

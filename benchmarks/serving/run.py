@@ -7,7 +7,9 @@ footprint — side by side in one run on one machine and the same observations.
    one client, then 4/8/16/32 concurrent clients;
 3. throughput and p99 vs concurrent clients with batching off, batch-level and iteration-level;
 4. GeCO early exit vs forced K_max vs rectified flow, on observations recorded from Meta-World;
-5. server RSS, start-to-ready time, client import time.
+5. server RSS, start-to-ready time, client import time;
+6. one robot: the floor, ours over WebSocket / HTTP msgpack / gRPC unary and openpi-server,
+   all taking turns in one run.
 
 Writes ``results.json``, ``RESULTS.md`` and ``latency_vs_concurrency.png`` to ``--out``.
 Usage: ``python benchmarks/serving/run.py [--quick] [--device cpu|cuda] [--out DIR]``;
@@ -32,6 +34,7 @@ import adaptive
 import batching
 import footprint
 import numpy as np
+import one_robot
 import overhead
 import peer
 import report
@@ -98,6 +101,12 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
             ),
         }
         timings["overhead"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        results["one_robot"] = one_robot.measure(
+            profile, state, theirs, state_name, state_policy, state_obs
+        )
+        timings["one_robot"] = time.perf_counter() - started
 
         started = time.perf_counter()
         results["openpi"] = peer.measure(profile, state, theirs, state_obs)

@@ -32,6 +32,7 @@ from geco_server.runtime.repository import RepositoryError, load_repository
 from geco_server.runtime.service import InferenceService
 from geco_server.runtime.settings import ServerSettings, parse_settings
 from geco_server.websocket.draining import DrainingWebSockets
+from geco_server.websocket.openpi import OpenpiWebSockets
 from geco_server.websocket.protocol import LockstepWebSocketProtocol
 
 log = logging.getLogger("geco_server")
@@ -105,7 +106,7 @@ async def serve(settings: ServerSettings) -> None:
     except BaseException:
         await asyncio.to_thread(service.stop)
         raise
-    websockets = DrainingWebSockets(create_app(service))
+    websockets = DrainingWebSockets(OpenpiWebSockets(service, create_app(service)))
     config = uvicorn.Config(
         websockets,
         host=settings.host,

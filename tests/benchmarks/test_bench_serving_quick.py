@@ -40,6 +40,13 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
             assert section[t]["n"] == section["requests"], (kind, t)
             assert section[t]["p50_ms"] > 0 and section[t]["ratio_p50"] > 0
 
+    one = results["one_robot"]  # issue 19: the floor, ours per transport, openpi-server
+    for variant in ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary"):
+        assert one[variant]["n"] == one["requests"], variant
+        assert one[variant]["throughput_rps"] > 0
+    assert one["websocket_vs_openpi"]["throughput_ratio"] > 0
+    assert "1 robot, WebSocket throughput" in markdown and "## 6. One robot" in markdown
+
     peer = results["openpi"]
     assert set(peer["one_client"]) == {"openpi_server", "geco_serve"}
     for row in peer["concurrent"].values():

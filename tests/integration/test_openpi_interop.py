@@ -119,3 +119,14 @@ def test_named_model_route_and_unknown_model_handshake(default_server: ServerPro
         WebsocketClientPolicy(f"{default_server.ws_url}/ws/nope")
     assert info.value.response.status_code == 404
     assert b"NOT_FOUND" in info.value.response.body
+
+
+@pytest.mark.parametrize("path", ["/ws/", f"/ws/{MODEL}/more", "/elsewhere"])
+def test_other_websocket_paths_are_refused_at_the_handshake(
+    default_server: ServerProcess, path: str
+) -> None:
+    # Only / and /ws/{model} are openpi sessions (the raw route); the rest reach the HTTP app,
+    # which has no WebSocket there and refuses before accepting.
+    with pytest.raises(websockets.exceptions.InvalidStatus) as info:
+        WebsocketClientPolicy(f"{default_server.ws_url}{path}")
+    assert info.value.response.status_code == 403

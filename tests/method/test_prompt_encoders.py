@@ -105,7 +105,8 @@ def test_text_is_normalised_and_ngrams_are_words_bigrams_and_trigrams():
 
 def test_old_configs_load_with_todays_defaults():
     raw = json.loads((BUNDLED / "config.json").read_text())
-    assert not set(NEW_FIELDS) & set(raw["encoder"])  # written before these fields existed
+    # A config.json written before these fields existed.
+    raw["encoder"] = {k: v for k, v in raw["encoder"].items() if k not in NEW_FIELDS}
     cfg = GeCOConfig.model_validate(raw)
     assert cfg.encoder.prompt_encoder == "table" and cfg.encoder.unknown_prompt == "null"
     assert cfg.encoder == EncoderConfig(**raw["encoder"])

@@ -19,7 +19,7 @@ from geco_server.codec.limits import refusal_delay, served_limits
 from geco_server.codec.offload import decoder_for
 from geco_server.http.body import connection_of, read_body, respond, timeout_from
 from geco_server.runtime.errors import Unavailable
-from geco_server.runtime.parameters import split_request
+from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
 
 
@@ -27,6 +27,11 @@ def http_router(service: InferenceService) -> APIRouter:
     router = APIRouter()
     limits = served_limits(service)  # once, at start: what each model's requests may hold
     decoder = decoder_for(service)
+    limit = service.settings.max_steps_limit
+    splitters = {  # each model's key sets, worked out once
+        name: RequestSplitter(policy.cfg.observation, limit)
+        for name, policy in service.repository.policies.items()
+    }
 
     def require_key(request: Request) -> None:
         service.check_key(request.headers.get("authorization"))
@@ -87,7 +92,7 @@ def http_router(service: InferenceService) -> APIRouter:
         encoding unless ``Accept`` asks otherwise."""
         with service.count("http") as count:
             require_key(request)
-            name, policy = service.model(model)
+            name, _ = service.model(model)
             count.model = name
             if not service.ready:
                 raise Unavailable("the server is not ready")
@@ -99,9 +104,7 @@ def http_router(service: InferenceService) -> APIRouter:
                 payload = await decoder.run(
                     len(body), connection_of(request), decode_body, body, content_type, model_limits
                 )
-            infer_request = split_request(
-                payload, policy.cfg.observation, service.settings.max_steps_limit
-            )
+            infer_request = splitters[name](payload)
             result = await service.infer(infer_request, model=name, timeout_s=timeout_from(request))
             return respond(request, result.fields(), is_msgpack(content_type))
 

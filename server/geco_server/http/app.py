@@ -1,4 +1,5 @@
-"""The ASGI application: HTTP and WebSocket routes over one ``InferenceService``."""
+"""The HTTP application (FastAPI) over one ``InferenceService``; ``main.py`` puts openpi's raw
+ASGI WebSocket route (``websocket/openpi.py``) in front of it."""
 
 from __future__ import annotations
 
@@ -17,7 +18,6 @@ from geco_server.http.scoring import scoring_router
 from geco_server.oip.http import oip_router
 from geco_server.runtime.errors import InvalidRequest, ServerError
 from geco_server.runtime.service import InferenceService
-from geco_server.websocket.openpi import websocket_router
 
 log = logging.getLogger(__name__)
 
@@ -91,5 +91,4 @@ def create_app(service: InferenceService) -> FastAPI:
     app.include_router(http_router(service))
     app.include_router(scoring_router(service))
     app.include_router(oip_router(service))
-    app.include_router(websocket_router(service))
     return app

@@ -1,12 +1,15 @@
 """Connection-level limits uvicorn lacks: a deadline for a client to send its request headers.
 
-uvicorn's h11 protocol waits forever for the first request on a new connection, so a client
+uvicorn's HTTP protocols wait forever for the first request on a new connection, so a client
 that opens sockets and sends a byte a minute (slowloris) holds them all; with
 ``--max-connections`` that would lock everyone out. ``slow_client_protocol(timeout_s)`` is
-uvicorn's h11 protocol with one change: a connection whose first request's headers have not
-arrived within ``timeout_s`` is closed. Later requests on a kept-alive connection are covered
-by uvicorn's own keep-alive timeout, bodies by ``http/body.read_body``'s deadline, and a
-connection upgraded to WebSocket by the WebSocket ping timeout.
+uvicorn's HTTP protocol with one change: a connection whose first request's headers have not
+arrived within ``timeout_s`` is closed. The protocol is uvicorn's httptools one when
+``httptools`` is installed (its parser is C: an HTTP request costs the event loop a fraction of
+h11's pure-Python parsing and framing), else its h11 one; both mark a request whose headers
+arrived the same way (``cycle``), so the deadline works alike. Later requests on a kept-alive
+connection are covered by uvicorn's own keep-alive timeout, bodies by ``http/body.read_body``'s
+deadline, and a connection upgraded to WebSocket by the WebSocket ping timeout.
 """
 
 from __future__ import annotations
@@ -18,21 +21,33 @@ from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
+try:
+    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+except ImportError:  # httptools is not installed: h11 it is
+    HttpToolsProtocol = None  # type: ignore[assignment,misc]
+
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.errors import Overloaded
 
 log = logging.getLogger(__name__)
 
 
-def slow_client_protocol(timeout_s: float) -> type[H11Protocol]:
-    """uvicorn's h11 protocol, closing connections that do not send headers in ``timeout_s``."""
+def http_protocol() -> type[asyncio.Protocol]:
+    """uvicorn's fastest HTTP protocol here: httptools' when installed, else h11's."""
+    return HttpToolsProtocol if HttpToolsProtocol is not None else H11Protocol
 
-    class SlowClientH11Protocol(H11Protocol):
+
+def slow_client_protocol(timeout_s: float, base: type[Any] | None = None) -> type[asyncio.Protocol]:
+    """uvicorn's HTTP protocol (``base``, default :func:`http_protocol`), closing connections
+    that do not send their headers within ``timeout_s``."""
+    parent: type[Any] = base or http_protocol()
+
+    class SlowClientProtocol(parent):
         def __init__(self, *args: Any, **kwargs: Any) -> None:
             super().__init__(*args, **kwargs)
             self._headers_deadline: asyncio.TimerHandle | None = None
 
-        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        def connection_made(self, transport: asyncio.Transport) -> None:
             super().connection_made(transport)
             self._headers_deadline = self.loop.call_later(timeout_s, self._too_slow)
 
@@ -54,7 +69,7 @@ def slow_client_protocol(timeout_s: float) -> type[H11Protocol]:
                 log.info("closing a connection that sent no request in %.0f s", timeout_s)
                 self.transport.close()
 
-    return SlowClientH11Protocol
+    return SlowClientProtocol
 
 
 #: What uvicorn logs (``uvicorn.error``, warning) each time ``limit_concurrency`` answers 503.

@@ -71,11 +71,10 @@ LATENCY_BUCKETS = (
     0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
 )  # fmt: skip
 #: OOD scores are field norms ‖f(a_K, s)‖₂: log-spaced 1-2-5 steps from 0.01 to 100.
-#: Field norms are ≥ 0; a contrast score (``ood.contrast``) is in ID standard deviations and
-#: may be negative, hence the buckets below zero.
-OOD_SCORE_BUCKETS = (
-    -5.0, -2.0, -1.0, 0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0
-)  # fmt: skip
+#: Field norms are ≥ 0. A contrast score (``ood.contrast``, in ID standard deviations) may be
+#: negative: those land in the lowest bucket. No bucket lies below 0, because a histogram with
+#: negative buckets has no ``_sum`` in the exposition format (and dashboards read the mean).
+OOD_SCORE_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 BATCH_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 
 

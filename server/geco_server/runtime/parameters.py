@@ -34,25 +34,46 @@ MAX_SEED = 2**63 - 1
 
 def split_request(payload: Any, spec: ObservationSpec, max_steps_limit: int) -> InferRequest:
     """A flat request map (WebSocket, HTTP) as the typed request of the data plane."""
-    if not isinstance(payload, Mapping):
-        raise InvalidRequest(f"the request must be a map of keys, got {type(payload).__name__}")
-    known = {f.key for f in spec.features}
-    observation: dict[str, Any] = {}
-    raw: dict[str, Any] = {}
-    for key, value in payload.items():
-        if not isinstance(key, str):
-            raise InvalidRequest(f"request keys must be strings, got {key!r}")
-        if key in known:
-            observation[key] = value
-        elif key in PARAMETER_KEYS:
-            raw[key] = value
-        else:
-            expected = sorted(known) + list(PARAMETER_KEYS)
-            raise InvalidRequest(f"unexpected key {key!r}; this model takes {expected}", key=key)
-    return InferRequest(observation, parse_parameters(raw, max_steps_limit))
+    return RequestSplitter(spec, max_steps_limit)(payload)
+
+
+class RequestSplitter:
+    """``split_request`` for one model, its key sets worked out once (per session or route),
+    not per request: ``splitter(payload) -> InferRequest``."""
+
+    def __init__(self, spec: ObservationSpec, max_steps_limit: int) -> None:
+        self.observation_keys = frozenset(f.key for f in spec.features)
+        self.parameter_keys = frozenset(PARAMETER_KEYS)
+        self.max_steps_limit = max_steps_limit
+
+    def __call__(self, payload: Any) -> InferRequest:
+        if not isinstance(payload, Mapping):
+            kind = type(payload).__name__
+            raise InvalidRequest(f"the request must be a map of keys, got {kind}")
+        known, parameters = self.observation_keys, self.parameter_keys
+        observation: dict[str, Any] = {}
+        raw: dict[str, Any] = {}
+        for key, value in payload.items():
+            if not isinstance(key, str):
+                raise InvalidRequest(f"request keys must be strings, got {key!r}")
+            if key in known:
+                observation[key] = value
+            elif key in parameters:
+                raw[key] = value
+            else:
+                expected = sorted(known) + list(PARAMETER_KEYS)
+                message = f"unexpected key {key!r}; this model takes {expected}"
+                raise InvalidRequest(message, key=key)
+        return InferRequest(observation, parse_parameters(raw, self.max_steps_limit))
+
+
+#: The parameters of a request that sets none (shared: the dataclass is frozen).
+DEFAULTS = RequestParameters()
 
 
 def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> RequestParameters:
+    if not raw:
+        return DEFAULTS
     return RequestParameters(
         max_steps=_integer(raw, "max_steps", 1, max_steps_limit),
         tolerance=_number(raw, "tolerance", minimum=0.0, strict=False),

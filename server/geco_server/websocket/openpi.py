@@ -12,6 +12,12 @@ A frame is bounded by what the model can take (``codec/limits.py``: its bytes, a
 arrays and strings while it is parsed); a large one decodes off the event loop. A frame past
 the largest any model can take is closed 1009 at its header, and its host's next handshake
 waits a little (``ReconnectDelay``).
+
+The route is raw ASGI (:class:`OpenpiWebSockets` wraps the HTTP app and takes ``/`` and
+``/ws/{model}`` WebSocket scopes before it): a frame goes from uvicorn's protocol to the session
+loop as one ASGI message and back as one, with no router, middleware stack or
+``starlette.WebSocket`` state machine per message (``benchmarks/serving`` section 6 measures
+the difference). Any other scope goes to the wrapped app unchanged.
 """
 
 from __future__ import annotations
@@ -20,75 +26,107 @@ import asyncio
 import contextlib
 import logging
 import time
-
-from fastapi import APIRouter, WebSocket, WebSocketDisconnect
-from starlette.responses import PlainTextResponse
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any
 
 from geco.policy import GeCOPolicy
 from geco_client import msgpack_numpy
 from geco_server.codec.bodies import decode_frame
-from geco_server.codec.limits import REFUSAL_DELAY_S, refusal_delay, served_limits
+from geco_server.codec.limits import REFUSAL_DELAY_S, LimitExceeded, served_limits
 from geco_server.codec.offload import decoder_for
 from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError
-from geco_server.runtime.parameters import split_request
+from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
 
 log = logging.getLogger(__name__)
 
 TRANSPORT = "websocket"
+#: The path prefix of a named model's route (``/ws/{model}``); ``/`` is the default model's.
+MODEL_PREFIX = "/ws/"
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 
-def websocket_router(service: InferenceService) -> APIRouter:
-    router = APIRouter()
-    limit = service.settings.max_connections
-    limits = served_limits(service)  # once, at start: what each model's frames may hold
-    decoder = decoder_for(service)
-    sessions = 0  # open WebSocket sessions; uvicorn's --max-connections cap skips upgrades
-    oversized = ReconnectDelay()
+def route_model(path: str) -> tuple[bool, str | None]:
+    """(is an openpi route, the model it names or None for the default)."""
+    if path == "/":
+        return True, None
+    if path.startswith(MODEL_PREFIX):
+        model = path[len(MODEL_PREFIX) :]
+        if model and "/" not in model:
+            return True, model
+    return False, None
 
-    async def serve(websocket: WebSocket, model: str | None) -> None:
-        nonlocal sessions
+
+class OpenpiWebSockets:
+    """The ASGI app: openpi sessions on ``/`` and ``/ws/{model}``, everything else to ``app``."""
+
+    def __init__(self, service: InferenceService, app: ASGIApp) -> None:
+        self.service = service
+        self.app = app
+        self.limit = service.settings.max_connections
+        self.limits = served_limits(service)  # once, at start: what each model's frames hold
+        self.decoder = decoder_for(service)
+        self.sessions = 0  # open sessions; uvicorn's --max-connections cap skips upgrades
+        self.oversized = ReconnectDelay()
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "websocket":
+            ours, model = route_model(scope["path"])
+            if ours:
+                await self.serve(scope, receive, send, model)
+                return
+        await self.app(scope, receive, send)
+
+    async def serve(self, scope: Scope, receive: Receive, send: Send, model: str | None) -> None:
+        service = self.service
+        if (await receive())["type"] != "websocket.connect":
+            return
         name: str | None = None
         try:
-            service.check_key(websocket.headers.get("authorization"))
+            service.check_key(_header(scope, b"authorization"))
             name, policy = service.model(model)
-            if sessions >= limit:
-                raise Overloaded(f"{sessions} WebSocket sessions are open, the most served")
+            if self.sessions >= self.limit:
+                raise Overloaded(f"{self.sessions} WebSocket sessions are open, the most served")
         except ServerError as exc:
             with service.count(TRANSPORT) as count:  # a refused handshake is one request;
                 count.model = name  # an accepted session's frames are counted one by one
                 count.refused(exc)
-            await _deny(websocket, exc)
+            await _deny(scope, send, exc)
             return
-        host = (websocket.scope.get("client") or ("", 0))[0]
-        wait_s = oversized.wait_s(host)
+        wait_s = self.oversized.wait_s(_host(scope))
         if wait_s:  # this host's frames were just refused for their size: it reconnects later
             await asyncio.sleep(wait_s)
-        sessions += 1
+        self.sessions += 1
         try:
-            await session(websocket, name, policy)
+            await self.session(scope, receive, send, name, policy)
         finally:
-            sessions -= 1
+            self.sessions -= 1
 
-    async def session(websocket: WebSocket, name: str, policy: GeCOPolicy) -> None:
-        await websocket.accept()
-        await websocket.send_bytes(msgpack_numpy.packb(service.repository.metadata[name].wire()))
-        spec, steps_limit = policy.cfg.observation, service.settings.max_steps_limit
+    async def session(
+        self, scope: Scope, receive: Receive, send: Send, name: str, policy: GeCOPolicy
+    ) -> None:
+        service = self.service
+        await send({"type": "websocket.accept"})
+        metadata = msgpack_numpy.packb(service.repository.metadata[name].wire())
+        await send({"type": "websocket.send", "bytes": metadata})
+        split = RequestSplitter(policy.cfg.observation, service.settings.max_steps_limit)
         max_bytes = service.settings.max_request_bytes
-        frame_limits = limits.of(name)
-        connection = ("websocket", websocket.scope.get("client") or id(websocket))
+        frame_limits, decoder = self.limits.of(name), self.decoder
+        connection = ("websocket", scope.get("client") or id(scope))
         previous_total_ms: float | None = None
         while True:
-            try:
-                message = await websocket.receive()
-            except WebSocketDisconnect:
-                return
-            if message["type"] == "websocket.disconnect":
+            message = await receive()
+            if message["type"] != "websocket.receive":  # websocket.disconnect
                 if message.get("code") == MESSAGE_TOO_BIG:
-                    oversized.refused((websocket.scope.get("client") or ("", 0))[0])
+                    self.oversized.refused(_host(scope))
                 return
             started = time.perf_counter()
-            reply: bytes | None = None
+            reply: Message | None = None
             with service.count(TRANSPORT) as count:
                 count.model = name
                 try:
@@ -99,38 +137,34 @@ def websocket_router(service: InferenceService) -> APIRouter:
                         raise InvalidRequest(
                             f"message of {len(data)} bytes exceeds the limit of {max_bytes}"
                         )
-                    async with refusal_delay():
-                        payload = await decoder.run(
-                            len(data), connection, decode_frame, data, "frame", frame_limits
-                        )
-                    request = split_request(payload, spec, steps_limit)
-                    result = await service.infer(request, model=name)
-                    reply = msgpack_numpy.packb(result.fields(previous_total_ms))
+                    try:
+                        if len(data) <= decoder.offload_bytes:  # small: at once, on the loop
+                            payload = decode_frame(data, "frame", frame_limits)
+                        else:
+                            payload = await decoder.run(
+                                len(data), connection, decode_frame, data, "frame", frame_limits
+                            )
+                    except LimitExceeded:
+                        await asyncio.sleep(REFUSAL_DELAY_S)  # codec/limits.refusal_delay
+                        raise
+                    result = await service.infer(split(payload), model=name)
+                    body = msgpack_numpy.packb(result.fields(previous_total_ms))
+                    reply = {"type": "websocket.send", "bytes": body}
                 except ServerError as exc:
                     count.refused(exc)
-                    await _send_error(websocket, exc)
+                    await _send_error(send, exc)
                 except Exception:
                     log.exception("unexpected error on a WebSocket request")
                     error = ServerError("internal error")
                     count.refused(error)
-                    await _send_error(websocket, error)
+                    await _send_error(send, error)
             if reply is None:
                 continue
             try:
-                await websocket.send_bytes(reply)
-            except (WebSocketDisconnect, RuntimeError):
+                await send(reply)
+            except (OSError, RuntimeError):  # uvicorn's ClientDisconnected is an OSError
                 return
             previous_total_ms = (time.perf_counter() - started) * 1e3
-
-    @router.websocket("/")
-    async def default_model(websocket: WebSocket) -> None:
-        await serve(websocket, None)
-
-    @router.websocket("/ws/{model}")
-    async def named_model(websocket: WebSocket, model: str) -> None:
-        await serve(websocket, model)
-
-    return router
 
 
 #: The close code uvicorn sends for a frame past the message limit (at the frame's header).
@@ -170,16 +204,32 @@ class ReconnectDelay:
         return float(min(REFUSAL_DELAY_S * 2 ** (count - 1), self.MAX_WAIT_S))
 
 
-async def _send_error(websocket: WebSocket, exc: ServerError) -> None:
+def _header(scope: Scope, name: bytes) -> str | None:
+    for key, value in scope.get("headers", ()):
+        if key.lower() == name:
+            return bytes(value).decode("latin-1")
+    return None
+
+
+def _host(scope: Scope) -> str:
+    return str((scope.get("client") or ("", 0))[0])
+
+
+async def _send_error(send: Send, exc: ServerError) -> None:
     # openpi clients raise RuntimeError("Error in inference server:\n<text>") on a text frame.
-    with contextlib.suppress(WebSocketDisconnect, RuntimeError):
-        await websocket.send_text(exc.text())
+    with contextlib.suppress(OSError, RuntimeError):
+        await send({"type": "websocket.send", "text": exc.text()})
 
 
-async def _deny(websocket: WebSocket, exc: ServerError) -> None:
+async def _deny(scope: Scope, send: Send, exc: ServerError) -> None:
     """Refuse the handshake with the HTTP status (401, 404) where the server supports it."""
-    response = PlainTextResponse(exc.text() + "\n", status_code=exc.status)
-    try:
-        await websocket.send_denial_response(response)
-    except RuntimeError:
-        await websocket.close(code=1008, reason=exc.message[:120])
+    if "websocket.http.response" not in scope.get("extensions", {}):
+        await send({"type": "websocket.close", "code": 1008, "reason": exc.message[:120]})
+        return
+    body = (exc.text() + "\n").encode()
+    headers = [
+        (b"content-length", str(len(body)).encode()),
+        (b"content-type", b"text/plain; charset=utf-8"),
+    ]
+    await send({"type": "websocket.http.response.start", "status": exc.status, "headers": headers})
+    await send({"type": "websocket.http.response.body", "body": body})

@@ -47,6 +47,7 @@ def test_all_metric_families_are_registered_with_the_documented_types() -> None:
         "geco_queue_capacity": "gauge",
         "geco_budget_exhausted": "counter",
         "geco_model_info": "gauge",
+        "geco_ood_false_alarm_rate": "gauge",
     }
 
 

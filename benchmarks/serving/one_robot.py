@@ -1,0 +1,107 @@
+"""Section 6: one robot — the in-process floor, ours per transport and openpi-server, in one run.
+
+The deployment most users have is one robot and one policy server, so this section puts every
+way of asking for one action chunk side by side on the same observation and seeds, taking
+turns in blocks (``common.interleaved``): ``policy.infer`` in-process, ours over WebSocket
+(stock openpi client), HTTP msgpack and gRPC unary, and the same policy behind openpi-server
+(same client). One client is lock-step, so its throughput is requests / Σ latency.
+
+Part of ``run.py``; on its own (two servers, about a minute):
+``python benchmarks/serving/one_robot.py [--requests N] [--out FILE.json]`` prints the table and
+the issue's target rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import clients
+from common import Profile, interleaved, ratio, summarize
+from servers import Started
+
+from geco.policy import GeCOPolicy
+
+#: The variants, in the order they take turns; ``in_process`` is the floor.
+VARIANTS = ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary")
+
+
+def measure(
+    profile: Profile,
+    ours: Started,
+    theirs: Started,
+    model: str,
+    policy: GeCOPolicy,
+    obs: dict[str, Any],
+) -> dict[str, Any]:
+    made = {
+        "in_process": clients.in_process(policy, obs),
+        "websocket": clients.websocket(ours.http_port, obs),
+        "openpi_server": clients.websocket(theirs.http_port, obs),
+        "http_msgpack": clients.http_msgpack(ours.http_port, model, obs),
+        "grpc_unary": clients.grpc_unary(ours.grpc_port, model, obs),
+    }
+    try:
+        calls = {k: made[k][0] for k in VARIANTS}
+        ms = interleaved(calls, profile.one_robot_requests, profile.block, profile.warmup)
+    finally:
+        for _, close in made.values():
+            close()
+    out: dict[str, Any] = {"model": model, "requests": profile.one_robot_requests}
+    for name in VARIANTS:
+        s = summarize(ms[name])
+        s["throughput_rps"] = round(1e3 * len(ms[name]) / sum(ms[name]), 1)
+        out[name] = s
+    floor, peer = out["in_process"], out["openpi_server"]
+    for name in VARIANTS[1:]:
+        out[name]["added_p50_ms"] = round(out[name]["p50_ms"] - floor["p50_ms"], 3)
+    ws = out["websocket"]
+    out["websocket_vs_openpi"] = {
+        "throughput_ratio": ratio(ws["throughput_rps"], peer["throughput_rps"]),
+        "p50_ratio": ratio(ws["p50_ms"], peer["p50_ms"]),
+        "p99_ratio": ratio(ws["p99_ms"], peer["p99_ms"]),
+    }
+    return out
+
+
+def main() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import report
+    import torch
+    from common import FULL
+    from run import _observation, _policy
+    from servers import Launcher
+
+    from geco_server.runtime.allocator import keep_large_buffers
+    from models import state_repository
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--requests", type=int, default=FULL.one_robot_requests)
+    parser.add_argument("--out", help="also write the section's figures here (JSON)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # as the servers run (--threads 1)
+    keep_large_buffers()
+    profile = dataclasses.replace(FULL, one_robot_requests=args.requests)
+    with tempfile.TemporaryDirectory(prefix="geco-bench-one-robot-") as work:
+        repo = state_repository(Path(work))
+        name, policy = _policy(repo, "cpu")
+        with Launcher(Path(work), 1, "cpu") as launch:
+            launch.geco("state-iteration", repo, "iteration")
+            launch.openpi("openpi-peer", repo / name)
+            ours, theirs = launch.wait()
+            section = measure(profile, ours, theirs, name, policy, _observation(policy))
+    if args.out:
+        Path(args.out).write_text(json.dumps(section, indent=2) + "\n")
+    print("\n".join(report._one_robot_section(section)))
+    print("\n| target | met | measured |\n|---|---|---|")
+    for target, met, figures in report.one_robot_targets(section):
+        print(f"| {target} | {'yes' if met else '**no**'} | {figures} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""Issue 19's leaner request paths, in-process: the raw WebSocket route's path matching, the
+per-model request splitter, the gRPC reply built in place, and the header deadline on both of
+uvicorn's HTTP protocols (through the real protocol classes)."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+import pytest
+from uvicorn.config import Config
+from uvicorn.protocols.http.h11_impl import H11Protocol
+from uvicorn.server import ServerState
+
+from geco.checkpoint import load_config
+from geco.toy import PROMPT_KEY, STATE_KEY
+from geco_client.proto.geco.v1 import policy_pb2 as pb
+from geco_server.grpc.policy import response_message
+from geco_server.http.limits import http_protocol, slow_client_protocol
+from geco_server.runtime.dataplane import InferResult, Timings
+from geco_server.runtime.errors import InvalidRequest
+from geco_server.runtime.parameters import DEFAULTS, RequestSplitter, split_request
+from geco_server.websocket.openpi import route_model
+
+WAIT_S = 10.0
+
+
+@pytest.mark.parametrize(
+    ("path", "expected"),
+    [
+        ("/", (True, None)),
+        ("/ws/toy", (True, "toy")),
+        ("/ws/", (False, None)),
+        ("/ws/toy/more", (False, None)),
+        ("/other", (False, None)),
+        ("/wsx/toy", (False, None)),
+    ],
+)
+def test_only_openpi_paths_take_the_raw_route(path: str, expected: tuple[bool, Any]) -> None:
+    assert route_model(path) == expected
+
+
+@pytest.fixture(scope="module")
+def spec(tiny_checkpoint: Any) -> Any:
+    return load_config(tiny_checkpoint).observation
+
+
+def test_the_splitter_answers_as_split_request_does(spec: Any) -> None:
+    splitter = RequestSplitter(spec, 64)
+    payload = {STATE_KEY: np.zeros(3, np.float32), PROMPT_KEY: "go", "seed": 7, "max_steps": 4}
+    assert splitter(payload) == split_request(payload, spec, 64)
+    assert splitter({STATE_KEY: np.zeros(3), PROMPT_KEY: "go"}).parameters is DEFAULTS
+    for bad in ({**payload, "sede": 1}, {**payload, 3: 1}, [1, 2], {**payload, "max_steps": 65}):
+        with pytest.raises(InvalidRequest) as ours:
+            splitter(bad)
+        with pytest.raises(InvalidRequest) as reference:
+            split_request(bad, spec, 64)
+        assert (ours.value.message, ours.value.key) == (
+            reference.value.message,
+            reference.value.key,
+        )
+
+
+def test_grpc_reply_built_in_place_keeps_every_field() -> None:
+    actions = np.arange(12, dtype=np.float32).reshape(4, 3)
+    result = InferResult(
+        model="toy", version="1", actions=actions, nfe=3, converged=True, ood_score=0.5,
+        ood=False, seed=9, timings=Timings(0.0, 0.0, 0.0), residual_norms=(2.0, 1.0),
+    )  # fmt: skip
+    reply = pb.InferResponse.FromString(response_message("r1", result).SerializeToString())
+    assert reply.HasField("timing") and reply.HasField("actions")  # present though all zero
+    assert (reply.id, reply.nfe, reply.seed, reply.model) == ("r1", 3, 9, "toy")
+    assert list(reply.residual_norms) == [2.0, 1.0]
+    assert list(reply.actions.shape) == [4, 3] and reply.actions.dtype == "float32"
+    assert np.array_equal(np.frombuffer(reply.actions.data, "<f4").reshape(4, 3), actions)
+    assert not reply.timing.HasField("prev_total_ms")
+    assert response_message("r2", result, 1.5).timing.prev_total_ms == 1.5
+
+
+class _Transport(asyncio.Transport):
+    def __init__(self, protocol: asyncio.Protocol) -> None:
+        super().__init__()
+        self.protocol, self.closed = protocol, asyncio.Event()
+
+    def get_extra_info(self, name: str, default: Any = None) -> Any:
+        return {"peername": ("127.0.0.1", 5000), "sockname": ("127.0.0.1", 8000)}.get(name, default)
+
+    def get_protocol(self) -> asyncio.BaseProtocol:
+        return self.protocol
+
+    def is_closing(self) -> bool:
+        return self.closed.is_set()
+
+    def close(self) -> None:
+        self.closed.set()
+
+    def write(self, data: Any) -> None: ...
+
+
+async def _noop_app(scope: Any, receive: Any, send: Any) -> None: ...
+
+
+@pytest.mark.parametrize("base", [H11Protocol, None], ids=["h11", "default"])
+def test_header_deadline_closes_a_silent_connection_on_either_protocol(base: Any) -> None:
+    async def main() -> bool:
+        config = Config(app=_noop_app, lifespan="off", log_config=None)
+        config.load()
+        protocol = slow_client_protocol(0.05, base)(
+            config=config, server_state=ServerState(), app_state={}
+        )
+        transport = _Transport(protocol)
+        protocol.connection_made(transport)
+        protocol.data_received(b"POST / HT")  # a start, never the end of the headers
+        await asyncio.wait_for(transport.closed.wait(), WAIT_S)
+        protocol.connection_lost(None)
+        return True
+
+    assert asyncio.run(main())
+    assert issubclass(slow_client_protocol(1.0), http_protocol())
