@@ -6,10 +6,11 @@ sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
 
 - **main**: ``geco.sim.shift_bench.run_shift_benchmark`` on the bundled checkpoint's weights
   against RF (``runs/warm-rf/checkpoints/rf``, the same demonstrations and backbone);
-- **prompt handling** (task shift and ID success): the trained null token (the bundled model),
-  an untrained separately marked unknown-prompt row (``--separate``: the bundled weights plus
-  one N(0, 1) row, ``geco.prompts``), a hashed word/character n-gram prompt encoder trained on
-  the same data and budget (``--hashed``);
+- **prompt handling** (task shift and ID success): the untrained, separately marked
+  unknown-prompt row the bundled model ships (its weights plus one N(0, 1) row,
+  ``convert_unknown_prompt.py``), the trained null token it had before (``--null``: the same
+  weights without that row), a hashed word/character n-gram prompt encoder trained on the same
+  data and budget (``--hashed``);
 - **sharper field**: the same network trained twice as long (``--long``).
 
 Variants missing on disk are reported as not run. ``--apply`` writes the main run's calibration
@@ -147,8 +148,8 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         "| prompt encoder | ID success | per-call AUROC, task shift | ID episodes stopped (%) "
         "| task-shift episodes stopped (%) | Time Saved (%) |",
         "|---|---:|---:|---:|---:|---:|",
-        _variant_row("trained null token (today)", main),
-        _variant_row("untrained, separately marked unknown-prompt row", variants.get("separate")),
+        _variant_row("trained null token (before)", variants.get("null")),
+        _variant_row("**untrained, separately marked unknown-prompt row (shipped)**", main),
         _variant_row("hashed word/character n-grams, trained", variants.get("hashed")),
         "",
         "## Sharper field",
@@ -179,9 +180,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument(
-        "--variants", default="separate,hashed,long", help="which comparisons to run ('' none)"
+        "--variants", default="null,hashed,long", help="which comparisons to run ('' none)"
     )
-    parser.add_argument("--separate", type=Path, default=ROOT / "runs" / "prompt" / "separate")
+    parser.add_argument("--null", type=Path, default=ROOT / "runs" / "prompt" / "null")
     parser.add_argument(
         "--hashed", type=Path, default=ROOT / "runs" / "prompt" / "hashed" / "checkpoints" / "geco"
     )
@@ -203,7 +204,7 @@ def main() -> None:
     wanted = {v.strip() for v in args.variants.split(",") if v.strip()}
     task_only = _settings(False, ("task",), args.workers)
     runs = (
-        ("separate", args.separate, task_only),
+        ("null", args.null, task_only),
         ("hashed", args.hashed, task_only),
         ("long", args.long, settings),
     )

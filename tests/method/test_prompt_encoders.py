@@ -12,8 +12,7 @@ import pydantic
 import pytest
 import torch
 
-from geco.checkpoint import load_config, load_model
-from geco.config import EncoderConfig, GeCOConfig, MLPConfig
+from geco.config import EncoderConfig, GeCOConfig, MLPConfig, replace
 from geco.data import EpisodeDataset
 from geco.encoders import NULL_PROMPT, UNKNOWN_ROW_KEY, to_separate_unknown
 from geco.model import GeCOModel
@@ -170,9 +169,22 @@ def test_separate_maps_unknown_prompts_to_a_row_training_never_touches(dataset, 
     assert ObservationPreparer(cfg.observation, policy.normalizer).prompt_id("x") == NULL_PROMPT
 
 
+def _null_version(policy: GeCOPolicy) -> GeCOPolicy:
+    """The bundled weights as they were before the unknown row: unknown prompts on null."""
+    cfg = replace(policy.cfg, encoder={"unknown_prompt": "null"})
+    state = {k: v for k, v in policy.model.state_dict().items() if k != UNKNOWN_ROW_KEY}
+    model = GeCOModel(cfg)
+    model.load_state_dict(state)
+    return GeCOPolicy(cfg, model.eval())
+
+
 def test_converted_bundled_checkpoint_acts_identically_on_known_prompts():
-    original = GeCOPolicy.from_checkpoint(BUNDLED)
+    shipped = GeCOPolicy.from_checkpoint(BUNDLED)
+    assert shipped.cfg.encoder.unknown_prompt == "separate"  # chosen in OOD.md
+    original = _null_version(shipped)
     cfg, state = to_separate_unknown(original.cfg, dict(original.model.state_dict()))
+    # The shipped row is the converter's (a fixed seed): the conversion is reproducible.
+    assert torch.equal(state[UNKNOWN_ROW_KEY], shipped.model.state_dict()[UNKNOWN_ROW_KEY])
     assert cfg.encoder.unknown_prompt == "separate"
     assert state[UNKNOWN_ROW_KEY].shape == (1, cfg.encoder.embed_dim)
     model = GeCOModel(cfg)
@@ -193,13 +205,3 @@ def test_converted_bundled_checkpoint_acts_identically_on_known_prompts():
     assert not np.array_equal(before[-1], after[-1])  # the unknown prompt: its own row now
     with pytest.raises(ValueError, match="only a table encoder"):
         to_separate_unknown(cfg, state)
-
-
-def test_the_written_separate_checkpoint_loads():
-    folder = ROOT / "runs" / "prompt" / "separate"
-    if not (folder / "config.json").is_file():
-        pytest.skip("runs/prompt/convert_separate.py has not been run here")
-    cfg, model = load_model(folder)
-    assert cfg.encoder.unknown_prompt == "separate"
-    assert load_config(BUNDLED).encoder.unknown_prompt == "null"
-    assert model.state_dict()[UNKNOWN_ROW_KEY].shape == (1, cfg.encoder.embed_dim)
