@@ -152,7 +152,8 @@ def test_ood_command_writes_tables_and_thresholds(
     args = ["ood", str(geco), "--per-call", "--baseline", str(rf), "--id-tasks", "reach",
             "--ood-tasks", "faucet-open", "--episodes", "2", "--calibration-episodes", "2",
             "--ood-episodes", "2", "--max-steps", "4", "--episode-steps", "24",
-            "--calls-per-episode", "3", "--write-thresholds", "--no-progress", "--out", str(tmp_path / "ood")]  # fmt: skip
+            "--calls-per-episode", "3", "--write-thresholds", "--no-progress",
+            "--out", str(tmp_path / "ood")]  # fmt: skip
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "Baseline (flow-matching loss, t=1)" in out and "GeCO (leaky bucket" in out
