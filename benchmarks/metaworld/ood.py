@@ -125,6 +125,52 @@ def _variant_row(label: str, r: dict[str, Any] | None) -> str:
     )
 
 
+def _reading(main: dict[str, Any], variants: dict[str, dict[str, Any] | None]) -> list[str]:
+    """What the tables say, with their own numbers."""
+    auc, ep = main["per_call_auroc"]["contrast"], main["per_episode"]["episode test (contrast)"]
+    base = main.get("baseline", {}).get("per_call_auroc", {})
+    missed = {k: 100 * (1 - ep[k]["stopped"]) for k in ("layout", "sensor", "instruction")}
+
+    def cell(k: str) -> str:
+        r = ep[k]
+        return (
+            f"{SHIFT_NAMES[k]}: AUROC {auc[k]:.3f}, {100 * r['stopped']:.0f} % of episodes "
+            f"stopped after {r['calls_to_detection'] or 0:.1f} calls, Time Saved "
+            f"{100 * r['time_saved']:.0f} %"
+        )
+
+    lines = [
+        "### Reading",
+        "",
+        f"- **Caught**: {cell('task')}; {cell('layout')}; {cell('instruction')}.",
+        f"- **Caught late**: {cell('sensor')}. A 5 cm offset on one object's position barely "
+        "moves the field at first; the evidence accumulates as the episode goes wrong.",
+        "- **Not caught**: the rest of each shifted group ("
+        + ", ".join(f"{missed[k]:.0f} % of {SHIFT_NAMES[k]}" for k in missed)
+        + " episodes run to their end); the policy solves part of these shifted episodes "
+        "anyway (success in the line above).",
+        f"- **False alarms**: the episode test stops {100 * ep['none']['stopped']:.1f} % of MT10 "
+        "test episodes (budget 5 %); stopping at the first per-call flag would stop "
+        f"{100 * main['per_episode']['per-call flag (contrast)']['none']['stopped']:.1f} %.",
+        "- **Against the baseline**: the served contrast is above the flow-matching-loss score on "
+        "every shift ("
+        + ", ".join(f"{auc[k]:.3f} vs {base[k]:.3f}" for k in auc if k in base)
+        + ").",
+    ]
+    null = variants.get("null")
+    if null is not None:
+        lines.append(
+            "- **The task-shift column measures the instruction as well as the scene**: the "
+            "shipped model gives instructions outside its list their own untrained row, so a "
+            "held-out task's own instruction is itself evidence. With the trained null token "
+            f"(the previous default) the same episodes give AUROC "
+            f"{null['per_call_auroc']['contrast']['task']:.3f} and are stopped at "
+            f"{100 * null['per_episode']['episode test (contrast)']['task']['stopped']:.0f} % "
+            "(scene evidence alone); the other columns use known instructions and do not change."
+        )
+    return [*lines, ""]
+
+
 def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick: bool) -> str:
     s = main["settings"]
     lines = [
@@ -143,6 +189,7 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         f"{s['quantile']}. Wall time {main.get('wall_s', 0)} s.",
         "",
         markdown(main),
+        *_reading(main, variants),
         "## Prompt handling (task shift; ID success of warm rollouts on the test layouts)",
         "",
         "| prompt encoder | ID success | per-call AUROC, task shift | ID episodes stopped (%) "
@@ -151,6 +198,16 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         _variant_row("trained null token (before)", variants.get("null")),
         _variant_row("**untrained, separately marked unknown-prompt row (shipped)**", main),
         _variant_row("hashed word/character n-grams, trained", variants.get("hashed")),
+        "",
+        "Chosen: the separate unknown-prompt row (`encoder.unknown_prompt: separate`, "
+        "`convert_unknown_prompt.py`). Known instructions embed exactly as before, so ID "
+        "success and every column that uses known instructions are unchanged; an instruction "
+        "outside the checkpoint's list is flagged at its first calls. What it costs: the "
+        "policy no longer falls back on the prompt-marginal behaviour the null token learnt "
+        "(held-out-task success is negligible either way), and a paraphrase of a known "
+        "instruction counts as unknown: send the exact `prompts` of the metadata. The hashed "
+        "encoder places a new instruction next to similar known ones, so the policy attempts "
+        "it; it cost a point of ID success and separated the task shift less. Not chosen.",
         "",
         "## Sharper field",
         "",
