@@ -13,7 +13,9 @@ sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
   data and budget (``--hashed``);
 - **sharper field**: the same network trained twice as long (``--long``).
 
-Variants missing on disk are reported as not run. ``--apply`` writes the main run's calibration
+The trained variants come from ``ood_variants.py hashed`` and ``ood_variants.py long``; the
+null-token copy is the bundled model before ``convert_unknown_prompt.py`` (``git show`` of its
+files at the commit before the conversion). Variants missing on disk are reported as not run. ``--apply`` writes the main run's calibration
 (contrast score, per-call thresholds, episode test) into ``models/geco-metaworld-mt10``.
 ``--quick`` is the smoke test: every shift kind at a tiny scale on a copy of the checkpoint.
 """
@@ -211,10 +213,14 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         "",
         "## Sharper field",
         "",
+        "Per-call AUROC of the contrast per shift, and the episode test's ID episodes stopped "
+        "(%). The longer run keeps the unknown-prompt handling it was trained with (the null "
+        "token): compare its task-shift column with the null-token row of the table above.",
+        "",
         "| field | ID success | "
         + " | ".join(SHIFT_NAMES[k] for k in main["per_call_auroc"]["contrast"])
-        + " |",
-        "|---|---:|" + "---:|" * len(main["per_call_auroc"]["contrast"]),
+        + " | ID stopped |",
+        "|---|---:|" + "---:|" * len(main["per_call_auroc"]["contrast"]) + "---:|",
     ]
     for label, r in (
         ("bundled (20,000 steps)", main),
@@ -224,7 +230,28 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
             lines.append(f"| {label} | not run |")
             continue
         aurocs = " | ".join(f"{v:.3f}" for v in r["per_call_auroc"]["contrast"].values())
-        lines.append(f"| {label} | {r['success']['none']:.3f} | {aurocs} |")
+        stopped = r["per_episode"]["episode test (contrast)"]["none"]["stopped"]
+        lines.append(f"| {label} | {r['success']['none']:.3f} | {aurocs} | {100 * stopped:.1f} |")
+    long = variants.get("long")
+    if long is not None:
+        known = ("layout", "sensor", "instruction")  # the columns both models see alike
+
+        def mean(r: dict[str, Any]) -> float:
+            return sum(r["per_call_auroc"]["contrast"][k] for k in known) / len(known)
+
+        better = mean(long) > mean(main) + 0.01
+        lines += [
+            "",
+            f"Mean AUROC over the layout, sensor and instruction shifts: {mean(main):.3f} "
+            f"(bundled) vs {mean(long):.3f} (twice as long). "
+            + (
+                "The longer field separates better: worth retraining the default."
+                if better
+                else "Twice the training does not move the separation (it trades one shift "
+                "against another) and doubles the training time: not kept. A wider field was "
+                "not tried in this budget."
+            ),
+        ]
     return "\n".join(lines) + "\n"
 
 
