@@ -72,6 +72,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=3, help="per task and mode")
     parser.add_argument("--tasks", default="mt10", help="mt10 or a comma list")
     parser.add_argument("--episode-steps", type=int, default=200)
+    parser.add_argument(
+        "--models", type=Path, default=ROOT / "models", help="model repository to serve"
+    )
     args = parser.parse_args(argv)
     tasks = list(MT10) if args.tasks == "mt10" else args.tasks.split(",")
     modes = {"cold": False, "warm": True}
@@ -79,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     successes: dict[str, list[bool]] = {m: [] for m in modes}
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as logs, Launcher(Path(logs), 1, "cpu") as launcher:
-        launcher.geco("geco", ROOT / "models")
+        launcher.geco("geco", args.models)
         (server,) = launcher.wait()
         client = WebsocketClientPolicy(host="127.0.0.1", port=server.http_port)
         timed = TimedOpenpi(client)
