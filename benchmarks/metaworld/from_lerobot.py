@@ -16,7 +16,7 @@
    compare the normalisation, the losses and the weights (all must be identical);
 6. train the main GeCO model of the profile on the copy (``lanes.py``'s recipe, the bundled
    checkpoint's for the full profile: 20 000 steps, about 40 minutes on 2 cores) and evaluate
-   it as Table 1 does (the checkpoint's K_max 10 and τ, the profile's episodes per task), next
+   it as Table 1 does (the bundled model's K_max 10 and τ 2, the profile's episodes per task), next
    to the bundled checkpoint (full) on the same layouts.
 
 Writes ``OUT/lerobot.json`` and prints it.
@@ -173,9 +173,10 @@ def main() -> int:
         )
     if not args.no_eval:
         report["train"] = train(p, dataset, out / "checkpoints" / "geco-lerobot")
-        tau = json.loads((BUNDLED / "config.json").read_text())["sampler"]["tolerance"]
-        settings = EvalSettings(
-            tasks=p.tasks, episodes=p.episodes, max_steps=None, tolerance=tau,
+        sampler = json.loads((BUNDLED / "config.json").read_text())["sampler"]
+        settings = EvalSettings(  # the bundled model's K_max and τ for both
+            tasks=p.tasks, episodes=p.episodes, max_steps=sampler["max_steps"],
+            tolerance=sampler["tolerance"],
             episode_steps=p.episode_steps, batch=p.batch, workers=p.workers,
         )  # fmt: skip
         models = {"lerobot": out / "checkpoints" / "geco-lerobot"}
