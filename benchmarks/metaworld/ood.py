@@ -15,8 +15,9 @@ sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
 
 The trained variants come from ``ood_variants.py hashed`` and ``ood_variants.py long``; the
 null-token copy is the bundled model before ``convert_unknown_prompt.py`` (``git show`` of its
-files at the commit before the conversion). Variants missing on disk are reported as not run. ``--apply`` writes the main run's calibration
-(contrast score, per-call thresholds, episode test) into ``models/geco-metaworld-mt10``.
+files at the commit before the conversion). Variants missing on disk are reported as not
+run. ``--apply`` writes the main run's calibration (contrast score, per-call thresholds,
+episode test) into ``models/geco-metaworld-mt10``.
 ``--quick`` is the smoke test: every shift kind at a tiny scale on a copy of the checkpoint.
 """
 

@@ -25,7 +25,9 @@ StopCall = Callable[[Sequence[float], "str | None"], "int | None"]
 def episode_stop_call(spec: Mapping[str, Any] | None) -> StopCall | None:
     """The hook for a model's calibrated episode-level test (its metadata's ``ood.episode``,
     ``geco_client.episode``), or None when it has none. Each scored frame counts as one cold
-    call (recorded frames are scored without warm starts)."""
+    call (recorded frames are scored without warm starts). The test is calibrated on warm-started
+    replanning every ``steps_per_call`` steps, so on recorded frames its stop call is
+    indicative, not held to the calibrated false-alarm rate."""
     if not spec:
         return None
     try:
