@@ -389,47 +389,34 @@ def _run_ood(args: argparse.Namespace) -> None:
     from geco.sim.shift_bench import (
         ShiftSettings,
         markdown,
+        quick_settings,
         run_shift_benchmark,
         write_report,
         write_served,
     )
 
-    shifts = tuple(s.strip() for s in args.shifts.split(",") if s.strip())
+    common = {
+        "shifts": tuple(s.strip() for s in args.shifts.split(",") if s.strip()),
+        "budget": args.budget,
+        "drift": args.drift,
+        "quantile": args.quantile,
+        "seed": args.seed,
+        "batch": args.batch,
+        "workers": args.workers,
+        "progress": not args.no_progress,
+    }
     if args.quick:
-        settings = ShiftSettings(
-            id_tasks=resolve_tasks("reach,push"),
-            ood_tasks=resolve_tasks("faucet-open,hammer"),
-            shifts=shifts,
-            calibration_episodes=3,
-            episodes=2,
-            ood_episodes=2,
-            shift_episodes=2,
-            budget=args.budget,
-            drift=args.drift,
-            quantile=args.quantile,
-            episode_steps=min(args.episode_steps, 40),
-            seed=args.seed,
-            batch=args.batch,
-            workers=args.workers,
-            progress=not args.no_progress,
-        )
+        settings = quick_settings(**common, episode_steps=min(args.episode_steps, 40))
     else:
         settings = ShiftSettings(
             id_tasks=resolve_tasks(args.id_tasks),
             ood_tasks=resolve_tasks(args.ood_tasks),
-            shifts=shifts,
             calibration_episodes=args.calibration_episodes or 30,
             episodes=args.episodes,
             ood_episodes=args.ood_episodes,
             shift_episodes=args.shift_episodes,
-            budget=args.budget,
-            drift=args.drift,
-            quantile=args.quantile,
             episode_steps=args.episode_steps,
-            seed=args.seed,
-            batch=args.batch,
-            workers=args.workers,
-            progress=not args.no_progress,
+            **common,
         )
     report = run_shift_benchmark(args.checkpoint, args.baseline, settings)
     print(markdown(report), end="")

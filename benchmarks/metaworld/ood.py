@@ -39,6 +39,7 @@ from geco.sim.shift_bench import (  # noqa: E402
     SHIFT_NAMES,
     ShiftSettings,
     markdown,
+    quick_settings,
     run_shift_benchmark,
     write_report,
     write_served,
@@ -51,18 +52,7 @@ COMMAND = "python benchmarks/metaworld/ood.py --md benchmarks/metaworld/OOD.md -
 
 def _settings(quick: bool, shifts: tuple[str, ...], workers: int) -> ShiftSettings:
     if quick:
-        return ShiftSettings(
-            id_tasks=("reach-v3", "push-v3"),
-            ood_tasks=("faucet-open-v3", "hammer-v3"),
-            shifts=shifts,
-            calibration_episodes=3,
-            episodes=2,
-            ood_episodes=2,
-            shift_episodes=2,
-            episode_steps=40,
-            workers=1,
-            progress=False,
-        )
+        return quick_settings(shifts=shifts, workers=1, progress=False)
     return ShiftSettings(
         id_tasks=tuple(MT10), ood_tasks=tuple(HELD_OUT), shifts=shifts, workers=workers,
         progress=False,

@@ -80,6 +80,12 @@ def _rollouts(
     return {"calibration": results[:a], "test": results[a:b], "ood": results[b:]}
 
 
+def time_saved(first_call: int | None, steps_per_call: int, episode_steps: int) -> float:
+    """The paper's Time Saved of one OOD episode stopped at planning call ``first_call``
+    (0-based): ``1 − t_report / T_total``, 0 when it was never stopped."""
+    return 0.0 if first_call is None else 1.0 - first_call * steps_per_call / episode_steps
+
+
 def _sample(episodes: Sequence[EpisodeResult], j: int, rng: np.random.Generator) -> list[list[int]]:
     """``j`` call indices per episode (with replacement when it made fewer than ``j`` calls)."""
     return [list(rng.choice(len(e.nfe), size=j, replace=len(e.nfe) < j)) for e in episodes]
@@ -106,7 +112,7 @@ def _detector(
     saved = []
     for values in per_call["ood"]:
         first = next((j for j, v in enumerate(values) if flagged(v)), None)
-        saved.append(0.0 if first is None else 1.0 - first * steps_per_call / s.episode_steps)
+        saved.append(time_saved(first, steps_per_call, s.episode_steps))
     aborted = [any(flagged(v) for v in values) for values in per_call["test"]]
     by_task: dict[str, list[float]] = {}
     for e, values, idx in zip(runs["ood"], per_call["ood"], picks["ood"], strict=True):

@@ -35,9 +35,10 @@ from geco.config import GeCOConfig, OODConfig, replace
 from geco.ood import auroc
 from geco.sim import ood_signals as sig
 from geco.sim.evaluate import EvalPool, run_episodes
+from geco.sim.ood import time_saved
 from geco.sim.planner import PlannerSpec, make_planner
 from geco.sim.rollout import Chunking, EpisodeResult, EvalSettings, episode_specs
-from geco.sim.shifts import MT10_SHIFTS, SHIFTS
+from geco.sim.shifts import SHIFTS
 from geco_client import episode as episodic
 
 CALIBRATION_SEED = 700_000  # calibration layouts: EVAL_SEED_BASE + 700000 on (no table uses them)
@@ -70,6 +71,21 @@ class ShiftSettings:
             raise ValueError(f"unknown shifts {unknown}; choose from {', '.join(SHIFTS[1:])}")
         if self.probe_steps < sig.EARLY_STEP + 1:
             raise ValueError(f"probe_steps must be ≥ {sig.EARLY_STEP + 1}")
+
+
+def quick_settings(**changes: Any) -> ShiftSettings:
+    """The smoke run (``--quick``): every shift kind on 2 MT10 and 2 held-out tasks, 2–3
+    episodes per group of 40 steps; ``changes`` override any field."""
+    sizes: dict[str, Any] = {
+        "id_tasks": ("reach-v3", "push-v3"),
+        "ood_tasks": ("faucet-open-v3", "hammer-v3"),
+        "calibration_episodes": 3,
+        "episodes": 2,
+        "ood_episodes": 2,
+        "shift_episodes": 2,
+        "episode_steps": 40,
+    }
+    return ShiftSettings(**{**sizes, **changes})
 
 
 def _specs(s: ShiftSettings) -> dict[str, list[Any]]:
@@ -127,7 +143,7 @@ def _per_episode(
             continue
         stops = [stop(e) for e in group]
         hit = [j for j in stops if j is not None]
-        saved = [0.0 if j is None else 1.0 - j * steps_per_call / s.episode_steps for j in stops]
+        saved = [time_saved(j, steps_per_call, s.episode_steps) for j in stops]
         out[name] = {
             "stopped": round(float(np.mean([j is not None for j in stops])), 4),
             "time_saved": round(float(np.mean(saved)), 4),
@@ -175,6 +191,7 @@ def run_shift_benchmark(
     # Detectors, calibrated on the calibration episodes only.
     detectors: dict[str, dict[str, Any]] = {}
     tests: dict[str, episodic.EpisodeTest] = {}
+    thresholds: dict[str, tuple[float, float]] = {}  # per signal: per-call (cold, warm)
     for name, transform in (("contrast", "identity"), ("norm", "log")):
         cal_calls = [sig.episode_calls(e, name, contrasts) for e in cal]
         test = episodic.calibrate(
@@ -186,7 +203,9 @@ def run_shift_benchmark(
             return episodic.first_alarm(sig.episode_calls(e, n, contrasts), t)
 
         detectors[f"episode test ({name})"] = _per_episode(runs, alarm, info.steps_per_call, s)
-        cold_thr, warm_thr = sig.call_thresholds(cal, name, contrasts, s.quantile)
+        cold_thr, warm_thr = thresholds[name] = sig.call_thresholds(
+            cal, name, contrasts, s.quantile
+        )
 
         def first_flag(
             e: EpisodeResult, n: str = name, ct: float = cold_thr, wt: float = warm_thr
@@ -197,15 +216,13 @@ def run_shift_benchmark(
         detectors[f"per-call flag ({name})"] = _per_episode(
             runs, first_flag, info.steps_per_call, s
         )
-        if name == "contrast":
-            thresholds = (cold_thr, warm_thr)
     id_calls = [c for e in runs["none"] for c in sig.call_traces(e)]
     call_rate = {
         kind: round(
             float(
                 np.mean(
                     [
-                        contrasts.score(c) > thresholds[c.warm]
+                        contrasts.score(c) > thresholds["contrast"][c.warm]
                         for c in id_calls
                         if c.warm is (kind == "warm")
                     ]
@@ -230,7 +247,7 @@ def run_shift_benchmark(
         "served": {
             "contrast_cold": contrasts.cold.model_dump(),
             "contrast_warm": contrasts.warm.model_dump(),
-            "thresholds": {"cold": thresholds[0], "warm": thresholds[1]},
+            "thresholds": dict(zip(("cold", "warm"), thresholds["contrast"], strict=True)),
             "episode": tests["contrast"].wire(),
         },
     }
@@ -375,9 +392,9 @@ def write_report(out: str | os.PathLike[str], report: dict[str, Any]) -> Path:
 
 
 __all__ = [
-    "MT10_SHIFTS",
     "ShiftSettings",
     "markdown",
+    "quick_settings",
     "run_shift_benchmark",
     "served_config",
     "write_report",
