@@ -41,18 +41,19 @@ class Profile:
     calls_per_episode: int  # planning calls recorded per rollout
     adaptive_repeats: int  # timed passes over the recorded observations per variant
     one_robot_requests: int  # per variant, one robot: floor, ours per transport, openpi (6)
+    wire_requests: int  # per (transport, image encoding, link): raw vs encoded images (7)
 
 
 QUICK = Profile(
     name="quick", requests=12, image_requests=4, block=4, warmup=2, single_requests=12,
     peer_clients=(4,), batching_clients=(1, 4), per_client=3, rounds=1, load_timeout_s=20.0,
-    tasks=1, calls_per_episode=3, adaptive_repeats=1, one_robot_requests=12,
+    tasks=1, calls_per_episode=3, adaptive_repeats=1, one_robot_requests=12, wire_requests=2,
 )  # fmt: skip
 FULL = Profile(
     name="full", requests=500, image_requests=100, block=10, warmup=20, single_requests=300,
     peer_clients=(4, 8, 16, 32), batching_clients=(1, 2, 4, 8, 16, 32), per_client=32,
     rounds=3, load_timeout_s=60.0, tasks=10, calls_per_episode=12, adaptive_repeats=3,
-    one_robot_requests=500,
+    one_robot_requests=500, wire_requests=40,
 )  # fmt: skip
 
 

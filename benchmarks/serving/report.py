@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import wire
 from batching import MODES
 from clients import LABELS, TRANSPORTS
 
@@ -72,6 +73,8 @@ def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     out = []
     if "one_robot" in results:
         out += one_robot_targets(results["one_robot"])
+    if "wire" in results:
+        out += wire.targets(results["wire"])
     state, image = results["overhead"]["state"], results["overhead"]["image"]
     for t in ("websocket", "grpc_unary", "grpc_stream"):
         r = state[t]["ratio_p50"]
@@ -226,9 +229,10 @@ def markdown(results: dict[str, Any]) -> str:
         f"| `import geco_client` (wall, minus bare interpreter) | {client['import_ms']} ms |",
         f"| `-X importtime` cumulative `geco_client` | {client['importtime_cumulative_ms']} ms |",
         f"| client imports torch | {client['imports_torch']} |",
-        "",
-        f"Section wall times (s): {results.get('seconds')}.",
     ]
+    if "wire" in results:
+        lines += ["", *wire.markdown(results["wire"])]
+    lines += ["", f"Section wall times (s): {results.get('seconds')}."]
     return "\n".join(lines) + "\n"
 
 

@@ -9,7 +9,9 @@ footprint — side by side in one run on one machine and the same observations.
 4. GeCO early exit vs forced K_max vs rectified flow, on observations recorded from Meta-World;
 5. server RSS, start-to-ready time, client import time;
 6. one robot: the floor, ours over WebSocket / HTTP msgpack / gRPC unary and openpi-server,
-   all taking turns in one run.
+   all taking turns in one run;
+7. on the wire: bytes and latency of the image model, raw against JPEG and PNG camera images,
+   on loopback and through a 50 Mbit/s, 5 ms relay (``wire.py``).
 
 Writes ``results.json``, ``RESULTS.md`` and ``latency_vs_concurrency.png`` to ``--out``.
 Usage: ``python benchmarks/serving/run.py [--quick] [--device cpu|cuda] [--out DIR]``;
@@ -39,6 +41,7 @@ import overhead
 import peer
 import report
 import torch
+import wire
 from common import FULL, QUICK, ROOT, Profile
 from servers import Launcher, rss_mb
 
@@ -116,6 +119,15 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
         modes = {"none": none, "batch": batch, "iteration": state}
         results["batching"] = batching.measure(profile, modes, state_obs)
         timings["batching"] = time.perf_counter() - started
+
+        started = time.perf_counter()
+        wire_obs = wire.observation(image_policy.cfg)
+        requests = profile.wire_requests
+        results["wire"] = wire.measure(
+            requests, min(profile.block, requests), wire.warmup_calls(profile),
+            image.http_port, image.grpc_port, image_name, wire_obs,
+        )  # fmt: skip
+        timings["wire"] = time.perf_counter() - started
 
         results["footprint"] = {
             "server_rss_mb_ready": rss_ready,

@@ -119,6 +119,8 @@ class GrpcTransport(Transport):
                 _set_parameter(params, key, value)
             elif key == self.prompt_key and isinstance(value, str):
                 message.prompt = value
+            elif isinstance(value, bytes):  # an encoded image (geco_client.images)
+                message.encoded_images[key] = value
             elif isinstance(value, str):
                 raise InvalidRequest(
                     f"{key!r}: gRPC carries one string, the prompt {self.prompt_key!r}", key=key

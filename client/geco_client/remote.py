@@ -26,6 +26,7 @@ import numpy as np
 
 from geco_client._transport import Dropped, Transport, normalize_reply, with_backoff
 from geco_client.errors import InvalidRequest
+from geco_client.images import DEFAULT_JPEG_QUALITY, ImageEncoder
 from geco_client.policy import BasePolicy
 
 __all__ = ["RemotePolicy", "connect"]
@@ -37,14 +38,25 @@ DEFAULT_PORTS = {"ws": 8000, "wss": 8000, "http": 8000, "https": 8000, "grpc": 8
 class RemotePolicy(BasePolicy):
     """A policy served over the network. Thread-safe: calls are serialised."""
 
-    def __init__(self, transport: Transport, *, timeout: float, connect_timeout: float) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        *,
+        timeout: float,
+        connect_timeout: float,
+        image_encoding: str = "raw",
+        quality: int = DEFAULT_JPEG_QUALITY,
+    ) -> None:
         if not (timeout > 0 and connect_timeout > 0):
             raise ValueError(f"timeouts must be > 0, got {timeout=}, {connect_timeout=}")
         self.transport = transport
         self.timeout = timeout
         self.connect_timeout = connect_timeout
+        self.image_encoding, self.quality = image_encoding, quality
+        self._encode: ImageEncoder | None = None
         self._lock = threading.Lock()
         self._metadata: dict[str, Any] = {}
+        ImageEncoder(image_encoding, {}, quality)  # refuse a bad encoding before connecting
         with self._lock:
             self._open()
 
@@ -54,6 +66,7 @@ class RemotePolicy(BasePolicy):
 
     def _open(self) -> None:
         self._metadata = with_backoff(self.transport.open, self.connect_timeout, self.url)
+        self._encode = ImageEncoder(self.image_encoding, self._metadata, self.quality)
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         request = _checked(obs)
@@ -61,6 +74,8 @@ class RemotePolicy(BasePolicy):
             started = time.perf_counter()
             if not self.transport.is_open:
                 self._open()
+            if self._encode is not None:
+                request = self._encode(request)
             try:
                 raw = self.transport.call(request, self.timeout)
             except Dropped:  # the server went away: reconnect (with backoff), send once more
@@ -97,6 +112,8 @@ def connect(
     model: str | None = None,
     connect_timeout: float = 30.0,
     ca_file: str | None = None,
+    image_encoding: str = "raw",
+    quality: int = DEFAULT_JPEG_QUALITY,
 ) -> RemotePolicy:
     """The remote policy at ``url`` (see the module docstring for the schemes).
 
@@ -104,6 +121,9 @@ def connect(
     ``connect_timeout``: how long to keep retrying (with backoff) while the server is not
     reachable, at connect time and after a dropped connection. ``api_key`` is sent as
     ``Authorization: Api-Key <key>``; ``ca_file`` is a PEM bundle to trust for TLS.
+    ``image_encoding``: ``raw`` (uint8 arrays), ``jpeg`` (at ``quality``, 1-100) or ``png``:
+    the model's image features are encoded before they are sent (``geco_client.images``, the
+    ``images`` extra).
     """
     parts = urlsplit(url)
     scheme = parts.scheme.lower()
@@ -142,7 +162,13 @@ def connect(
 
         roots = Path(ca_file).read_bytes() if (secure and ca_file) else None
         transport = GrpcTransport(f"{scheme}://{netloc}", netloc, model, headers, roots, secure)
-    return RemotePolicy(transport, timeout=timeout, connect_timeout=connect_timeout)
+    return RemotePolicy(
+        transport,
+        timeout=timeout,
+        connect_timeout=connect_timeout,
+        image_encoding=image_encoding,
+        quality=quality,
+    )
 
 
 def _http_model(path: str, url: str) -> str | None:

@@ -70,6 +70,19 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
         assert batched[variant]["rows_evaluated"] == batched[variant]["sum_nfe"]
     assert batched["geco_forced_kmax"]["sum_nfe"] == adaptive["k_max"] * adaptive["observations"]
 
+    wire = results["wire"]  # section 7: raw against encoded camera images, two links
+    for link in ("loopback", "constrained"):
+        for transport in ("websocket", "http_msgpack", "grpc", "oip_grpc"):
+            for images in ("raw", "jpeg90", "jpeg50", "png"):
+                assert wire[link][f"{transport}/{images}"]["n"] == wire["requests"]
+    for transport in ("websocket", "http_msgpack", "grpc", "oip_grpc"):
+        row = wire["constrained"]
+        assert (
+            row[f"{transport}/jpeg90"]["request_bytes"]
+            < row[f"{transport}/raw"]["request_bytes"] / 5
+        )
+    assert "## 7. On the wire" in markdown
+
     footprint = results["footprint"]
     assert footprint["server_rss_mb_ready"] > 50
     assert footprint["start_to_ready_s"] > 0

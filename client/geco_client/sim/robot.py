@@ -24,6 +24,7 @@ import numpy as np
 
 from geco_client.broker import ActionChunkBroker
 from geco_client.errors import ClientError
+from geco_client.images import DEFAULT_JPEG_QUALITY, ENCODINGS
 from geco_client.remote import connect
 from geco_client.sim.envs import EVAL_SEED_BASE, SimulatorUnavailable, resolve_tasks
 from geco_client.sim.loop import (
@@ -88,6 +89,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--ood-threshold", type=float, default=None, help="per-call rule on ood_score > this"
+    )
+    parser.add_argument(
+        "--image-encoding",
+        choices=ENCODINGS,
+        default="raw",
+        help="send camera images raw, or as JPEG or PNG (needs geco-client[images])",
+    )
+    parser.add_argument(
+        "--jpeg-quality", type=int, default=DEFAULT_JPEG_QUALITY, help="JPEG quality, 1-100"
     )
     parser.add_argument("--render", type=Path, default=None, help="write a .gif (or .mp4)")
     parser.add_argument("--render-every", type=int, default=2, help="frame every N steps")
@@ -163,7 +173,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from geco_client.sim.envs import TaskEnv
 
     remote = connect(
-        args.url, args.api_key, args.timeout, model=args.model, connect_timeout=args.connect_timeout
+        args.url,
+        args.api_key,
+        args.timeout,
+        model=args.model,
+        connect_timeout=args.connect_timeout,
+        image_encoding=args.image_encoding,
+        quality=args.jpeg_quality,
     )
     link = SlowedPolicy(remote, args.latency_ms / 1e3) if args.latency_ms else remote
     watchdog = OODWatchdog(link, args.ood_threshold, mode=args.ood_rule)

@@ -78,6 +78,10 @@ OIP_MAX_PARAMETERS = 32
 OIP_MAX_OUTPUTS = 8
 
 
+#: The smallest encoded image: a PNG is at least 67 bytes, a JPEG well over 100.
+MIN_ENCODED_BYTES = 64
+
+
 #: Seconds a request refused for a structural limit waits before its answer. No well-behaved
 #: client ever meets one (the limits are what the model can take), so only a hostile or broken
 #: client waits: one that sends such bodies in a loop gets at most 1 / REFUSAL_DELAY_S
@@ -197,6 +201,12 @@ class DecodeLimits:
         largest = max([*elements.values(), warm])
         observed = sum(elements.values())
         total = observed + warm
+        # The fewest bytes a valid observation's tensors take: a state one a value, an image
+        # the smallest JPEG or PNG of it (an encoded image is much smaller than its pixels).
+        smallest = sum(
+            min(elements[f.key], MIN_ENCODED_BYTES) if f.kind == "image" else elements[f.key]
+            for f in tensors
+        )
         keys = sum(len(f.key.encode()) for f in meta.observation)
         key_overhead = FEATURE_OVERHEAD * (len(meta.observation) + 1)
         prompt_bytes = PROMPT_BYTES * len(prompts)
@@ -204,7 +214,7 @@ class DecodeLimits:
         prompt_chars = MAX_PROMPT_CHARS * len(prompts)
         rows = settings.max_batch_size
         longest_key = max(len(f.key.encode()) for f in meta.observation)
-        oip_row_bytes = sum(OIP_ITEMSIZE[f.kind] * elements[f.key] for f in tensors) + 4 * warm
+        oip_row_bytes = sum(_oip_bytes(f.kind, elements[f.key]) for f in tensors) + 4 * warm
         return cls(
             model=meta.model,
             features=len(meta.observation),
@@ -234,8 +244,8 @@ class DecodeLimits:
             oip_grpc_bytes=rows * (WIRE_ELEMENT_BYTES * total + (8 + PROMPT_BYTES) * len(prompts))
             + key_overhead
             + REQUEST_OVERHEAD,
-            min_item_bytes=1 + keys + len(meta.observation) + observed + len(prompts),
-            min_row_bytes=max(1, observed + len(prompts)),
+            min_item_bytes=1 + keys + len(meta.observation) + smallest + len(prompts),
+            min_row_bytes=max(1, smallest + len(prompts)),
         )
 
     @classmethod
@@ -290,6 +300,20 @@ class DecodeLimits:
     def max_rows(self, body_bytes: int) -> int:
         """The most rows columns of ``body_bytes`` bytes in all can hold (a map of arrays)."""
         return max(1, body_bytes // self.min_row_bytes)
+
+
+def max_encoded_bytes(elements: int) -> int:
+    """The most bytes an encoded image of ``elements`` pixels·channels may take: twice the raw
+    array and a few kilobytes (incompressible PNG is a little larger than raw, JPEG at
+    quality 100 of noise up to ~1.5×)."""
+    return 2 * elements + 4096
+
+
+def _oip_bytes(kind: str, elements: int) -> int:
+    """Bytes one row of a feature takes in OIP binary data: raw, or an encoded image's most
+    (:func:`max_encoded_bytes`) and its BYTES length."""
+    raw = OIP_ITEMSIZE[kind] * elements
+    return max(raw, 4 + max_encoded_bytes(elements)) if kind == "image" else raw
 
 
 def _nested_lists(shape: tuple[int, ...]) -> int:

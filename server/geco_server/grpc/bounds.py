@@ -130,6 +130,8 @@ def request_shapes(limits: ServedLimits) -> dict[str, Shape]:
                               3: ("data", SINGULAR, None)})  # fmt: skip
     entry = Shape("an observation entry", {1: ("keys", SINGULAR, None),
                                            2: ("tensors", SINGULAR, tensor)})  # fmt: skip
+    image_entry = Shape("an encoded image entry", {1: ("keys", SINGULAR, None),
+                                                   2: ("images", SINGULAR, None)})  # fmt: skip
     geco_parameters = Shape(
         "InferParameters",
         {n: (f"field {n}", SINGULAR, tensor if n == 6 else None) for n in range(1, 8)},
@@ -142,13 +144,14 @@ def request_shapes(limits: ServedLimits) -> dict[str, Shape]:
             3: ("observation tensors", features, entry),
             4: ("prompts", SINGULAR, None),
             5: ("parameter messages", SINGULAR, geco_parameters),
+            6: ("encoded images", features, image_entry),
         },
     )
     parameter = Shape("InferParameter", {n: (f"field {n}", SINGULAR, None) for n in range(1, 6)})
     parameter_entry = Shape("a parameter entry", {1: ("keys", SINGULAR, None),
                                                   2: ("values", SINGULAR, parameter)})  # fmt: skip
     # A numeric field arrives packed (one length-delimited field; unpacked elements end the
-    # scan), BYTES elements one field each: the only BYTES input is the prompt, one a row.
+    # scan), BYTES elements one field each: a prompt or an encoded image, one a row per input.
     contents = Shape(
         "InferTensorContents",
         {

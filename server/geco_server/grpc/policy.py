@@ -6,7 +6,9 @@ of elements costs nothing (a message is bounded by the receive limit the served 
 derive, ``codec/limits.py``, and its tensors are counted before any is decoded); the
 observation, the prompt and the parameters then go to the one data plane,
 ``InferenceService.infer``, which validates them against the model. ``Infer`` records metrics
-under transport ``grpc``, ``StreamInfer`` under ``grpc_stream``.
+under transport ``grpc``, ``StreamInfer`` under ``grpc_stream``. An image may come encoded
+(``encoded_images``: JPEG or PNG bytes by key), which the data plane decodes
+(``codec/images.py``).
 """
 
 from __future__ import annotations
@@ -80,11 +82,15 @@ def infer_request(
     limits = served_limits(service).of(name)
     # protobuf has parsed the message (within the receive limit the specs derive); count
     # before decoding: no more tensors than the model declares.
-    size = len(request.observation)
+    size = len(request.observation) + len(request.encoded_images)
     check_count("the request", "observation tensors", size, limits.features, name)
     observation: dict[str, Any] = {
         key: decode_tensor(key, tensor) for key, tensor in request.observation.items()
     }
+    for key, data in request.encoded_images.items():  # decoded by the data plane
+        if key in observation:
+            raise InvalidRequest(f"{key!r} is given both as a tensor and as an encoded image", key)
+        observation[key] = data
     if request.HasField("prompt"):
         key = service.repository.metadata[name].prompt_key or "prompt"
         if key in observation:
@@ -182,6 +188,7 @@ def metadata_message(service: InferenceService, model: str | None) -> pb.ModelMe
         models=sorted(service.repository.policies),
         default_model=service.repository.default,
         json=encode_json(meta.wire()).decode(),
+        image_encodings=list(meta.image_encodings),
     )
     if meta.ood.score_threshold is not None:
         message.ood.score_threshold = meta.ood.score_threshold
@@ -203,19 +210,26 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         self.streams = streams
 
     async def _infer(
-        self, request: pb.InferRequest, remaining: float | None, count: RequestCount
+        self,
+        request: pb.InferRequest,
+        remaining: float | None,
+        count: RequestCount,
+        connection: Any = None,
     ) -> InferResult:
         count.model = request.model or self.service.repository.default
         async with refusal_delay():
             typed = infer_request(self.service, request, remaining)
-        return await self.service.infer(typed, model=request.model or None, timeout_s=remaining)
+        return await self.service.infer(
+            typed, model=request.model or None, timeout_s=remaining, connection=connection
+        )
 
     @unary_handler
     async def Infer(
         self, request: pb.InferRequest, context: grpc.aio.ServicerContext
     ) -> pb.InferResponse:
         with self.service.count("grpc") as count:
-            result = await self._infer(request, remaining_s(context), count)
+            peer = ("grpc", context.peer())
+            result = await self._infer(request, remaining_s(context), count, peer)
             return response_message(request.id, result)
 
     async def StreamInfer(

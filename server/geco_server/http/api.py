@@ -88,8 +88,9 @@ def http_router(service: InferenceService) -> APIRouter:
     async def infer(model: str, request: Request) -> Response:
         """Plan one action chunk. Body: the observation keys the model declares, plus optional
         ``max_steps``, ``tolerance``, ``seed``, ``return_trace``, ``timeout``; as JSON or
-        msgpack-numpy (``Content-Type: application/msgpack``). The reply uses the same
-        encoding unless ``Accept`` asks otherwise."""
+        msgpack-numpy (``Content-Type: application/msgpack``). An image may be JPEG or PNG
+        bytes (msgpack bin; a base64 string in JSON) instead of the uint8 array. The reply uses
+        the same encoding unless ``Accept`` asks otherwise."""
         with service.count("http") as count:
             require_key(request)
             name, _ = service.model(model)
@@ -105,7 +106,12 @@ def http_router(service: InferenceService) -> APIRouter:
                     len(body), connection_of(request), decode_body, body, content_type, model_limits
                 )
             infer_request = splitters[name](payload)
-            result = await service.infer(infer_request, model=name, timeout_s=timeout_from(request))
+            result = await service.infer(
+                infer_request,
+                model=name,
+                timeout_s=timeout_from(request),
+                connection=connection_of(request),
+            )
             return respond(request, result.fields(), is_msgpack(content_type))
 
     return router

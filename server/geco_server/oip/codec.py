@@ -1,10 +1,12 @@
 """The Open Inference Protocol (KServe v2) mapping of a GeCO model, shared by gRPC and REST.
 
 **Inputs** are the observation keys the model declares, by name: a state is ``FP32``
-``[B, dim]``, an image ``UINT8`` ``[B, H, W, 3]``, the prompt ``BYTES`` ``[B]`` (``[B, 1]``
-is accepted too). The batch dimension may be left out for one observation (``[dim]``,
-``[H, W, 3]``, ``[]``). Datatypes are checked strictly, as Triton does: a state sent as
-``FP64`` is refused, naming the input and the datatype expected.
+``[B, dim]``, an image ``UINT8`` ``[B, H, W, 3]`` or, encoded, ``BYTES`` ``[B]`` (each element
+JPEG or PNG bytes; base64 text in JSON ``data``; ``codec/images.py`` decodes them), the prompt
+``BYTES`` ``[B]`` (``[B, 1]`` is accepted too, for an encoded image as well). The batch
+dimension may be left out for one observation (``[dim]``, ``[H, W, 3]``, ``[]``). Datatypes
+are checked strictly, as Triton does: a state sent as ``FP64`` is refused, naming the input
+and the datatype expected.
 
 **Outputs** always carry the batch dimension, Triton's convention for a model with
 ``max_batch_size > 0`` (what ``tritonclient`` users index with ``[0]``): ``actions`` ``FP32``
@@ -60,6 +62,8 @@ NUMERIC: dict[str, np.dtype[Any]] = {
 DATATYPES = (*NUMERIC, "BYTES")
 #: The datatype each kind of observation feature must arrive as.
 FEATURE_DATATYPE = {"state": "FP32", "image": "UINT8", "prompt": "BYTES"}
+#: An image may also arrive encoded: one JPEG or PNG a ``BYTES`` element.
+ENCODED_IMAGE = "BYTES"
 #: Outputs in the order they are returned, and their datatypes.
 OUTPUTS = {
     "actions": "FP32",
@@ -160,17 +164,20 @@ def check_input(
             header.name,
         )
     expected = FEATURE_DATATYPE[feature.kind]
-    if header.datatype != expected:
+    encoded = feature.kind == "image" and header.datatype == ENCODED_IMAGE
+    if header.datatype != expected and not encoded:
+        also = f" (or {ENCODED_IMAGE}, JPEG or PNG)" if feature.kind == "image" else ""
         raise InvalidRequest(
-            f"input {header.name!r} has datatype {header.datatype!r}, expected {expected}",
+            f"input {header.name!r} has datatype {header.datatype!r}, expected {expected}{also}",
             header.name,
         )
-    dims, shape = tuple(feature.shape), header.shape
+    # An element is a whole observation value (a prompt, an encoded image).
+    dims, shape = (() if encoded else tuple(feature.shape)), header.shape
     if shape == dims:
         return None
     if len(shape) == len(dims) + 1 and shape[1:] == dims:
         return shape[0]
-    if feature.kind == "prompt" and len(shape) == 2 and shape[1] == 1:
+    if not dims and len(shape) == 2 and shape[1] == 1:
         return shape[0]
     raise InvalidRequest(
         f"input {header.name!r} has shape {list(shape)}, expected {[-1, *dims]} "

@@ -10,6 +10,7 @@ from typing import Any
 from geco.policy import GeCOPolicy
 from geco_server import __version__
 from geco_server.oip.codec import FEATURE_DATATYPE, OUTPUTS, TRACE_OUTPUT, output_datatype
+from geco_server.runtime.metadata import IMAGE_ENCODINGS
 from geco_server.runtime.service import InferenceService
 
 SERVER_NAME = "geco-serve"
@@ -50,10 +51,15 @@ def model_properties(policy: GeCOPolicy) -> dict[str, str]:
         "ood_score": "contrast" if cfg.ood.contrast is not None else "norm",
         "ood_episode_test": "" if cfg.ood.episode is None else cfg.ood.episode.model_dump_json(),
         "prompts": "\n".join(cfg.observation.prompts),
+        "image_encodings": ",".join(IMAGE_ENCODINGS if _has_images(policy) else ()),
         "residual_norms": "output only with the parameter return_trace",
         "prev_actions": "optional FP32 input [B, n, action_dim] (robot units): warm start from "
         "the robot's unexecuted actions; parameter inference_delay: how many execute meanwhile",
     }
+
+
+def _has_images(policy: GeCOPolicy) -> bool:
+    return any(f.kind == "image" for f in policy.cfg.observation.features)
 
 
 def model_metadata(name: str, policy: GeCOPolicy) -> dict[str, Any]:

@@ -14,6 +14,10 @@ from typing import Any
 from geco.config import OODConfig
 from geco.policy import GeCOPolicy
 
+#: What an image feature's value may be: the raw uint8 array, or JPEG or PNG bytes
+#: (``codec/images.py``).
+IMAGE_ENCODINGS = ("raw", "jpeg", "png")
+
 
 @dataclass(frozen=True)
 class FeatureSpec:
@@ -105,6 +109,11 @@ class ModelMetadata:
         )
 
     @property
+    def image_encodings(self) -> tuple[str, ...]:
+        """What the model's image features accept (none for a model without cameras)."""
+        return IMAGE_ENCODINGS if any(f.kind == "image" for f in self.observation) else ()
+
+    @property
     def prompt_key(self) -> str | None:
         """The key of the prompt feature, or None for a model without one."""
         return next((f.key for f in self.observation if f.kind == "prompt"), None)
@@ -122,6 +131,7 @@ class ModelMetadata:
                 for f in self.observation
             ],
             "prompts": list(self.prompts),
+            "image_encodings": list(self.image_encodings),
             "action_spec": {
                 "key": self.action.key,
                 "horizon": self.action.horizon,

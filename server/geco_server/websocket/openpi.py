@@ -6,6 +6,8 @@ frame with one binary response frame, lock-step. Unlike openpi: inference runs o
 loop so many connections proceed at once, the ``Authorization: Api-Key`` header is checked when
 keys are configured (refused at the handshake with HTTP 401), and a bad request is answered
 with a text frame naming the problem while the connection — and the server — keeps serving.
+An image may be JPEG or PNG bytes (a msgpack ``bin``) instead of the uint8 array, which the
+stock client sends as it is (``codec/images.py`` decodes it).
 At most ``--max-connections`` sessions are open at once (more: HTTP 503 at the handshake), and a
 message above ``--max-ws-message-bytes`` closes that connection with 1009 (message too big).
 A frame is bounded by what the model can take (``codec/limits.py``: its bytes, and its maps,
@@ -147,7 +149,7 @@ class OpenpiWebSockets:
                     except LimitExceeded:
                         await asyncio.sleep(REFUSAL_DELAY_S)  # codec/limits.refusal_delay
                         raise
-                    result = await service.infer(split(payload), model=name)
+                    result = await service.infer(split(payload), model=name, connection=connection)
                     body = msgpack_numpy.packb(result.fields(previous_total_ms))
                     reply = {"type": "websocket.send", "bytes": body}
                 except ServerError as exc:

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n&geco_client/proto/geco/v1/policy.proto\x12\x07geco.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x8e\x02\n\x0fInferParameters\x12\x16\n\tmax_steps\x18\x01 \x01(\x03H\x00\x88\x01\x01\x12\x16\n\ttolerance\x18\x02 \x01(\x01H\x01\x88\x01\x01\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x02\x88\x01\x01\x12\x14\n\x0creturn_trace\x18\x04 \x01(\x08\x12\x16\n\ttimeout_s\x18\x05 \x01(\x01H\x03\x88\x01\x01\x12%\n\x0cprev_actions\x18\x06 \x01(\x0b\x32\x0f.geco.v1.Tensor\x12\x1c\n\x0finference_delay\x18\x07 \x01(\x03H\x04\x88\x01\x01\x42\x0c\n\n_max_stepsB\x0c\n\n_toleranceB\x07\n\x05_seedB\x0c\n\n_timeout_sB\x12\n\x10_inference_delay\"\xf9\x01\n\x0cInferRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05model\x18\x02 \x01(\t\x12;\n\x0bobservation\x18\x03 \x03(\x0b\x32&.geco.v1.InferRequest.ObservationEntry\x12\x13\n\x06prompt\x18\x04 \x01(\tH\x00\x88\x01\x01\x12,\n\nparameters\x18\x05 \x01(\x0b\x32\x18.geco.v1.InferParameters\x1a\x43\n\x10ObservationEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1e\n\x05value\x18\x02 \x01(\x0b\x32\x0f.geco.v1.Tensor:\x02\x38\x01\x42\t\n\x07_prompt\"z\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x17\n\x0fpolicy_infer_ms\x18\x02 \x01(\x01\x12\x17\n\x0fserver_infer_ms\x18\x03 \x01(\x01\x12\x1a\n\rprev_total_ms\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x10\n\x0e_prev_total_ms\"\xfa\x01\n\rInferResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12 \n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x0f.geco.v1.Tensor\x12\x0b\n\x03nfe\x18\x03 \x01(\x05\x12\x11\n\tood_score\x18\x04 \x01(\x01\x12\x0b\n\x03ood\x18\x05 \x01(\x08\x12\x11\n\tconverged\x18\x06 \x01(\x08\x12\r\n\x05model\x18\x07 \x01(\t\x12\x0f\n\x07version\x18\x08 \x01(\t\x12\x16\n\x0eresidual_norms\x18\t \x03(\x01\x12\x0c\n\x04seed\x18\n \x01(\x04\x12\x1f\n\x06timing\x18\x0b \x01(\x0b\x32\x0f.geco.v1.Timing\x12\x14\n\x0cwarm_started\x18\x0c \x01(\x08\"3\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x0b\n\x03key\x18\x03 \x01(\t\"x\n\x13StreamInferResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12*\n\x08response\x18\x02 \x01(\x0b\x32\x16.geco.v1.InferResponseH\x00\x12\x1f\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x0e.geco.v1.ErrorH\x00\x42\x08\n\x06result\"#\n\x12GetMetadataRequest\x12\r\n\x05model\x18\x01 \x01(\t\"M\n\x12ObservationFeature\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\r\n\x05\x64type\x18\x03 \x01(\t\x12\r\n\x05shape\x18\x04 \x03(\x03\"^\n\nActionSpec\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x0f\n\x07horizon\x18\x02 \x01(\x05\x12\x0b\n\x03\x64im\x18\x03 \x01(\x05\x12\r\n\x05\x64type\x18\x04 \x01(\t\x12\x16\n\x0esteps_per_call\x18\x05 \x01(\x05\"K\n\x0fSamplerDefaults\x12\x11\n\tmax_steps\x18\x01 \x01(\x05\x12\x11\n\ttolerance\x18\x02 \x01(\x01\x12\x12\n\nstep_sizes\x18\x03 \x03(\x01\"\xc5\x01\n\x08OodSetup\x12\x10\n\x08\x64\x65tector\x18\x01 \x01(\t\x12\x1c\n\x0fscore_threshold\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x12\n\ncalibrated\x18\x03 \x01(\x08\x12\r\n\x05score\x18\x04 \x01(\t\x12\"\n\x15\x63\x61ll_false_alarm_rate\x18\x05 \x01(\x01H\x01\x88\x01\x01\x12\x14\n\x0c\x65pisode_test\x18\x06 \x01(\x08\x42\x12\n\x10_score_thresholdB\x18\n\x16_call_false_alarm_rate\"\xc9\x02\n\rModelMetadata\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x0f\n\x07version\x18\x03 \x01(\t\x12\x11\n\tobjective\x18\x04 \x01(\t\x12\x0f\n\x07network\x18\x05 \x01(\t\x12\x30\n\x0bobservation\x18\x06 \x03(\x0b\x32\x1b.geco.v1.ObservationFeature\x12\x0f\n\x07prompts\x18\x07 \x03(\t\x12#\n\x06\x61\x63tion\x18\x08 \x01(\x0b\x32\x13.geco.v1.ActionSpec\x12)\n\x07sampler\x18\t \x01(\x0b\x32\x18.geco.v1.SamplerDefaults\x12\x1e\n\x03ood\x18\n \x01(\x0b\x32\x11.geco.v1.OodSetup\x12\x0e\n\x06models\x18\x0b \x03(\t\x12\x15\n\rdefault_model\x18\x0c \x01(\t\x12\x0c\n\x04json\x18\r \x01(\t2\xd3\x01\n\rPolicyService\x12\x36\n\x05Infer\x12\x15.geco.v1.InferRequest\x1a\x16.geco.v1.InferResponse\x12\x46\n\x0bStreamInfer\x12\x15.geco.v1.InferRequest\x1a\x1c.geco.v1.StreamInferResponse(\x01\x30\x01\x12\x42\n\x0bGetMetadata\x12\x1b.geco.v1.GetMetadataRequest\x1a\x16.geco.v1.ModelMetadatab\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n&geco_client/proto/geco/v1/policy.proto\x12\x07geco.v1\"4\n\x06Tensor\x12\r\n\x05\x64type\x18\x01 \x01(\t\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x8e\x02\n\x0fInferParameters\x12\x16\n\tmax_steps\x18\x01 \x01(\x03H\x00\x88\x01\x01\x12\x16\n\ttolerance\x18\x02 \x01(\x01H\x01\x88\x01\x01\x12\x11\n\x04seed\x18\x03 \x01(\x04H\x02\x88\x01\x01\x12\x14\n\x0creturn_trace\x18\x04 \x01(\x08\x12\x16\n\ttimeout_s\x18\x05 \x01(\x01H\x03\x88\x01\x01\x12%\n\x0cprev_actions\x18\x06 \x01(\x0b\x32\x0f.geco.v1.Tensor\x12\x1c\n\x0finference_delay\x18\x07 \x01(\x03H\x04\x88\x01\x01\x42\x0c\n\n_max_stepsB\x0c\n\n_toleranceB\x07\n\x05_seedB\x0c\n\n_timeout_sB\x12\n\x10_inference_delay\"\xf1\x02\n\x0cInferRequest\x12\n\n\x02id\x18\x01 \x01(\t\x12\r\n\x05model\x18\x02 \x01(\t\x12;\n\x0bobservation\x18\x03 \x03(\x0b\x32&.geco.v1.InferRequest.ObservationEntry\x12\x13\n\x06prompt\x18\x04 \x01(\tH\x00\x88\x01\x01\x12,\n\nparameters\x18\x05 \x01(\x0b\x32\x18.geco.v1.InferParameters\x12@\n\x0e\x65ncoded_images\x18\x06 \x03(\x0b\x32(.geco.v1.InferRequest.EncodedImagesEntry\x1a\x43\n\x10ObservationEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x1e\n\x05value\x18\x02 \x01(\x0b\x32\x0f.geco.v1.Tensor:\x02\x38\x01\x1a\x34\n\x12\x45ncodedImagesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x0c:\x02\x38\x01\x42\t\n\x07_prompt\"z\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x17\n\x0fpolicy_infer_ms\x18\x02 \x01(\x01\x12\x17\n\x0fserver_infer_ms\x18\x03 \x01(\x01\x12\x1a\n\rprev_total_ms\x18\x04 \x01(\x01H\x00\x88\x01\x01\x42\x10\n\x0e_prev_total_ms\"\xfa\x01\n\rInferResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12 \n\x07\x61\x63tions\x18\x02 \x01(\x0b\x32\x0f.geco.v1.Tensor\x12\x0b\n\x03nfe\x18\x03 \x01(\x05\x12\x11\n\tood_score\x18\x04 \x01(\x01\x12\x0b\n\x03ood\x18\x05 \x01(\x08\x12\x11\n\tconverged\x18\x06 \x01(\x08\x12\r\n\x05model\x18\x07 \x01(\t\x12\x0f\n\x07version\x18\x08 \x01(\t\x12\x16\n\x0eresidual_norms\x18\t \x03(\x01\x12\x0c\n\x04seed\x18\n \x01(\x04\x12\x1f\n\x06timing\x18\x0b \x01(\x0b\x32\x0f.geco.v1.Timing\x12\x14\n\x0cwarm_started\x18\x0c \x01(\x08\"3\n\x05\x45rror\x12\x0c\n\x04\x63ode\x18\x01 \x01(\t\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x0b\n\x03key\x18\x03 \x01(\t\"x\n\x13StreamInferResponse\x12\n\n\x02id\x18\x01 \x01(\t\x12*\n\x08response\x18\x02 \x01(\x0b\x32\x16.geco.v1.InferResponseH\x00\x12\x1f\n\x05\x65rror\x18\x03 \x01(\x0b\x32\x0e.geco.v1.ErrorH\x00\x42\x08\n\x06result\"#\n\x12GetMetadataRequest\x12\r\n\x05model\x18\x01 \x01(\t\"M\n\x12ObservationFeature\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\r\n\x05\x64type\x18\x03 \x01(\t\x12\r\n\x05shape\x18\x04 \x03(\x03\"^\n\nActionSpec\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x0f\n\x07horizon\x18\x02 \x01(\x05\x12\x0b\n\x03\x64im\x18\x03 \x01(\x05\x12\r\n\x05\x64type\x18\x04 \x01(\t\x12\x16\n\x0esteps_per_call\x18\x05 \x01(\x05\"K\n\x0fSamplerDefaults\x12\x11\n\tmax_steps\x18\x01 \x01(\x05\x12\x11\n\ttolerance\x18\x02 \x01(\x01\x12\x12\n\nstep_sizes\x18\x03 \x03(\x01\"\xc5\x01\n\x08OodSetup\x12\x10\n\x08\x64\x65tector\x18\x01 \x01(\t\x12\x1c\n\x0fscore_threshold\x18\x02 \x01(\x01H\x00\x88\x01\x01\x12\x12\n\ncalibrated\x18\x03 \x01(\x08\x12\r\n\x05score\x18\x04 \x01(\t\x12\"\n\x15\x63\x61ll_false_alarm_rate\x18\x05 \x01(\x01H\x01\x88\x01\x01\x12\x14\n\x0c\x65pisode_test\x18\x06 \x01(\x08\x42\x12\n\x10_score_thresholdB\x18\n\x16_call_false_alarm_rate\"\xe2\x02\n\rModelMetadata\x12\r\n\x05model\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x0f\n\x07version\x18\x03 \x01(\t\x12\x11\n\tobjective\x18\x04 \x01(\t\x12\x0f\n\x07network\x18\x05 \x01(\t\x12\x30\n\x0bobservation\x18\x06 \x03(\x0b\x32\x1b.geco.v1.ObservationFeature\x12\x0f\n\x07prompts\x18\x07 \x03(\t\x12#\n\x06\x61\x63tion\x18\x08 \x01(\x0b\x32\x13.geco.v1.ActionSpec\x12)\n\x07sampler\x18\t \x01(\x0b\x32\x18.geco.v1.SamplerDefaults\x12\x1e\n\x03ood\x18\n \x01(\x0b\x32\x11.geco.v1.OodSetup\x12\x0e\n\x06models\x18\x0b \x03(\t\x12\x15\n\rdefault_model\x18\x0c \x01(\t\x12\x0c\n\x04json\x18\r \x01(\t\x12\x17\n\x0fimage_encodings\x18\x0e \x03(\t2\xd3\x01\n\rPolicyService\x12\x36\n\x05Infer\x12\x15.geco.v1.InferRequest\x1a\x16.geco.v1.InferResponse\x12\x46\n\x0bStreamInfer\x12\x15.geco.v1.InferRequest\x1a\x1c.geco.v1.StreamInferResponse(\x01\x30\x01\x12\x42\n\x0bGetMetadata\x12\x1b.geco.v1.GetMetadataRequest\x1a\x16.geco.v1.ModelMetadatab\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,34 +33,38 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_INFERREQUEST_OBSERVATIONENTRY']._loaded_options = None
   _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_options = b'8\001'
+  _globals['_INFERREQUEST_ENCODEDIMAGESENTRY']._loaded_options = None
+  _globals['_INFERREQUEST_ENCODEDIMAGESENTRY']._serialized_options = b'8\001'
   _globals['_TENSOR']._serialized_start=51
   _globals['_TENSOR']._serialized_end=103
   _globals['_INFERPARAMETERS']._serialized_start=106
   _globals['_INFERPARAMETERS']._serialized_end=376
   _globals['_INFERREQUEST']._serialized_start=379
-  _globals['_INFERREQUEST']._serialized_end=628
-  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_start=550
-  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_end=617
-  _globals['_TIMING']._serialized_start=630
-  _globals['_TIMING']._serialized_end=752
-  _globals['_INFERRESPONSE']._serialized_start=755
-  _globals['_INFERRESPONSE']._serialized_end=1005
-  _globals['_ERROR']._serialized_start=1007
-  _globals['_ERROR']._serialized_end=1058
-  _globals['_STREAMINFERRESPONSE']._serialized_start=1060
-  _globals['_STREAMINFERRESPONSE']._serialized_end=1180
-  _globals['_GETMETADATAREQUEST']._serialized_start=1182
-  _globals['_GETMETADATAREQUEST']._serialized_end=1217
-  _globals['_OBSERVATIONFEATURE']._serialized_start=1219
-  _globals['_OBSERVATIONFEATURE']._serialized_end=1296
-  _globals['_ACTIONSPEC']._serialized_start=1298
-  _globals['_ACTIONSPEC']._serialized_end=1392
-  _globals['_SAMPLERDEFAULTS']._serialized_start=1394
-  _globals['_SAMPLERDEFAULTS']._serialized_end=1469
-  _globals['_OODSETUP']._serialized_start=1472
-  _globals['_OODSETUP']._serialized_end=1669
-  _globals['_MODELMETADATA']._serialized_start=1672
-  _globals['_MODELMETADATA']._serialized_end=2001
-  _globals['_POLICYSERVICE']._serialized_start=2004
-  _globals['_POLICYSERVICE']._serialized_end=2215
+  _globals['_INFERREQUEST']._serialized_end=748
+  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_start=616
+  _globals['_INFERREQUEST_OBSERVATIONENTRY']._serialized_end=683
+  _globals['_INFERREQUEST_ENCODEDIMAGESENTRY']._serialized_start=685
+  _globals['_INFERREQUEST_ENCODEDIMAGESENTRY']._serialized_end=737
+  _globals['_TIMING']._serialized_start=750
+  _globals['_TIMING']._serialized_end=872
+  _globals['_INFERRESPONSE']._serialized_start=875
+  _globals['_INFERRESPONSE']._serialized_end=1125
+  _globals['_ERROR']._serialized_start=1127
+  _globals['_ERROR']._serialized_end=1178
+  _globals['_STREAMINFERRESPONSE']._serialized_start=1180
+  _globals['_STREAMINFERRESPONSE']._serialized_end=1300
+  _globals['_GETMETADATAREQUEST']._serialized_start=1302
+  _globals['_GETMETADATAREQUEST']._serialized_end=1337
+  _globals['_OBSERVATIONFEATURE']._serialized_start=1339
+  _globals['_OBSERVATIONFEATURE']._serialized_end=1416
+  _globals['_ACTIONSPEC']._serialized_start=1418
+  _globals['_ACTIONSPEC']._serialized_end=1512
+  _globals['_SAMPLERDEFAULTS']._serialized_start=1514
+  _globals['_SAMPLERDEFAULTS']._serialized_end=1589
+  _globals['_OODSETUP']._serialized_start=1592
+  _globals['_OODSETUP']._serialized_end=1789
+  _globals['_MODELMETADATA']._serialized_start=1792
+  _globals['_MODELMETADATA']._serialized_end=2146
+  _globals['_POLICYSERVICE']._serialized_start=2149
+  _globals['_POLICYSERVICE']._serialized_end=2360
 # @@protoc_insertion_point(module_scope)

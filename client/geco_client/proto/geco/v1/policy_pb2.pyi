@@ -35,7 +35,7 @@ class InferParameters(_message.Message):
     def __init__(self, max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., seed: _Optional[int] = ..., return_trace: _Optional[bool] = ..., timeout_s: _Optional[float] = ..., prev_actions: _Optional[_Union[Tensor, _Mapping]] = ..., inference_delay: _Optional[int] = ...) -> None: ...
 
 class InferRequest(_message.Message):
-    __slots__ = ("id", "model", "observation", "prompt", "parameters")
+    __slots__ = ("id", "model", "observation", "prompt", "parameters", "encoded_images")
     class ObservationEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -43,17 +43,26 @@ class InferRequest(_message.Message):
         key: str
         value: Tensor
         def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    class EncodedImagesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: bytes
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[bytes] = ...) -> None: ...
     ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     PROMPT_FIELD_NUMBER: _ClassVar[int]
     PARAMETERS_FIELD_NUMBER: _ClassVar[int]
+    ENCODED_IMAGES_FIELD_NUMBER: _ClassVar[int]
     id: str
     model: str
     observation: _containers.MessageMap[str, Tensor]
     prompt: str
     parameters: InferParameters
-    def __init__(self, id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Mapping[str, Tensor]] = ..., prompt: _Optional[str] = ..., parameters: _Optional[_Union[InferParameters, _Mapping]] = ...) -> None: ...
+    encoded_images: _containers.ScalarMap[str, bytes]
+    def __init__(self, id: _Optional[str] = ..., model: _Optional[str] = ..., observation: _Optional[_Mapping[str, Tensor]] = ..., prompt: _Optional[str] = ..., parameters: _Optional[_Union[InferParameters, _Mapping]] = ..., encoded_images: _Optional[_Mapping[str, bytes]] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("queue_ms", "policy_infer_ms", "server_infer_ms", "prev_total_ms")
@@ -174,7 +183,7 @@ class OodSetup(_message.Message):
     def __init__(self, detector: _Optional[str] = ..., score_threshold: _Optional[float] = ..., calibrated: _Optional[bool] = ..., score: _Optional[str] = ..., call_false_alarm_rate: _Optional[float] = ..., episode_test: _Optional[bool] = ...) -> None: ...
 
 class ModelMetadata(_message.Message):
-    __slots__ = ("model", "name", "version", "objective", "network", "observation", "prompts", "action", "sampler", "ood", "models", "default_model", "json")
+    __slots__ = ("model", "name", "version", "objective", "network", "observation", "prompts", "action", "sampler", "ood", "models", "default_model", "json", "image_encodings")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -188,6 +197,7 @@ class ModelMetadata(_message.Message):
     MODELS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_MODEL_FIELD_NUMBER: _ClassVar[int]
     JSON_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_ENCODINGS_FIELD_NUMBER: _ClassVar[int]
     model: str
     name: str
     version: str
@@ -201,4 +211,5 @@ class ModelMetadata(_message.Message):
     models: _containers.RepeatedScalarFieldContainer[str]
     default_model: str
     json: str
-    def __init__(self, model: _Optional[str] = ..., name: _Optional[str] = ..., version: _Optional[str] = ..., objective: _Optional[str] = ..., network: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[ObservationFeature, _Mapping]]] = ..., prompts: _Optional[_Iterable[str]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., sampler: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., ood: _Optional[_Union[OodSetup, _Mapping]] = ..., models: _Optional[_Iterable[str]] = ..., default_model: _Optional[str] = ..., json: _Optional[str] = ...) -> None: ...
+    image_encodings: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, model: _Optional[str] = ..., name: _Optional[str] = ..., version: _Optional[str] = ..., objective: _Optional[str] = ..., network: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[ObservationFeature, _Mapping]]] = ..., prompts: _Optional[_Iterable[str]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., sampler: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., ood: _Optional[_Union[OodSetup, _Mapping]] = ..., models: _Optional[_Iterable[str]] = ..., default_model: _Optional[str] = ..., json: _Optional[str] = ..., image_encodings: _Optional[_Iterable[str]] = ...) -> None: ...
