@@ -248,6 +248,39 @@ class ObjectiveConfig(_Strict):
         description="For a GeCO field on a time-conditioned backbone (plug-and-play): the time "
         "value fed to the network, 0 being the clean-action end of rectified flow.",
     )
+    warm_fraction: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="GeCO only: the share of each batch trained on warm-start iterates (what a "
+        "replanning robot sends as prev_actions: the chunk's first n actions perturbed, the "
+        "last of them repeated to the horizon) instead of x_γ, with the near-data target "
+        "λ/(1−α)·(x − a). 0 trains on x_γ alone (the paper).",
+    )
+    warm_noise: tuple[float, float] = Field(
+        (0.01, 0.5),
+        description="(σ_min, σ_max): the warm iterate's perturbation, σ log-uniform in this "
+        "range per chunk (normalised units).",
+    )
+    warm_held: tuple[int, int] | None = Field(
+        None,
+        description="(n_min, n_max): how many held actions a warm iterate has, uniform per "
+        "chunk; None: from half of horizon − steps_per_call (rounded up) to all of it.",
+    )
+
+    @model_validator(mode="after")
+    def _warm_valid(self) -> ObjectiveConfig:
+        lo, hi = self.warm_noise
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"warm_noise must satisfy 0 < σ_min ≤ σ_max, got {self.warm_noise}")
+        if self.warm_held is not None and not 1 <= self.warm_held[0] <= self.warm_held[1]:
+            raise ValueError(f"warm_held must satisfy 1 ≤ n_min ≤ n_max, got {self.warm_held}")
+        if self.warm_fraction > 0 and (self.kind != "geco" or self.alpha >= 1.0):
+            raise ValueError(
+                "warm_fraction needs the geco objective with α < 1 (its near-data target is "
+                f"λ/(1−α)·(x − a)), got kind {self.kind!r}, alpha {self.alpha}"
+            )
+        return self
 
 
 class SamplerConfig(_Strict):
@@ -414,6 +447,15 @@ class WarmStartConfig(_Strict):
         "frozen",
         description="The d executing actions: frozen at prev_actions[:d] during the descent "
         "(constrained descent), or descended freely and replaced in the output only.",
+    )
+    max_steps: int | None = Field(
+        None,
+        gt=0,
+        description="K_max of a warm call that sets no max_steps (None: sampler.max_steps, as "
+        "a cold call). A warm call starts next to a solution, so it may need fewer.",
+    )
+    tolerance: float | None = Field(
+        None, ge=0.0, description="τ of a warm call that sets none (None: sampler.tolerance)."
     )
     rf_start_time: float = Field(
         0.4,

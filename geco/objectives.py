@@ -31,6 +31,25 @@ def geco_pair(
     return x, target
 
 
+def warm_pair(
+    actions: Tensor, noise: Tensor, sigma: Tensor, held: Tensor, scale: float, alpha: float
+) -> tuple[Tensor, Tensor]:
+    """A warm-start training input and its target, for chunks ``[B, T, D]``.
+
+    The input is what the sampler starts a warm call from: the first ``held [B]`` actions
+    perturbed by ``sigma [B]``·ε (a robot's unexecuted actions, planned a call earlier), the
+    last of them repeated to the horizon (``sampler.warm_start.extension: repeat``). The target
+    is GeCO's field above the truncation onset, ``λ/(1−α)·(x − a)``, so one step of
+    ``η = (1−α)/λ`` lands on the chunk, as it does from any x_γ with γ > α.
+    """
+    b, t, _ = actions.shape
+    noisy = actions + sigma[:, None, None] * noise
+    position = torch.arange(t, device=actions.device).expand(b, t)
+    source = torch.minimum(position, held[:, None] - 1)
+    x = torch.gather(noisy, 1, source[:, :, None].expand_as(actions))
+    return x, (x - actions) * (scale / (1.0 - alpha))
+
+
 def rf_pair(actions: Tensor, noise: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     """The rectified-flow training input ``x_t`` and velocity target ``ε − a``."""
     tt = t[:, None, None]

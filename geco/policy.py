@@ -160,14 +160,25 @@ class GeCOPolicy:
     def optimization(self) -> GeCOOptimization:
         return GeCOOptimization(self._field, self.cfg.sampler.step_sizes)
 
+    def budget(
+        self, max_steps: int | None, tolerance: float | None, warm: bool
+    ) -> tuple[int, float]:
+        """(K_max, τ) of a call: what it asked for, else the defaults of its start kind (a
+        GeCO warm call's are ``sampler.warm_start.max_steps`` / ``tolerance`` where set)."""
+        ws = self.cfg.sampler.warm_start
+        warm = warm and self.cfg.objective.kind == "geco"
+        if max_steps is None:
+            max_steps = ws.max_steps if warm and ws.max_steps is not None else None
+            max_steps = self.default_max_steps if max_steps is None else max_steps
+        if tolerance is None:
+            tolerance = ws.tolerance if warm and ws.tolerance is not None else None
+            tolerance = self.cfg.sampler.tolerance if tolerance is None else tolerance
+        return max_steps, tolerance
+
     def resolve(self, request: InferenceRequest) -> tuple[int, float, int]:
         """(K_max, τ, seed) of a request, defaults filled in."""
-        max_steps = (
-            request.max_steps if request.max_steps is not None else self.cfg.sampler.max_steps
-        )
-        tolerance = (
-            request.tolerance if request.tolerance is not None else self.cfg.sampler.tolerance
-        )
+        warm = request.prev_actions is not None
+        max_steps, tolerance = self.budget(request.max_steps, request.tolerance, warm)
         seed = request.seed if request.seed is not None else secrets.randbelow(MAX_SEED)
         return max_steps, tolerance, seed
 

@@ -103,6 +103,7 @@ ITERATE_DESIGNS: dict[str, dict[str, Any]] = {
         "secant": [0.02, 0.25],
     },
     "repeat, η₁ then secant": {"extension": "repeat", "offset": 0, "secant": [0.02, 0.25]},
+    "repeat, η₂ then secant": {"extension": "repeat", "offset": 1, "secant": [0.02, 0.25]},
 }
 
 #: How the n − d overlap actions after the held prefix are treated (on the chosen iterate).
@@ -144,6 +145,8 @@ NEUTRAL: dict[str, Any] = {
     "ood_score": "first_residual",
     "ood": None,
     "probe": {"max_steps": 5, "tolerance": 0.0},
+    "max_steps": None,
+    "tolerance": None,
 }
 
 
@@ -485,15 +488,7 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
         main[f"GeCO warm, OOD from a {d['probe_budget']}-step probe row"] = b.row(
             "table/geco warm probe", b.geco, Chunking(mode="warm"), probe, **kw
         )
-    k, tol = d["warm_budget"]
-    if (k, tol) != (None, None):
-        main[f"GeCO warm, robot asks {d['chosen_budget']} on warm calls"] = b.row(
-            f"table/geco warm budget ood={d['ood_score']}",
-            b.geco,
-            Chunking(mode="warm", warm_max_steps=k, warm_tolerance=tol),
-            served,
-            **kw,
-        )
+    # The chosen warm-call budget is part of the served defaults (served_warm_start).
     if d["chosen_overlap"] != "soft, RTC weights × 10":
         soft = {**served_warm_start(d), "overlap": "soft", "soft_weight": 10.0}
         main["GeCO warm, soft overlap × 10 (not chosen)"] = b.row(
@@ -536,6 +531,7 @@ def served_warm_start(d: dict[str, Any], probe: bool = False) -> dict[str, Any]:
     """The warm-start sub-config the design chose, with its OOD score and thresholds
     (``probe``: the probe-row design instead, uncalibrated unless it is the chosen one)."""
     kind = "probe" if probe else d["ood_score"]
+    k, tol = d["warm_budget"]  # the chosen warm-call budget becomes the served default
     return {
         **NEUTRAL,
         **d["warm_start"],
@@ -543,6 +539,8 @@ def served_warm_start(d: dict[str, Any], probe: bool = False) -> dict[str, Any]:
         "ood_score": kind,
         "ood": d["warm_ood"] if kind == d["ood_score"] else None,
         "probe": {"max_steps": d["probe_budget"], "tolerance": 0.0},
+        "max_steps": k,
+        "tolerance": tol,
     }
 
 
@@ -690,7 +688,6 @@ HEAD = (
 def _targets_page(t: dict[str, Any]) -> list[str]:
     main, delay = t["main"], t["delay"]
     cold, warm = main["GeCO cold"], main["GeCO warm"]
-    budget = next((v for k, v in main.items() if k.startswith("GeCO warm, robot asks")), None)
 
     def met(ok: bool) -> str:
         return "**met**" if ok else "**not met**"
@@ -703,9 +700,7 @@ def _targets_page(t: dict[str, Any]) -> list[str]:
             f"success {s['success']:.3f} vs cold {cold['success']:.3f}"
         )
 
-    lines = ["## Targets", "", nfe_line("served defaults", warm)]
-    if budget is not None:
-        lines.append(nfe_line("robot asks the design's warm-call budget", budget))
+    lines = ["## Targets", "", nfe_line("served defaults, the chosen warm-call budget", warm)]
     drop = 1.0 - warm["jump"] / cold["jump"]
     lines.append(
         f"- boundary jump down ≥ 30 %: {met(drop >= 0.3)} — {warm['jump']:.3f} vs cold "
@@ -910,6 +905,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smoke test (~1 min)")
     parser.add_argument("--out", default=None, help="default runs/metaworld-warm[-quick]")
     parser.add_argument("--rf", default=None, help="RF checkpoint (default: see the docstring)")
+    parser.add_argument(
+        "--geco", default=None, help="GeCO checkpoint (default: the bundled one; --apply writes it)"
+    )
     parser.add_argument("--train-rf", action="store_true", help="train the RF model if missing")
     parser.add_argument("--md", default=None, help="also write the results page here")
     parser.add_argument("--apply", action="store_true", help="write the chosen defaults")
@@ -934,7 +932,7 @@ def main() -> None:
         rf = ensure_rf(
             Path(args.rf or "runs/warm-rf/checkpoints/rf"), False, args.train_rf, command
         )
-        geco = BUNDLED
+        geco = Path(args.geco).resolve() if args.geco else BUNDLED
     same = load_config(rf).normalization == load_config(geco).normalization
     pool = EvalPool(sizes.workers) if sizes.workers > 1 else None
     try:

@@ -14,6 +14,7 @@ from geco.checkpoint import load_config, load_state_dict
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.finetune import finetune
+from geco.objectives import warm_pair
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco.recipe import config_for_dataset
 from geco.toy import STATE_KEY, label_state, make_toy_dataset
@@ -136,6 +137,50 @@ def test_rectified_flow_and_geco_share_the_backbone_and_plug_and_play(dataset, t
         )
     (out,) = geco.infer([InferenceRequest(obs, seed=1, max_steps=5)])
     assert 1 <= out.nfe <= 5 and out.actions.shape == (4, 2)
+
+
+def test_warm_rows_keep_the_cold_stream_and_train_the_warm_iterate(dataset, tmp_path):
+    """A batch with warm rows draws them after the cold pair; warm-start fine-tuning of a GeCO
+    checkpoint keeps its sampler and prompts and learns to land a warm iterate in one step."""
+    cold_cfg = _config(dataset, dropout=0.0)
+    base = tmp_path / "base"
+    Trainer(cold_cfg, _train_config(steps=100, batch_size=64), dataset, base).run()
+    model = GeCOPolicy.from_checkpoint(base).model
+    batch, actions = Trainer(cold_cfg, _train_config(), dataset, tmp_path / "x").batch(0)
+    warm_model = type(model)(load_config(base).model_copy(deep=True))
+    warm_model.load_state_dict(model.state_dict())
+    warm_model.eval()  # as the loaded one: no prompt dropout
+    warm_model.cfg = warm_model.cfg.model_copy(
+        update={"objective": ObjectiveConfig(warm_fraction=1e-9)}
+    )
+    generator = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    with torch.no_grad():  # no row drawn warm: the same loss from the same stream
+        assert float(model(batch, actions, generator())) == pytest.approx(
+            float(warm_model(batch, actions, generator()))
+        )
+
+    def landing_error(checkpoint: Path) -> float:
+        """How far one η = (1 − α)/λ step from warm iterates leaves the chunks."""
+        policy = GeCOPolicy.from_checkpoint(checkpoint)
+        noise = torch.randn(actions.shape, generator=torch.Generator().manual_seed(1))
+        sigma, held = torch.full((actions.shape[0],), 0.2), torch.full((actions.shape[0],), 2)
+        x, _ = warm_pair(actions, noise, sigma, held, 4.0, 0.8)
+        with torch.no_grad():
+            cond = policy.model.encode(batch)
+            landed = x - 0.05 * policy.model.geco_field(x, cond)
+        return float((landed - actions).pow(2).mean())
+
+    tuned = tmp_path / "tuned"
+    finetune(base, dataset, tuned, _train_config(steps=100, batch_size=64), warm_fraction=0.5)
+    cfg = load_config(tuned)
+    assert cfg.objective.warm_fraction == 0.5
+    assert cfg.sampler == load_config(base).sampler
+    assert cfg.observation == load_config(base).observation
+    assert cfg.provenance["finetuned_from"] == str(base) and cfg.provenance["base_steps"] == 100
+    control = tmp_path / "control"  # the same budget on x_γ alone
+    finetune(base, dataset, control, _train_config(steps=100, batch_size=64), warm_fraction=0.0)
+    assert load_config(control).objective.warm_fraction == 0.0
+    assert landing_error(tuned) < 0.8 * landing_error(control)  # measured: 0.71
 
 
 def test_unknown_prompt_maps_to_the_null_token(dataset, tmp_path):

@@ -13,10 +13,13 @@ import asyncio
 import logging
 import secrets
 import time
+from collections.abc import Hashable
+from dataclasses import replace
 from typing import Any
 
 from geco.errors import ObservationError
 from geco.policy import GeCOPolicy
+from geco_server.codec.images import decode_images
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
 from geco_server.runtime.dataplane import InferRequest, InferResult, Timings
@@ -154,12 +157,19 @@ class InferenceService:
         return self.repository.metadata[chosen]
 
     async def infer(
-        self, request: InferRequest, *, model: str | None = None, timeout_s: float | None = None
+        self,
+        request: InferRequest,
+        *,
+        model: str | None = None,
+        timeout_s: float | None = None,
+        connection: Hashable | None = None,
     ) -> InferResult:
-        """Validate ``request`` against the model, queue it, and answer it (or raise).
+        """Decode its encoded images, validate ``request`` against the model, queue it, and
+        answer it (or raise).
 
         ``timeout_s``: the transport's deadline (a header, the gRPC deadline); the request's own
-        ``timeout`` parameter wins when given. Counting is the transport's (``count``).
+        ``timeout`` parameter wins when given. ``connection``: whose decode budget the images
+        use (``codec/offload.py``; None: the request's own). Counting is the transport's.
         """
         started = time.perf_counter()
         self.in_flight += 1
@@ -167,6 +177,9 @@ class InferenceService:
             if self.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
             name, policy = self.model(model)
+            observation = await decode_images(self, name, request.observation, connection)
+            if observation is not request.observation:
+                request = replace(request, observation=observation)
             job = self._job(policy, request, timeout_s)
             result = await self.schedulers[name].submit(job)
         finally:
@@ -195,7 +208,6 @@ class InferenceService:
         )
 
     def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
-        cfg = policy.cfg
         params = request.parameters
         prev_actions = None
         try:
@@ -215,10 +227,13 @@ class InferenceService:
         if prev_actions is not None:
             warm = {"prev_actions": prev_actions, "inference_delay": params.inference_delay}
         loop = asyncio.get_running_loop()
+        max_steps, tolerance = policy.budget(
+            params.max_steps, params.tolerance, prev_actions is not None
+        )
         return Job(
             batch=batch,
-            max_steps=params.max_steps or policy.default_max_steps,
-            tolerance=cfg.sampler.tolerance if params.tolerance is None else params.tolerance,
+            max_steps=max_steps,
+            tolerance=tolerance,
             seed=secrets.randbelow(MAX_SEED) if params.seed is None else params.seed,
             deadline=None if timeout is None else time.monotonic() + timeout,
             loop=loop,
