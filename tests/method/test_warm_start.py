@@ -351,3 +351,31 @@ def test_the_contrast_score_reads_early_and_late_residuals(policy):
     (short,) = served.infer([InferenceRequest(_obs(1), seed=3, max_steps=1)])
     s = short.residual_norms
     assert short.ood_score == pytest.approx(expected(s[-1], s[-1]), rel=1e-6)
+
+
+def test_a_warm_calls_default_budget_is_the_warm_starts_own(policy):
+    """``sampler.warm_start.max_steps`` / ``tolerance`` fill in a warm call's budget; a cold
+    call keeps the sampler's, and a budget the request sets wins either way."""
+    cfg = replace(policy.cfg, sampler={"warm_start": {"max_steps": 2, "tolerance": 0.0}})
+    budgeted = GeCOPolicy(cfg, policy.model)
+    assert budgeted.budget(None, None, warm=True) == (2, 0.0)
+    assert budgeted.budget(None, None, warm=False) == (
+        cfg.sampler.max_steps,
+        cfg.sampler.tolerance,
+    )
+    assert budgeted.budget(5, 1.0, warm=True) == (5, 1.0)
+    assert policy.budget(None, None, warm=True) == (
+        policy.cfg.sampler.max_steps,
+        policy.cfg.sampler.tolerance,
+    )
+    prev = _prev(policy, policy.cfg.action.horizon - policy.cfg.action.steps_per_call)
+    warm, asked, cold = budgeted.infer(
+        [
+            InferenceRequest(_obs(0), seed=3, prev_actions=prev),
+            InferenceRequest(_obs(0), seed=3, prev_actions=prev, max_steps=4),
+            InferenceRequest(_obs(0), seed=3, tolerance=0.0),
+        ]
+    )
+    assert warm.warm_started and warm.nfe == 2  # τ 0: the whole budget
+    assert asked.nfe == 4
+    assert not cold.warm_started and cold.nfe == cfg.sampler.max_steps

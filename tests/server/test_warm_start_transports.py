@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 import websockets.sync.client
 from grpc_support import MODEL, infer_request, oip_param, oip_request, prompt, state, tensor
-from server_harness import ServerFactory, ServerProcess
+from server_harness import ServerFactory, ServerProcess, make_repository
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -206,3 +207,24 @@ def test_grpc_error_key_trailer_names_prev_actions(server: ServerProcess) -> Non
         server.policy_stub().Infer(request, timeout=30)
     assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert dict(refused.value.trailing_metadata())["geco-error-key"] == "prev_actions"
+
+
+def test_a_warm_call_takes_the_checkpoints_warm_budget(
+    server_factory: ServerFactory, tiny_checkpoint: Path, tmp_path: Path
+) -> None:
+    """``sampler.warm_start.max_steps`` is what the server runs for a warm call that sets no
+    ``max_steps``; cold calls keep ``sampler.max_steps``, and the request's own wins."""
+    repo = make_repository(tmp_path, tiny_checkpoint, MODEL)
+    config_file = repo / MODEL / "config.json"
+    cfg = json.loads(config_file.read_text())
+    cfg["sampler"]["warm_start"] |= {"max_steps": 1, "tolerance": 0.0}
+    cfg["sampler"]["tolerance"] = 0.0
+    config_file.write_text(json.dumps(cfg))
+    server = server_factory(repository=repo)
+    prev = np.zeros((HORIZON - STEPS_PER_CALL, DIM), np.float32)
+    warm = _http_msgpack(server, {"prev_actions": prev, "seed": 1})
+    asked = _http_msgpack(server, {"prev_actions": prev, "seed": 1, "max_steps": 3})
+    cold = _http_msgpack(server, {"seed": 1})
+    assert bool(warm["warm_started"]) and warm["nfe"] == 1
+    assert asked["nfe"] == 3
+    assert not cold["warm_started"] and cold["nfe"] == cfg["sampler"]["max_steps"]
