@@ -165,6 +165,7 @@ class Bench:
     resume: bool
     geco: str
     rf: str
+    base: str | None = None  # the GeCO field before warm-start fine-tuning, if compared
     summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def episodes(
@@ -483,12 +484,19 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             f"table/geco warm ood={d['ood_score']}", b.geco, Chunking(mode="warm"), served, **kw
         ),
     }
-    if d["ood_score"] != "probe":  # the probe design, measured end to end for comparison
+    if d["ood_score"] not in ("probe", "contrast"):  # the probe design, end to end
         probe = _json(served_warm_start(d, probe=True))
         main[f"GeCO warm, OOD from a {d['probe_budget']}-step probe row"] = b.row(
             "table/geco warm probe", b.geco, Chunking(mode="warm"), probe, **kw
         )
     # The chosen warm-call budget is part of the served defaults (served_warm_start).
+    if b.base is not None:  # the same settings on the field before warm-start fine-tuning
+        main["GeCO cold, field not trained on warm iterates"] = b.row(
+            "table/base cold", b.base, Chunking(), **kw
+        )
+        main["GeCO warm, field not trained on warm iterates"] = b.row(
+            f"table/base warm ood={d['ood_score']}", b.base, Chunking(mode="warm"), served, **kw
+        )
     if d["chosen_overlap"] != "soft, RTC weights × 10":
         soft = {**served_warm_start(d), "overlap": "soft", "soft_weight": 10.0}
         main["GeCO warm, soft overlap × 10 (not chosen)"] = b.row(
@@ -640,7 +648,7 @@ def page(d: dict[str, Any], t: dict[str, Any], c: dict[str, Any], meta: dict[str
         "From scratch: `python benchmarks/metaworld/warm.py --md benchmarks/metaworld/WARM.md "
         "--apply` (add `--train-rf` without an RF checkpoint; `--resume` reuses the "
         "evaluations in `--out`).",
-        f"GeCO: `{meta['geco']}` (the bundled checkpoint's weights); RF: `{meta['rf']}` "
+        f"GeCO: `{meta['geco']}`{meta.get('geco_note', '')}; RF: `{meta['rf']}` "
         "(retrained on the same demonstrations, backbone and budget; normalisation statistics "
         f"{'identical to' if meta['same_stats'] else 'DIFFERENT from'} the bundled model's).",
         "",
@@ -798,11 +806,35 @@ def _design_page(d: dict[str, Any]) -> list[str]:
     out += [
         "",
         f"Chosen: **{d['chosen_ood']}** (the cheapest servable score within 0.02 of the cold "
-        f"call's AUROC; the smallest probe that qualifies has {d['probe_budget']} steps). An "
-        "AUROC below 0.5 means the score is *lower* on the held-out tasks.",
+        f"call's AUROC; the smallest probe that qualifies has {d['design_probe_budget']} "
+        "steps). An AUROC below 0.5 means the score is *lower* on the held-out tasks.",
         "",
     ]
+    if d.get("contrast_served"):
+        out += [
+            "Served instead, and in every table below: the contrast score of issue 15 "
+            f"(`ood_score: contrast`, a {d['probe_budget']}-step probe row), which "
+            "`benchmarks/metaworld/ood.py --apply` calibrated into the checkpoint "
+            "(`benchmarks/metaworld/OOD.md`); this table does not measure it.",
+            "",
+        ]
     return out
+
+
+def served_ood(d: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
+    """``d`` with the checkpoint's OOD design for warm calls where ``ood.py`` calibrated the
+    contrast score into it (issue 15 supersedes this page's OOD choice)."""
+    ws = load_config(checkpoint).sampler.warm_start
+    d = {**d, "design_probe_budget": d["probe_budget"]}
+    if ws.ood_score != "contrast" or ws.ood is None or ws.probe.max_steps is None:
+        return d
+    return {
+        **d,
+        "contrast_served": True,
+        "ood_score": "contrast",
+        "warm_ood": ws.ood.model_dump(mode="json"),
+        "probe_budget": ws.probe.max_steps,
+    }
 
 
 def _table_page(t: dict[str, Any]) -> list[str]:
@@ -911,6 +943,12 @@ def main() -> None:
     parser.add_argument("--train-rf", action="store_true", help="train the RF model if missing")
     parser.add_argument("--md", default=None, help="also write the results page here")
     parser.add_argument("--apply", action="store_true", help="write the chosen defaults")
+    parser.add_argument(
+        "--base",
+        default=None,
+        help="also run the served settings on this GeCO checkpoint (e.g. the field before "
+        "warm-start fine-tuning)",
+    )
     parser.add_argument("--resume", action="store_true", help="reuse evaluations in --out")
     parser.add_argument("--episodes", type=int, default=None, help="per MT10 task (tables)")
     parser.add_argument("--workers", type=int, default=None)
@@ -936,8 +974,8 @@ def main() -> None:
     same = load_config(rf).normalization == load_config(geco).normalization
     pool = EvalPool(sizes.workers) if sizes.workers > 1 else None
     try:
-        b = Bench(sizes, out, pool, args.resume, str(geco), str(rf))
-        d = design(b)
+        b = Bench(sizes, out, pool, args.resume, str(geco), str(rf), args.base)
+        d = served_ood(design(b), geco)
         t = tables(b, d)
     finally:
         if pool is not None:
@@ -950,6 +988,7 @@ def main() -> None:
         f"evaluation processes, torch {torch.__version__}",
         "geco": str(geco.relative_to(ROOT)) if geco.is_relative_to(ROOT) else str(geco),
         "rf": str(rf),
+        "geco_note": " (the bundled checkpoint's weights)" if geco == BUNDLED else "",
         "same_stats": same,
         "k_max": load_config(geco).sampler.max_steps,
         "tau": load_config(geco).sampler.tolerance,
