@@ -62,7 +62,10 @@ def rf_model(seed: int = 0) -> tuple[GeCOConfig, GeCOModel]:
     """The bundled backbone with a time input: rectified flow's network, random weights."""
     base = load_config(BUNDLED)
     cfg = replace(
-        base, name="rf-timing", network={"time_conditioning": True}, objective={"kind": "rf"}
+        base,
+        name="rf-timing",
+        network={"time_conditioning": True},
+        objective={"kind": "rf", "warm_fraction": 0.0},
     )
     torch.manual_seed(seed)
     return cfg, GeCOModel(cfg).eval()

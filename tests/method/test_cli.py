@@ -371,14 +371,20 @@ def test_network_config_may_not_set_time_conditioning(
     assert "time_conditioning" in _error(capsys, "train")
 
 
-def test_finetune_from_a_geco_checkpoint(
+def test_finetune_from_a_geco_checkpoint_trains_warm_iterates(
     tmp_path: Path, cli_checkpoint: Path, cli_data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     args = ["finetune", "--from", str(cli_checkpoint), "--data", str(cli_data)]
-    assert main([*args, "--output", str(tmp_path / "out"), "--steps", "1", "--no-progress"]) == 2
-    err = _error(capsys, "finetune")
-    assert "needs a rectified-flow checkpoint" in err and "'geco'" in err
-    assert not (tmp_path / "out").exists()
+    run = [*args, "--steps", "1", "--no-progress", "--warm-noise", "0.02,0.3"]
+    assert main([*run, "--output", str(tmp_path / "out")]) == 0
+    cfg = load_config(tmp_path / "out")
+    assert cfg.objective.kind == "geco" and cfg.objective.warm_fraction == 0.5  # the default
+    assert cfg.objective.warm_noise == (0.02, 0.3)
+    assert cfg.sampler == load_config(cli_checkpoint).sampler
+    assert cfg.provenance["finetuned_from"] == str(cli_checkpoint)
+    assert main([*args, "--output", str(tmp_path / "bad"), "--warm-noise", "0.1"]) == 2
+    assert "--warm-noise must be two numbers" in _error(capsys, "finetune")
+    assert not (tmp_path / "bad").exists()
 
 
 def test_resume_without_training_state(
