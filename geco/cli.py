@@ -11,7 +11,7 @@ import json
 import sys
 from collections.abc import Sequence
 from importlib.metadata import entry_points
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -49,6 +49,15 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.add_argument("--scale", type=float, default=4.0, help="λ of c(γ) (default 4)")
     parser.add_argument("--alpha", type=float, default=0.8, help="truncation onset α (default 0.8)")
+    parser.add_argument(
+        "--warm-fraction", type=float, default=None,
+        help="share of each batch trained on warm-start iterates (train: default 0; finetune "
+        "of a GeCO checkpoint: default 0.5)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--warm-noise", default=None, metavar="LO,HI",
+        help="σ range of the warm iterates' perturbation (default 0.01,0.5)",
+    )  # fmt: skip
 
 
 def _train_config(args: argparse.Namespace) -> TrainConfig:
@@ -135,12 +144,30 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--embed-dim", type=int, default=128, help="condition token width E")
     train.add_argument("--prompt-dropout", type=float, default=0.1)
     train.add_argument("--name", default="geco-policy", help="model name in config.json")
+    train.add_argument(
+        "--chunk-starts", choices=["auto", "all", "rendered"], default="auto",
+        help="steps a training chunk may start at: rendered frames only (a dataset collected "
+        "with --render-every K), every step, or auto (rendered when the dataset says K > 1)",
+    )  # fmt: skip
+    train.add_argument(
+        "--image-channels", type=_channels, default=None, metavar="C1,C2,…",
+        help="the image encoder's stride-2 conv widths (default 32,64,128); as many layers "
+        "as take the frame to 1 × 1 (six for 64 × 64) keep positions through its average pool",
+    )  # fmt: skip
+    train.add_argument(
+        "--image-shift", type=int, default=0,
+        help="random-shift augmentation of the images by up to N pixels (geco.sim.frames)",
+    )  # fmt: skip
     _lerobot_arguments(train)
 
     finetune = sub.add_parser(
-        "finetune", help="plug-and-play: turn a rectified-flow checkpoint into a GeCO field"
+        "finetune",
+        help="plug-and-play: turn a rectified-flow checkpoint into a GeCO field; or train a "
+        "GeCO checkpoint on warm-start iterates too (--warm-fraction)",
     )
-    finetune.add_argument("--from", dest="source", required=True, help="rectified-flow checkpoint")
+    finetune.add_argument(
+        "--from", dest="source", required=True, help="rectified-flow or GeCO checkpoint"
+    )
     _train_arguments(finetune)
 
     calibrate = sub.add_parser(
@@ -186,6 +213,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma list of Meta-World cameras to render each step (corner, topview, …)",
     )  # fmt: skip
     collect.add_argument("--image-size", type=int, default=64, help="rendered pixels, square")
+    collect.add_argument(
+        "--render-every", type=int, default=1,
+        help="render the frame before every K-th action only (held in between; training "
+        "then starts chunks at rendered steps only, see geco.sim.frames)",
+    )  # fmt: skip
+    collect.add_argument(
+        "--proprio", action="store_true",
+        help="the state is proprioception only: hand xyz + gripper (no object or goal)",
+    )  # fmt: skip
 
     evaluate = sub.add_parser(
         "eval", help="closed-loop Meta-World evaluation of a checkpoint or a policy server"
@@ -198,6 +234,10 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--tasks", default="mt10", help="mt10, held-out or a comma list")
     evaluate.add_argument("--episodes", type=int, default=10, help="episodes per task")
     evaluate.add_argument("--max-steps", type=int, default=None, help="K_max (rf: Euler steps)")
+    evaluate.add_argument(
+        "--jpeg-quality", type=int, default=None,
+        help="camera policies: JPEG-encode and decode each frame at this quality first",
+    )  # fmt: skip
 
     sub.add_parser(
         "score",
@@ -259,7 +299,10 @@ def _run_train(args: argparse.Namespace) -> None:
     from geco.training import Trainer
 
     dataset = EpisodeDataset(args.data, _lerobot_mapping(args))
-    objective = ObjectiveConfig(kind=args.objective, scale=args.scale, alpha=args.alpha)
+    warm: dict[str, Any] = {"warm_fraction": args.warm_fraction or 0.0}
+    if args.warm_noise is not None:
+        warm["warm_noise"] = _warm_noise(args.warm_noise)
+    objective = ObjectiveConfig(kind=args.objective, scale=args.scale, alpha=args.alpha, **warm)
     try:
         overrides = json.loads(args.network_config)
     except json.JSONDecodeError as exc:
@@ -273,13 +316,37 @@ def _run_train(args: argparse.Namespace) -> None:
         dataset,
         network=network,
         objective=objective,
-        encoder=EncoderConfig(embed_dim=args.embed_dim, prompt_dropout=args.prompt_dropout),
+        encoder=EncoderConfig(
+            embed_dim=args.embed_dim,
+            prompt_dropout=args.prompt_dropout,
+            **({"image_channels": args.image_channels} if args.image_channels else {}),
+        ),
         horizon=args.horizon,
         steps_per_call=args.steps_per_call,
         name=args.name,
     )
-    out = Trainer(cfg, _train_config(args), dataset, args.output).run(resume=args.resume)
+    rows = _training_rows(dataset, args)
+    out = Trainer(cfg, _train_config(args), rows, args.output).run(resume=args.resume)
     print(f"checkpoint written to {out}")
+
+
+def _channels(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(c) for c in text.split(",") if c.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated widths, got {text!r}") from exc
+
+
+def _training_rows(dataset: EpisodeDataset, args: argparse.Namespace) -> EpisodeDataset:
+    """The rows training samples: every step, or the rendered ones (``--chunk-starts``)."""
+    from geco.sim.frames import RenderedSteps, rendered_every
+
+    every = rendered_every(dataset)
+    if args.chunk_starts == "all" or (args.chunk_starts == "auto" and every == 1):
+        if args.image_shift:
+            return RenderedSteps(dataset, every=1, shift=args.image_shift)
+        return dataset
+    return RenderedSteps(dataset, shift=args.image_shift)
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
@@ -287,9 +354,25 @@ def _run_finetune(args: argparse.Namespace) -> None:
 
     dataset = EpisodeDataset(args.data)
     out = finetune(
-        args.source, dataset, args.output, _train_config(args), args.scale, args.alpha, args.resume
+        args.source,
+        dataset,
+        args.output,
+        _train_config(args),
+        args.scale,
+        args.alpha,
+        args.resume,
+        warm_fraction=args.warm_fraction,
+        warm_noise=None if args.warm_noise is None else _warm_noise(args.warm_noise),
     )
     print(f"GeCO checkpoint written to {out}")
+
+
+def _warm_noise(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--warm-noise must be two numbers LO,HI, got {text!r}") from None
+    return low, high
 
 
 def _run_calibrate(args: argparse.Namespace) -> None:
@@ -350,6 +433,8 @@ def _run_collect(args: argparse.Namespace) -> None:
         fmt=args.format,
         cameras=[c.strip() for c in args.cameras.split(",") if c.strip()],
         image_size=args.image_size,
+        render_every=args.render_every,
+        proprio=args.proprio,
     )
     print(json.dumps(summary, indent=2))
 
@@ -374,6 +459,7 @@ def _run_eval(args: argparse.Namespace) -> None:
         batch=args.batch,
         workers=args.workers,
         progress=not args.no_progress,
+        jpeg_quality=args.jpeg_quality,
     )
     summary, results = evaluate(PlannerSpec(args.server or args.checkpoint), settings)
     print(markdown_table(summary), end="")

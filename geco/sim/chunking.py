@@ -40,7 +40,8 @@ from geco.sim.rollout import (
     EvalSettings,
     _env,
 )
-from geco.sim.shifts import observe, reset
+from geco.sim.shifts import reset
+from geco.sim.views import Views
 
 
 @dataclass
@@ -65,6 +66,7 @@ def rollout_chunked(
     d = chunking.delay
     if d > s or s + d > planner.info.horizon:
         raise ValueError(f"delay {d} needs d ≤ steps_per_call {s} and s + d ≤ the horizon")
+    views = Views.of(planner.info.features, settings.jpeg_quality, settings.jpeg_subsampling)
     pending = deque(enumerate(specs))
     active: list[_Episode] = []
     done: dict[int, EpisodeResult] = {}
@@ -101,7 +103,7 @@ def rollout_chunked(
                 )
             )
         outputs = planner.plan(
-            [observe(e.state, e.result.task, e.result.shift) for e in active], params
+            [views.observe(e.env, e.state, e.result.task, e.result.shift) for e in active], params
         )
         share = (time.perf_counter() - started) / len(active)
         still: list[_Episode] = []

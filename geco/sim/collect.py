@@ -22,7 +22,7 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,10 +31,12 @@ from tqdm import tqdm
 
 from geco.config import ObservationFeature
 from geco.data import DatasetWriter
+from geco.sim.camera import image_key, render
 from geco.sim.envs import (
     ACTION_DIM,
     EVAL_SEED_BASE,
     PROMPTS,
+    PROPRIO_DIM,
     STATE_DIM,
     STATE_KEY,
     TaskEnv,
@@ -55,13 +57,20 @@ class Demo:
     seed: int
     states: np.ndarray  # [L, 39] float32, the state before each action
     actions: np.ndarray  # [L, 4] float32, clipped to the action space
-    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera → [L, S, S, 3] uint8
+    #: camera → [ceil(L / render_every), S, S, 3] uint8: the frame before every K-th action
+    images: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _attempt_block(
-    task: str, seeds: Sequence[int], max_steps: int, cameras: Sequence[str] = (), size: int = 64
+    task: str,
+    seeds: Sequence[int],
+    max_steps: int,
+    cameras: Sequence[str] = (),
+    size: int = 64,
+    render_every: int = 1,
 ) -> tuple[list[Demo], int]:
-    """Run the expert on each seed; the successful demos and the steps simulated."""
+    """Run the expert on each seed; the successful demos and the steps simulated. A success
+    is replayed to render its frames, so failed attempts cost no rendering."""
     from geco.sim.envs import quiet_experts
 
     quiet_experts()
@@ -72,21 +81,43 @@ def _attempt_block(
     for seed in seeds:
         state = env.reset(seed)
         states, actions, success = [], [], False
-        frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
         for _ in range(min(max_steps, env.max_path_length)):
             action = np.clip(policy.get_action(state), -1.0, 1.0).astype(np.float32)
             states.append(state.astype(np.float32))
-            for camera in cameras:
-                frames[camera].append(env.render(size, size, camera))
             actions.append(action)
             state, success = env.step(action)
             if success:
                 break
         steps += len(actions)
         if success:
-            images = {c: np.stack(f) for c, f in frames.items()}
-            demos.append(Demo(task, int(seed), np.stack(states), np.stack(actions), images))
+            demo = Demo(task, int(seed), np.stack(states), np.stack(actions))
+            rendered = _render_frames(env, demo, cameras, size, render_every) if cameras else demo
+            if rendered is not None:
+                demos.append(rendered)
     return demos, steps
+
+
+def _render_frames(
+    env: TaskEnv, demo: Demo, cameras: Sequence[str], size: int, every: int
+) -> Demo | None:
+    """``demo`` replayed (its seed and actions) with each camera's frame before every
+    ``every``-th action (``[ceil(L / every), S, S, 3]``), or None if the replay fails.
+
+    The replay's states are kept: a fresh env's first reset reads some objects a step stale
+    (door-open's handle), a later reset of the same seed does not; the scene is the same."""
+    state = env.reset(demo.seed)
+    states, success = [], False
+    frames: dict[str, list[np.ndarray]] = {c: [] for c in cameras}
+    for step, action in enumerate(demo.actions):
+        states.append(state.astype(np.float32))
+        if step % every == 0:
+            for camera in cameras:
+                frames[camera].append(render(env, camera, size))
+        state, success = env.step(action)
+    if not success:
+        return None
+    images = {c: np.stack(f) for c, f in frames.items()}
+    return replace(demo, states=np.stack(states), images=images)
 
 
 #: MUJOCO_GL as it was when this process first imported mujoco (None: not imported yet).
@@ -101,12 +132,12 @@ def _offscreen() -> None:
         _GL_AT_IMPORT = os.environ["MUJOCO_GL"]
 
 
-Job = tuple[str, tuple[int, ...], int, tuple[str, ...], int]
+Job = tuple[str, tuple[int, ...], int, tuple[str, ...], int, int]
 
 
 def _job(args: Job) -> tuple[str, list[Demo], int, int]:
-    task, seeds, max_steps, cameras, size = args
-    demos, steps = _attempt_block(task, seeds, max_steps, cameras, size)
+    task, seeds, max_steps, cameras, size, every = args
+    demos, steps = _attempt_block(task, seeds, max_steps, cameras, size, every)
     return task, demos, len(seeds), steps
 
 
@@ -137,9 +168,14 @@ def collect(
     fmt: str = "geco",
     cameras: Sequence[str] = (),
     image_size: int = 64,
+    render_every: int = 1,
+    proprio: bool = False,
 ) -> dict[str, object]:
     """Collect ``episodes`` successful demos per task into the dataset folder ``output``
-    (``fmt``: ``geco`` or ``lerobot``; ``cameras``: Meta-World cameras to render)."""
+    (``fmt``: ``geco`` or ``lerobot``; ``cameras``: Meta-World cameras to render, before every
+    ``render_every``-th action; ``proprio``: the state is hand xyz + gripper only)."""
+    if render_every < 1:
+        raise ValueError(f"render_every must be ≥ 1, got {render_every}")
     if fmt not in FORMATS:
         raise ValueError(f"unknown format {fmt!r}; use one of {', '.join(FORMATS)}")
     if cameras and image_size < 16:
@@ -170,7 +206,9 @@ def collect(
             count = min(need, budget)
             for start in range(0, count, BLOCK):
                 block = range(first + start, first + min(start + BLOCK, count))
-                jobs.append((task, tuple(block), max_steps, tuple(cameras), image_size))
+                jobs.append(
+                    (task, tuple(block), max_steps, tuple(cameras), image_size, render_every)
+                )
             tried[task] += max(count, 0)
         if not jobs:
             break
@@ -179,7 +217,7 @@ def collect(
             steps[task] += simulated
             bar.update(min(len(demos), episodes - (len(kept[task]) - len(demos))))
     bar.close()
-    add, save = _writer(fmt, cameras, image_size)
+    add, save = _writer(fmt, cameras, image_size, render_every, proprio)
     per_task: dict[str, dict[str, float | int]] = {}
     seeds: dict[str, list[int]] = {}
     for task in tasks:
@@ -206,6 +244,9 @@ def collect(
         "per_task": per_task,
         "format": fmt,
         "cameras": list(cameras),
+        "image_size": image_size if cameras else None,
+        "render_every": render_every if cameras else None,
+        "state": "proprio" if proprio else "full",
     }
     folder = save(output, info)
     return {
@@ -219,24 +260,34 @@ def collect(
     }
 
 
+def _held(demo: Demo, every: int) -> dict[str, np.ndarray]:
+    """Each camera's frames at every step: a rendered frame held until the next one."""
+    length = len(demo.actions)
+    return {c: np.repeat(f, every, axis=0)[:length] for c, f in demo.images.items()}
+
+
 def _writer(
-    fmt: str, cameras: Sequence[str], size: int
+    fmt: str, cameras: Sequence[str], size: int, every: int = 1, proprio: bool = False
 ) -> tuple[Callable[[Demo], None], Callable[[str | os.PathLike[str], dict[str, Any]], Path]]:
-    """(add a demo, save with provenance ``info``) for the dataset format ``fmt``."""
+    """(add a demo, save with provenance ``info``) for the dataset format ``fmt``. Frames
+    rendered every ``every`` steps are held in between (the format has a frame per step);
+    ``proprio`` keeps the state's first :data:`PROPRIO_DIM` entries."""
+    state_dim = PROPRIO_DIM if proprio else STATE_DIM
     if fmt == "lerobot":
         from geco.lerobot.writer import LeRobotWriter
 
         keys = {c: f"observation.images.{c}" for c in cameras}
         robot = LeRobotWriter(
             CONTROL_FPS,
-            {"observation.state": STATE_DIM, "action": ACTION_DIM},
+            {"observation.state": state_dim, "action": ACTION_DIM},
             {keys[c]: (size, size) for c in cameras},
             robot_type="sawyer",
         )
 
         def add_lerobot(demo: Demo) -> None:
-            vectors = {"observation.state": demo.states, "action": demo.actions}
-            images = {keys[c]: demo.images[c] for c in cameras}
+            states = demo.states[:, :state_dim]
+            vectors = {"observation.state": states, "action": demo.actions}
+            images = {keys[c]: f for c, f in _held(demo, every).items()}
             robot.add_episode(vectors, PROMPTS[demo.task], images)
 
         def save_lerobot(output: str | os.PathLike[str], info: dict[str, Any]) -> Path:
@@ -246,18 +297,17 @@ def _writer(
 
         return add_lerobot, save_lerobot
     image_features = [
-        ObservationFeature(key=f"observation/images/{c}", kind="image", dtype="uint8",
-                           shape=(size, size, 3))
+        ObservationFeature(key=image_key(c), kind="image", dtype="uint8", shape=(size, size, 3))
         for c in cameras
-    ]  # fmt: skip
-    writer = DatasetWriter([*features(), *image_features], action_dim=ACTION_DIM)
+    ]
+    writer = DatasetWriter([*features(state_dim), *image_features], action_dim=ACTION_DIM)
 
     def add_geco(demo: Demo) -> None:
         observations: dict[str, np.ndarray | str] = {
-            STATE_KEY: demo.states,
+            STATE_KEY: demo.states[:, :state_dim],
             "prompt": PROMPTS[demo.task],
         }
-        observations |= {f"observation/images/{c}": demo.images[c] for c in cameras}
+        observations |= {image_key(c): f for c, f in _held(demo, every).items()}
         writer.add_episode(observations, demo.actions)
 
     return add_geco, lambda output, info: writer.save(output, info=info)

@@ -35,6 +35,7 @@ __all__ = [
     "MT10",
     "PROMPTS",
     "PROMPT_KEY",
+    "PROPRIO_DIM",
     "STATE_DIM",
     "STATE_KEY",
     "TASK_SETS",
@@ -54,10 +55,16 @@ class SimulatorUnavailable(GeCOError, _envs.SimulatorUnavailable):
     """The optional ``metaworld`` extra is not installed."""
 
 
-def features() -> list[ObservationFeature]:
-    """The observation features of a Meta-World dataset and checkpoint."""
+#: Hand xyz + gripper opening: the proprioceptive prefix of the 39-D state (objects 4–17,
+#: the previous frame 18–35, goal 36–38 follow).
+PROPRIO_DIM = 4
+
+
+def features(state_dim: int = STATE_DIM) -> list[ObservationFeature]:
+    """The observation features of a Meta-World dataset and checkpoint (``state_dim`` 4:
+    proprioception only)."""
     return [
-        ObservationFeature(key=STATE_KEY, kind="state", dtype="float32", shape=(STATE_DIM,)),
+        ObservationFeature(key=STATE_KEY, kind="state", dtype="float32", shape=(state_dim,)),
         ObservationFeature(key=PROMPT_KEY, kind="prompt", dtype="string", shape=()),
     ]
 

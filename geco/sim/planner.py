@@ -54,6 +54,9 @@ class PlannerInfo:
     steps_per_call: int
     max_steps: int  # the default K_max (GeCO) or Euler step count (rf)
     tolerance: float
+    #: The observation features, as the metadata lists them (key, kind, dtype, shape):
+    #: what ``geco.sim.views`` renders and slices for this policy.
+    features: tuple[dict[str, Any], ...] = ()
 
 
 class Planner(Protocol):
@@ -86,6 +89,7 @@ class LocalPlanner:
             steps_per_call=cfg.action.steps_per_call,
             max_steps=self.policy.default_max_steps,
             tolerance=cfg.sampler.tolerance,
+            features=tuple(f.model_dump() for f in cfg.observation.features),
         )
 
     def plan(
@@ -139,6 +143,7 @@ class RemotePlanner:
             steps_per_call=int(action["steps_per_call"]),
             max_steps=int(sampler["max_steps"]),
             tolerance=float(sampler["tolerance"]),
+            features=tuple(dict(f) for f in meta.get("observation_spec", ())),
         )
 
     def plan(

@@ -21,7 +21,8 @@ import numpy as np
 
 from geco.sim.envs import EVAL_SEED_BASE, TaskEnv
 from geco.sim.planner import Planner, PlanParams
-from geco.sim.shifts import check_shift, observe, reset
+from geco.sim.shifts import check_shift, reset
+from geco.sim.views import Views
 
 CALL_SEED_STRIDE = 1024  # > the most planning calls an episode can make (500 / 1)
 _ENVS: dict[str, list[TaskEnv]] = {}  # idle envs of this process, reused across rollouts
@@ -68,6 +69,10 @@ class EvalSettings:
     trace: bool = False  # keep every call's residual norms (the OOD experiment needs them)
     progress: bool = True
     chunking: Chunking | None = None  # None: the plain loop below (naive switching, d = 0)
+    #: Camera policies: each rendered frame goes through JPEG at this quality before the
+    #: policy sees it (None: the raw frame). Frames are rendered at planning calls only.
+    jpeg_quality: int | None = None
+    jpeg_subsampling: str = "4:2:0"  # the JPEG's chroma subsampling (or 4:2:2, 4:4:4)
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.batch < 1 or self.workers < 1 or self.seed < 0:
@@ -78,6 +83,8 @@ class EvalSettings:
             raise ValueError(f"max_steps must be ≥ 1, got {self.max_steps}")
         if self.tolerance is not None and self.tolerance < 0:
             raise ValueError(f"tolerance must be ≥ 0, got {self.tolerance}")
+        if self.jpeg_quality is not None and not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must lie in [1, 100], got {self.jpeg_quality}")
 
 
 @dataclass(frozen=True)
@@ -140,6 +147,7 @@ def rollout(
 
         return rollout_chunked(planner, specs, settings, settings.chunking, tick)
     steps_per_call = planner.info.steps_per_call
+    views = Views.of(planner.info.features, settings.jpeg_quality, settings.jpeg_subsampling)
     pending = deque(enumerate(specs))
     active: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []
     done: dict[int, EpisodeResult] = {}
@@ -160,7 +168,8 @@ def rollout(
             )
             for _, r, _, _ in active
         ]
-        outputs = planner.plan([observe(s, r.task, r.shift) for _, r, _, s in active], params)
+        observations = [views.observe(e, s, r.task, r.shift) for _, r, e, s in active]
+        outputs = planner.plan(observations, params)
         share = (time.perf_counter() - started) / len(active)
         still: list[tuple[int, EpisodeResult, TaskEnv, np.ndarray]] = []
         for (index, result, env, state), out in zip(active, outputs, strict=True):

@@ -329,6 +329,7 @@ SHIFT_NAMES = {
     "layout": "layout shift",
     "sensor": "sensor shift",
     "instruction": "instruction mismatch",
+    "lighting": "lighting shift",
 }
 
 

@@ -11,7 +11,10 @@ what the MT10 policy was trained on.
   (a miscalibrated tracker: the current and the previous frame of the 39-D state), the scene
   itself unchanged;
 - ``instruction``: an MT10 scene under another MT10 task's instruction (``MISMATCH``: each task
-  gets the next one's).
+  gets the next one's);
+- ``lighting``: an MT10 task whose scene is lit differently (every light and the headlight
+  dimmed to ``LIGHT_SCALE``, a warm ambient tint ``LIGHT_TINT`` added): the state and the
+  physics are unchanged, so only a camera policy can see it.
 
 A shift is part of an episode's spec, so worker processes apply it the same way and an episode
 stays a pure function of (task, layout seed, shift).
@@ -19,21 +22,27 @@ stays a pure function of (task, layout seed, shift).
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import numpy as np
 
 from geco.sim.envs import MT10, PROMPT_KEY, PROMPTS, STATE_KEY, observation
 
-SHIFTS = ("none", "task", "layout", "sensor", "instruction")
+SHIFTS = ("none", "task", "layout", "sensor", "instruction", "lighting")
 #: The shift kinds that run MT10 scenes (``task`` runs the held-out tasks).
-MT10_SHIFTS = ("layout", "sensor", "instruction")
+MT10_SHIFTS = ("layout", "sensor", "instruction", "lighting")
 
 LAYOUT_MARGIN = (0.25, 0.75)  # how far past the range, in units of its width (uniform)
 LAYOUT_MIN_OFFSET = 0.03  # metres: a narrow range is still left by a visible distance
 MIN_SEPARATION = 0.16  # metres in the plane (the resets' loops ask ≥ 0.15 and ≥ 0.1)
 SENSOR_DIMS = (4, 5, 6, 22, 23, 24)  # object 1's position, current and previous frame
 SENSOR_OFFSET = np.array([0.05, -0.05, 0.0, 0.05, -0.05, 0.0], dtype=np.float32)
+
+LIGHT_SCALE = 0.5  # of every light's and the headlight's diffuse (and the headlight's ambient)
+LIGHT_TINT = np.array([0.15, 0.08, 0.0])  # added to the headlight's ambient: a warm cast
+#: env → its model's own (light diffuse, headlight diffuse, headlight ambient), once shifted.
+_LIGHTS: weakref.WeakKeyDictionary[Any, tuple[np.ndarray, ...]] = weakref.WeakKeyDictionary()
 
 _TASKS = list(MT10)
 MISMATCH: dict[str, str] = {t: _TASKS[(i + 1) % len(_TASKS)] for i, t in enumerate(_TASKS)}
@@ -69,9 +78,26 @@ def _outside(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.
     return np.where(varying, edge + side * offset, vec)
 
 
+def set_lighting(env: Any, shifted: bool) -> None:
+    """The ``lighting`` shift on ``env``'s model, or (``shifted`` False) its own lights back."""
+    if not shifted and env not in _LIGHTS:
+        return  # never shifted: nothing to restore
+    model = env.env.model
+    head = model.vis.headlight
+    saved = _LIGHTS.setdefault(
+        env, (model.light_diffuse.copy(), head.diffuse.copy(), head.ambient.copy())
+    )
+    scale = LIGHT_SCALE if shifted else 1.0
+    model.light_diffuse[:] = saved[0] * scale
+    head.diffuse[:] = saved[1] * scale
+    head.ambient[:] = saved[2] * scale + (LIGHT_TINT if shifted else 0.0)
+
+
 def reset(env: Any, seed: int, shift: str) -> np.ndarray:
     """``env.reset(seed)``, with the layout moved outside the demonstrated ranges for the
-    ``layout`` shift (drawn from the same seed, so the episode is reproducible)."""
+    ``layout`` shift (drawn from the same seed, so the episode is reproducible) and the
+    scene's lights changed for ``lighting`` (a reused env gets its own lights back)."""
+    set_lighting(env, shift == "lighting")
     if shift != "layout":
         return np.asarray(env.reset(seed))
     inner = env.env

@@ -29,10 +29,22 @@ def policy(model: str) -> GeCOPolicy:
 
 
 def _input(policy: GeCOPolicy, obs: dict[str, Any]) -> dict[str, Any]:
-    kinds = {f.key: f.kind for f in policy.cfg.observation.features}
-    return {
-        k: np.asarray(v, dtype=np.float32) if kinds[k] == "state" else v for k, v in obs.items()
-    }
+    features = {f.key: f for f in policy.cfg.observation.features}
+    out: dict[str, Any] = {}
+    for k, v in obs.items():
+        if features[k].kind == "state":
+            out[k] = np.asarray(v, dtype=np.float32)
+        elif features[k].kind == "image":  # described: mid-grey or seeded noise (make_golden)
+            shape = features[k].shape
+            if "fill" in v:
+                out[k] = np.full(shape, v["fill"], dtype=np.uint8)
+            else:
+                out[k] = np.random.default_rng(v["noise_seed"]).integers(
+                    0, 256, size=shape, dtype=np.uint8
+                )
+        else:
+            out[k] = v
+    return out
 
 
 def test_every_bundled_model_has_golden_cases() -> None:

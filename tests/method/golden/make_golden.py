@@ -1,7 +1,9 @@
 """Regenerate ``golden.json``: what the bundled checkpoints answer for fixed observations and
 seeds, in-process (``GeCOPolicy.from_checkpoint``, the CPU, float32).
 
-    .venv/bin/python tests/method/golden/make_golden.py
+    .venv/bin/python tests/method/golden/make_golden.py [MODEL ...]
+
+(with MODEL names: only those models' cases are recomputed, the others kept as they are).
 
 Run it only when a change to the method or a checkpoint is meant to change the answers, and
 say so in the commit: ``tests/method/test_golden.py`` compares against the file it writes.
@@ -33,6 +35,8 @@ CASES = [
     ("geco-metaworld-mt10", "seeded", 20240, 3, 7),
     ("toy-multimodal", "neutral", None, 0, 0),
     ("toy-multimodal", "seeded", 20240, 2, 7),
+    ("geco-metaworld-mt10-camera", "neutral", None, 0, 0),
+    ("geco-metaworld-mt10-camera", "seeded", 20240, 3, 7),
 ]
 MARGIN = 1e-3  # relative
 
@@ -50,25 +54,44 @@ def observation(cfg: Any, seed: int | None, prompt: int) -> dict[str, Any]:
             obs[feature.key] = [float(v) for v in state.astype(np.float32)]
         elif feature.kind == "prompt":
             obs[feature.key] = cfg.observation.prompts[prompt]
-        else:
-            raise ValueError(f"{cfg.name}: feature kind {feature.kind!r} has no golden input yet")
+        else:  # an image, by description: mid-grey (neutral) or seeded uint8 noise
+            obs[feature.key] = {"fill": 128} if seed is None else {"noise_seed": seed}
     return obs
+
+
+def image(cfg: Any, key: str, described: dict[str, int]) -> np.ndarray:
+    """The uint8 image a golden observation describes (``fill`` or ``noise_seed``)."""
+    shape = next(f.shape for f in cfg.observation.features if f.key == key)
+    if "fill" in described:
+        return np.full(shape, described["fill"], dtype=np.uint8)
+    rng = np.random.default_rng(described["noise_seed"])
+    return rng.integers(0, 256, size=shape, dtype=np.uint8)
 
 
 def as_input(cfg: Any, obs: dict[str, Any]) -> dict[str, Any]:
     """The JSON observation as the policy takes it (float32 arrays)."""
     kinds = {f.key: f.kind for f in cfg.observation.features}
-    return {
-        k: np.asarray(v, dtype=np.float32) if kinds[k] == "state" else v for k, v in obs.items()
-    }
+    out: dict[str, Any] = {}
+    for k, v in obs.items():
+        if kinds[k] == "state":
+            out[k] = np.asarray(v, dtype=np.float32)
+        else:
+            out[k] = image(cfg, k, v) if kinds[k] == "image" else v
+    return out
 
 
 def main() -> None:
     sys.path.insert(0, str(ROOT))
     from geco.policy import GeCOPolicy, InferenceRequest
 
+    only = set(sys.argv[1:])
+    kept = json.loads(GOLDEN.read_text())["cases"] if only and GOLDEN.is_file() else []
+    old = {(c["model"], c["case"]): c for c in kept}
     cases = []
     for model, name, obs_seed, prompt, seed in CASES:
+        if only and model not in only:
+            cases.append(old[(model, name)])
+            continue
         policy = GeCOPolicy.from_checkpoint(ROOT / "models" / model)
         cfg = policy.cfg
         obs = observation(cfg, obs_seed, prompt)

@@ -50,5 +50,7 @@ def test_shift_kinds_are_checked_against_their_tasks() -> None:
     with pytest.raises(ValueError, match="outside MT10"):
         episode_specs(("reach-v3",), 1, shift="task")
     with pytest.raises(ValueError, match="unknown shift"):
-        episode_specs(("reach-v3",), 1, shift="lighting")
+        episode_specs(("reach-v3",), 1, shift="weather")
+    with pytest.raises(ValueError, match="runs MT10 tasks"):
+        episode_specs(("hammer-v3",), 1, shift="lighting")
     assert {s.shift for s in episode_specs(("reach-v3",), 2, shift="sensor")} == {"sensor"}

@@ -177,7 +177,6 @@ def test_ood_benchmark_quick_runs_every_shift_kind_and_serves_its_calibration(
 ) -> None:
     from geco.policy import GeCOPolicy, InferenceRequest
     from geco.sim.envs import MT10, observation
-    from geco.sim.shifts import SHIFTS
 
     geco = tmp_path / "geco"
     shutil.copytree(checkpoints["geco"], geco)
@@ -186,7 +185,7 @@ def test_ood_benchmark_quick_runs_every_shift_kind_and_serves_its_calibration(
     assert main(args) == 0
     assert "instruction mismatch" in capsys.readouterr().out
     report = json.loads((tmp_path / "shifts" / "ood-shifts.json").read_text())
-    shifts = [s for s in SHIFTS if s != "none"]
+    shifts = ["task", "layout", "sensor", "instruction"]  # geco ood's default --shifts
     for name in ("contrast", "norm", "nfe", "early"):
         assert set(report["per_call_auroc"][name]) == set(shifts)
     assert set(report["baseline"]["per_call_auroc"]) == set(shifts)

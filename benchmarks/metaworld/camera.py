@@ -1,0 +1,513 @@
+"""A camera policy for Meta-World MT10: one rendered camera + proprioception + the prompt.
+
+collect (expert demos, the camera rendered before every 4th action, the state cut to hand xyz
++ gripper) → train (GeCO α=0.8, the MLP field over a small CNN's token, chunks starting at
+rendered frames only, two DDP processes of one thread) → calibrate the OOD threshold →
+evaluate on the Table 1 layouts (frames rendered at planning calls only), raw and through
+JPEG at several qualities, beside the bundled state policy on the same layouts →
+``CAMERA.md`` and ``results.json``.
+
+Usage: ``python benchmarks/metaworld/camera.py [--quick] [--out DIR] [--resume] [--md PATH]
+[--steps N]``. ``--quick`` runs every stage at a tiny scale (CI, well under a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import os
+import shlex
+import socket
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from geco.sim.camera import offscreen
+
+offscreen()  # before anything imports mujoco: evaluation workers inherit it
+
+import torch  # noqa: E402
+
+from geco.calibration import calibrate_checkpoint  # noqa: E402
+from geco.checkpoint import load_config, load_state_dict, save_checkpoint  # noqa: E402
+from geco.config import EncoderConfig, GeCOConfig, MLPConfig, SamplerConfig  # noqa: E402
+from geco.config import replace as replace_config  # noqa: E402
+from geco.data import EpisodeDataset  # noqa: E402
+from geco.recipe import config_for_dataset  # noqa: E402
+from geco.sim.collect import collect  # noqa: E402
+from geco.sim.envs import MT10  # noqa: E402
+from geco.sim.evaluate import EvalPool, evaluate, write_eval  # noqa: E402
+from geco.sim.frames import RenderedSteps  # noqa: E402
+from geco.sim.planner import PlannerSpec  # noqa: E402
+from geco.sim.rollout import EvalSettings  # noqa: E402
+from geco.training import TrainConfig, Trainer  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+STATE_MODEL = ROOT / "models" / "geco-metaworld-mt10"
+#: geco_client's default JPEG quality (``connect(url, image_encoding="jpeg")``, geco-robot).
+DEFAULT_QUALITY = 90
+#: ``--md``: what follows this line in an existing page (hand-written findings) is kept.
+NOTES = "<!-- notes: kept when the page is rewritten -->"
+BUNDLE_SUCCESS = 0.7  # the mean success a camera policy needs to be bundled (issue 16)
+BUNDLE = ROOT / "models" / "geco-metaworld-mt10-camera"
+CALIBRATION_SEED = 500_000  # demonstration layouts disjoint from training's (seeds 0, 1, …)
+
+
+@dataclass(frozen=True)
+class Profile:
+    tasks: tuple[str, ...]
+    demos: int  # successful demonstrations per task
+    camera: str = "corner3"
+    image_size: int = 64
+    render_every: int = 4  # a frame before every 4th action: chunk starts (8 per call)
+    image_shift: int = 3  # random-shift augmentation, pixels (geco.sim.frames)
+    #: Six stride-2 layers take 64 × 64 to 1 × 1, so the encoder's global average pool keeps
+    #: where things are (with three, the pool over an 8 × 8 map lost the goal's position).
+    channels: tuple[int, ...] = (32, 64, 128, 128, 128, 128)
+    hidden_dim: int = 512
+    depth: int = 3
+    embed_dim: int = 128
+    steps: int = 8_000  # ~56 min on two busy cores (419 ms/step)
+    batch_size: int = 256
+    lr: float = 3e-4
+    warmup_steps: int = 200
+    ranks: int = 2  # training processes (DDP), one torch thread each: both cores
+    episodes: int = 30  # evaluation episodes per task (the first Table 1 layouts: seed 0)
+    episode_steps: int = 200
+    max_steps: int = 10  # K_max, as the state policy is served
+    tolerance: float = 2.0  # τ, as the state policy is served
+    qualities: tuple[int, ...] = (95, DEFAULT_QUALITY, 80, 50)
+    #: Also through JPEG without chroma subsampling (4:4:4) at these qualities.
+    full_chroma: tuple[int, ...] = (DEFAULT_QUALITY,)
+    calibration_demos: int = 10  # per task, held-out layouts: the served OOD threshold
+    workers: int = 2
+    #: Episodes stepped side by side per evaluation process: each env has its own renderer
+    #: (~160 MB), so 64 per process would take ~10 GB.
+    batch: int = 16
+
+
+FULL = Profile(tasks=tuple(MT10), demos=100)
+QUICK = Profile(
+    tasks=("reach-v3", "push-v3"),
+    demos=3,
+    image_size=32,
+    channels=(8, 16, 16, 16, 16),
+    hidden_dim=64,
+    depth=1,
+    embed_dim=32,
+    steps=60,
+    batch_size=64,
+    lr=1e-3,
+    warmup_steps=10,
+    ranks=1,
+    episodes=2,
+    episode_steps=40,
+    qualities=(DEFAULT_QUALITY,),
+    full_chroma=(),
+    calibration_demos=1,
+    workers=1,
+    batch=8,
+)
+
+
+def collect_stage(
+    p: Profile, out: Path, resume: bool, name: str = "train", demos: int = 0, seed: int = 0
+) -> dict[str, Any]:
+    folder, record = out / "data" / name, out / f"collect-{name}.json"
+    if resume and (folder / "dataset.json").is_file():
+        kept = json.loads(record.read_text()) if record.is_file() else {}
+        return {**kept, "output": str(folder), "reused": True}
+    summary = collect(
+        p.tasks,
+        demos or p.demos,
+        folder,
+        seed=seed,
+        workers=p.workers,
+        progress=False,
+        cameras=(p.camera,),
+        image_size=p.image_size,
+        render_every=p.render_every,
+        proprio=True,
+    )
+    record.write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def train_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+    """Train the camera policy on ``p.ranks`` DDP processes of one torch thread each (on a
+    shared machine, one process with two intra-op threads stalls at every op whenever
+    either core is taken); ``resume`` continues a stopped run (``train_state``)."""
+    dataset = EpisodeDataset(out / "data" / "train")
+    rows = RenderedSteps(dataset, shift=p.image_shift)
+    cfg = config_for_dataset(
+        dataset,
+        network=MLPConfig(hidden_dim=p.hidden_dim, depth=p.depth),
+        encoder=EncoderConfig(embed_dim=p.embed_dim, image_channels=p.channels),
+        sampler=SamplerConfig(max_steps=p.max_steps, tolerance=p.tolerance),
+        name="geco-metaworld-mt10-camera",
+    )
+    train = TrainConfig(
+        steps=p.steps,
+        batch_size=p.batch_size,
+        lr=p.lr,
+        warmup_steps=p.warmup_steps,
+        save_every=500,
+        progress=False,
+    )
+    folder = out / "checkpoints" / "camera"
+    state = folder / "train_state" / "state.json"
+    done = json.loads(state.read_text())["step"] if state.is_file() else 0
+    if resume and done >= p.steps:
+        return json.loads((out / "train.json").read_text())
+    started = time.perf_counter()
+    job = (cfg, train, p.image_shift, out / "data" / "train", folder, resume and state.is_file())
+    if p.ranks == 1:
+        torch.set_num_threads(1)
+        Trainer(cfg, train, rows, folder).run(resume=job[-1])
+    else:
+        _train_ranks(p.ranks, job)
+    seconds = time.perf_counter() - started
+    info = {
+        "steps": p.steps,
+        "steps_this_run": p.steps - done,
+        "seconds": round(seconds, 1),
+        "ms_per_step": round(1000 * seconds / max(p.steps - done, 1), 1),
+        "ranks": p.ranks,
+        "rows": len(rows),
+        "dataset_steps": len(dataset),
+    }
+    (out / "train.json").write_text(json.dumps(info, indent=2) + "\n")
+    return info
+
+
+TrainJob = tuple[GeCOConfig, TrainConfig, int, Path, Path, bool]
+
+
+def _train_ranks(ranks: int, job: TrainJob) -> None:
+    """DDP (gloo) over ``ranks`` local processes, as ``torchrun --standalone`` would run it."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    procs = [ctx.Process(target=_train_rank, args=(r, ranks, port, job)) for r in range(ranks)]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join()
+    failed = [r for r, proc in enumerate(procs) if proc.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"training ranks {failed} failed")
+
+
+def _train_rank(rank: int, world: int, port: int, job: TrainJob) -> None:
+    cfg, train, shift, data, folder, resume = job
+    env = {"RANK": rank, "LOCAL_RANK": rank, "WORLD_SIZE": world, "MASTER_PORT": port}
+    os.environ.update({k: str(v) for k, v in env.items()} | {"MASTER_ADDR": "127.0.0.1"})
+    torch.set_num_threads(1)
+    rows = RenderedSteps(EpisodeDataset(data), shift=shift)
+    Trainer(cfg, train, rows, folder).run(resume=resume)
+    torch.distributed.destroy_process_group()
+
+
+def calibrate_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+    """The served OOD thresholds (``geco calibrate``) from the rendered steps of held-out
+    demonstrations, written into the checkpoint."""
+    collected = collect_stage(p, out, resume, "calibration", p.calibration_demos, CALIBRATION_SEED)
+    rows = RenderedSteps(EpisodeDataset(collected["output"]))
+    return calibrate_checkpoint(out / "checkpoints" / "camera", rows, quantile=0.9)
+
+
+def eval_stage(p: Profile, out: Path, resume: bool) -> dict[str, dict[str, Any]]:
+    """The camera policy raw and at each JPEG quality, and the state policy, same layouts."""
+    camera = out / "checkpoints" / "camera"
+    runs: dict[str, tuple[Path, int | None, str]] = {"camera-raw": (camera, None, "4:2:0")}
+    runs |= {f"camera-jpeg{q}": (camera, q, "4:2:0") for q in p.qualities}
+    runs |= {f"camera-jpeg{q}-444": (camera, q, "4:4:4") for q in p.full_chroma}
+    runs["state"] = (STATE_MODEL, None, "4:2:0")
+    summaries: dict[str, dict[str, Any]] = {}
+    pool = EvalPool(p.workers) if p.workers > 1 else None
+    try:
+        for name, (checkpoint, quality, subsampling) in runs.items():
+            cached = out / "evals" / name / "eval.json"
+            if resume and cached.is_file():
+                payload = json.loads(cached.read_text())
+                payload.pop("episodes")
+                summaries[name] = payload
+                continue
+            settings = EvalSettings(
+                tasks=p.tasks,
+                episodes=p.episodes,
+                episode_steps=p.episode_steps,
+                batch=p.batch,
+                workers=p.workers,
+                progress=False,
+                jpeg_quality=quality,
+                jpeg_subsampling=subsampling,
+            )
+            summary, results = evaluate(PlannerSpec(str(checkpoint)), settings, name, pool)
+            write_eval(out / "evals" / name, summary, results)
+            summaries[name] = summary
+            print(f"{name}: success {summary['mean']['success']:.3f}, "
+                  f"NFE {summary['mean']['mean_nfe']:.2f}", flush=True)  # fmt: skip
+    finally:
+        if pool is not None:
+            pool.close()
+    return summaries
+
+
+def bundle(p: Profile, out: Path, report: dict[str, Any], target: Path) -> str:
+    """Copy the checkpoint to ``target`` with its model card, if it reaches
+    :data:`BUNDLE_SUCCESS` on raw frames; returns what it did."""
+    success = report["evals"]["camera-raw"]["mean"]["success"]
+    if success < BUNDLE_SUCCESS:
+        return f"not bundled: mean success {success:.3f} < {BUNDLE_SUCCESS}"
+    source = out / "checkpoints" / "camera"
+    provenance = dict(load_config(source).provenance)
+    data = Path(str(provenance.get("data", "")))
+    if data.is_absolute() and data.is_relative_to(ROOT):
+        provenance["data"] = str(data.relative_to(ROOT))
+    provenance["command"] = report["command"]
+    cfg = replace_config(load_config(source), provenance=provenance)
+    save_checkpoint(target, cfg, load_state_dict(source), model_card_text(p, cfg, report))
+    return f"bundled as {target} (mean success {success:.3f})"
+
+
+def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
+    evals = report["evals"]
+    raw, jpeg = evals["camera-raw"], evals.get(f"camera-jpeg{DEFAULT_QUALITY}")
+    rows = [f"| {t} | {raw['per_task'][t]['success']:.2f} | "
+            f"{raw['per_task'][t]['mean_nfe']:.2f} | "
+            f"{evals['state']['per_task'][t]['success']:.2f} |" for t in p.tasks]  # fmt: skip
+    image = f"observation/images/{p.camera}"
+    lines = [
+        f"# {cfg.name} (version {cfg.version})",
+        "",
+        "A GeCO policy for the ten Meta-World MT10 tasks that sees the scene through **one "
+        f"camera** (`{p.camera}`, {p.image_size} × {p.image_size}) and the robot's "
+        "**proprioception** only — no object or goal positions. Built by "
+        "`benchmarks/metaworld/camera.py` (see `benchmarks/metaworld/CAMERA.md`).",
+        "",
+        "## Inputs",
+        "",
+        "- `observation/state`: float32 [4] — hand xyz and gripper opening (the first four "
+        "entries of Meta-World's 39-D observation)",
+        f"- `{image}`: uint8 [{p.image_size}, {p.image_size}, 3] — Meta-World's "
+        f"`{p.camera}` camera rendered offscreen **without shadows or reflections** "
+        "(`geco.sim.camera.render`; the frames it was trained on), raw or as JPEG/PNG bytes",
+        "- `prompt`: one of the ten MT10 instructions",
+        "",
+        "## Outputs",
+        "",
+        f"- `actions`: float32 [{cfg.action.horizon}, {cfg.action.dim}] in robot units; "
+        f"execute {cfg.action.steps_per_call} before replanning",
+        "",
+        "## Sampler defaults and OOD",
+        "",
+        f"- K_max {cfg.sampler.max_steps}, τ {cfg.sampler.tolerance}",
+        f"- `ood` flag: raw score above {cfg.ood.score_threshold:.3f} (`geco calibrate`, 0.9 "
+        f"quantile of {p.calibration_demos} held-out demonstrations per task)",
+        "",
+        "## Evaluation",
+        "",
+        f"{p.episodes} episodes per task on the Table 1 layouts (seed 0), at most "
+        f"{p.episode_steps} steps, a frame rendered at each planning call:",
+        "",
+        "| task | success | mean NFE | state policy (same layouts) |",
+        "|---|---:|---:|---:|",
+        *rows,
+        f"| **mean** | **{raw['mean']['success']:.3f}** | {raw['mean']['mean_nfe']:.2f} | "
+        f"{evals['state']['mean']['success']:.3f} |",
+        "",
+    ]
+    full = evals.get(f"camera-jpeg{DEFAULT_QUALITY}-444")
+    if jpeg is not None:
+        lines += [f"Through JPEG at quality {DEFAULT_QUALITY} (geco_client's default, 4:2:0 "
+                  f"chroma): success {jpeg['mean']['success']:.3f}"
+                  + (f"; without chroma subsampling (4:4:4): {full['mean']['success']:.3f}"
+                     if full is not None else "")
+                  + f" ({_flips(report, f'camera-jpeg{DEFAULT_QUALITY}')} against raw "
+                  "frames); raw frames or PNG (lossless) keep the rate above. "
+                  "`benchmarks/metaworld/CAMERA.md` has every JPEG quality and the OOD score "
+                  "under a lighting shift.", ""]  # fmt: skip
+    lines += [
+        "## The robot side",
+        "",
+        "A robot sends the 4-D proprioceptive state and the frame it renders at each planning "
+        "call. In MuJoCo, `geco eval --server URL` does so (`geco.sim.views`, read off the "
+        "served metadata); `geco-robot` still sends the 39-D state only.",
+        "",
+        "## Rebuild",
+        "",
+        "```bash",
+        "python benchmarks/metaworld/camera.py --md benchmarks/metaworld/CAMERA.md --bundle",
+        "```",
+        "",
+        "## Provenance",
+        "",
+        *[f"- {k}: {v}" for k, v in sorted(cfg.provenance.items())],
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def paired(out: Path, names: list[str]) -> dict[str, dict[str, float]]:
+    """Each evaluation against ``camera-raw`` on the same episodes: successes lost and gained,
+    and McNemar's exact two-sided p-value."""
+
+    def outcomes(name: str) -> dict[tuple[str, int], bool]:
+        payload = json.loads((out / "evals" / name / "eval.json").read_text())
+        return {(e["task"], e["seed"]): bool(e["success"]) for e in payload["episodes"]}
+
+    raw = outcomes("camera-raw")
+    table: dict[str, dict[str, float]] = {}
+    for name in names:
+        other = outcomes(name)
+        lost = sum(raw[k] and not other[k] for k in raw)
+        gained = sum(other[k] and not raw[k] for k in raw)
+        n, k = lost + gained, min(lost, gained)
+        p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+        table[name] = {"lost": lost, "gained": gained, "p": round(p, 3)}
+    return table
+
+
+def _flips(report: dict[str, Any], name: str) -> str:
+    f = report["paired"].get(name)
+    if f is None:
+        return "no paired comparison"
+    return f"{f['lost']} episodes lost, {f['gained']} gained, McNemar p = {f['p']}"
+
+
+def markdown(p: Profile, report: dict[str, Any]) -> str:
+    evals = report["evals"]
+    names = list(evals)
+    lines = [
+        "# Meta-World MT10 from one camera",
+        "",
+        f"Command: `{report['command']}`",
+        "",
+        f"Observation: the `{p.camera}` camera at {p.image_size}×{p.image_size} (rendered "
+        f"without shadows or reflections, `geco.sim.camera`), proprioception (hand xyz + "
+        f"gripper: the first 4 entries of the 39-D state, no object or goal) and the prompt. "
+        f"{p.demos} expert demonstrations per task, the frame rendered before every "
+        f"{p.render_every}th action only; training starts chunks at rendered frames only "
+        f"(`geco.sim.frames.RenderedSteps`, random shift ±{p.image_shift} px). GeCO α 0.8, "
+        f"MLP {p.hidden_dim}×{p.depth}, CNN {list(p.channels)}, {p.steps} steps at batch "
+        f"{p.batch_size} on {p.ranks} DDP processes of one thread. Evaluation: {p.episodes} "
+        f"episodes per task on the Table 1 layouts (seed 0), at most {p.episode_steps} "
+        f"steps, K_max {p.max_steps}, τ {p.tolerance}, a frame rendered at each planning "
+        f"call only; the state policy is `models/geco-metaworld-mt10` on the same layouts.",
+        "",
+        "| task | " + " | ".join(names) + " |",
+        "|---|" + "---:|" * len(names),
+    ]
+    for task in p.tasks:
+        cells = [
+            f"{evals[n]['per_task'][task]['success']:.2f} "
+            f"({evals[n]['per_task'][task]['mean_nfe']:.2f})"
+            for n in names
+        ]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    means = [f"**{evals[n]['mean']['success']:.3f}** ({evals[n]['mean']['mean_nfe']:.2f})"
+             for n in names]  # fmt: skip
+    lines += ["| **mean** | " + " | ".join(means) + " |"]
+    flips = [f"{report['paired'][n]['lost']} / {report['paired'][n]['gained']} "
+             f"(p {report['paired'][n]['p']})" if n in report["paired"] else ""
+             for n in names]  # fmt: skip
+    lines += ["| episodes lost / gained vs raw | " + " | ".join(flips) + " |", ""]
+    lines += [
+        "Cells: success (mean NFE per planning call). `camera-jpegQ`: every frame through "
+        "JPEG at quality Q (Pillow, 4:2:0) before the policy sees it, as a robot sending "
+        f'`image_encoding="jpeg"` does; the shipped default quality is {DEFAULT_QUALITY}.',
+        "",
+        "## Timings",
+        "",
+        "| stage | |",
+        "|---|---|",
+    ]
+    for stage, info in report["timings"].items():
+        lines.append(f"| {stage} | {info} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="every stage at a tiny scale")
+    parser.add_argument("--out", type=Path, default=None, help="run folder (runs/camera-…)")
+    parser.add_argument("--resume", action="store_true", help="reuse finished stages in --out")
+    parser.add_argument("--md", type=Path, default=None, help="write the report page here")
+    parser.add_argument("--steps", type=int, default=None, help="training steps override")
+    parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes/task")
+    parser.add_argument(
+        "--qualities", default=None, metavar="Q1,Q2,…",
+        help="JPEG qualities to evaluate (default: the profile's)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--bundle", action="store_true",
+        help=f"write {BUNDLE.relative_to(ROOT)} if the policy reaches {BUNDLE_SUCCESS}",
+    )  # fmt: skip
+    args = parser.parse_args(argv)
+    p = QUICK if args.quick else FULL
+    if args.steps is not None:
+        p = replace(p, steps=args.steps)
+    if args.episodes is not None:
+        p = replace(p, episodes=args.episodes)
+    if args.qualities is not None:
+        p = replace(p, qualities=tuple(int(q) for q in args.qualities.split(",") if q.strip()))
+    out = args.out or ROOT / "runs" / ("camera-quick" if args.quick else "camera-full")
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, str] = {}
+    started = time.perf_counter()
+    collected = collect_stage(p, out, args.resume)
+    timings["collect"] = _timing(collected, started)
+    print(f"collect: {timings['collect']}", flush=True)
+    started = time.perf_counter()
+    trained = train_stage(p, out, args.resume)
+    timings["train"] = (
+        f"{trained['seconds']:.0f} s for {trained['steps_this_run']} steps "
+        f"({trained['ms_per_step']:.0f} ms/step, {trained['ranks']} DDP ranks × 1 thread; "
+        f"{trained['rows']} rendered rows of {trained['dataset_steps']} steps)"
+    )
+    print(f"train: {timings['train']}", flush=True)
+    started = time.perf_counter()
+    calibrated = calibrate_stage(p, out, args.resume)
+    timings["calibrate"] = f"{time.perf_counter() - started:.0f} s"
+    started = time.perf_counter()
+    evals = eval_stage(p, out, args.resume)
+    walls = [s["mean"]["wall_seconds"] for s in evals.values()]
+    timings["evaluate"] = f"{sum(walls):.0f} s in {len(evals)} evaluations (reused or not)"
+    command = "python benchmarks/metaworld/camera.py " + shlex.join(sys.argv[1:])
+    report = {
+        "command": command.strip(),
+        "profile": asdict(p),
+        "collect": collected,
+        "train": trained,
+        "calibration": calibrated,
+        "timings": timings,
+        "evals": {n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
+        "paired": paired(out, [n for n in evals if n.startswith("camera-jpeg")]),
+    }
+    (out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
+    page = markdown(p, report)
+    if args.md is not None:
+        kept = args.md.read_text().partition(NOTES)[2] if args.md.is_file() else ""
+        args.md.write_text(page + (f"\n{NOTES}{kept}" if kept else ""))
+    print(page, end="")
+    if args.bundle:
+        print(bundle(p, out, report, BUNDLE))
+    return 0
+
+
+def _timing(collected: dict[str, Any], started: float) -> str:
+    if "seconds" not in collected:
+        return "reused"
+    return (
+        f"{collected['seconds']:.0f} s ({collected['episodes']} demos, "
+        f"{collected['steps_simulated']} env steps{', reused' if collected.get('reused') else ''})"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,183 @@
+"""The camera pipeline: frames rendered every K steps, proprioception only, chunks starting at
+rendered frames, frames rendered at planning calls only, JPEG round trips, and the
+``benchmarks/metaworld/camera.py --quick`` run end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("metaworld")
+
+from geco.sim.camera import offscreen
+
+offscreen()  # before this process imports mujoco
+
+from geco.config import EncoderConfig, MLPConfig  # noqa: E402
+from geco.data import EpisodeDataset  # noqa: E402
+from geco.recipe import config_for_dataset  # noqa: E402
+from geco.sim.camera import jpeg_roundtrip  # noqa: E402
+from geco.sim.collect import collect  # noqa: E402
+from geco.sim.envs import PROPRIO_DIM, STATE_KEY  # noqa: E402
+from geco.sim.frames import RenderedSteps, random_shift  # noqa: E402
+from geco.training import TrainConfig, Trainer  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+ROOT = Path(__file__).resolve().parents[3]
+TASKS = ("reach-v3", "push-v3")
+IMAGE = "observation/images/corner3"
+EVERY = 4
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> EpisodeDataset:
+    out = tmp_path_factory.mktemp("camera") / "data"
+    collect(
+        TASKS, 2, out, progress=False, cameras=("corner3",), image_size=24,
+        render_every=EVERY, proprio=True,
+    )  # fmt: skip
+    return EpisodeDataset(out)
+
+
+def test_collect_renders_every_kth_step_and_keeps_proprioception(
+    dataset: EpisodeDataset,
+) -> None:
+    shapes = {f.key: f.shape for f in dataset.meta.features}
+    assert shapes[STATE_KEY] == (PROPRIO_DIM,) and shapes[IMAGE] == (24, 24, 3)
+    assert dataset.meta.info["render_every"] == EVERY
+    images = dataset.columns[IMAGE]
+    for start, end in dataset.episode_bounds():
+        for step in range(start, end):  # held between renders, new at each rendered step
+            anchor = start + (step - start) // EVERY * EVERY
+            assert torch.equal(images[step], images[anchor])
+        assert not torch.equal(images[start], images[start + EVERY])
+
+
+def test_training_rows_are_the_rendered_steps(dataset: EpisodeDataset) -> None:
+    rows = RenderedSteps(dataset)
+    bounds = dataset.episode_bounds()
+    assert len(rows) == sum(-(-(end - start) // EVERY) for start, end in bounds)
+    index = torch.arange(len(rows))
+    starts = rows.rows
+    assert all((s - next(a for a, b in bounds if a <= s < b)) % EVERY == 0 for s in starts.tolist())
+    assert torch.equal(rows.chunks(index, 16), dataset.chunks(starts, 16))
+    assert torch.equal(rows.observations(index)[IMAGE], dataset.observations(starts)[IMAGE])
+
+
+def test_random_shift_moves_each_image_within_its_pad_reproducibly() -> None:
+    pixels = torch.arange(2 * 8 * 8 * 3, dtype=torch.int64).reshape(2, 8, 8, 3).to(torch.uint8)
+    a = random_shift(pixels, 2, torch.Generator().manual_seed(1))
+    b = random_shift(pixels, 2, torch.Generator().manual_seed(1))
+    assert torch.equal(a, b) and a.shape == pixels.shape
+    assert torch.equal(random_shift(pixels, 0, torch.Generator()), pixels)
+
+
+def test_jpeg_roundtrip_keeps_the_shape_and_most_of_the_image() -> None:
+    frame = np.zeros((32, 32, 3), dtype=np.uint8)
+    frame[8:24, 8:24] = (200, 40, 40)
+    out = jpeg_roundtrip(frame, 80)
+    assert out.shape == frame.shape and out.dtype == np.uint8
+    assert np.abs(out.astype(int) - frame).mean() < 8
+
+
+#: Run in a fresh interpreter: MuJoCo picks its GL backend at import, and this test process
+#: may have imported it (through another test module) before ``offscreen()``.
+COUNT_RENDERS = """
+import json, sys
+from geco.sim.camera import offscreen
+offscreen()
+from geco.sim import views
+from geco.sim.planner import LocalPlanner
+from geco.sim.rollout import EvalSettings, episode_specs, rollout
+rendered = []
+real = views.render
+def counting(env, camera, size):
+    rendered.append([camera, size])
+    return real(env, camera, size)
+views.render = counting
+tasks = ("reach-v3", "push-v3")
+settings = EvalSettings(tasks=tasks, episodes=1, episode_steps=24, progress=False, jpeg_quality=80)
+results = rollout(LocalPlanner(sys.argv[1]), episode_specs(tasks, 1), settings)
+print(json.dumps({"rendered": rendered, "calls": [len(r.nfe) for r in results],
+                  "steps": [r.steps for r in results]}))
+"""
+
+
+def test_evaluation_renders_at_planning_calls_only(dataset: EpisodeDataset, tmp_path: Path) -> None:
+    cfg = config_for_dataset(
+        dataset, network=MLPConfig(hidden_dim=32, depth=1),
+        encoder=EncoderConfig(embed_dim=16, image_channels=(8,)),
+    )  # fmt: skip
+    train = TrainConfig(steps=5, batch_size=16, progress=False)
+    checkpoint = Trainer(cfg, train, RenderedSteps(dataset, shift=2), tmp_path / "ckpt").run()
+    command = [sys.executable, "-c", COUNT_RENDERS, str(checkpoint)]
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads(run.stdout.strip().splitlines()[-1])
+    calls = sum(report["calls"])
+    assert calls == sum(-(-steps // 8) for steps in report["steps"])
+    assert report["rendered"] == [["corner3", 24]] * calls
+
+
+def test_camera_benchmark_quick_runs_every_stage(tmp_path: Path) -> None:
+    out, page = tmp_path / "run", tmp_path / "CAMERA.md"
+    command = [sys.executable, "benchmarks/metaworld/camera.py", "--quick", "--out", str(out),
+               "--md", str(page)]  # fmt: skip
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=200)
+    assert run.returncode == 0, run.stderr[-3000:]
+    report = json.loads((out / "results.json").read_text())
+    assert set(report["evals"]) == {"camera-raw", "camera-jpeg90", "state"}
+    for summary in report["evals"].values():
+        assert set(summary["per_task"]) == set(TASKS)
+    assert report["train"]["rows"] < report["train"]["dataset_steps"]
+    assert "| **mean** |" in page.read_text()
+
+
+def test_the_lighting_shift_changes_only_the_lights_and_is_undone() -> None:
+    from geco.sim.envs import TaskEnv
+    from geco.sim.shifts import LIGHT_SCALE, reset
+
+    env = TaskEnv("reach-v3")
+    model = env.env.model
+    own = model.light_diffuse.copy(), model.vis.headlight.ambient.copy()
+    plain = reset(env, 7, "none")
+    shifted = reset(env, 7, "lighting")
+    np.testing.assert_array_equal(shifted, plain)  # the state (and the scene) are the same
+    np.testing.assert_allclose(model.light_diffuse, own[0] * LIGHT_SCALE)
+    assert not np.allclose(model.vis.headlight.ambient, own[1])
+    reset(env, 7, "none")
+    np.testing.assert_array_equal(model.light_diffuse, own[0])
+    np.testing.assert_array_equal(model.vis.headlight.ambient, own[1])
+
+
+def test_geco_train_starts_chunks_at_rendered_frames(
+    dataset: EpisodeDataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from geco import training
+    from geco.checkpoint import load_config
+    from geco.cli import main
+
+    seen: list[int] = []
+    real = training.Trainer.__init__
+
+    def spy(self: training.Trainer, cfg: object, train: object, data: EpisodeDataset,
+            *args: object, **kwargs: object) -> None:  # fmt: skip
+        seen.append(len(data))
+        real(self, cfg, train, data, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(training.Trainer, "__init__", spy)
+    out = tmp_path / "ckpt"
+    args = ["train", "--data", str(dataset.path), "--output", str(out), "--steps", "2",
+            "--batch-size", "8", "--no-progress", "--image-channels", "8,8", "--image-shift", "2",
+            "--network-config", '{"hidden_dim": 16, "depth": 1}']  # fmt: skip
+    assert main(args) == 0
+    assert seen == [len(RenderedSteps(dataset))]
+    assert load_config(out).encoder.image_channels == (8, 8)
+    assert main([*args[:-2], "--chunk-starts", "all", "--output", str(tmp_path / "all")]) == 0
+    assert seen[-1] == len(dataset)
