@@ -166,13 +166,13 @@ class GeCOPolicy:
         """(K_max, τ) of a call: what it asked for, else the defaults of its start kind (a
         GeCO warm call's are ``sampler.warm_start.max_steps`` / ``tolerance`` where set)."""
         ws = self.cfg.sampler.warm_start
-        warm = warm and self.cfg.objective.kind == "geco"
+        if warm and self.cfg.objective.kind == "geco":
+            max_steps = ws.max_steps if max_steps is None else max_steps
+            tolerance = ws.tolerance if tolerance is None else tolerance
         if max_steps is None:
-            max_steps = ws.max_steps if warm and ws.max_steps is not None else None
-            max_steps = self.default_max_steps if max_steps is None else max_steps
+            max_steps = self.default_max_steps
         if tolerance is None:
-            tolerance = ws.tolerance if warm and ws.tolerance is not None else None
-            tolerance = self.cfg.sampler.tolerance if tolerance is None else tolerance
+            tolerance = self.cfg.sampler.tolerance
         return max_steps, tolerance
 
     def resolve(self, request: InferenceRequest) -> tuple[int, float, int]:
