@@ -88,6 +88,24 @@ def _sim_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
+def _row_arguments(parser: argparse.ArgumentParser) -> None:
+    """Which steps training samples, and how their camera frames are augmented."""
+    parser.add_argument(
+        "--chunk-starts", choices=["auto", "all", "rendered"], default="auto",
+        help="steps a training chunk may start at: rendered frames only (a dataset collected "
+        "with --render-every K), every step, or auto (rendered when the dataset says K > 1)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--image-shift", type=int, default=0,
+        help="random-shift augmentation of the images by up to N pixels (geco.sim.frames)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--image-jpeg", type=_qualities, default=None, metavar="LO,HI",
+        help="half the training frames through a JPEG round trip at a quality drawn from "
+        "[LO, HI], so the policy ignores what a robot sending JPEG adds (e.g. 50,95)",
+    )  # fmt: skip
+
+
 def _lerobot_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group(
         "LeRobot datasets",
@@ -145,19 +163,11 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--prompt-dropout", type=float, default=0.1)
     train.add_argument("--name", default="geco-policy", help="model name in config.json")
     train.add_argument(
-        "--chunk-starts", choices=["auto", "all", "rendered"], default="auto",
-        help="steps a training chunk may start at: rendered frames only (a dataset collected "
-        "with --render-every K), every step, or auto (rendered when the dataset says K > 1)",
-    )  # fmt: skip
-    train.add_argument(
         "--image-channels", type=_channels, default=None, metavar="C1,C2,…",
         help="the image encoder's stride-2 conv widths (default 32,64,128); as many layers "
         "as take the frame to 1 × 1 (six for 64 × 64) keep positions through its average pool",
     )  # fmt: skip
-    train.add_argument(
-        "--image-shift", type=int, default=0,
-        help="random-shift augmentation of the images by up to N pixels (geco.sim.frames)",
-    )  # fmt: skip
+    _row_arguments(train)
     _lerobot_arguments(train)
 
     finetune = sub.add_parser(
@@ -169,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--from", dest="source", required=True, help="rectified-flow or GeCO checkpoint"
     )
     _train_arguments(finetune)
+    _row_arguments(finetune)
 
     calibrate = sub.add_parser(
         "calibrate", help="set OOD thresholds from held-out in-distribution episodes"
@@ -337,16 +348,26 @@ def _channels(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"expected comma-separated widths, got {text!r}") from exc
 
 
+def _qualities(text: str) -> tuple[int, int]:
+    try:
+        low, high = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two qualities LO,HI, got {text!r}") from None
+    return low, high
+
+
 def _training_rows(dataset: EpisodeDataset, args: argparse.Namespace) -> EpisodeDataset:
-    """The rows training samples: every step, or the rendered ones (``--chunk-starts``)."""
+    """The rows training samples: every step, or the rendered ones (``--chunk-starts``),
+    their frames augmented as ``--image-shift`` and ``--image-jpeg`` ask."""
     from geco.sim.frames import RenderedSteps, rendered_every
 
     every = rendered_every(dataset)
+    augment = {"shift": args.image_shift, "jpeg": args.image_jpeg}
     if args.chunk_starts == "all" or (args.chunk_starts == "auto" and every == 1):
-        if args.image_shift:
-            return RenderedSteps(dataset, every=1, shift=args.image_shift)
+        if args.image_shift or args.image_jpeg:
+            return RenderedSteps(dataset, every=1, **augment)
         return dataset
-    return RenderedSteps(dataset, shift=args.image_shift)
+    return RenderedSteps(dataset, **augment)
 
 
 def _run_finetune(args: argparse.Namespace) -> None:
@@ -355,7 +376,7 @@ def _run_finetune(args: argparse.Namespace) -> None:
     dataset = EpisodeDataset(args.data)
     out = finetune(
         args.source,
-        dataset,
+        _training_rows(dataset, args),
         args.output,
         _train_config(args),
         args.scale,

@@ -2,13 +2,16 @@
 
 collect (expert demos, the camera rendered before every 4th action, the state cut to hand xyz
 + gripper) → train (GeCO α=0.8, the MLP field over a small CNN's token, chunks starting at
-rendered frames only, two DDP processes of one thread) → calibrate the OOD threshold →
-evaluate on the Table 1 layouts (frames rendered at planning calls only), raw and through
-JPEG at several qualities, beside the bundled state policy on the same layouts →
-``CAMERA.md`` and ``results.json``.
+rendered frames only, two DDP processes of one thread) → fine-tune with JPEG artefacts (half
+the frames through a JPEG round trip at a random quality, so that a robot sending JPEG costs
+nothing) → calibrate the OOD threshold → evaluate on the Table 1 layouts (frames rendered at
+planning calls only), each policy raw and through JPEG, beside the bundled state policy on the
+same layouts → ``CAMERA.md`` and ``results.json``. The fine-tuned policy is the one bundled.
 
 Usage: ``python benchmarks/metaworld/camera.py [--quick] [--out DIR] [--resume] [--md PATH]
-[--steps N]``. ``--quick`` runs every stage at a tiny scale (CI, well under a minute).
+[--steps N] [--trained DIR]``. ``--quick`` runs every stage at a tiny scale (CI, well under a
+minute); ``--trained`` takes a trained camera checkpoint (e.g. an earlier bundle) as the
+train stage's result.
 """
 
 from __future__ import annotations
@@ -37,13 +40,21 @@ from geco.checkpoint import load_config, load_state_dict, save_checkpoint  # noq
 from geco.config import EncoderConfig, GeCOConfig, MLPConfig, SamplerConfig  # noqa: E402
 from geco.config import replace as replace_config  # noqa: E402
 from geco.data import EpisodeDataset  # noqa: E402
+from geco.finetune import finetune  # noqa: E402
 from geco.recipe import config_for_dataset  # noqa: E402
 from geco.sim.collect import collect  # noqa: E402
-from geco.sim.envs import MT10  # noqa: E402
+from geco.sim.envs import HELD_OUT, MT10  # noqa: E402
 from geco.sim.evaluate import EvalPool, evaluate, write_eval  # noqa: E402
 from geco.sim.frames import RenderedSteps  # noqa: E402
 from geco.sim.planner import PlannerSpec  # noqa: E402
 from geco.sim.rollout import EvalSettings  # noqa: E402
+from geco.sim.shift_bench import (  # noqa: E402
+    ShiftSettings,
+    run_shift_benchmark,
+    write_report,
+    write_served,
+)
+from geco.sim.shift_bench import markdown as ood_markdown  # noqa: E402
 from geco.training import TrainConfig, Trainer  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -72,18 +83,31 @@ class Profile:
     depth: int = 3
     embed_dim: int = 128
     steps: int = 8_000  # ~56 min on two busy cores (419 ms/step)
+    #: Then this many steps with JPEG artefacts (geco.sim.frames.jpeg_artefacts): half the
+    #: frames through a round trip at a quality drawn from ``jpeg_augment``.
+    finetune_steps: int = 2_000
+    finetune_lr: float = 1e-4
+    jpeg_augment: tuple[int, int] = (50, 95)
     batch_size: int = 256
     lr: float = 3e-4
     warmup_steps: int = 200
     ranks: int = 2  # training processes (DDP), one torch thread each: both cores
-    episodes: int = 30  # evaluation episodes per task (the first Table 1 layouts: seed 0)
+    episodes: int = 50  # evaluation episodes per task (the Table 1 layouts: seed 0)
     episode_steps: int = 200
     max_steps: int = 10  # K_max, as the state policy is served
     tolerance: float = 2.0  # τ, as the state policy is served
-    qualities: tuple[int, ...] = (95, DEFAULT_QUALITY, 80, 50)
+    #: JPEG qualities each policy is evaluated at (besides raw frames).
+    qualities: tuple[int, ...] = (DEFAULT_QUALITY, 50)
     #: Also through JPEG without chroma subsampling (4:4:4) at these qualities.
-    full_chroma: tuple[int, ...] = (DEFAULT_QUALITY,)
+    full_chroma: tuple[int, ...] = ()
     calibration_demos: int = 10  # per task, held-out layouts: the served OOD threshold
+    #: The served OOD calibration (``geco ood --write``: contrast score, per-call thresholds,
+    #: episode test) of the bundled policy, and the shifts it is tested on.
+    ood_calibration: int = 30  # warm-started episodes per task
+    ood_episodes: int = 20  # ID test episodes per task
+    ood_task_episodes: int = 10  # per held-out task (task shift)
+    ood_shift_episodes: int = 10  # per MT10 task, for each other shift
+    ood_shifts: tuple[str, ...] = ("task", "lighting", "sensor")
     workers: int = 2
     #: Episodes stepped side by side per evaluation process: each env has its own renderer
     #: (~160 MB), so 64 per process would take ~10 GB.
@@ -100,6 +124,7 @@ QUICK = Profile(
     depth=1,
     embed_dim=32,
     steps=60,
+    finetune_steps=20,
     batch_size=64,
     lr=1e-3,
     warmup_steps=10,
@@ -109,6 +134,11 @@ QUICK = Profile(
     qualities=(DEFAULT_QUALITY,),
     full_chroma=(),
     calibration_demos=1,
+    ood_calibration=3,
+    ood_episodes=2,
+    ood_task_episodes=2,
+    ood_shift_episodes=2,
+    ood_shifts=("task", "lighting"),
     workers=1,
     batch=8,
 )
@@ -159,32 +189,92 @@ def train_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
         progress=False,
     )
     folder = out / "checkpoints" / "camera"
-    state = folder / "train_state" / "state.json"
-    done = json.loads(state.read_text())["step"] if state.is_file() else 0
-    if resume and done >= p.steps:
-        return json.loads((out / "train.json").read_text())
-    started = time.perf_counter()
-    job = (cfg, train, p.image_shift, out / "data" / "train", folder, resume and state.is_file())
-    if p.ranks == 1:
-        torch.set_num_threads(1)
-        Trainer(cfg, train, rows, folder).run(resume=job[-1])
-    else:
-        _train_ranks(p.ranks, job)
-    seconds = time.perf_counter() - started
-    info = {
-        "steps": p.steps,
-        "steps_this_run": p.steps - done,
-        "seconds": round(seconds, 1),
-        "ms_per_step": round(1000 * seconds / max(p.steps - done, 1), 1),
-        "ranks": p.ranks,
-        "rows": len(rows),
-        "dataset_steps": len(dataset),
-    }
+    job = TrainJob(cfg, train, out / "data" / "train", folder, shift=p.image_shift)
+    return _run_job(p, job, out / "train.json", resume, len(rows), len(dataset))
+
+
+def use_trained(out: Path, source: Path) -> dict[str, Any]:
+    """``source`` (a trained camera checkpoint) as the train stage's result."""
+    folder = out / "checkpoints" / "camera"
+    cfg = load_config(source)
+    save_checkpoint(folder, cfg, load_state_dict(source), (source / "README.md").read_text())
+    info = {"from": str(source), "steps": cfg.provenance.get("steps"), "reused": True}
     (out / "train.json").write_text(json.dumps(info, indent=2) + "\n")
     return info
 
 
-TrainJob = tuple[GeCOConfig, TrainConfig, int, Path, Path, bool]
+def finetune_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+    """``p.finetune_steps`` more steps from the trained policy with JPEG artefacts in half the
+    frames (``geco finetune --from … --warm-fraction 0 --image-shift S --image-jpeg LO,HI``)."""
+    train = TrainConfig(
+        steps=p.finetune_steps,
+        batch_size=p.batch_size,
+        lr=p.finetune_lr,
+        warmup_steps=min(100, p.warmup_steps),
+        save_every=500,
+        progress=False,
+    )
+    base = out / "checkpoints" / "camera"
+    job = TrainJob(
+        load_config(base), train, out / "data" / "train", out / "checkpoints" / "tuned",
+        shift=p.image_shift, jpeg=p.jpeg_augment, init=base,
+    )  # fmt: skip
+    dataset = EpisodeDataset(out / "data" / "train")
+    return _run_job(p, job, out / "finetune.json", resume, len(job.rows(dataset)), len(dataset))
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    """One training run, as every DDP rank repeats it."""
+
+    cfg: GeCOConfig
+    train: TrainConfig
+    data: Path
+    folder: Path
+    shift: int = 0
+    jpeg: tuple[int, int] | None = None
+    init: Path | None = None  # fine-tune this checkpoint (geco.finetune) instead of training
+    resume: bool = False
+
+    def rows(self, dataset: EpisodeDataset) -> RenderedSteps:
+        return RenderedSteps(dataset, shift=self.shift, jpeg=self.jpeg)
+
+    def run(self) -> None:
+        rows = self.rows(EpisodeDataset(self.data))
+        if self.init is None:
+            Trainer(self.cfg, self.train, rows, self.folder).run(resume=self.resume)
+        else:
+            finetune(self.init, rows, self.folder, self.train, resume=self.resume, warm_fraction=0)
+
+
+def _run_job(
+    p: Profile, job: TrainJob, record: Path, resume: bool, rows: int, steps: int
+) -> dict[str, Any]:
+    """Run ``job`` on ``p.ranks`` processes (continuing a stopped run with ``resume``), or
+    reuse a finished one; its figures are kept in ``record``."""
+    state = job.folder / "train_state" / "state.json"
+    done = json.loads(state.read_text())["step"] if state.is_file() else 0
+    if resume and done >= job.train.steps and record.is_file():
+        return json.loads(record.read_text())
+    job = replace(job, resume=resume and state.is_file())
+    started = time.perf_counter()
+    if p.ranks == 1:
+        torch.set_num_threads(1)
+        job.run()
+    else:
+        _train_ranks(p.ranks, job)
+    seconds = time.perf_counter() - started
+    info = {
+        "steps": job.train.steps,
+        "steps_this_run": job.train.steps - done,
+        "seconds": round(seconds, 1),
+        "ms_per_step": round(1000 * seconds / max(job.train.steps - done, 1), 1),
+        "ranks": p.ranks,
+        "rows": rows,
+        "dataset_steps": steps,
+    }
+    record.write_text(json.dumps(info, indent=2) + "\n")
+    return info
 
 
 def _train_ranks(ranks: int, job: TrainJob) -> None:
@@ -204,29 +294,63 @@ def _train_ranks(ranks: int, job: TrainJob) -> None:
 
 
 def _train_rank(rank: int, world: int, port: int, job: TrainJob) -> None:
-    cfg, train, shift, data, folder, resume = job
     env = {"RANK": rank, "LOCAL_RANK": rank, "WORLD_SIZE": world, "MASTER_PORT": port}
     os.environ.update({k: str(v) for k, v in env.items()} | {"MASTER_ADDR": "127.0.0.1"})
     torch.set_num_threads(1)
-    rows = RenderedSteps(EpisodeDataset(data), shift=shift)
-    Trainer(cfg, train, rows, folder).run(resume=resume)
+    job.run()
     torch.distributed.destroy_process_group()
+
+
+#: The policies evaluated: the trained one, and the one fine-tuned with JPEG artefacts.
+POLICIES = {"camera": "camera", "tuned": "tuned"}  # evaluation prefix → checkpoints/<folder>
 
 
 def calibrate_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
     """The served OOD thresholds (``geco calibrate``) from the rendered steps of held-out
-    demonstrations, written into the checkpoint."""
+    demonstrations, written into each policy's checkpoint."""
     collected = collect_stage(p, out, resume, "calibration", p.calibration_demos, CALIBRATION_SEED)
     rows = RenderedSteps(EpisodeDataset(collected["output"]))
-    return calibrate_checkpoint(out / "checkpoints" / "camera", rows, quantile=0.9)
+    return {
+        name: calibrate_checkpoint(out / "checkpoints" / folder, rows, quantile=0.9)
+        for name, folder in POLICIES.items()
+    }
+
+
+def ood_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+    """The bundled policy's served OOD calibration (``geco ood --write`` on
+    ``checkpoints/tuned``: the contrast score, its thresholds and the episode test, from
+    warm-started episodes), and how it does under the task, lighting and sensor shifts."""
+    record = out / "ood" / "ood-shifts.json"
+    if resume and record.is_file():
+        return json.loads(record.read_text())
+    settings = ShiftSettings(
+        id_tasks=p.tasks,
+        ood_tasks=tuple(HELD_OUT) if p.tasks == tuple(MT10) else ("faucet-open-v3", "hammer-v3"),
+        shifts=p.ood_shifts,
+        calibration_episodes=p.ood_calibration,
+        episodes=p.ood_episodes,
+        ood_episodes=p.ood_task_episodes,
+        shift_episodes=p.ood_shift_episodes,
+        episode_steps=p.episode_steps,
+        batch=p.batch,
+        workers=p.workers,
+        progress=False,
+    )
+    folder = out / "checkpoints" / "tuned"
+    report = run_shift_benchmark(str(folder), None, settings)
+    write_served(folder, report)
+    write_report(out / "ood", report)
+    return report
 
 
 def eval_stage(p: Profile, out: Path, resume: bool) -> dict[str, dict[str, Any]]:
-    """The camera policy raw and at each JPEG quality, and the state policy, same layouts."""
-    camera = out / "checkpoints" / "camera"
-    runs: dict[str, tuple[Path, int | None, str]] = {"camera-raw": (camera, None, "4:2:0")}
-    runs |= {f"camera-jpeg{q}": (camera, q, "4:2:0") for q in p.qualities}
-    runs |= {f"camera-jpeg{q}-444": (camera, q, "4:4:4") for q in p.full_chroma}
+    """Each camera policy raw and at each JPEG quality, and the state policy, same layouts."""
+    runs: dict[str, tuple[Path, int | None, str]] = {}
+    for name, folder in POLICIES.items():
+        camera = out / "checkpoints" / folder
+        runs[f"{name}-raw"] = (camera, None, "4:2:0")
+        runs |= {f"{name}-jpeg{q}": (camera, q, "4:2:0") for q in p.qualities}
+        runs |= {f"{name}-jpeg{q}-444": (camera, q, "4:4:4") for q in p.full_chroma}
     runs["state"] = (STATE_MODEL, None, "4:2:0")
     summaries: dict[str, dict[str, Any]] = {}
     pool = EvalPool(p.workers) if p.workers > 1 else None
@@ -262,10 +386,10 @@ def eval_stage(p: Profile, out: Path, resume: bool) -> dict[str, dict[str, Any]]
 def bundle(p: Profile, out: Path, report: dict[str, Any], target: Path) -> str:
     """Copy the checkpoint to ``target`` with its model card, if it reaches
     :data:`BUNDLE_SUCCESS` on raw frames; returns what it did."""
-    success = report["evals"]["camera-raw"]["mean"]["success"]
+    success = report["evals"]["tuned-raw"]["mean"]["success"]
     if success < BUNDLE_SUCCESS:
         return f"not bundled: mean success {success:.3f} < {BUNDLE_SUCCESS}"
-    source = out / "checkpoints" / "camera"
+    source = out / "checkpoints" / "tuned"
     provenance = dict(load_config(source).provenance)
     data = Path(str(provenance.get("data", "")))
     if data.is_absolute() and data.is_relative_to(ROOT):
@@ -278,7 +402,8 @@ def bundle(p: Profile, out: Path, report: dict[str, Any], target: Path) -> str:
 
 def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
     evals = report["evals"]
-    raw, jpeg = evals["camera-raw"], evals.get(f"camera-jpeg{DEFAULT_QUALITY}")
+    raw, jpeg = evals["tuned-raw"], evals.get(f"tuned-jpeg{DEFAULT_QUALITY}")
+    trained = evals.get("camera-raw")
     rows = [f"| {t} | {raw['per_task'][t]['success']:.2f} | "
             f"{raw['per_task'][t]['mean_nfe']:.2f} | "
             f"{evals['state']['per_task'][t]['success']:.2f} |" for t in p.tasks]  # fmt: skip
@@ -323,22 +448,29 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
         f"{evals['state']['mean']['success']:.3f} |",
         "",
     ]
-    full = evals.get(f"camera-jpeg{DEFAULT_QUALITY}-444")
+    full = evals.get(f"tuned-jpeg{DEFAULT_QUALITY}-444")
     if jpeg is not None:
         lines += [f"Through JPEG at quality {DEFAULT_QUALITY} (geco_client's default, 4:2:0 "
                   f"chroma): success {jpeg['mean']['success']:.3f}"
                   + (f"; without chroma subsampling (4:4:4): {full['mean']['success']:.3f}"
                      if full is not None else "")
-                  + f" ({_flips(report, f'camera-jpeg{DEFAULT_QUALITY}')} against raw "
-                  "frames); raw frames or PNG (lossless) keep the rate above. "
-                  "`benchmarks/metaworld/CAMERA.md` has every JPEG quality and the OOD score "
+                  + f" ({_flips(report, f'tuned-jpeg{DEFAULT_QUALITY}')} against raw "
+                  "frames); PNG is lossless, so it keeps the raw rate. "
+                  "`benchmarks/metaworld/CAMERA.md` has the other qualities and the OOD score "
                   "under a lighting shift.", ""]  # fmt: skip
+    if trained is not None:
+        lines += [f"Training: {p.steps} steps, then {p.finetune_steps} steps with half the "
+                  f"frames through JPEG at a quality drawn from {list(p.jpeg_augment)} "
+                  f"(`geco train/finetune --image-jpeg`); before that fine-tune it reached "
+                  f"{trained['mean']['success']:.3f} on raw frames "
+                  f"({_flips(report, 'tuned-raw')} for the fine-tuned one).", ""]  # fmt: skip
     lines += [
         "## The robot side",
         "",
         "A robot sends the 4-D proprioceptive state and the frame it renders at each planning "
-        "call. In MuJoCo, `geco eval --server URL` does so (`geco.sim.views`, read off the "
-        "served metadata); `geco-robot` still sends the 39-D state only.",
+        "call. In MuJoCo, `geco-robot URL --model " + cfg.name + " [--image-encoding jpeg]` "
+        "and `geco eval --server URL` build exactly that from the served metadata "
+        "(`geco_client.sim.views`), rendering only at planning calls.",
         "",
         "## Rebuild",
         "",
@@ -353,24 +485,32 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def paired(out: Path, names: list[str]) -> dict[str, dict[str, float]]:
-    """Each evaluation against ``camera-raw`` on the same episodes: successes lost and gained,
-    and McNemar's exact two-sided p-value."""
+def paired(out: Path, pairs: dict[str, str]) -> dict[str, dict[str, float]]:
+    """Each evaluation (a key of ``pairs``) against its reference (the value) on the same
+    episodes: successes lost and gained, and McNemar's exact two-sided p-value."""
 
     def outcomes(name: str) -> dict[tuple[str, int], bool]:
         payload = json.loads((out / "evals" / name / "eval.json").read_text())
         return {(e["task"], e["seed"]): bool(e["success"]) for e in payload["episodes"]}
 
-    raw = outcomes("camera-raw")
     table: dict[str, dict[str, float]] = {}
-    for name in names:
-        other = outcomes(name)
+    for name, reference in pairs.items():
+        raw, other = outcomes(reference), outcomes(name)
         lost = sum(raw[k] and not other[k] for k in raw)
         gained = sum(other[k] and not raw[k] for k in raw)
         n, k = lost + gained, min(lost, gained)
         p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-        table[name] = {"lost": lost, "gained": gained, "p": round(p, 3)}
+        table[name] = {"lost": lost, "gained": gained, "p": round(p, 3), "against": reference}
     return table
+
+
+def comparisons(names: list[str]) -> dict[str, str]:
+    """What each evaluation is compared with: a JPEG one with its policy's raw frames, the
+    fine-tuned policy's raw frames with the trained policy's."""
+    pairs = {n: f"{n.partition('-')[0]}-raw" for n in names if "-jpeg" in n}
+    if "tuned-raw" in names and "camera-raw" in names:
+        pairs["tuned-raw"] = "camera-raw"
+    return pairs
 
 
 def _flips(report: dict[str, Any], name: str) -> str:
@@ -416,11 +556,26 @@ def markdown(p: Profile, report: dict[str, Any]) -> str:
     flips = [f"{report['paired'][n]['lost']} / {report['paired'][n]['gained']} "
              f"(p {report['paired'][n]['p']})" if n in report["paired"] else ""
              for n in names]  # fmt: skip
-    lines += ["| episodes lost / gained vs raw | " + " | ".join(flips) + " |", ""]
+    lines += ["| episodes lost / gained | " + " | ".join(flips) + " |", ""]
     lines += [
-        "Cells: success (mean NFE per planning call). `camera-jpegQ`: every frame through "
-        "JPEG at quality Q (Pillow, 4:2:0) before the policy sees it, as a robot sending "
-        f'`image_encoding="jpeg"` does; the shipped default quality is {DEFAULT_QUALITY}.',
+        "Cells: success (mean NFE per planning call). `camera-…`: the policy after training; "
+        f"`tuned-…`: after {p.finetune_steps} more steps (lr {p.finetune_lr:g}) with half the "
+        f"training frames through JPEG at a quality drawn from {list(p.jpeg_augment)} — "
+        "the bundled one. `…-jpegQ`: every frame through JPEG at quality Q (simplejpeg, "
+        "4:2:0: the client's encoder and the server's decoder) before the policy sees it, "
+        f'as a robot sending `image_encoding="jpeg"` does; the shipped default quality is '
+        f"{DEFAULT_QUALITY}. Lost / gained: episodes against the same policy's raw frames "
+        "(for `tuned-raw`: against `camera-raw`), with McNemar's exact p.",
+        "",
+        "## OOD, as the bundled policy serves it",
+        "",
+        f"`geco ood --write` on the fine-tuned policy: the contrast score, its per-call "
+        f"thresholds and the episode test calibrated on {p.ood_calibration} warm-started "
+        f"episodes per task, then tested on {p.ood_episodes} ID episodes per task and the "
+        f"shifts {', '.join(p.ood_shifts)} (a lighting shift only a camera sees; the sensor "
+        "shift moves object 1's position in a state the camera policy does not read).",
+        "",
+        report["ood_page"].strip(),
         "",
         "## Timings",
         "",
@@ -445,6 +600,10 @@ def main(argv: list[str] | None = None) -> int:
         help="JPEG qualities to evaluate (default: the profile's)",
     )  # fmt: skip
     parser.add_argument(
+        "--trained", type=Path, default=None,
+        help="a trained camera checkpoint to use as the train stage's result (skips training)",
+    )  # fmt: skip
+    parser.add_argument(
         "--bundle", action="store_true",
         help=f"write {BUNDLE.relative_to(ROOT)} if the policy reaches {BUNDLE_SUCCESS}",
     )  # fmt: skip
@@ -463,17 +622,22 @@ def main(argv: list[str] | None = None) -> int:
     collected = collect_stage(p, out, args.resume)
     timings["collect"] = _timing(collected, started)
     print(f"collect: {timings['collect']}", flush=True)
-    started = time.perf_counter()
-    trained = train_stage(p, out, args.resume)
-    timings["train"] = (
-        f"{trained['seconds']:.0f} s for {trained['steps_this_run']} steps "
-        f"({trained['ms_per_step']:.0f} ms/step, {trained['ranks']} DDP ranks × 1 thread; "
-        f"{trained['rows']} rendered rows of {trained['dataset_steps']} steps)"
-    )
+    if args.trained is not None:
+        trained = use_trained(out, args.trained)
+        timings["train"] = f"reused: {args.trained} ({trained['steps']} steps)"
+    else:
+        trained = train_stage(p, out, args.resume)
+        timings["train"] = _train_timing(trained)
     print(f"train: {timings['train']}", flush=True)
+    tuned = finetune_stage(p, out, args.resume)
+    timings["fine-tune with JPEG"] = _train_timing(tuned)
+    print(f"fine-tune: {timings['fine-tune with JPEG']}", flush=True)
     started = time.perf_counter()
     calibrated = calibrate_stage(p, out, args.resume)
     timings["calibrate"] = f"{time.perf_counter() - started:.0f} s"
+    started = time.perf_counter()
+    ood = ood_stage(p, out, args.resume)
+    timings["OOD calibration"] = f"{time.perf_counter() - started:.0f} s"
     started = time.perf_counter()
     evals = eval_stage(p, out, args.resume)
     walls = [s["mean"]["wall_seconds"] for s in evals.values()]
@@ -484,10 +648,13 @@ def main(argv: list[str] | None = None) -> int:
         "profile": asdict(p),
         "collect": collected,
         "train": trained,
+        "finetune": tuned,
         "calibration": calibrated,
+        "ood": {k: ood[k] for k in ("per_call_auroc", "per_episode", "success")},
+        "ood_page": ood_markdown(ood),
         "timings": timings,
         "evals": {n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
-        "paired": paired(out, [n for n in evals if n.startswith("camera-jpeg")]),
+        "paired": paired(out, comparisons(list(evals))),
     }
     (out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
     page = markdown(p, report)
@@ -498,6 +665,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.bundle:
         print(bundle(p, out, report, BUNDLE))
     return 0
+
+
+def _train_timing(info: dict[str, Any]) -> str:
+    return (
+        f"{info['seconds']:.0f} s for {info['steps_this_run']} steps "
+        f"({info['ms_per_step']:.0f} ms/step, {info['ranks']} DDP ranks × 1 thread; "
+        f"{info['rows']} rendered rows of {info['dataset_steps']} steps)"
+    )
 
 
 def _timing(collected: dict[str, Any], started: float) -> str:

@@ -17,11 +17,16 @@ The server plans a chunk of ``horizon`` actions; the robot executes ``replan_ste
   arrives, at the index of the current step (it is aligned to the observation it was planned
   from). d is estimated conservatively, as RTC does: the most control steps any of the last
   ``delay_window`` calls took to come back.
+
+``complete``, when set, adds to an observation what is too costly to make at every control
+step (a camera frame: ``geco_client.sim.views``). It is called on the calling thread, before
+any background call starts, and only for the observations that are sent.
 """
 
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
@@ -48,6 +53,7 @@ class ActionChunkBroker(BasePolicy):
         warm_start: bool = False,
         real_time: bool = False,
         delay_window: int = 5,
+        complete: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         action = policy.get_server_metadata().get("action_spec") or {}
         if replan_steps is None:
@@ -74,6 +80,7 @@ class ActionChunkBroker(BasePolicy):
         self.prefetch_lead = prefetch_lead
         self.real_time = real_time
         self.warm_start = warm_start or real_time
+        self.complete = complete
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future[dict[str, Any]] | None = None
         self._reply: dict[str, Any] | None = None
@@ -107,7 +114,7 @@ class ActionChunkBroker(BasePolicy):
                 self._reply, self._offset = self.policy.infer(self._request(obs)), 0
             self._step, replanned = 0, True
         elif self.prefetch and self._step == self.replan_steps - self.prefetch_lead:
-            self._pending = self._pool().submit(self.policy.infer, dict(obs))
+            self._pending = self._pool().submit(self.policy.infer, self._sent(obs))
         return self._emit(replanned)
 
     # --- real-time chunking -----------------------------------------------------------------
@@ -115,7 +122,7 @@ class ActionChunkBroker(BasePolicy):
     def _infer_real_time(self, obs: dict[str, Any]) -> dict[str, Any]:
         replanned = False
         if self._reply is None:  # the episode's first chunk: nothing to execute meanwhile
-            self._reply, self._offset, self._step = self.policy.infer(dict(obs)), 0, 0
+            self._reply, self._offset, self._step = self.policy.infer(self._sent(obs)), 0, 0
             replanned = True
         horizon = len(self._reply["actions"])
         pending = self._pending
@@ -140,7 +147,7 @@ class ActionChunkBroker(BasePolicy):
         index = self._offset + self._step
         prev = np.asarray(reply["actions"][index:], dtype=np.float32)
         delay = min(self.delay_estimate, len(prev), self.replan_steps)
-        request = {**obs, "prev_actions": prev, "inference_delay": delay}
+        request = {**self._sent(obs), "prev_actions": prev, "inference_delay": delay}
         self._asked_delay, self._since_request = delay, 0
         self._pending = self._pool().submit(self.policy.infer, request)
 
@@ -155,8 +162,13 @@ class ActionChunkBroker(BasePolicy):
 
     # --- both -------------------------------------------------------------------------------
 
+    def _sent(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """The observation as it is sent: a copy, completed now (``complete``)."""
+        return self.complete(dict(obs)) if self.complete is not None else dict(obs)
+
     def _request(self, obs: dict[str, Any]) -> dict[str, Any]:
         """The replanning request: the observation, and in warm mode the unexecuted rest."""
+        obs = self._sent(obs)
         if not self.warm_start or self._reply is None:
             return obs
         index = self._offset + self._step

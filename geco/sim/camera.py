@@ -1,77 +1,36 @@
-"""The policy's camera: offscreen frames of a Meta-World scene, and JPEG round trips.
+"""The policy's camera, and JPEG round trips of its frames.
 
-Frames are rendered without shadows or reflections (``mjRND_SHADOW``, ``mjRND_REFLECTION``
-off; MuJoCo's 4× multisampling kept, so a goal marker a pixel wide still shows): on the
-shared CPU machines that is ~20 ms a 64 × 64 frame against ~80–150 ms with them, and it is
-how demonstrations and evaluations see the scene alike. An image feature is named
-``observation/images/<camera>`` (Meta-World's cameras: ``corner``, ``corner3``, ``topview``…).
-
-MuJoCo picks its GL backend when first imported: call :func:`offscreen` before that (it sets
-``MUJOCO_GL=egl`` unless the environment says otherwise).
+Rendering (shadow-free offscreen frames, the feature names) is the client's,
+:mod:`geco_client.sim.camera`, so that ``geco-robot`` renders exactly what demonstrations and
+evaluations here render; this module re-exports it and adds :func:`jpeg_roundtrip`, what a
+frame goes through when a robot sends it as JPEG.
 """
 
 from __future__ import annotations
 
-import io
-import os
-import weakref
-from typing import Any
-
 import numpy as np
 
-IMAGE_PREFIX = "observation/images/"
-_RENDERERS: weakref.WeakKeyDictionary[Any, Any] = weakref.WeakKeyDictionary()
+from geco_client.sim.camera import IMAGE_PREFIX, camera_of, image_key, offscreen, render
 
+__all__ = ["IMAGE_PREFIX", "SUBSAMPLING", "camera_of", "image_key", "jpeg_roundtrip", "offscreen",
+           "render"]  # fmt: skip
 
-def offscreen() -> None:
-    """Offscreen rendering (egl unless ``MUJOCO_GL`` says otherwise), before mujoco loads."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-
-
-def image_key(camera: str) -> str:
-    return f"{IMAGE_PREFIX}{camera}"
-
-
-def camera_of(key: str) -> str:
-    """The Meta-World camera an image feature ``observation/images/<camera>`` shows."""
-    if not key.startswith(IMAGE_PREFIX) or len(key) == len(IMAGE_PREFIX):
-        raise ValueError(f"image feature {key!r} does not name a camera ({IMAGE_PREFIX}<camera>)")
-    return key[len(IMAGE_PREFIX) :]
-
-
-def render(env: Any, camera: str, size: int) -> np.ndarray:
-    """``[size, size, 3]`` uint8 of ``env``'s (a ``TaskEnv``) current state from ``camera``."""
-    import mujoco
-
-    renderer = _RENDERERS.get(env)
-    if renderer is None or (renderer.height, renderer.width) != (size, size):
-        if renderer is not None:
-            renderer.close()
-        renderer = mujoco.Renderer(env.env.model, size, size)
-        _RENDERERS[env] = renderer
-    renderer.update_scene(env.env.data, camera=camera)
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-    return np.array(renderer.render(), dtype=np.uint8)
-
-
-#: JPEG chroma subsampling → Pillow's ``subsampling`` argument.
-SUBSAMPLING = {"4:4:4": 0, "4:2:2": 1, "4:2:0": 2}
+#: JPEG chroma subsampling → simplejpeg's ``colorsubsampling``.
+SUBSAMPLING = {"4:4:4": "444", "4:2:2": "422", "4:2:0": "420"}
 
 
 def jpeg_roundtrip(frame: np.ndarray, quality: int, subsampling: str = "4:2:0") -> np.ndarray:
-    """``frame`` encoded as JPEG at ``quality`` (Pillow; ``subsampling`` of the chroma:
-    ``4:2:0``, JPEG's usual default, halves its resolution both ways) and decoded again."""
-    from PIL import Image
+    """``frame`` (uint8 ``[H, W, 3]``) encoded as JPEG at ``quality`` and decoded again, with
+    the libraries the wire uses: simplejpeg (libjpeg-turbo) encodes as
+    ``geco_client.connect(image_encoding="jpeg")`` does and decodes as the server does.
+    ``subsampling`` of the chroma: ``4:2:0``, the client's, halves its resolution both ways."""
+    import simplejpeg
 
     if not 1 <= quality <= 100:
         raise ValueError(f"JPEG quality must lie in [1, 100], got {quality}")
     if subsampling not in SUBSAMPLING:
         raise ValueError(f"subsampling must be one of {', '.join(SUBSAMPLING)}, got {subsampling}")
-    buffer = io.BytesIO()
-    Image.fromarray(frame).save(
-        buffer, format="JPEG", quality=quality, subsampling=SUBSAMPLING[subsampling]
+    data = simplejpeg.encode_jpeg(
+        np.ascontiguousarray(frame), quality=int(quality), colorsubsampling=SUBSAMPLING[subsampling]
     )
-    buffer.seek(0)
-    with Image.open(buffer) as image:
-        return np.asarray(image.convert("RGB"), dtype=np.uint8)
+    return np.asarray(simplejpeg.decode_jpeg(data, colorspace="RGB"), dtype=np.uint8)

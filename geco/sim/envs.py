@@ -20,6 +20,7 @@ from geco_client.sim.envs import (
     MT10,
     PROMPT_KEY,
     PROMPTS,
+    PROPRIO_DIM,
     STATE_DIM,
     STATE_KEY,
     TASK_SETS,
@@ -53,11 +54,6 @@ _HINT = "Meta-World is not installed; install the extra: pip install -e '.[metaw
 
 class SimulatorUnavailable(GeCOError, _envs.SimulatorUnavailable):
     """The optional ``metaworld`` extra is not installed."""
-
-
-#: Hand xyz + gripper opening: the proprioceptive prefix of the 39-D state (objects 4–17,
-#: the previous frame 18–35, goal 36–38 follow).
-PROPRIO_DIM = 4
 
 
 def features(state_dim: int = STATE_DIM) -> list[ObservationFeature]:

@@ -134,3 +134,29 @@ def test_modes_are_checked() -> None:
         ActionChunkBroker(ScriptedChunks(), prefetch=True, real_time=True)
     with pytest.raises(ValueError, match="delay_window"):
         ActionChunkBroker(ScriptedChunks(), real_time=True, delay_window=0)
+
+
+@pytest.mark.parametrize("mode", ["default", "warm", "prefetch", "real_time"])
+def test_complete_runs_on_the_calling_thread_for_sent_observations_only(mode: str) -> None:
+    """What ``complete`` adds (a camera frame) is made for the observations the broker sends,
+    on the robot's own thread (the simulator is not thread-safe), and nowhere else."""
+    policy = ScriptedChunks()
+    completed: list[tuple[int, str]] = []
+
+    def complete(obs: dict[str, Any]) -> dict[str, Any]:
+        completed.append((obs["step"], threading.current_thread().name))
+        return {**obs, "frame": obs["step"]}
+
+    flags = {"default": {}, "warm": {"warm_start": True}, "prefetch": {"prefetch": True},
+             "real_time": {"real_time": True}}[mode]  # fmt: skip
+    broker = ActionChunkBroker(policy, complete=complete, **flags)
+    caller = threading.current_thread().name
+    for t in range(20):
+        broker.infer({"step": t})
+        # A call started ahead (prefetch, real time) is answered before the next step.
+        wait_for(lambda: not broker.in_flight, 10, "the call started ahead")
+    broker.close()
+    sent = [r["step"] for r in policy.requests]
+    assert len(sent) >= 3 and [step for step, _ in completed] == sent
+    assert all(thread == caller for _, thread in completed)
+    assert all(r["frame"] == r["step"] for r in policy.requests)  # each completed when sent

@@ -22,6 +22,9 @@ import numpy as np
 STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
 STATE_DIM, ACTION_DIM = 39, 4
+#: Hand xyz + gripper opening: the proprioceptive prefix of the 39-D state (objects 4–17,
+#: the previous frame 18–35, goal 36–38 follow).
+PROPRIO_DIM = 4
 EVAL_SEED_BASE = 1_000_000  # layout seeds below this are for demonstrations only
 
 #: The MT10 tasks, with the instruction each one is given as its ``prompt``.
@@ -146,7 +149,10 @@ class TaskEnv:
             renderer.close()
 
     def close(self) -> None:
+        from geco_client.sim.camera import release
+
         self.close_renderer()
+        release(self)  # the policy camera's renderer (geco_client.sim.camera.render)
         self.env.close()
 
 

@@ -4,7 +4,9 @@ Each control step sends the observation through an ``ActionChunkBroker`` (which 
 server for a new chunk every ``replan_steps`` steps) wrapped around an ``OODWatchdog``; the
 episode ends at success, after ``episode_steps`` steps, or — with ``stop_on_ood`` — at the
 first planning call the watchdog flags. Planning call j of an episode with layout seed s asks
-for noise seed ``s * 1024 + j``, as ``geco eval`` does, so a run is reproducible.
+for noise seed ``s * 1024 + j``, as ``geco eval`` does, so a run is reproducible. ``views``
+(the model's, from its observation spec) cuts the state to the model's width and renders its
+cameras, for the observations the broker sends only.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from geco_client.broker import ActionChunkBroker
 from geco_client.policy import BasePolicy
 from geco_client.sim.envs import TaskEnv, observation
+from geco_client.sim.views import Views
 from geco_client.watchdog import OODStop, OODWatchdog
 
 CALL_SEED_STRIDE = 1024  # > the most planning calls an episode can make
@@ -91,11 +94,13 @@ def run_episode(
     settings: LoopSettings,
     on_call: Callable[[EpisodeReport, CallRecord], None] = lambda *_: None,
     frames: list[np.ndarray] | None = None,
+    views: Views | None = None,
 ) -> EpisodeReport:
     """One episode from layout ``seed``; ``on_call`` sees every planning call as it returns."""
     from geco_client.sim.video import caption
 
     broker.reset()  # also resets the watchdog inside it
+    broker.complete = (views or Views()).completer(env)
     report = EpisodeReport(env.task, seed)
     state = env.reset(seed)
     replan = broker.replan_steps

@@ -26,7 +26,12 @@ from geco_client.broker import ActionChunkBroker
 from geco_client.errors import ClientError
 from geco_client.images import DEFAULT_JPEG_QUALITY, ENCODINGS
 from geco_client.remote import connect
-from geco_client.sim.envs import EVAL_SEED_BASE, SimulatorUnavailable, resolve_tasks
+from geco_client.sim.envs import (
+    EVAL_SEED_BASE,
+    STATE_DIM,
+    SimulatorUnavailable,
+    resolve_tasks,
+)
 from geco_client.sim.loop import (
     CallRecord,
     EpisodeReport,
@@ -34,6 +39,7 @@ from geco_client.sim.loop import (
     SlowedPolicy,
     run_episode,
 )
+from geco_client.sim.views import Views
 from geco_client.watchdog import OODWatchdog
 
 DEFAULT_TASKS = "drawer-close,button-press-topdown"
@@ -198,9 +204,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         real_time=args.real_time,
     )
     meta = remote.get_server_metadata()
+    views = Views.of_spec(meta.get("observation_spec") or ())  # before mujoco is imported
     print(
         f"connected to {remote.url}: model {meta.get('model')} v{meta.get('version')}, "
-        f"replanning every {broker.replan_steps} of {meta['action_spec']['horizon']} actions",
+        f"replanning every {broker.replan_steps} of {meta['action_spec']['horizon']} actions"
+        + "".join(f", camera {camera} {size}x{size}" for _, camera, size in views.cameras)
+        + (f", state {views.state_dim}-D" if views.state_dim != STATE_DIM else ""),
         flush=True,
     )
     reports: list[EpisodeReport] = []
@@ -215,7 +224,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     seed = EVAL_SEED_BASE + args.seed + episode
                     frames: list[np.ndarray] | None = [] if args.render else None
                     on_call = (lambda *_: None) if args.quiet else _print_call
-                    report = run_episode(broker, watchdog, env, seed, settings, on_call, frames)
+                    report = run_episode(
+                        broker, watchdog, env, seed, settings, on_call, frames, views
+                    )
                     reports.append(report)
                     _print_episode(report)
                     if frames:

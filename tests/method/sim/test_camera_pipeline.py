@@ -19,13 +19,14 @@ from geco.sim.camera import offscreen
 
 offscreen()  # before this process imports mujoco
 
+from geco.checkpoint import load_config  # noqa: E402
 from geco.config import EncoderConfig, MLPConfig  # noqa: E402
 from geco.data import EpisodeDataset  # noqa: E402
 from geco.recipe import config_for_dataset  # noqa: E402
 from geco.sim.camera import jpeg_roundtrip  # noqa: E402
 from geco.sim.collect import collect  # noqa: E402
 from geco.sim.envs import PROPRIO_DIM, STATE_KEY  # noqa: E402
-from geco.sim.frames import RenderedSteps, random_shift  # noqa: E402
+from geco.sim.frames import RenderedSteps, jpeg_artefacts, random_shift  # noqa: E402
 from geco.training import TrainConfig, Trainer  # noqa: E402
 
 pytestmark = pytest.mark.timeout(240)
@@ -86,13 +87,49 @@ def test_jpeg_roundtrip_keeps_the_shape_and_most_of_the_image() -> None:
     assert np.abs(out.astype(int) - frame).mean() < 8
 
 
+def test_jpeg_roundtrip_is_what_the_wire_does() -> None:
+    """The evaluation's round trip equals the robot's encoder and the server's decoder."""
+    from geco_client.images import encode_jpeg
+    from geco_server.codec.images import ImageSpec, decode_image
+
+    frame = np.random.default_rng(0).integers(0, 256, (24, 24, 3), dtype=np.uint8)
+    served = decode_image(ImageSpec("observation/images/corner3", (24, 24, 3)), encode_jpeg(frame))
+    np.testing.assert_array_equal(jpeg_roundtrip(frame, 90), served)
+
+
+def test_jpeg_artefacts_reach_a_share_of_the_frames_reproducibly() -> None:
+    frames = torch.from_numpy(
+        np.random.default_rng(1).integers(0, 256, (64, 16, 16, 3), dtype=np.uint8)
+    )
+    a = jpeg_artefacts(frames, (50, 95), 0.5, torch.Generator().manual_seed(3))
+    b = jpeg_artefacts(frames, (50, 95), 0.5, torch.Generator().manual_seed(3))
+    assert torch.equal(a, b) and a.shape == frames.shape and a.dtype == torch.uint8
+    changed = (a != frames).flatten(1).any(1)
+    assert 16 <= int(changed.sum()) <= 48  # about half, and the rest untouched
+    assert torch.equal(jpeg_artefacts(frames, (50, 95), 0.0, torch.Generator()), frames)
+
+
+def test_training_rows_put_jpeg_artefacts_in_the_frames(dataset: EpisodeDataset) -> None:
+    plain, lossy = RenderedSteps(dataset), RenderedSteps(dataset, jpeg=(50, 60), jpeg_share=1.0)
+    index = torch.arange(len(plain))
+    assert torch.equal(lossy.chunks(index, 16), plain.chunks(index, 16))
+    a, b = plain.observations(index)[IMAGE], lossy.observations(index)[IMAGE]
+    assert (a != b).flatten(1).any(1).all()  # every frame, at q ≤ 60
+    assert (a.float() - b.float()).abs().mean() < 12  # still the same scenes
+    again = lossy.observations(index)[IMAGE]
+    assert torch.equal(b, again)  # a training step stays a function of its batch
+    for bad in ({"jpeg": (95, 50)}, {"jpeg": (0, 50)}, {"jpeg": (50, 90), "jpeg_share": 1.5}):
+        with pytest.raises(ValueError, match=r"JPEG qualities|jpeg_share"):
+            RenderedSteps(dataset, **bad)  # type: ignore[arg-type]
+
+
 #: Run in a fresh interpreter: MuJoCo picks its GL backend at import, and this test process
 #: may have imported it (through another test module) before ``offscreen()``.
 COUNT_RENDERS = """
 import json, sys
 from geco.sim.camera import offscreen
 offscreen()
-from geco.sim import views
+from geco_client.sim import views
 from geco.sim.planner import LocalPlanner
 from geco.sim.rollout import EvalSettings, episode_specs, rollout
 rendered = []
@@ -132,11 +169,22 @@ def test_camera_benchmark_quick_runs_every_stage(tmp_path: Path) -> None:
     run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert run.returncode == 0, run.stderr[-3000:]
     report = json.loads((out / "results.json").read_text())
-    assert set(report["evals"]) == {"camera-raw", "camera-jpeg90", "state"}
+    policies = {f"{p}-{v}" for p in ("camera", "tuned") for v in ("raw", "jpeg90")}
+    assert set(report["evals"]) == policies | {"state"}
     for summary in report["evals"].values():
         assert set(summary["per_task"]) == set(TASKS)
     assert report["train"]["rows"] < report["train"]["dataset_steps"]
-    assert "| **mean** |" in page.read_text()
+    assert report["finetune"]["steps"] == 20
+    assert report["finetune"]["rows"] == report["train"]["rows"]
+    assert report["paired"]["tuned-jpeg90"]["against"] == "tuned-raw"
+    assert report["paired"]["tuned-raw"]["against"] == "camera-raw"
+    # The fine-tuned policy serves the OOD calibration geco ood --write made for it.
+    served = load_config(out / "checkpoints" / "tuned")
+    assert served.ood.contrast is not None and served.ood.episode is not None
+    assert served.sampler.warm_start.ood_score == "contrast"
+    assert served.provenance["steps"] == 20 and "base_steps" in served.provenance
+    text = page.read_text()
+    assert "| **mean** |" in text and "## OOD, as the bundled policy serves it" in text
 
 
 def test_the_lighting_shift_changes_only_the_lights_and_is_undone() -> None:
@@ -163,12 +211,12 @@ def test_geco_train_starts_chunks_at_rendered_frames(
     from geco.checkpoint import load_config
     from geco.cli import main
 
-    seen: list[int] = []
+    seen: list[EpisodeDataset] = []
     real = training.Trainer.__init__
 
     def spy(self: training.Trainer, cfg: object, train: object, data: EpisodeDataset,
             *args: object, **kwargs: object) -> None:  # fmt: skip
-        seen.append(len(data))
+        seen.append(data)
         real(self, cfg, train, data, *args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(training.Trainer, "__init__", spy)
@@ -177,7 +225,18 @@ def test_geco_train_starts_chunks_at_rendered_frames(
             "--batch-size", "8", "--no-progress", "--image-channels", "8,8", "--image-shift", "2",
             "--network-config", '{"hidden_dim": 16, "depth": 1}']  # fmt: skip
     assert main(args) == 0
-    assert seen == [len(RenderedSteps(dataset))]
+    assert [len(d) for d in seen] == [len(RenderedSteps(dataset))]
     assert load_config(out).encoder.image_channels == (8, 8)
     assert main([*args[:-2], "--chunk-starts", "all", "--output", str(tmp_path / "all")]) == 0
-    assert seen[-1] == len(dataset)
+    assert len(seen[-1]) == len(dataset)
+    # --image-jpeg: the rows carry the artefacts, in training and in a fine-tune of it.
+    assert main([*args, "--image-jpeg", "50,95", "--output", str(tmp_path / "jpeg")]) == 0
+    tune = ["finetune", "--from", str(out), "--data", str(dataset.path), "--output",
+            str(tmp_path / "tuned"), "--steps", "2", "--batch-size", "8", "--no-progress",
+            "--warm-fraction", "0", "--image-shift", "2", "--image-jpeg", "60,90"]  # fmt: skip
+    assert main(tune) == 0
+    assert [(d.jpeg, d.shift) for d in seen[-2:] if isinstance(d, RenderedSteps)] == [
+        ((50, 95), 2), ((60, 90), 2)
+    ]  # fmt: skip
+    with pytest.raises(SystemExit):  # argparse: "expected two qualities LO,HI"
+        main([*args, "--image-jpeg", "95"])
