@@ -1,9 +1,11 @@
 """One client per transport, each ``call(seed)`` = one request answered and decoded.
 
 WebSocket uses the stock ``openpi_client.WebsocketClientPolicy`` (on ``/`` the default model,
-else ``/ws/{model}``), HTTP posts msgpack-numpy to ``/v1/models/{model}/infer``, gRPC uses the
-generated stubs: ``PolicyService/Infer`` on one channel, ``StreamInfer`` lock-step on one
-stream, and the Open Inference Protocol's ``ModelInfer`` with raw tensor contents.
+else ``/ws/{model}``), HTTP posts msgpack-numpy to ``/v1/models/{model}/infer`` with httpx (a
+generic client) or with ours (``geco_client.connect("http://…")``: one ``http.client``
+keep-alive connection, what a robot runs), gRPC uses the generated stubs:
+``PolicyService/Infer`` on one channel, ``StreamInfer`` lock-step on one stream, and the Open
+Inference Protocol's ``ModelInfer`` with raw tensor contents.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import numpy as np
 from common import Call
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
+import geco_client
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco_client import msgpack_numpy
 from geco_client.proto.geco.v1 import policy_pb2 as pb
@@ -30,7 +33,8 @@ TRANSPORTS = ("websocket", "http_msgpack", "grpc_unary", "grpc_stream", "oip_grp
 LABELS = {
     "in_process": "in-process `policy.infer` (floor)",
     "websocket": "WebSocket (stock openpi client)",
-    "http_msgpack": "HTTP msgpack (`POST /v1/models/{m}/infer`)",
+    "http_msgpack": "HTTP msgpack (`POST /v1/models/{m}/infer`, httpx)",
+    "http_geco_client": "HTTP msgpack (`POST /v1/models/{m}/infer`, geco_client)",
     "grpc_unary": "gRPC unary (`PolicyService/Infer`)",
     "grpc_stream": "gRPC stream (`StreamInfer`, lock-step)",
     "oip_grpc": "OIP gRPC (`ModelInfer`)",
@@ -66,6 +70,15 @@ def http_msgpack(port: int, model: str, obs: dict[str, Any]) -> Client:
         return msgpack_numpy.unpackb(reply.content)
 
     return call, client.close
+
+
+def http_geco_client(port: int, model: str, obs: dict[str, Any]) -> Client:
+    policy = geco_client.connect(f"http://127.0.0.1:{port}", model=model, timeout=30.0)
+
+    def call(seed: int) -> object:
+        return policy.infer({**obs, "seed": seed})
+
+    return call, policy.close
 
 
 def _tensor(array: np.ndarray) -> pb.Tensor:

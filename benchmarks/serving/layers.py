@@ -13,6 +13,11 @@ model pays more):
 - **WebSocket**: one binary message in and one out through an ASGI session, the route being
   FastAPI/starlette's (``APIRouter.websocket``, ``starlette.WebSocket``) or raw ASGI (what
   ``websocket/openpi.OpenpiWebSockets`` does), both behind ``DrainingWebSockets``.
+- **HTTP infer**: one ``POST /v1/models/{m}/infer`` of the bundled model's msgpack observation,
+  answered by a real ``InferenceService`` (its scheduler and worker running), through the
+  FastAPI route or the raw ASGI one (``http/infer.InferRoute``, what the server runs). The
+  figure is the event loop thread's CPU only: the model runs on the worker thread, so what is
+  left is the route, the decode, the service's loop-side work and the reply.
 """
 
 from __future__ import annotations
@@ -148,6 +153,45 @@ def raw_route() -> Timed:
     return _session(echo)
 
 
+def infer_routes(service: Any, model: str, body: bytes) -> dict[str, Callable[[], Timed]]:
+    from geco_server.http.app import create_app
+    from geco_server.http.infer import InferRoute
+
+    fastapi = create_app(service)
+    return {
+        "http_infer_fastapi_route": lambda: _infer(fastapi, model, body),
+        "http_infer_raw_route": lambda: _infer(InferRoute(service, fastapi), model, body),
+    }
+
+
+def _infer(app: Any, model: str, body: bytes) -> Timed:
+    """One infer request into ``app`` (ASGI, in memory), answered 200."""
+    headers = [
+        (b"content-type", b"application/msgpack"),
+        (b"content-length", str(len(body)).encode()),
+    ]
+    scope = {"type": "http", "method": "POST", "path": f"/v1/models/{model}/infer",
+             "raw_path": f"/v1/models/{model}/infer".encode(), "root_path": "",
+             "query_string": b"", "headers": headers, "client": ("127.0.0.1", 5000),
+             "server": ("127.0.0.1", 8000), "scheme": "http", "http_version": "1.1",
+             "asgi": {"version": "3.0"}}  # fmt: skip
+
+    async def once() -> None:
+        sent: list[dict[str, Any]] = []
+        messages = iter([{"type": "http.request", "body": body, "more_body": False}])
+
+        async def receive() -> dict[str, Any]:
+            return next(messages, {"type": "http.disconnect"})
+
+        async def send(message: dict[str, Any]) -> None:
+            sent.append(message)
+
+        await app({**scope, "app": app}, receive, send)
+        assert sent[0]["status"] == 200, sent
+
+    return once
+
+
 async def _time(timed: Timed, requests: int) -> float:
     for _ in range(max(20, requests // 10)):
         await timed()
@@ -172,9 +216,9 @@ def variants() -> dict[str, Callable[[], Timed]]:
     return out
 
 
-async def measure(requests: int) -> dict[str, float]:
+async def measure(requests: int, more: dict[str, Callable[[], Timed]]) -> dict[str, float]:
     """Median CPU µs per request of each layer, variants taking turns in five rounds."""
-    made = {name: make() for name, make in variants().items()}
+    made = {name: make() for name, make in {**variants(), **more}.items()}
     rounds: dict[str, list[float]] = {name: [] for name in made}
     for r in range(5):
         for name in list(made)[r % len(made) :] + list(made)[: r % len(made)]:
@@ -182,11 +226,38 @@ async def measure(requests: int) -> dict[str, float]:
     return {name: statistics.median(v) for name, v in rounds.items()}
 
 
+def _with_service(requests: int) -> dict[str, float]:
+    """Every layer, the infer routes over the bundled model served in this process."""
+    import tempfile
+    from pathlib import Path
+
+    import torch
+    from run import _observation
+
+    from geco_client import msgpack_numpy
+    from geco_server.main import build_service
+    from geco_server.runtime.settings import ServerSettings
+    from models import state_repository
+
+    torch.set_num_threads(1)  # as the servers run (--threads 1)
+    with tempfile.TemporaryDirectory(prefix="geco-layers-") as work:
+        settings = ServerSettings(model_repository=str(state_repository(Path(work))), threads=1)
+        service = build_service(settings)
+        service.start()
+        try:
+            model = service.repository.default
+            body = msgpack_numpy.packb({**_observation(service.repository.policies[model]),
+                                        "seed": 3})  # fmt: skip
+            return asyncio.run(measure(requests, infer_routes(service, model, body)))
+        finally:
+            service.stop()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=5000)
     args = parser.parse_args()
-    figures = asyncio.run(measure(args.requests))
+    figures = _with_service(args.requests)
     print("| layer | CPU µs per request (median) |\n|---|---:|")
     for name, us in figures.items():
         print(f"| {name} | {us} |")

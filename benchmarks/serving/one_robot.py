@@ -3,8 +3,9 @@
 The deployment most users have is one robot and one policy server, so this section puts every
 way of asking for one action chunk side by side on the same observation and seeds, taking
 turns in blocks (``common.interleaved``): ``policy.infer`` in-process, ours over WebSocket
-(stock openpi client), HTTP msgpack and gRPC unary, and the same policy behind openpi-server
-(same client). One client is lock-step, so its throughput is requests / Σ latency.
+(stock openpi client), HTTP msgpack (through our own client, what a robot runs, and through
+httpx, a generic one) and gRPC unary, and the same policy behind openpi-server (same client).
+One client is lock-step, so its throughput is requests / Σ latency.
 
 Part of ``run.py``; on its own (two servers, about a minute):
 ``python benchmarks/serving/one_robot.py [--requests N] [--out FILE.json]`` prints the table and
@@ -28,7 +29,14 @@ from servers import Started
 from geco.policy import GeCOPolicy
 
 #: The variants, in the order they take turns; ``in_process`` is the floor.
-VARIANTS = ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary")
+VARIANTS = (
+    "in_process",
+    "websocket",
+    "openpi_server",
+    "http_geco_client",
+    "grpc_unary",
+    "http_msgpack",
+)
 
 
 def measure(
@@ -44,6 +52,7 @@ def measure(
         "websocket": clients.websocket(ours.http_port, obs),
         "openpi_server": clients.websocket(theirs.http_port, obs),
         "http_msgpack": clients.http_msgpack(ours.http_port, model, obs),
+        "http_geco_client": clients.http_geco_client(ours.http_port, model, obs),
         "grpc_unary": clients.grpc_unary(ours.grpc_port, model, obs),
     }
     try:

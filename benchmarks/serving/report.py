@@ -14,7 +14,9 @@ TARGET_PEER_SPEEDUP = 4.0  # our throughput / openpi-server's at 16 clients
 TARGET_CLIENTS = 16
 # Issue 19, one robot (section 6): ours over WebSocket vs openpi-server, added p50 per transport.
 TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, stock client
-TARGET_ONE_ROBOT_ADDED_MS = {"websocket": 0.3, "grpc_unary": 0.5, "http_msgpack": 1.0}
+#: The issue's added-p50 targets. HTTP's is measured through our own client (the robot's);
+#: the httpx row beside it shows what a generic client adds on its side.
+TARGET_ONE_ROBOT_ADDED_MS = {"websocket": 0.3, "grpc_unary": 0.5, "http_geco_client": 1.0}
 
 
 def _overhead_table(section: dict[str, Any]) -> list[str]:
@@ -247,7 +249,9 @@ def _one_robot_section(section: dict[str, Any]) -> list[str]:
         "| path | req/s | p50 ms | p99 ms | added p50 ms |",
         "|---|---:|---:|---:|---:|",
     ]
-    for name in ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary"):
+    names = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
+             "grpc_unary")  # fmt: skip
+    for name in (n for n in names if n in section):
         s = section[name]
         added = s.get("added_p50_ms", "")
         lines.append(

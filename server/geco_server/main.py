@@ -24,6 +24,7 @@ import uvicorn
 from geco_server.codec.limits import served_limits
 from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
+from geco_server.http.infer import InferRoute
 from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
@@ -106,7 +107,10 @@ async def serve(settings: ServerSettings) -> None:
     except BaseException:
         await asyncio.to_thread(service.stop)
         raise
-    websockets = DrainingWebSockets(OpenpiWebSockets(service, create_app(service)))
+    # The raw ASGI routes a robot's requests take (openpi's WebSocket, HTTP infer), in front
+    # of the FastAPI app that serves the rest and the OpenAPI schema.
+    app = InferRoute(service, create_app(service))
+    websockets = DrainingWebSockets(OpenpiWebSockets(service, app))
     config = uvicorn.Config(
         websockets,
         host=settings.host,

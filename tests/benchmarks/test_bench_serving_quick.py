@@ -41,7 +41,9 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
             assert section[t]["p50_ms"] > 0 and section[t]["ratio_p50"] > 0
 
     one = results["one_robot"]  # issue 19: the floor, ours per transport, openpi-server
-    for variant in ("in_process", "websocket", "openpi_server", "http_msgpack", "grpc_unary"):
+    variants = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
+                "grpc_unary")  # fmt: skip
+    for variant in variants:
         assert one[variant]["n"] == one["requests"], variant
         assert one[variant]["throughput_rps"] > 0
     assert one["websocket_vs_openpi"]["throughput_ratio"] > 0

@@ -118,3 +118,48 @@ def test_header_deadline_closes_a_silent_connection_on_either_protocol(base: Any
 
     assert asyncio.run(main())
     assert issubclass(slow_client_protocol(1.0), http_protocol())
+
+
+def test_grpc_interceptors_wrap_a_method_once_not_per_call() -> None:
+    """The interceptors that wrap a handler (call cap, wire bounds, strict decoding) build the
+    wrapper on a method's first call and reuse it: no closure and handler per call."""
+    import grpc
+
+    from geco_server.grpc.bounds import Shape, WireBoundsInterceptor
+    from geco_server.grpc.interceptors import CallLimitInterceptor, StrictDecodingInterceptor
+
+    async def behave(request: Any, context: Any) -> Any:
+        return request
+
+    async def behave_too(request: Any, context: Any) -> Any:
+        return request
+
+    parse = pb.InferRequest.FromString
+    parsed = {
+        "infer": grpc.unary_unary_rpc_method_handler(behave, request_deserializer=parse),
+        "other": grpc.unary_unary_rpc_method_handler(behave_too, request_deserializer=parse),
+    }
+    # What WireBoundsInterceptor sees: the strict decoder's handler takes the bytes unparsed.
+    raw = {k: grpc.unary_unary_rpc_method_handler(h.unary_unary) for k, h in parsed.items()}
+
+    class Details:
+        def __init__(self, method: str) -> None:
+            self.method, self.invocation_metadata = method, ()
+
+    async def wrapped(interceptor: Any, handler: Any, method: str) -> Any:
+        async def continuation(_: Any) -> Any:
+            return handler
+
+        return await interceptor.intercept_service(continuation, Details(method))
+
+    method = "/geco.v1.PolicyService/Infer"
+    interceptors = [
+        (CallLimitInterceptor(None, 8), parsed),  # type: ignore[arg-type]
+        (StrictDecodingInterceptor(["/geco.v1.PolicyService/"]), parsed),
+        (WireBoundsInterceptor({method: Shape("geco.v1.InferRequest")}), raw),
+    ]
+    for interceptor, handlers in interceptors:
+        first = asyncio.run(wrapped(interceptor, handlers["infer"], method))
+        again = asyncio.run(wrapped(interceptor, handlers["infer"], method))
+        assert first is again and first is not handlers["infer"], type(interceptor).__name__
+        assert asyncio.run(wrapped(interceptor, handlers["other"], method)) is not first

@@ -26,7 +26,7 @@ import grpc
 from geco_server.codec.limits import REFUSAL_DELAY_S, Limit, ServedLimits
 from geco_server.codec.tensors import MAX_DIMS
 from geco_server.grpc.common import abort
-from geco_server.grpc.interceptors import Undecodable
+from geco_server.grpc.interceptors import Undecodable, WrappedHandlers
 from geco_server.runtime.errors import ServerError
 
 #: Messages up to this size are parsed without a scan (their parse takes well under 1 ms).
@@ -204,6 +204,7 @@ class WireBoundsInterceptor(grpc.aio.ServerInterceptor):
 
     def __init__(self, shapes: Mapping[str, Shape]) -> None:
         self.shapes = dict(shapes)
+        self._bounded = WrappedHandlers(self._wrap)
 
     async def intercept_service(
         self,
@@ -214,6 +215,10 @@ class WireBoundsInterceptor(grpc.aio.ServerInterceptor):
         shape = self.shapes.get(handler_call_details.method)
         if handler is None or shape is None:
             return handler
+        return self._bounded(handler, handler_call_details.method)
+
+    def _wrap(self, handler: grpc.RpcMethodHandler, method: str) -> grpc.RpcMethodHandler:
+        shape = self.shapes[method]
         deserialize = handler.request_deserializer
         if handler.request_streaming:
             behavior = handler.stream_stream or handler.stream_unary

@@ -80,6 +80,7 @@ class CallLimitInterceptor(grpc.aio.ServerInterceptor):
         self.service = service
         self.limit = limit
         self.in_flight = 0
+        self._tracking = WrappedHandlers(self._track)
 
     async def intercept_service(
         self,
@@ -94,9 +95,9 @@ class CallLimitInterceptor(grpc.aio.ServerInterceptor):
             count = None if transport is None else self.service.count(transport)
             error = Overloaded(f"{self.in_flight} gRPC calls are in flight, the most served")
             return _denying(handler, error, count)
-        return self._tracked(handler)
+        return self._tracking(handler)
 
-    def _tracked(self, handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
+    def _track(self, handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
         limiter = self
 
         if handler.response_streaming:
@@ -127,6 +128,27 @@ class CallLimitInterceptor(grpc.aio.ServerInterceptor):
 
             wrapped = unary
         return _handler_like(handler, wrapped)
+
+
+class WrappedHandlers:
+    """Each method handler wrapped once, by ``wrap``, and the wrapper reused on every call.
+
+    gRPC hands an interceptor the same registered handler for every call of a method, so a
+    wrapper built per call would only add objects (a closure and a handler each) to the
+    per-call path. Keyed by the handler itself (a tuple of its behaviour and (de)serializers)
+    and ``extra`` (what else the wrapper depends on); bounded by the methods served.
+    """
+
+    def __init__(self, wrap: Callable[..., grpc.RpcMethodHandler]) -> None:
+        self.wrap = wrap
+        self.made: dict[Any, grpc.RpcMethodHandler] = {}
+
+    def __call__(self, handler: grpc.RpcMethodHandler, *extra: Any) -> grpc.RpcMethodHandler:
+        key = (handler, *extra)
+        made = self.made.get(key)
+        if made is None:
+            made = self.made[key] = self.wrap(handler, *extra)
+        return made
 
 
 def _handler_like(handler: grpc.RpcMethodHandler, behavior: Any) -> grpc.RpcMethodHandler:
@@ -179,6 +201,7 @@ class StrictDecodingInterceptor(grpc.aio.ServerInterceptor):
 
     def __init__(self, prefixes: Iterable[str]) -> None:
         self.prefixes = tuple(prefixes)
+        self._strict = WrappedHandlers(self._wrap)
 
     async def intercept_service(
         self,
@@ -188,6 +211,10 @@ class StrictDecodingInterceptor(grpc.aio.ServerInterceptor):
         handler = await continuation(handler_call_details)
         if handler is None or not handler_call_details.method.startswith(self.prefixes):
             return handler
+        return self._strict(handler)
+
+    @staticmethod
+    def _wrap(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
         deserialize = handler.request_deserializer
         if deserialize is None:
             return handler

@@ -14,24 +14,15 @@ from typing import Any
 from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
-from geco_server.codec.bodies import MSGPACK, decode_body, is_msgpack
-from geco_server.codec.limits import refusal_delay, served_limits
-from geco_server.codec.offload import decoder_for
-from geco_server.http.body import connection_of, read_body, respond, timeout_from
-from geco_server.runtime.errors import Unavailable
-from geco_server.runtime.parameters import RequestSplitter
+from geco_server.codec.bodies import MSGPACK
+from geco_server.http.body import body_chunks, connection_of
+from geco_server.http.infer import InferEndpoint
 from geco_server.runtime.service import InferenceService
 
 
 def http_router(service: InferenceService) -> APIRouter:
     router = APIRouter()
-    limits = served_limits(service)  # once, at start: what each model's requests may hold
-    decoder = decoder_for(service)
-    limit = service.settings.max_steps_limit
-    splitters = {  # each model's key sets, worked out once
-        name: RequestSplitter(policy.cfg.observation, limit)
-        for name, policy in service.repository.policies.items()
-    }
+    infer_endpoint = InferEndpoint(service)  # also behind main.py's raw route (http/infer.py)
 
     def require_key(request: Request) -> None:
         service.check_key(request.headers.get("authorization"))
@@ -91,27 +82,10 @@ def http_router(service: InferenceService) -> APIRouter:
         msgpack-numpy (``Content-Type: application/msgpack``). An image may be JPEG or PNG
         bytes (msgpack bin; a base64 string in JSON) instead of the uint8 array. The reply uses
         the same encoding unless ``Accept`` asks otherwise."""
-        with service.count("http") as count:
-            require_key(request)
-            name, _ = service.model(model)
-            count.model = name
-            if not service.ready:
-                raise Unavailable("the server is not ready")
-            content_type = request.headers.get("content-type")
-            model_limits = limits.of(name)
-            cap = model_limits.body_cap(msgpack=is_msgpack(content_type))
-            async with refusal_delay():
-                body = await read_body(request, service.settings.max_request_bytes, cap)
-                payload = await decoder.run(
-                    len(body), connection_of(request), decode_body, body, content_type, model_limits
-                )
-            infer_request = splitters[name](payload)
-            result = await service.infer(
-                infer_request,
-                model=name,
-                timeout_s=timeout_from(request),
-                connection=connection_of(request),
-            )
-            return respond(request, result.fields(), is_msgpack(content_type))
+        chunks = body_chunks(request)
+        content, media_type = await infer_endpoint(
+            model, request.headers, chunks, connection_of(request)
+        )
+        return Response(content, media_type=media_type)
 
     return router

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import Hashable
+from collections.abc import AsyncIterator, Hashable
 from typing import Any
 
 from fastapi import Request
@@ -25,7 +25,32 @@ async def read_body(request: Request, limit: int, cap: ByteCap | None = None) ->
     ``cap``: a smaller bound derived from the model's spec (``codec/limits.py``); a body past
     it is refused 400 naming that limit, as soon as it is declared or read past it.
     """
+    timeout_s = request.app.state.service.settings.client_timeout_s
     declared = request.headers.get("content-length")
+    try:
+        return await read_capped(request.stream(), declared, limit, cap, timeout_s)
+    except ClientDisconnect:
+        raise disconnected() from None
+
+
+async def body_chunks(request: Request) -> AsyncIterator[bytes]:
+    """``request``'s body chunks; a client gone mid-upload ends it quietly (``disconnected``)."""
+    try:
+        async for chunk in request.stream():
+            yield chunk
+    except ClientDisconnect:
+        raise disconnected() from None
+
+
+async def read_capped(
+    chunks: AsyncIterator[bytes],
+    declared: str | None,
+    limit: int,
+    cap: ByteCap | None,
+    timeout_s: float,
+) -> bytes:
+    """What :func:`read_body` does, on any stream of body chunks (``declared``: the
+    Content-Length header, if any)."""
     size = int(declared) if declared is not None and declared.isdigit() else None
     if size is not None and size > limit:
         raise PayloadTooLarge(f"body of {declared} bytes exceeds the limit of {limit} bytes")
@@ -34,27 +59,28 @@ async def read_body(request: Request, limit: int, cap: ByteCap | None = None) ->
             raise cap.error(size)
     else:
         cap = None
-    timeout_s = request.app.state.service.settings.client_timeout_s
     try:
-        return await asyncio.wait_for(_read_capped(request, limit, cap), timeout_s)
+        return await asyncio.wait_for(_join_capped(chunks, limit, cap), timeout_s)
     except asyncio.TimeoutError:
         raise BodyTimeout(f"the request body did not arrive within {timeout_s:g} s") from None
-    except ClientDisconnect:
-        # Nobody is left to answer; an InvalidRequest ends the request quietly (no 500, no
-        # traceback in the log), which a client vanishing mid-upload is not worth.
-        raise InvalidRequest("the client disconnected before its body arrived") from None
 
 
-async def _read_capped(request: Request, limit: int, cap: ByteCap | None) -> bytes:
-    chunks, size = [], 0
-    async for chunk in request.stream():
+def disconnected() -> InvalidRequest:
+    # Nobody is left to answer; an InvalidRequest ends the request quietly (no 500, no
+    # traceback in the log), which a client vanishing mid-upload is not worth.
+    return InvalidRequest("the client disconnected before its body arrived")
+
+
+async def _join_capped(chunks: AsyncIterator[bytes], limit: int, cap: ByteCap | None) -> bytes:
+    parts, size = [], 0
+    async for chunk in chunks:
         size += len(chunk)
         if size > limit:
             raise PayloadTooLarge(f"body exceeds the limit of {limit} bytes")
         if cap is not None and size > cap.limit:
             raise cap.error(size)
-        chunks.append(chunk)
-    return b"".join(chunks)
+        parts.append(chunk)
+    return b"".join(parts)
 
 
 def connection_of(request: Request) -> Hashable:
@@ -63,7 +89,11 @@ def connection_of(request: Request) -> Hashable:
 
 
 def timeout_from(request: Request) -> float | None:
-    raw = request.headers.get(TIMEOUT_HEADER)
+    return timeout_of(request.headers.get(TIMEOUT_HEADER))
+
+
+def timeout_of(raw: str | None) -> float | None:
+    """The deadline an ``X-Request-Timeout`` header value asks for (None: none)."""
     if raw is None:
         return None
     try:
@@ -76,7 +106,12 @@ def timeout_from(request: Request) -> float | None:
 
 
 def respond(request: Request, body: Any, msgpack_request: bool) -> Response:
-    accept = request.headers.get("accept", "")
+    content, media_type = encode_reply(request.headers.get("accept", ""), body, msgpack_request)
+    return Response(content, media_type=media_type)
+
+
+def encode_reply(accept: str, body: Any, msgpack_request: bool) -> tuple[bytes, str]:
+    """The reply's bytes and media type: what ``Accept`` asks, else the request's encoding."""
     if is_msgpack(accept) or (msgpack_request and "json" not in accept):
-        return Response(encode_msgpack(body), media_type=MSGPACK)
-    return Response(encode_json(body), media_type="application/json")
+        return encode_msgpack(body), MSGPACK
+    return encode_json(body), "application/json"

@@ -1,0 +1,162 @@
+"""``POST /v1/models/{model}/infer``: one action chunk, as JSON or msgpack-numpy.
+
+One implementation, :class:`InferEndpoint`, behind two doors:
+
+- the FastAPI route (``api.py``), which carries the OpenAPI schema and serves any app built
+  with ``create_app`` alone;
+- :class:`InferRoute`, a raw ASGI app that ``main.py`` puts in front of FastAPI, so that a
+  robot's request goes from uvicorn's protocol to the service with no router, dependency
+  solving, ``Request``/``Response`` objects or exception middleware on the way
+  (``benchmarks/serving`` section 6 measures the difference).
+
+Both answer with the same statuses, headers and ``{"error": …}`` bodies; any other scope, method
+or path goes on to the wrapped app unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import AsyncIterator, Awaitable, Callable, Hashable, Mapping, MutableMapping
+from typing import Any
+
+from geco_server.codec.bodies import decode_body, is_msgpack
+from geco_server.codec.limits import refusal_delay, served_limits
+from geco_server.codec.offload import decoder_for
+from geco_server.http.body import (
+    TIMEOUT_HEADER,
+    disconnected,
+    encode_reply,
+    read_capped,
+    timeout_of,
+)
+from geco_server.runtime.errors import ServerError, Unavailable
+from geco_server.runtime.parameters import RequestSplitter
+from geco_server.runtime.service import InferenceService
+
+log = logging.getLogger(__name__)
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+PREFIX, SUFFIX = "/v1/models/", "/infer"
+
+
+def infer_model(path: str) -> str | None:
+    """The model an infer path names (``/v1/models/{model}/infer``), or None for another path."""
+    if not (path.startswith(PREFIX) and path.endswith(SUFFIX)):
+        return None
+    model = path[len(PREFIX) : -len(SUFFIX)]
+    return model if model and "/" not in model else None
+
+
+class InferEndpoint:
+    """What an infer request does, whichever door it came in by."""
+
+    def __init__(self, service: InferenceService) -> None:
+        self.service = service
+        self.limits = served_limits(service)  # once, at start: what each model's bodies hold
+        self.decoder = decoder_for(service)
+        limit = service.settings.max_steps_limit
+        self.splitters = {  # each model's key sets, worked out once
+            name: RequestSplitter(policy.cfg.observation, limit)
+            for name, policy in service.repository.policies.items()
+        }
+
+    async def __call__(
+        self,
+        model: str,
+        headers: Mapping[str, str],
+        chunks: AsyncIterator[bytes],
+        connection: Hashable,
+    ) -> tuple[bytes, str]:
+        """The reply's bytes and media type; a refusal raises its ``ServerError``."""
+        service = self.service
+        with service.count("http") as count:
+            service.check_key(headers.get("authorization"))
+            name, _ = service.model(model)
+            count.model = name
+            if not service.ready:
+                raise Unavailable("the server is not ready")
+            content_type = headers.get("content-type")
+            msgpack = is_msgpack(content_type)
+            model_limits = self.limits.of(name)
+            settings = service.settings
+            async with refusal_delay():
+                body = await read_capped(
+                    chunks,
+                    headers.get("content-length"),
+                    settings.max_request_bytes,
+                    model_limits.body_cap(msgpack=msgpack),
+                    settings.client_timeout_s,
+                )
+                payload = await self.decoder.run(
+                    len(body), connection, decode_body, body, content_type, model_limits
+                )
+            result = await service.infer(
+                self.splitters[name](payload),
+                model=name,
+                timeout_s=timeout_of(headers.get(TIMEOUT_HEADER)),
+                connection=connection,
+            )
+            return encode_reply(headers.get("accept", ""), result.fields(), msgpack)
+
+
+class InferRoute:
+    """The ASGI app: ``POST /v1/models/{model}/infer`` here, everything else to ``app``."""
+
+    def __init__(self, service: InferenceService, app: ASGIApp) -> None:
+        self.endpoint = InferEndpoint(service)
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        model = None
+        if scope["type"] == "http" and scope["method"] == "POST":
+            model = infer_model(scope["path"])
+        if model is None:
+            await self.app(scope, receive, send)
+            return
+        headers: dict[str, str] = {}
+        for name, value in scope["headers"]:  # the first of a repeated header, as starlette
+            headers.setdefault(name.decode("latin-1"), value.decode("latin-1"))
+        connection = ("http", scope.get("client") or id(scope))
+        try:
+            content, media_type = await self.endpoint(model, headers, _chunks(receive), connection)
+        except ServerError as exc:
+            await _send(send, exc.status, _json(exc.body()), "application/json", exc.headers())
+            return
+        except Exception:
+            log.exception("unexpected error on POST %s", scope["path"])
+            await _send(send, 500, _json(ServerError("internal error").body()), "application/json")
+            return
+        await _send(send, 200, content, media_type)
+
+
+async def _chunks(receive: Receive) -> AsyncIterator[bytes]:
+    """The request body's chunks as uvicorn hands them over."""
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            raise disconnected()
+        yield message.get("body", b"")
+        if not message.get("more_body", False):
+            return
+
+
+def _json(body: Any) -> bytes:
+    """JSON as starlette's ``JSONResponse`` writes it (the FastAPI route's error bodies)."""
+    text = json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    return text.encode()
+
+
+async def _send(
+    send: Send, status: int, body: bytes, media_type: str, extra: Mapping[str, str] | None = None
+) -> None:
+    headers = [(b"content-length", str(len(body)).encode()), (b"content-type", media_type.encode())]
+    for name, value in (extra or {}).items():
+        headers.append((name.lower().encode("latin-1"), value.encode("latin-1")))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
