@@ -40,6 +40,7 @@ from geco.checkpoint import load_config, load_state_dict, save_checkpoint  # noq
 from geco.config import EncoderConfig, GeCOConfig, MLPConfig, SamplerConfig  # noqa: E402
 from geco.config import replace as replace_config  # noqa: E402
 from geco.data import EpisodeDataset  # noqa: E402
+from geco.encoders import to_separate_unknown  # noqa: E402
 from geco.finetune import finetune  # noqa: E402
 from geco.recipe import config_for_dataset  # noqa: E402
 from geco.sim.collect import collect  # noqa: E402
@@ -193,9 +194,11 @@ def train_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
     return _run_job(p, job, out / "train.json", resume, len(rows), len(dataset))
 
 
-def use_trained(out: Path, source: Path) -> dict[str, Any]:
+def use_trained(out: Path, source: Path, resume: bool) -> dict[str, Any]:
     """``source`` (a trained camera checkpoint) as the train stage's result."""
-    folder = out / "checkpoints" / "camera"
+    folder, record = out / "checkpoints" / "camera", out / "train.json"
+    if resume and record.is_file() and (folder / "config.json").is_file():
+        return json.loads(record.read_text())
     cfg = load_config(source)
     save_checkpoint(folder, cfg, load_state_dict(source), (source / "README.md").read_text())
     info = {"from": str(source), "steps": cfg.provenance.get("steps"), "reused": True}
@@ -305,15 +308,35 @@ def _train_rank(rank: int, world: int, port: int, job: TrainJob) -> None:
 POLICIES = {"camera": "camera", "tuned": "tuned"}  # evaluation prefix → checkpoints/<folder>
 
 
+def unknown_prompt_stage(out: Path) -> str:
+    """The fine-tuned policy's unknown instructions get their own untrained embedding row, as
+    the state policy's do (issue 15, ``convert_unknown_prompt.py``); known prompts act
+    bit-identically, so no evaluation changes."""
+    folder = out / "checkpoints" / "tuned"
+    cfg = load_config(folder)
+    if cfg.encoder.unknown_prompt == "separate":
+        return "kept"
+    cfg, state = to_separate_unknown(cfg, load_state_dict(folder))
+    cfg = replace_config(cfg, provenance={**cfg.provenance, "unknown_prompt": "separate"})
+    save_checkpoint(folder, cfg, state, (folder / "README.md").read_text())
+    return "added"
+
+
 def calibrate_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
     """The served OOD thresholds (``geco calibrate``) from the rendered steps of held-out
-    demonstrations, written into each policy's checkpoint."""
+    demonstrations, written into each policy's checkpoint (before ``ood_stage`` serves the
+    contrast score in the fine-tuned one: so a resumed run reuses them)."""
+    record = out / "calibrate.json"
+    if resume and record.is_file():
+        return json.loads(record.read_text())
     collected = collect_stage(p, out, resume, "calibration", p.calibration_demos, CALIBRATION_SEED)
     rows = RenderedSteps(EpisodeDataset(collected["output"]))
-    return {
+    thresholds = {
         name: calibrate_checkpoint(out / "checkpoints" / folder, rows, quantile=0.9)
         for name, folder in POLICIES.items()
     }
+    record.write_text(json.dumps(thresholds, indent=2) + "\n")
+    return thresholds
 
 
 def ood_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
@@ -337,7 +360,9 @@ def ood_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
         progress=False,
     )
     folder = out / "checkpoints" / "tuned"
+    started = time.perf_counter()
     report = run_shift_benchmark(str(folder), None, settings)
+    report["wall_seconds"] = round(time.perf_counter() - started, 1)
     write_served(folder, report)
     write_report(out / "ood", report)
     return report
@@ -422,7 +447,7 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
         "entries of Meta-World's 39-D observation)",
         f"- `{image}`: uint8 [{p.image_size}, {p.image_size}, 3] — Meta-World's "
         f"`{p.camera}` camera rendered offscreen **without shadows or reflections** "
-        "(`geco.sim.camera.render`; the frames it was trained on), raw or as JPEG/PNG bytes",
+        "(`geco_client.sim.camera.render`; the frames it was trained on), raw or as JPEG/PNG bytes",
         "- `prompt`: one of the ten MT10 instructions",
         "",
         "## Outputs",
@@ -433,8 +458,7 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
         "## Sampler defaults and OOD",
         "",
         f"- K_max {cfg.sampler.max_steps}, τ {cfg.sampler.tolerance}",
-        f"- `ood` flag: raw score above {cfg.ood.score_threshold:.3f} (`geco calibrate`, 0.9 "
-        f"quantile of {p.calibration_demos} held-out demonstrations per task)",
+        *_ood_card_lines(p, report),
         "",
         "## Evaluation",
         "",
@@ -471,6 +495,7 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
         "call. In MuJoCo, `geco-robot URL --model " + cfg.name + " [--image-encoding jpeg]` "
         "and `geco eval --server URL` build exactly that from the served metadata "
         "(`geco_client.sim.views`), rendering only at planning calls.",
+        *_warm_card_lines(p, report),
         "",
         "## Rebuild",
         "",
@@ -483,6 +508,50 @@ def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
         *[f"- {k}: {v}" for k, v in sorted(cfg.provenance.items())],
     ]
     return "\n".join(lines) + "\n"
+
+
+def _warm_card_lines(p: Profile, report: dict[str, Any]) -> list[str]:
+    """How warm-started replanning (what the OOD calibration ran) compares with the cold
+    evaluation on the same layouts."""
+    ood = report.get("ood")
+    cold = report.get("cold_on_ood_layouts")
+    if ood is None or cold is None:
+        return []
+    warm = ood["success"]["none"]
+    line = (f"Warm-started replanning (`--warm-start`), which the OOD calibration ran, reached "
+            f"{warm:.3f} on the first {p.ood_episodes} layouts per task, against {cold:.3f} "
+            "replanning cold on the same layouts")  # fmt: skip
+    if warm < cold:
+        line += ("; this field was not fine-tuned for warm starts (issue 14's "
+                 "`--warm-fraction`), so replan cold for the success above, knowing the "
+                 "episode test's false-alarm rate was calibrated warm")  # fmt: skip
+    return ["", line + "."]
+
+
+def _ood_card_lines(p: Profile, report: dict[str, Any]) -> list[str]:
+    """What the served OOD score and episode test catch (``ood_stage``), for the card."""
+    ood = report.get("ood")
+    if ood is None:
+        return []
+    test, auroc = ood["per_episode"]["episode test (contrast)"], ood["per_call_auroc"]["contrast"]
+    shifts = [s for s in p.ood_shifts if s in test]
+    caught = ", ".join(f"{s} {100 * test[s]['stopped']:.0f} %" for s in shifts)
+    return [
+        f"- OOD: the contrast score and the episode test (`geco ood --write`, calibrated on "
+        f"{p.ood_calibration} warm-started episodes per task, unknown instructions on their own "
+        f"untrained embedding row); in testing it stopped {100 * test['none']['stopped']:.1f} % "
+        f"of ID episodes and, by shift, {caught}; per-call AUROC "
+        + ", ".join(f"{s} {auroc[s]:.3f}" for s in shifts)
+        + " (`benchmarks/metaworld/CAMERA.md`).",
+    ]
+
+
+def cold_success(folder: Path, episodes: int) -> float:
+    """The success of an evaluation's first ``episodes`` layouts per task (the OOD test's)."""
+    rows = json.loads((folder / "eval.json").read_text())["episodes"]
+    first = set(sorted({r["seed"] for r in rows})[:episodes])
+    chosen = [r["success"] for r in rows if r["seed"] in first]
+    return round(sum(chosen) / len(chosen), 4)
 
 
 def paired(out: Path, pairs: dict[str, str]) -> dict[str, dict[str, float]]:
@@ -623,7 +692,7 @@ def main(argv: list[str] | None = None) -> int:
     timings["collect"] = _timing(collected, started)
     print(f"collect: {timings['collect']}", flush=True)
     if args.trained is not None:
-        trained = use_trained(out, args.trained)
+        trained = use_trained(out, args.trained, args.resume)
         timings["train"] = f"reused: {args.trained} ({trained['steps']} steps)"
     else:
         trained = train_stage(p, out, args.resume)
@@ -632,12 +701,12 @@ def main(argv: list[str] | None = None) -> int:
     tuned = finetune_stage(p, out, args.resume)
     timings["fine-tune with JPEG"] = _train_timing(tuned)
     print(f"fine-tune: {timings['fine-tune with JPEG']}", flush=True)
+    print(f"unknown-prompt row: {unknown_prompt_stage(out)}", flush=True)
     started = time.perf_counter()
     calibrated = calibrate_stage(p, out, args.resume)
-    timings["calibrate"] = f"{time.perf_counter() - started:.0f} s"
-    started = time.perf_counter()
+    timings["calibrate"] = f"{time.perf_counter() - started:.0f} s (reused or not)"
     ood = ood_stage(p, out, args.resume)
-    timings["OOD calibration"] = f"{time.perf_counter() - started:.0f} s"
+    timings["OOD calibration"] = f"{ood.get('wall_seconds', 0):.0f} s (reused or not)"
     started = time.perf_counter()
     evals = eval_stage(p, out, args.resume)
     walls = [s["mean"]["wall_seconds"] for s in evals.values()]
@@ -655,6 +724,7 @@ def main(argv: list[str] | None = None) -> int:
         "timings": timings,
         "evals": {n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
         "paired": paired(out, comparisons(list(evals))),
+        "cold_on_ood_layouts": cold_success(out / "evals" / "tuned-raw", p.ood_episodes),
     }
     (out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
     page = markdown(p, report)

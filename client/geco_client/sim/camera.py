@@ -13,6 +13,7 @@ MuJoCo picks its GL backend when first imported: call :func:`offscreen` before t
 
 from __future__ import annotations
 
+import atexit
 import os
 import weakref
 from typing import Any
@@ -60,3 +61,11 @@ def release(env: Any) -> None:
     renderer = _RENDERERS.pop(env, None)
     if renderer is not None:
         renderer.close()
+
+
+@atexit.register
+def _release_all() -> None:
+    """Renderers still open at exit close while EGL is still loaded (after it, their
+    finalisers fail noisily)."""
+    for env in list(_RENDERERS):
+        release(env)
