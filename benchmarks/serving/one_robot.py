@@ -39,6 +39,10 @@ VARIANTS = (
 )
 
 
+#: The transports measured on a server of another checkout too (``--tree``).
+TREE_VARIANTS = ("websocket", "http_geco_client", "grpc_unary")
+
+
 def measure(
     profile: Profile,
     ours: Started,
@@ -46,7 +50,10 @@ def measure(
     model: str,
     policy: GeCOPolicy,
     obs: dict[str, Any],
+    trees: dict[str, Started] | None = None,
 ) -> dict[str, Any]:
+    """The section; ``trees``: servers of other checkouts, whose transports take turns too
+    (``websocket@NAME`` …), so a change is measured against its base in one run."""
     made = {
         "in_process": clients.in_process(policy, obs),
         "websocket": clients.websocket(ours.http_port, obs),
@@ -55,19 +62,25 @@ def measure(
         "http_geco_client": clients.http_geco_client(ours.http_port, model, obs),
         "grpc_unary": clients.grpc_unary(ours.grpc_port, model, obs),
     }
+    names = list(VARIANTS)
+    for tree, server in (trees or {}).items():
+        made[f"websocket@{tree}"] = clients.websocket(server.http_port, obs)
+        made[f"http_geco_client@{tree}"] = clients.http_geco_client(server.http_port, model, obs)
+        made[f"grpc_unary@{tree}"] = clients.grpc_unary(server.grpc_port, model, obs)
+        names += [f"{t}@{tree}" for t in TREE_VARIANTS]
     try:
-        calls = {k: made[k][0] for k in VARIANTS}
+        calls = {k: made[k][0] for k in names}
         ms = interleaved(calls, profile.one_robot_requests, profile.block, profile.warmup)
     finally:
         for _, close in made.values():
             close()
     out: dict[str, Any] = {"model": model, "requests": profile.one_robot_requests}
-    for name in VARIANTS:
+    for name in names:
         s = summarize(ms[name])
         s["throughput_rps"] = round(1e3 * len(ms[name]) / sum(ms[name]), 1)
         out[name] = s
     floor, peer = out["in_process"], out["openpi_server"]
-    for name in VARIANTS[1:]:
+    for name in names[1:]:
         out[name]["added_p50_ms"] = round(out[name]["p50_ms"] - floor["p50_ms"], 3)
     ws = out["websocket"]
     out["websocket_vs_openpi"] = {
@@ -92,7 +105,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=FULL.one_robot_requests)
     parser.add_argument("--out", help="also write the section's figures here (JSON)")
+    parser.add_argument(
+        "--tree", action="append", default=[], metavar="NAME=PATH",
+        help="also a server of the checkout at PATH (e.g. a git worktree of the base commit), "
+        "its WebSocket, HTTP and gRPC taking turns with ours",
+    )  # fmt: skip
     args = parser.parse_args()
+    trees = dict(_tree(t) for t in args.tree)
     torch.set_num_threads(1)  # as the servers run (--threads 1)
     keep_large_buffers()
     profile = dataclasses.replace(FULL, one_robot_requests=args.requests)
@@ -102,14 +121,31 @@ def main() -> None:
         with Launcher(Path(work), 1, "cpu") as launch:
             launch.geco("state-iteration", repo, "iteration")
             launch.openpi("openpi-peer", repo / name)
-            ours, theirs = launch.wait()
-            section = measure(profile, ours, theirs, name, policy, _observation(policy))
+            for tree, path in trees.items():
+                launch.geco(f"state-{tree}", repo, "iteration", tree=path)
+            ours, theirs, *others = launch.wait()
+            section = measure(profile, ours, theirs, name, policy, _observation(policy),
+                              dict(zip(trees, others, strict=True)))  # fmt: skip
     if args.out:
         Path(args.out).write_text(json.dumps(section, indent=2) + "\n")
     print("\n".join(report._one_robot_section(section)))
+    if trees:
+        print("\n| transport | " + " | ".join(["this checkout", *trees]) + " |")
+        print("|---|" + "---:|" * (len(trees) + 1))
+        for t in TREE_VARIANTS:
+            cells = [section[t]] + [section[f"{t}@{tree}"] for tree in trees]
+            figures = " | ".join(f"{c['p50_ms']} (+{c['added_p50_ms']})" for c in cells)
+            print(f"| {t} p50 ms (added) | {figures} |")
     print("\n| target | met | measured |\n|---|---|---|")
     for target, met, figures in report.one_robot_targets(section):
         print(f"| {target} | {'yes' if met else '**no**'} | {figures} |")
+
+
+def _tree(text: str) -> tuple[str, Path]:
+    name, _, path = text.partition("=")
+    if not name or not path or not Path(path, "server", "geco_server").is_dir():
+        raise SystemExit(f"--tree takes NAME=PATH of a checkout, got {text!r}")
+    return name, Path(path).resolve()
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import httpx
 from common import ROOT
-from trees import free_ports
+from trees import free_ports, tree_env
 
 READY_TIMEOUT_S = 120.0
 HERE = Path(__file__).resolve().parent
@@ -43,11 +43,14 @@ def _env() -> dict[str, str]:
     return env
 
 
-def launch(cmd: Sequence[str], log_path: Path) -> tuple[subprocess.Popen, float]:
-    """Start ``cmd`` (output to ``log_path``); the process and its start time."""
+def launch(
+    cmd: Sequence[str], log_path: Path, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen, float]:
+    """Start ``cmd`` (output to ``log_path``; ``env``: this checkout's by default); the process
+    and its start time."""
     started = time.perf_counter()
     log = log_path.open("wb")
-    proc = subprocess.Popen(list(cmd), env=_env(), stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(list(cmd), env=env or _env(), stdout=log, stderr=subprocess.STDOUT)
     log.close()
     return proc, started
 
@@ -87,7 +90,10 @@ class Launcher:
         self._pending: list[tuple[subprocess.Popen, float, str, Path, int, int]] = []
         self._all: list[subprocess.Popen] = []
 
-    def geco(self, name: str, repository: Path, batching: str = "iteration") -> None:
+    def geco(
+        self, name: str, repository: Path, batching: str = "iteration", tree: Path | None = None
+    ) -> None:
+        """A server of this checkout, or of another checkout's ``tree`` (``trees.tree_env``)."""
         http_port, grpc_port = free_ports(2)
         cmd = [
             sys.executable, "-m", "geco_server.main", "--model-repository", str(repository),
@@ -95,7 +101,8 @@ class Launcher:
             "--batching", batching, "--threads", str(self.threads), "--device", self.device,
             "--log-level", "warning", "--log-format", "text",
         ]  # fmt: skip
-        self._add(name, cmd, f"http://127.0.0.1:{http_port}/readyz", http_port, grpc_port)
+        env = None if tree is None else tree_env(tree)
+        self._add(name, cmd, f"http://127.0.0.1:{http_port}/readyz", http_port, grpc_port, env)
 
     def openpi(self, name: str, checkpoint: Path) -> None:
         (port,) = free_ports(1)
@@ -105,9 +112,17 @@ class Launcher:
         ]  # fmt: skip
         self._add(name, cmd, f"http://127.0.0.1:{port}/healthz", port, 0)
 
-    def _add(self, name: str, cmd: list[str], url: str, http_port: int, grpc_port: int) -> None:
+    def _add(
+        self,
+        name: str,
+        cmd: list[str],
+        url: str,
+        http_port: int,
+        grpc_port: int,
+        env: dict[str, str] | None = None,
+    ) -> None:
         log_path = self.log_dir / f"{name}.log"
-        proc, started = launch(cmd, log_path)
+        proc, started = launch(cmd, log_path, env)
         self._all.append(proc)
         self._pending.append((proc, started, url, log_path, http_port, grpc_port))
 
