@@ -17,7 +17,8 @@ model pays more):
   answered by a real ``InferenceService`` (its scheduler and worker running), through the
   FastAPI route or the raw ASGI one (``http/infer.InferRoute``, what the server runs). The
   figure is the event loop thread's CPU only: the model runs on the worker thread, so what is
-  left is the route, the decode, the service's loop-side work and the reply.
+  left is the route, the decode, the service's loop-side work and the reply. Beside them, the
+  same request as one frame of an openpi WebSocket session (``websocket/openpi.py``).
 """
 
 from __future__ import annotations
@@ -161,7 +162,33 @@ def infer_routes(service: Any, model: str, body: bytes) -> dict[str, Callable[[]
     return {
         "http_infer_fastapi_route": lambda: _infer(fastapi, model, body),
         "http_infer_raw_route": lambda: _infer(InferRoute(service, fastapi), model, body),
+        "ws_openpi_session_infer": lambda: openpi_session(service, body),
     }
+
+
+def openpi_session(service: Any, body: bytes) -> Timed:
+    """One request frame answered by an openpi WebSocket session over ``service`` (ASGI, in
+    memory), the session opened (and its metadata frame read) on the first call."""
+    from geco_server.websocket.openpi import OpenpiWebSockets
+
+    app = DrainingWebSockets(OpenpiWebSockets(service, _http_app))
+    scope = {"type": "websocket", "path": "/", "headers": [], "query_string": b"",
+             "root_path": "", "client": ("127.0.0.1", 5000)}  # fmt: skip
+    inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+    started: list[asyncio.Task[None]] = []
+
+    async def once() -> None:
+        if not started:
+            inbox.put_nowait({"type": "websocket.connect"})
+            started.append(asyncio.ensure_future(app(scope, inbox.get, outbox.put)))
+            assert (await outbox.get())["type"] == "websocket.accept"
+            assert "bytes" in await outbox.get()  # the metadata frame
+        inbox.put_nowait({"type": "websocket.receive", "bytes": body})
+        reply = await outbox.get()
+        assert "bytes" in reply, reply
+
+    return once
 
 
 def _infer(app: Any, model: str, body: bytes) -> Timed:
