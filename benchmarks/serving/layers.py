@@ -79,7 +79,11 @@ async def _http_app(scope: Any, receive: Any, send: Any) -> None:
 
 def http_request(protocol: type[asyncio.Protocol]) -> Timed:
     """One request answered through ``protocol`` on a kept-alive in-memory connection."""
-    config = Config(app=_http_app, lifespan="off", access_log=False, log_config=None)
+    # The connection is kept alive across the other variants' turns, which can outlast
+    # uvicorn's default 5 s keep-alive timeout (it would close the connection under the test).
+    config = Config(
+        app=_http_app, lifespan="off", access_log=False, log_config=None, timeout_keep_alive=3600
+    )
     config.load()
     state = ServerState()
     request = (
