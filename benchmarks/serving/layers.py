@@ -108,10 +108,12 @@ def http_request(protocol: type[asyncio.Protocol]) -> Timed:
     return once
 
 
-def _session(app: Any, draining: bool = True) -> Timed:
-    """One binary message in and out of a WebSocket session of ``app`` (ASGI, in memory)."""
-    scope = {"type": "websocket", "path": "/", "headers": [], "query_string": b"", "root_path": ""}
-    scope["app"] = app
+def _session(app: Any, draining: bool = True, body: bytes = BODY, greeting: int = 0) -> Timed:
+    """One binary message in and out of a WebSocket session of ``app`` (ASGI, in memory);
+    the session is opened on the first call, and the ``greeting`` frames it sends first (the
+    openpi metadata frame) read then."""
+    scope = {"type": "websocket", "path": "/", "headers": [], "query_string": b"",
+             "root_path": "", "client": ("127.0.0.1", 5000), "app": app}  # fmt: skip
     inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
     outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
     wrapped = DrainingWebSockets(app) if draining else app
@@ -122,8 +124,11 @@ def _session(app: Any, draining: bool = True) -> Timed:
             inbox.put_nowait({"type": "websocket.connect"})
             started.append(asyncio.ensure_future(wrapped(scope, inbox.get, outbox.put)))
             assert (await outbox.get())["type"] == "websocket.accept"
-        inbox.put_nowait({"type": "websocket.receive", "bytes": BODY})
-        assert "bytes" in await outbox.get()
+            for _ in range(greeting):
+                assert "bytes" in await outbox.get()
+        inbox.put_nowait({"type": "websocket.receive", "bytes": body})
+        reply = await outbox.get()
+        assert "bytes" in reply, reply
 
     return once
 
@@ -171,28 +176,11 @@ def infer_routes(service: Any, model: str, body: bytes) -> dict[str, Callable[[]
 
 
 def openpi_session(service: Any, body: bytes) -> Timed:
-    """One request frame answered by an openpi WebSocket session over ``service`` (ASGI, in
-    memory), the session opened (and its metadata frame read) on the first call."""
+    """One request frame answered by an openpi WebSocket session over ``service``, the
+    session's metadata frame read on the first call."""
     from geco_server.websocket.openpi import OpenpiWebSockets
 
-    app = DrainingWebSockets(OpenpiWebSockets(service, _http_app))
-    scope = {"type": "websocket", "path": "/", "headers": [], "query_string": b"",
-             "root_path": "", "client": ("127.0.0.1", 5000)}  # fmt: skip
-    inbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
-    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
-    started: list[asyncio.Task[None]] = []
-
-    async def once() -> None:
-        if not started:
-            inbox.put_nowait({"type": "websocket.connect"})
-            started.append(asyncio.ensure_future(app(scope, inbox.get, outbox.put)))
-            assert (await outbox.get())["type"] == "websocket.accept"
-            assert "bytes" in await outbox.get()  # the metadata frame
-        inbox.put_nowait({"type": "websocket.receive", "bytes": body})
-        reply = await outbox.get()
-        assert "bytes" in reply, reply
-
-    return once
+    return _session(OpenpiWebSockets(service, _http_app), body=body, greeting=1)
 
 
 def _infer(app: Any, model: str, body: bytes) -> Timed:

@@ -74,7 +74,7 @@ class Views:
 
     def completer(self, env: Any) -> Callable[[dict[str, Any]], dict[str, Any]] | None:
         """What completes ``env``'s sent observations (None: nothing to add or cut)."""
-        if self == Views():
+        if self.state_dim == STATE_DIM and not self.cameras:
             return None
         return partial(self.complete, env)
 

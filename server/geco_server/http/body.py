@@ -8,7 +8,6 @@ from collections.abc import AsyncIterator, Hashable
 from typing import Any
 
 from fastapi import Request
-from fastapi.responses import Response
 from starlette.requests import ClientDisconnect
 
 from geco_server.codec.bodies import MSGPACK, encode_json, encode_msgpack, is_msgpack
@@ -88,10 +87,6 @@ def connection_of(request: Request) -> Hashable:
     return ("http", request.scope.get("client") or id(request))
 
 
-def timeout_from(request: Request) -> float | None:
-    return timeout_of(request.headers.get(TIMEOUT_HEADER))
-
-
 def timeout_of(raw: str | None) -> float | None:
     """The deadline an ``X-Request-Timeout`` header value asks for (None: none)."""
     if raw is None:
@@ -103,11 +98,6 @@ def timeout_of(raw: str | None) -> float | None:
     if not (value > 0 and math.isfinite(value)):
         raise InvalidRequest(f"header X-Request-Timeout must be finite and > 0, got {raw!r}")
     return value
-
-
-def respond(request: Request, body: Any, msgpack_request: bool) -> Response:
-    content, media_type = encode_reply(request.headers.get("accept", ""), body, msgpack_request)
-    return Response(content, media_type=media_type)
 
 
 def encode_reply(accept: str, body: Any, msgpack_request: bool) -> tuple[bytes, str]:

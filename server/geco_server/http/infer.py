@@ -15,10 +15,11 @@ or path goes on to the wrapped app unchanged.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Hashable, Mapping, MutableMapping
 from typing import Any
+
+from starlette.responses import JSONResponse
 
 from geco_server.codec.bodies import decode_body, is_msgpack
 from geco_server.codec.limits import refusal_delay, served_limits
@@ -147,9 +148,8 @@ async def _chunks(receive: Receive) -> AsyncIterator[bytes]:
 
 
 def _json(body: Any) -> bytes:
-    """JSON as starlette's ``JSONResponse`` writes it (the FastAPI route's error bodies)."""
-    text = json.dumps(body, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
-    return text.encode()
+    """``body`` as the FastAPI route's error replies carry it (starlette's ``JSONResponse``)."""
+    return bytes(JSONResponse(body).body)
 
 
 async def _send(
