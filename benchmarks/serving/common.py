@@ -75,28 +75,73 @@ def ratio(a: float, b: float) -> float:
     return round(a / b, 3) if b else float("nan")
 
 
+#: A CPU clock: cumulative CPU seconds of some process (``process_cpu_clock``).
+Clock = Callable[[], float]
+
+
+def process_cpu_clock(pid: int) -> Clock:
+    """CPU seconds process ``pid`` has used, all its threads, at ns resolution: the kernel's
+    per-process CPU clock, read from outside (the id ``clock_getcpuclockid`` would give)."""
+    clock_id = ((~pid) << 3) | 2  # MAKE_PROCESS_CPUCLOCK(pid, CPUCLOCK_SCHED), Linux
+    return lambda: time.clock_gettime(clock_id)
+
+
+def this_process_cpu() -> float:
+    return time.process_time()
+
+
 def interleaved(
-    calls: Mapping[str, Call], requests: int, block: int, warmup: int
+    calls: Mapping[str, Call],
+    requests: int,
+    block: int,
+    warmup: int,
+    cpu: Mapping[str, Mapping[str, Clock]] | None = None,
+    cpu_ms: dict[str, dict[str, float]] | None = None,
 ) -> dict[str, list[float]]:
     """Latency (ms) of ``requests`` calls per variant, variants taking turns in blocks.
 
     Every variant runs seeds 0 … requests−1, so each does the same work (same NFE per seed).
+    ``cpu``: per variant, named CPU clocks (its server's, the client's) read around each of its
+    blocks; their totals over the variant's blocks, in ms per request, go into ``cpu_ms``.
     """
     names = list(calls)
     for name in names:
         for i in range(warmup):
             calls[name](10**6 + i)
     ms: dict[str, list[float]] = {n: [] for n in names}
+    clocks = cpu or {}
+    used = {n: dict.fromkeys(clocks.get(n, {}), 0.0) for n in names}
     turn = 0
     while min(len(v) for v in ms.values()) < requests:
         order = names[turn % len(names) :] + names[: turn % len(names)]
         for name in order:
+            mine = clocks.get(name, {})
+            before = {k: read() for k, read in mine.items()}
             for _ in range(min(block, requests - len(ms[name]))):
                 started = time.perf_counter()
                 calls[name](len(ms[name]))
                 ms[name].append((time.perf_counter() - started) * 1e3)
+            for k, read in mine.items():
+                used[name][k] += read() - before[k]
         turn += 1
+    if cpu_ms is not None:
+        for name in names:
+            cpu_ms[name] = {k: round(1e3 * s / len(ms[name]), 4) for k, s in used[name].items()}
     return ms
+
+
+def paired_median(a: Sequence[float], b: Sequence[float]) -> dict[str, float]:
+    """Median of the per-seed differences ``a[i] − b[i]`` (ms) and its distribution-free 95 %
+    interval (order statistics of the differences). Pairing on the seed takes the compute's
+    own variation (NFE per seed) out of the comparison, which a difference of p50s keeps."""
+    d = np.sort(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64))
+    n = d.size
+    half = 1.96 * np.sqrt(n) / 2
+    lo, hi = max(0, int(np.floor(n / 2 - half))), min(n - 1, int(np.ceil(n / 2 + half)))
+    return {
+        "median_ms": round(float(np.median(d)), 3),
+        "ci95_ms": [round(float(d[lo]), 3), round(float(d[hi]), 3)],
+    }
 
 
 def load(

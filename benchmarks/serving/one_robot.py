@@ -23,7 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import clients
-from common import Profile, interleaved, ratio, summarize
+from common import (
+    Clock,
+    Profile,
+    interleaved,
+    paired_median,
+    process_cpu_clock,
+    ratio,
+    summarize,
+    this_process_cpu,
+)
 from servers import Started
 
 from geco.policy import GeCOPolicy
@@ -63,14 +72,24 @@ def measure(
         "grpc_unary": clients.grpc_unary(ours.grpc_port, model, obs),
     }
     names = list(VARIANTS)
+    server_of = {n: ours for n in VARIANTS[1:]} | {"openpi_server": theirs}
     for tree, server in (trees or {}).items():
         made[f"websocket@{tree}"] = clients.websocket(server.http_port, obs)
         made[f"http_geco_client@{tree}"] = clients.http_geco_client(server.http_port, model, obs)
         made[f"grpc_unary@{tree}"] = clients.grpc_unary(server.grpc_port, model, obs)
         names += [f"{t}@{tree}" for t in TREE_VARIANTS]
+        server_of |= {f"{t}@{tree}": server for t in TREE_VARIANTS}
+    # CPU used per request: the server's process (all its threads) and this one (the client;
+    # for the floor, the compute too), each read around the variant's own blocks only.
+    cpu: dict[str, dict[str, Clock]] = {"in_process": {"client": this_process_cpu}}
+    for name, server in server_of.items():
+        cpu[name] = {"server": process_cpu_clock(server.pid), "client": this_process_cpu}
+    cpu_ms: dict[str, dict[str, float]] = {}
     try:
         calls = {k: made[k][0] for k in names}
-        ms = interleaved(calls, profile.one_robot_requests, profile.block, profile.warmup)
+        ms = interleaved(
+            calls, profile.one_robot_requests, profile.block, profile.warmup, cpu, cpu_ms
+        )
     finally:
         for _, close in made.values():
             close()
@@ -78,15 +97,23 @@ def measure(
     for name in names:
         s = summarize(ms[name])
         s["throughput_rps"] = round(1e3 * len(ms[name]) / sum(ms[name]), 1)
+        s["cpu_ms"] = cpu_ms[name]
         out[name] = s
     floor, peer = out["in_process"], out["openpi_server"]
     for name in names[1:]:
-        out[name]["added_p50_ms"] = round(out[name]["p50_ms"] - floor["p50_ms"], 3)
+        row = out[name]
+        row["added_p50_ms"] = round(row["p50_ms"] - floor["p50_ms"], 3)
+        row["added_paired"] = paired_median(ms[name], ms["in_process"])
+        row["added_cpu_ms"] = round(sum(row["cpu_ms"].values()) - floor["cpu_ms"]["client"], 3)
+    for tree in trees or {}:
+        for t in TREE_VARIANTS:
+            out[f"{t}@{tree}"]["vs_this_checkout"] = paired_median(ms[f"{t}@{tree}"], ms[t])
     ws = out["websocket"]
     out["websocket_vs_openpi"] = {
         "throughput_ratio": ratio(ws["throughput_rps"], peer["throughput_rps"]),
         "p50_ratio": ratio(ws["p50_ms"], peer["p50_ms"]),
         "p99_ratio": ratio(ws["p99_ms"], peer["p99_ms"]),
+        "paired": paired_median(ms["websocket"], ms["openpi_server"]),
     }
     return out
 
@@ -136,6 +163,10 @@ def main() -> None:
             cells = [section[t]] + [section[f"{t}@{tree}"] for tree in trees]
             figures = " | ".join(f"{c['p50_ms']} (+{c['added_p50_ms']})" for c in cells)
             print(f"| {t} p50 ms (added) | {figures} |")
+            shifts = " | ".join(
+                report._paired_cell(section[f"{t}@{tree}"]["vs_this_checkout"]) for tree in trees
+            )
+            print(f"| {t}, paired per seed: other − this | | {shifts} |")
     print("\n| target | met | measured |\n|---|---|---|")
     for target, met, figures in report.one_robot_targets(section):
         print(f"| {target} | {'yes' if met else '**no**'} | {figures} |")

@@ -246,27 +246,39 @@ def _one_robot_section(section: dict[str, Any]) -> list[str]:
         "",
         f"## 6. One robot: the floor, every transport and openpi-server (`{section['model']}`)",
         "",
-        "| path | req/s | p50 ms | p99 ms | added p50 ms |",
-        "|---|---:|---:|---:|---:|",
+        "| path | req/s | p50 ms | p99 ms | added p50 ms | added, paired per seed [95 %] ms "
+        "| CPU ms / request: server + client | added CPU ms |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     names = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
              "grpc_unary")  # fmt: skip
     for name in (n for n in names if n in section):
         s = section[name]
         added = s.get("added_p50_ms", "")
+        paired = _paired_cell(s["added_paired"]) if "added_paired" in s else ""
+        cpu = s.get("cpu_ms", {})
+        used = f"{cpu.get('server', 0):.3f} + {cpu['client']:.3f}" if cpu else ""
         lines.append(
             f"| {ONE_ROBOT_LABELS[name]} | {s['throughput_rps']} | {s['p50_ms']} | "
-            f"{s['p99_ms']} | {added} |"
+            f"{s['p99_ms']} | {added} | {paired} | {used} | {s.get('added_cpu_ms', '')} |"
         )
     vs = section["websocket_vs_openpi"]
     lines += [
         "",
         f"{section['requests']} requests per path, one lock-step client each, taking turns in "
-        f"blocks on the same seeds (req/s = requests / Σ latency). Ours over WebSocket vs "
-        f"openpi-server: throughput {vs['throughput_ratio']}×, p50 {vs['p50_ratio']}×, "
-        f"p99 {vs['p99_ratio']}×.",
+        f"blocks on the same seeds (req/s = requests / Σ latency). Paired: the median of the "
+        f"per-seed differences from the floor, so the compute's own variation cancels. CPU: the "
+        f"server's process (every thread) and the benchmark's (the client; the floor's compute), "
+        f"over each path's own blocks. Ours over WebSocket vs openpi-server: throughput "
+        f"{vs['throughput_ratio']}×, p50 {vs['p50_ratio']}×, p99 {vs['p99_ratio']}×"
+        + (f", paired per seed {_paired_cell(vs['paired'])} ms." if "paired" in vs else "."),
     ]
     return lines
+
+
+def _paired_cell(p: dict[str, Any]) -> str:
+    lo, hi = p["ci95_ms"]
+    return f"{p['median_ms']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
 
 
 def plot(results: dict[str, Any], path: Any) -> None:

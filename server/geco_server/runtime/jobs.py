@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +32,10 @@ class Job:
     #: ``GeCOPolicy.check_warm_start``; None: a cold start.
     prev_actions: np.ndarray | None = None
     inference_delay: int = 0  # the reply's first d actions are prev_actions[:d]
+    #: Called on the worker thread with the result, before the event loop is woken: a
+    #: transport that can send from there answers the client without waiting for the loop.
+    #: It must be quick and thread-safe; what it raises is logged, never the job's error.
+    on_done: Callable[[JobResult], None] | None = None
 
 
 @dataclass(eq=False)

@@ -28,6 +28,7 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -80,6 +81,7 @@ class Scheduler:
         self._abandon = False  # the grace period is over: answer what is left UNAVAILABLE
         self._thread = threading.Thread(target=self._run, name=f"scheduler-{name}", daemon=True)
         self._mean_compute_s = 0.05  # for the Retry-After hint; updated as jobs finish
+        self._busy = False  # rows stay in the optimisation after the answers being handed out
 
     # --- the front-end side (event loop) ----------------------------------------------------
 
@@ -211,6 +213,7 @@ class Scheduler:
                     if done:
                         gone = {id(f) for f in done}
                         flights = [f for f in flights if id(f) not in gone]
+                        self._busy = bool(flights)
                         finishing = [f.job for f in done]
                         outputs = self.policy.finish_rows(
                             [f.row for f in done if f.row is not None],
@@ -351,15 +354,37 @@ class Scheduler:
 
     def _resolve_all(self, done: list[tuple[Job, PolicyOutput]]) -> None:
         """Hand finished jobs to their event loops: one wake-up per loop, not one per job —
-        each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop."""
+        each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop.
+
+        The one-request fast path: when nothing else waits for the worker (no row left in the
+        optimisation, nothing queued), it answers the jobs that can be answered from here
+        (``Job.on_done``) before waking any loop and before the metrics, so the client does
+        not wait for a loop's wake-up. A busy worker goes straight on to the next step and
+        leaves every answer to the loops, so many robots lose no step time to it.
+        """
         if not done:
             return
         finished = time.perf_counter()
+        results = [
+            (job, JobResult(output, job.started - job.enqueued, finished - job.started))
+            for job, output in done
+        ]
+        if not self._pending and not self._busy:
+            for job, result in results:
+                if job.on_done is not None:
+                    _answer_early(job.on_done, result)
         by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future, JobResult]]] = {}
-        for job, output in done:
-            result = JobResult(output, job.started - job.enqueued, finished - job.started)
+        for job, result in results:
             self._mean_compute_s = 0.9 * self._mean_compute_s + 0.1 * result.compute_s
             self.observer.result(result)
             by_loop.setdefault(job.loop, []).append((job.future, result))
         for loop, results in by_loop.items():
             loop.call_soon_threadsafe(set_results, results)
+
+
+def _answer_early(on_done: Callable[[JobResult], None], result: JobResult) -> None:
+    """A job's worker-thread answer (``Job.on_done``); its failure leaves the loop to answer."""
+    try:
+        on_done(result)
+    except Exception:
+        log.exception("answering from the worker thread failed; the event loop answers")

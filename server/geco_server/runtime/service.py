@@ -13,7 +13,7 @@ import asyncio
 import logging
 import secrets
 import time
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import replace
 from typing import Any
 
@@ -163,6 +163,7 @@ class InferenceService:
         model: str | None = None,
         timeout_s: float | None = None,
         connection: Hashable | None = None,
+        reply: Callable[[InferResult], None] | None = None,
     ) -> InferResult:
         """Decode its encoded images, validate ``request`` against the model, queue it, and
         answer it (or raise).
@@ -170,9 +171,13 @@ class InferenceService:
         ``timeout_s``: the transport's deadline (a header, the gRPC deadline); the request's own
         ``timeout`` parameter wins when given. ``connection``: whose decode budget the images
         use (``codec/offload.py``; None: the request's own). Counting is the transport's.
+        ``reply``: called on the model's worker thread with the result as soon as it is
+        computed, before this coroutine resumes (``Job.on_done``): a transport that can write
+        from that thread answers from there. The same result is then returned here.
         """
         started = time.perf_counter()
         self.in_flight += 1
+        early: list[InferResult] = []
         try:
             if self.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
@@ -181,31 +186,17 @@ class InferenceService:
             if observation is not request.observation:
                 request = replace(request, observation=observation)
             job = self._job(policy, request, timeout_s)
+            if reply is not None:
+
+                def on_done(done: JobResult) -> None:  # the worker thread
+                    early.append(_infer_result(name, policy, request, done, started))
+                    reply(early[0])
+
+                job.on_done = on_done
             result = await self.schedulers[name].submit(job)
         finally:
             self.in_flight -= 1
-        out = result.output
-        return InferResult(
-            model=name,
-            version=str(policy.cfg.version),
-            actions=out.actions,
-            nfe=int(out.nfe),
-            converged=bool(out.converged),
-            ood_score=float(out.ood_score),
-            ood=bool(out.ood),
-            seed=int(out.seed),
-            timings=Timings(
-                queue_ms=result.queue_s * 1e3,
-                compute_ms=result.compute_s * 1e3,
-                total_ms=(time.perf_counter() - started) * 1e3,
-            ),
-            warm_started=bool(out.warm_started),
-            residual_norms=(
-                tuple(float(r) for r in out.residual_norms)
-                if request.parameters.return_trace
-                else None
-            ),
-        )
+        return early[0] if early else _infer_result(name, policy, request, result, started)
 
     def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
         params = request.parameters
@@ -240,3 +231,29 @@ class InferenceService:
             future=loop.create_future(),
             **warm,
         )
+
+
+def _infer_result(
+    name: str, policy: GeCOPolicy, request: InferRequest, result: JobResult, started: float
+) -> InferResult:
+    """What a transport answers: the job's output with the model, version and timings."""
+    out = result.output
+    return InferResult(
+        model=name,
+        version=str(policy.cfg.version),
+        actions=out.actions,
+        nfe=int(out.nfe),
+        converged=bool(out.converged),
+        ood_score=float(out.ood_score),
+        ood=bool(out.ood),
+        seed=int(out.seed),
+        timings=Timings(
+            queue_ms=result.queue_s * 1e3,
+            compute_ms=result.compute_s * 1e3,
+            total_ms=(time.perf_counter() - started) * 1e3,
+        ),
+        warm_started=bool(out.warm_started),
+        residual_norms=(
+            tuple(float(r) for r in out.residual_norms) if request.parameters.return_trace else None
+        ),
+    )

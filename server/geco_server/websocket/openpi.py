@@ -36,9 +36,11 @@ from geco_client import msgpack_numpy
 from geco_server.codec.bodies import decode_frame
 from geco_server.codec.limits import REFUSAL_DELAY_S, LimitExceeded, served_limits
 from geco_server.codec.offload import decoder_for
+from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
+from geco_server.websocket.protocol import WORKER_SEND, WORKER_SENT
 
 log = logging.getLogger(__name__)
 
@@ -121,6 +123,7 @@ class OpenpiWebSockets:
         frame_limits, decoder = self.limits.of(name), self.decoder
         connection = ("websocket", scope.get("client") or id(scope))
         previous_total_ms: float | None = None
+        from_worker = scope.get("extensions", {}).get(WORKER_SEND)  # protocol.py's
         while True:
             message = await receive()
             if message["type"] != "websocket.receive":  # websocket.disconnect
@@ -149,9 +152,21 @@ class OpenpiWebSockets:
                     except LimitExceeded:
                         await asyncio.sleep(REFUSAL_DELAY_S)  # codec/limits.refusal_delay
                         raise
-                    result = await service.infer(split(payload), model=name, connection=connection)
-                    body = msgpack_numpy.packb(result.fields(previous_total_ms))
-                    reply = {"type": "websocket.send", "bytes": body}
+                    early = None
+                    if from_worker is not None:
+                        early = EarlyReply(from_worker, started, previous_total_ms)
+                    result = await service.infer(
+                        split(payload),
+                        model=name,
+                        connection=connection,
+                        reply=None if early is None else early.send,
+                    )
+                    if early is not None and early.sent_at:
+                        reply = {"type": WORKER_SENT}  # the reply's boundary, for draining.py
+                        previous_total_ms = (early.sent_at - started) * 1e3
+                    else:
+                        body = msgpack_numpy.packb(result.fields(previous_total_ms))
+                        reply = {"type": "websocket.send", "bytes": body}
                 except ServerError as exc:
                     count.refused(exc)
                     await _send_error(send, exc)
@@ -166,7 +181,23 @@ class OpenpiWebSockets:
                 await send(reply)
             except (OSError, RuntimeError):  # uvicorn's ClientDisconnected is an OSError
                 return
-            previous_total_ms = (time.perf_counter() - started) * 1e3
+            if reply["type"] != WORKER_SENT:
+                previous_total_ms = (time.perf_counter() - started) * 1e3
+
+
+class EarlyReply:
+    """One request's answer, sent from the model's worker thread as soon as it is computed
+    (``protocol.WORKER_SEND``), so the client does not wait for the event loop to wake."""
+
+    def __init__(self, send: Callable[[bytes], bool], started: float, prev_ms: float | None):
+        self._send = send
+        self._started = started
+        self._prev_ms = prev_ms
+        self.sent_at = 0.0  # perf_counter when sent; 0: not sent, the session sends it
+
+    def send(self, result: InferResult) -> None:  # the worker thread
+        if self._send(msgpack_numpy.packb(result.fields(self._prev_ms))):
+            self.sent_at = time.perf_counter()
 
 
 #: The close code uvicorn sends for a frame past the message limit (at the frame's header).

@@ -1,6 +1,7 @@
 """The scheduler in-process, on a real (tiny) policy: joins, modes, backpressure, deadlines."""
 
 import asyncio
+import threading
 import time
 
 import numpy as np
@@ -310,3 +311,72 @@ def test_a_warm_job_takes_two_rows_with_its_probe(policy):
         ]
     )
     assert result.output.ood_score == pytest.approx(direct.ood_score, rel=1e-5)
+
+
+def _answered_early(job: Job, seen: list[tuple[str, bool, object]]) -> Job:
+    """``job`` with an ``on_done`` recording (thread, was the future already set, result)."""
+    job.on_done = lambda r: seen.append((threading.current_thread().name, job.future.done(), r))
+    return job
+
+
+def test_an_idle_worker_answers_from_its_own_thread_before_the_loop(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy")
+        scheduler.start()
+        try:
+            seen: list = []
+            results = []
+            for i in range(3):  # one at a time: the worker has nothing else to do
+                results.append(
+                    await scheduler.submit(_answered_early(_job(policy, loop, seed=i), seen))
+                )
+            return seen, results
+        finally:
+            scheduler.stop()
+
+    seen, results = _run(main())
+    assert [(thread, set_yet) for thread, set_yet, _ in seen] == [("scheduler-toy", False)] * 3
+    assert [r for _, _, r in seen] == results  # the very result the loop then returns
+
+
+def test_a_busy_worker_leaves_the_answer_to_the_loop(policy):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy")
+        scheduler.start()
+        try:
+            long_seen: list = []
+            short_seen: list = []
+            long_job = _answered_early(_job(policy, loop, max_steps=300, tolerance=0.0), long_seen)
+            long_task = asyncio.ensure_future(scheduler.submit(long_job))
+            await async_wait_for(lambda: long_job.started, WAIT_S, "the long job to start")
+            short_job = _answered_early(_job(policy, loop, max_steps=1, seed=5), short_seen)
+            short = await scheduler.submit(short_job)
+            still_running = not long_task.done()
+            await long_task
+            return short, still_running, long_seen, short_seen
+        finally:
+            scheduler.stop()
+
+    short, still_running, long_seen, short_seen = _run(main())
+    assert still_running and short.output.nfe == 1
+    assert short_seen == []  # it finished beside the long row: the worker went straight on
+    assert len(long_seen) == 1  # the long one finished alone
+
+
+def test_a_failing_early_answer_leaves_the_job_to_the_loop(policy, caplog):
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(policy, "toy")
+        scheduler.start()
+        try:
+            job = _job(policy, loop, seed=1)
+            job.on_done = lambda r: 1 / 0
+            return await scheduler.submit(job)
+        finally:
+            scheduler.stop()
+
+    result = _run(main())
+    assert result.output.nfe >= 1
+    assert "answering from the worker thread failed" in caplog.text
