@@ -47,6 +47,11 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
         assert one[variant]["n"] == one["requests"], variant
         assert one[variant]["throughput_rps"] > 0
     assert one["websocket_vs_openpi"]["throughput_ratio"] > 0
+    assert one["in_process"]["cpu_ms"]["client"] > 0  # the floor's compute is the client's
+    for variant in variants[1:]:
+        low, high = one[variant]["added_paired"]["ci95_ms"]
+        assert low <= one[variant]["added_paired"]["median_ms"] <= high, variant
+        assert one[variant]["cpu_ms"]["server"] > 0 and one[variant]["cpu_ms"]["client"] > 0
     assert "1 robot, WebSocket throughput" in markdown and "## 6. One robot" in markdown
 
     peer = results["openpi"]
@@ -89,3 +94,15 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
     assert footprint["server_rss_mb_ready"] > 50
     assert footprint["start_to_ready_s"] > 0
     assert footprint["client"]["imports_torch"] is False
+
+
+@pytest.mark.slow  # a real server and the stock client in processes of their own
+@pytest.mark.timeout(180)
+def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT.with_name("fast_path.py")), "--requests", "12"],
+        capture_output=True, text=True, timeout=150, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "| reply from the worker |" in done.stdout and "| reply from the loop |" in done.stdout
+    assert "worker − loop, paired per seed:" in done.stdout

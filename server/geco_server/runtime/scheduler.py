@@ -356,11 +356,11 @@ class Scheduler:
         """Hand finished jobs to their event loops: one wake-up per loop, not one per job —
         each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop.
 
-        The one-request fast path: when nothing else waits for the worker (no row left in the
-        optimisation, nothing queued), it answers the jobs that can be answered from here
-        (``Job.on_done``) before waking any loop and before the metrics, so the client does
-        not wait for a loop's wake-up. A busy worker goes straight on to the next step and
-        leaves every answer to the loops, so many robots lose no step time to it.
+        The one-request fast path: when one job finishes and nothing else waits for the worker
+        (no row left in the optimisation, nothing queued), the worker answers it from here
+        (``Job.on_done``) before waking its loop and before the metrics, so the client does not
+        wait for a loop's wake-up. A busy worker, or one with several answers to hand out,
+        leaves them to the loops and goes straight on, so many robots lose no step time to it.
         """
         if not done:
             return
@@ -369,10 +369,10 @@ class Scheduler:
             (job, JobResult(output, job.started - job.enqueued, finished - job.started))
             for job, output in done
         ]
-        if not self._pending and not self._busy:
-            for job, result in results:
-                if job.on_done is not None:
-                    _answer_early(job.on_done, result)
+        if len(results) == 1 and not self._pending and not self._busy:
+            job, result = results[0]
+            if job.on_done is not None:
+                _answer_early(job.on_done, result)
         by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future, JobResult]]] = {}
         for job, result in results:
             self._mean_compute_s = 0.9 * self._mean_compute_s + 0.1 * result.compute_s

@@ -1,0 +1,165 @@
+"""Issue 19's one-request fast path: a WebSocket reply sent from the worker thread vs the loop.
+
+Two measurements, each with its variants taking turns in one run:
+
+- **One robot, one server.** A server of this checkout in which only sessions on ``/`` are
+  offered the worker's send (``protocol.WORKER_SEND``); sessions on ``/ws/{model}`` answer from
+  the event loop, as before the fast path. The stock openpi client alternates blocks between
+  one session of each kind on the same seeds, so the two paths share the process, the worker
+  and the minute; latencies are paired per seed, and the server's CPU is counted per request.
+  (Comparing two server processes, as ``one_robot.py --tree`` does, also measures how each
+  process happened to be placed: its unchanged transports differ by ±0.2 ms from run to run.)
+- **Many robots** (``--robots N``, with ``--base PATH`` a checkout without the fast path):
+  N concurrent stock clients against ours and against the base's server, rounds alternating,
+  with openpi-server beside them; the fast path must not cost throughput or p99.
+
+``python benchmarks/serving/fast_path.py [--requests N] [--robots 16 --base /tmp/base]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import runpy
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+#: Argument that makes this file the server (patched as described above) instead of the bench.
+SERVE = "--serve-loop-path-on-named-route"
+
+
+def serve(argv: list[str]) -> None:
+    """geco_server.main where sessions on ``/ws/{model}`` are not offered the worker's send."""
+    from geco_server.websocket import protocol
+
+    connect = protocol.LockstepWebSocketProtocol.handle_connect
+
+    def handle_connect(self: protocol.LockstepWebSocketProtocol, event: Any) -> None:
+        connect(self, event)
+        scope = getattr(self, "scope", None)
+        if scope is not None and scope["path"] != "/":
+            scope["extensions"].pop(protocol.WORKER_SEND, None)
+
+    protocol.LockstepWebSocketProtocol.handle_connect = handle_connect  # type: ignore[method-assign]
+    sys.argv = ["geco-server", *argv]
+    runpy.run_module("geco_server.main", run_name="__main__", alter_sys=True)
+
+
+def one_robot(requests: int, work: Path) -> dict[str, Any]:
+    import clients
+    import servers
+    from common import FULL, interleaved, paired_median, process_cpu_clock, summarize
+    from common import this_process_cpu as client_cpu
+    from run import _observation, _policy
+
+    from models import state_repository
+
+    repo = state_repository(work)
+    name, policy = _policy(repo, "cpu")
+    obs = _observation(policy)
+    http_port, grpc_port = servers.free_ports(2)
+    cmd = [
+        sys.executable, __file__, SERVE, "--model-repository", str(repo),
+        "--host", "127.0.0.1", "--http-port", str(http_port), "--grpc-port", str(grpc_port),
+        "--threads", "1", "--log-level", "warning", "--log-format", "text",
+    ]  # fmt: skip
+    log = work / "fast-path-server.log"
+    proc, started = servers.launch(cmd, log)
+    try:
+        servers.wait_ready(proc, started, f"http://127.0.0.1:{http_port}/readyz", log)
+        made = {
+            "worker": clients.websocket(http_port, obs),  # "/": offered the worker's send
+            "loop": clients.websocket(http_port, obs, model=name),  # "/ws/{model}": not
+        }
+        server_cpu = process_cpu_clock(proc.pid)
+        cpu = {k: {"server": server_cpu, "client": client_cpu} for k in made}
+        cpu_ms: dict[str, dict[str, float]] = {}
+        try:
+            ms = interleaved(
+                {k: c[0] for k, c in made.items()}, requests, FULL.block, FULL.warmup, cpu, cpu_ms
+            )
+        finally:
+            for _, close in made.values():
+                close()
+    finally:
+        servers.stop(proc)
+    out: dict[str, Any] = {k: {**summarize(ms[k]), "cpu_ms": cpu_ms[k]} for k in made}
+    out["worker_minus_loop"] = paired_median(ms["worker"], ms["loop"])
+    return out
+
+
+def many_robots(robots: int, base: Path, work: Path) -> dict[str, Any]:
+    import clients
+    from common import FULL, load, merge_rounds
+    from run import _observation, _policy
+    from servers import Launcher
+
+    from models import state_repository
+
+    repo = state_repository(work)
+    name, policy = _policy(repo, "cpu")
+    obs = _observation(policy)
+    with Launcher(work, 1, "cpu") as launch:
+        launch.geco("state-iteration", repo, "iteration")
+        launch.geco("state-base", repo, "iteration", tree=base)
+        launch.openpi("openpi-peer", repo / name)
+        ours, theirs_base, peer = launch.wait()
+        ports = {"ours": ours.http_port, "base": theirs_base.http_port, "openpi": peer.http_port}
+        rounds: dict[str, list[dict[str, Any]]] = {v: [] for v in ports}
+        for r in range(2 * FULL.rounds):
+            order = list(ports) if r % 2 == 0 else list(ports)[::-1]
+            for v in order:
+                rounds[v].append(
+                    load(
+                        lambda v=v: clients.websocket(ports[v], obs),
+                        robots,
+                        FULL.per_client,
+                        FULL.load_timeout_s,
+                    )
+                )
+    return {v: merge_rounds(rounds[v]) for v in ports}
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == SERVE:
+        serve(sys.argv[2:])
+        return
+    sys.path.insert(0, str(HERE))
+    import torch
+
+    from geco_server.runtime.allocator import keep_large_buffers
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--requests", type=int, default=1000, help="per path, one robot")
+    parser.add_argument("--robots", type=int, default=0, help="also N concurrent robots")
+    parser.add_argument("--base", type=Path, help="a checkout without the fast path (--robots)")
+    args = parser.parse_args()
+    if args.robots and not (args.base and (args.base / "server" / "geco_server").is_dir()):
+        raise SystemExit("--robots needs --base PATH, a checkout to compare with")
+    torch.set_num_threads(1)
+    keep_large_buffers()
+    with tempfile.TemporaryDirectory(prefix="geco-bench-fast-path-") as work:
+        one = one_robot(args.requests, Path(work))
+        print("| one robot, one server | p50 ms | p99 ms | server CPU ms/req | client CPU ms/req |")
+        print("|---|---:|---:|---:|---:|")
+        for k, label in (("worker", "reply from the worker"), ("loop", "reply from the loop")):
+            s = one[k]
+            print(f"| {label} | {s['p50_ms']} | {s['p99_ms']} | {s['cpu_ms']['server']:.3f} | "
+                  f"{s['cpu_ms']['client']:.3f} |")  # fmt: skip
+        d = one["worker_minus_loop"]
+        print(f"\nworker − loop, paired per seed: {d['median_ms']:+.3f} ms, 95 % "
+              f"[{d['ci95_ms'][0]:+.3f}, {d['ci95_ms'][1]:+.3f}]")  # fmt: skip
+        if args.robots:
+            many = many_robots(args.robots, args.base.resolve(), Path(work))
+            print(f"\n| {args.robots} robots | req/s | p50 ms | p99 ms |\n|---|---:|---:|---:|")
+            for v, s in many.items():
+                print(f"| {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |")
+            ratio = many["ours"]["throughput_rps"] / many["base"]["throughput_rps"]
+            peer = many["ours"]["throughput_rps"] / many["openpi"]["throughput_rps"]
+            print(f"\nours / base throughput {ratio:.3f}×; ours / openpi-server {peer:.2f}×")
+
+
+if __name__ == "__main__":
+    main()
