@@ -144,7 +144,7 @@ def test_the_thread_declines_while_the_loop_holds_the_connection() -> None:
     async def main() -> None:
         app = App()
         async with connection(app) as (protocol, client):
-            with protocol._wire:  # the loop is in the middle of its own write or read
+            with protocol._writes.lock:  # the loop is in the middle of its own write or read
                 assert not on_a_thread(lambda: app.from_worker(b"not now"))
             assert on_a_thread(lambda: app.from_worker(b"now"))
             assert await client.receive(1) == [b"now"]
@@ -159,7 +159,7 @@ def test_what_the_socket_does_not_take_goes_out_first_from_the_loop() -> None:
         app = App()
         async with connection(app, small_buffers=True) as (protocol, client):
             assert on_a_thread(lambda: app.from_worker(big))
-            assert protocol._unsent  # the socket took only part of the frame
+            assert protocol._writes._unsent  # the socket took only part of the frame
             # While the rest waits for the loop, another thread's message is declined.
             assert not on_a_thread(lambda: app.from_worker(b"declined"))
             # The loop's send waits for the client to drain the rest, as any send would.

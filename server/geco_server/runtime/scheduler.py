@@ -378,8 +378,8 @@ class Scheduler:
             self._mean_compute_s = 0.9 * self._mean_compute_s + 0.1 * result.compute_s
             self.observer.result(result)
             by_loop.setdefault(job.loop, []).append((job.future, result))
-        for loop, results in by_loop.items():
-            loop.call_soon_threadsafe(set_results, results)
+        for loop, answers in by_loop.items():
+            loop.call_soon_threadsafe(set_results, answers)
 
 
 def _answer_early(on_done: Callable[[JobResult], None], result: JobResult) -> None:

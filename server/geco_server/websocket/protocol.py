@@ -12,22 +12,19 @@ Two changes to ``WebSocketsSansIOProtocol``:
 - **A reply sent from the model's worker thread** (:meth:`send_from_thread`, offered to the
   app as the ASGI extension :data:`WORKER_SEND`). Answering from the event loop costs a
   cross-thread wake-up of the loop and then its cold run through the reply; the worker, which
-  has just computed the answer, can frame and write it at once. Every loop-side path that
-  touches the connection's state or writes to the socket holds :attr:`_wire`, and the worker
-  only ever *tries* it, so neither thread waits on the other for more than a frame's write:
-  if the loop holds it, the connection is closing, a write is still buffered, or it is TLS,
-  the worker declines and the loop sends as before. What the socket does not take at once
-  is written by the loop, ahead of anything else it writes.
+  has just computed the answer, can frame and write it at once. ``runtime/thread_writes.py``
+  keeps the two threads' writes apart: every loop-side path that touches the connection's
+  sans-I/O state or writes to the socket holds its lock, which the worker only tries.
 """
 
 from __future__ import annotations
 
-import os
-import threading
 from typing import Any
 
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.exceptions import InvalidState
+
+from geco_server.runtime.thread_writes import ThreadWrites
 
 #: Messages that may wait for the app before reading pauses (uvicorn's own value is 0).
 BACKLOG = 1
@@ -42,8 +39,7 @@ WORKER_SENT = "geco.websocket.sent_from_thread"
 class LockstepWebSocketProtocol(WebSocketsSansIOProtocol):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
-        self._wire = threading.RLock()  # the sans-I/O connection state and socket writes
-        self._unsent = b""  # a worker's frame the socket did not take at once
+        self._writes = ThreadWrites()  # the sans-I/O connection state and the socket's writes
 
     # --- lock-step reading ------------------------------------------------------------------
 
@@ -68,86 +64,55 @@ class LockstepWebSocketProtocol(WebSocketsSansIOProtocol):
     def send_from_thread(self, data: bytes) -> bool:
         """Send one binary message now, from the calling thread, if the connection is open,
         idle for writing and not held by the loop; False: nothing was done."""
-        if not self._wire.acquire(blocking=False):
+        writes = self._writes
+        if not writes.try_hold():
             return False
         try:
-            transport = self.transport
             if (
                 self.close_sent
                 or self.disconnected
                 or not self.handshake_complete
                 or self.initial_response is not None
                 or not self.writable.is_set()
-                or transport.is_closing()
-                or transport.get_write_buffer_size()
-                or self._unsent
+                or not writes.writable(self.transport)
             ):
-                return False
-            socket = transport.get_extra_info("socket")
-            if socket is None or socket.gettimeout() != 0.0:  # a blocking write would stall
                 return False
             try:
                 self.conn.send_binary(data)
             except InvalidState:
                 return False
-            frame = b"".join(self.conn.data_to_send())
-            try:
-                # The loop closes this socket only on a later iteration than the one in which
-                # the transport starts closing, which the check above, under the lock, saw not
-                # begin: the descriptor is still this connection's.
-                written = os.write(socket.fileno(), frame)
-            except (BlockingIOError, InterruptedError):
-                written = 0
-            except OSError:
-                written = 0  # the loop's write meets the same error and closes as usual
-            if written < len(frame):
-                self._unsent = frame[written:]
-                self.loop.call_soon_threadsafe(self._flush_unsent)
+            writes.write(self.transport, self.loop, b"".join(self.conn.data_to_send()))
             return True
         finally:
-            self._wire.release()
-
-    def _flush_unsent(self) -> None:
-        with self._wire:
-            self._write_unsent()
-
-    def _write_unsent(self) -> None:
-        # Loop thread, lock held: what a worker's send left goes out before anything newer.
-        if self._unsent:
-            rest, self._unsent = self._unsent, b""
-            self.transport.write(rest)
+            writes.release()
 
     # --- every loop-side path that touches the connection, under the lock --------------------
 
     def data_received(self, data: bytes) -> None:
-        with self._wire:
-            self._write_unsent()
+        with self._writes.loop_side(self.transport):
             super().data_received(data)
 
     async def send(self, message: Any) -> None:
         if message["type"] == WORKER_SENT:
             return
         await self.writable.wait()  # outside the lock: a paused transport may wait here
-        with self._wire:  # super().send does not suspend now that the transport is writable
-            self._write_unsent()
+        # super().send does not suspend now that the transport is writable.
+        with self._writes.loop_side(self.transport):
             await super().send(message)
 
     def send_keepalive_ping(self) -> None:
-        with self._wire:
-            self._write_unsent()
+        with self._writes.loop_side(self.transport):
             super().send_keepalive_ping()
 
     def keepalive_timeout(self) -> None:
-        with self._wire:
-            self._write_unsent()
+        with self._writes.loop_side(self.transport):
             super().keepalive_timeout()
 
     def shutdown(self) -> None:
-        with self._wire:
-            self._write_unsent()
+        with self._writes.loop_side(self.transport):
             super().shutdown()
 
     def connection_lost(self, exc: Exception | None) -> None:
-        with self._wire:
-            self._unsent = b""
+        with self._writes.lock:
+            self._writes.drop()
             super().connection_lost(exc)

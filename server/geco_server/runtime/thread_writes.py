@@ -1,0 +1,80 @@
+"""One connection's socket writes from two threads: the event loop's, and a worker's reply.
+
+The one-request fast path (``scheduler.Scheduler._resolve_all``) lets the model's worker thread
+write a reply itself instead of waking the event loop to do it. An asyncio transport is not
+thread-safe, so the worker writes to the socket directly, and only when nothing of the loop's
+can interleave: the connection's protocol holds :attr:`ThreadWrites.lock` on every loop-side
+path that writes or changes the connection's state (``with writes.loop_side(transport)``), and
+the worker only *tries* it (:meth:`ThreadWrites.try_hold`), so it never waits on the loop. The
+worker writes only to a plain (not TLS), non-blocking socket whose transport has nothing
+buffered; what the socket does not take at once is written by the loop before anything newer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import threading
+from collections.abc import Iterator
+
+
+class ThreadWrites:
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self._unsent = b""  # the end of a worker's write that the socket did not take
+
+    @contextlib.contextmanager
+    def loop_side(self, transport: asyncio.Transport) -> Iterator[None]:
+        """The event loop's turn: the lock held, and a worker's unsent bytes written first."""
+        with self.lock:
+            self.flush(transport)
+            yield
+
+    def flush(self, transport: asyncio.Transport) -> None:
+        """Loop thread, lock held: what a worker's write left goes out before anything newer."""
+        if self._unsent:
+            rest, self._unsent = self._unsent, b""
+            transport.write(rest)
+
+    def drop(self) -> None:
+        """The connection is gone: nothing is left to write."""
+        self._unsent = b""
+
+    def try_hold(self) -> bool:
+        """The worker's turn, if the loop is not in the middle of its own (never waits)."""
+        return self.lock.acquire(blocking=False)
+
+    def release(self) -> None:
+        self.lock.release()
+
+    def writable(self, transport: asyncio.Transport) -> bool:
+        """Lock held: may another thread write to this transport's socket now?"""
+        if transport.is_closing() or transport.get_write_buffer_size() or self._unsent:
+            return False
+        if transport.get_extra_info("sslcontext") is not None:
+            return False  # TLS records are the loop's to write
+        sock = transport.get_extra_info("socket")
+        return sock is not None and sock.gettimeout() == 0.0  # a blocking write would stall
+
+    def write(
+        self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop, data: bytes
+    ) -> None:
+        """Lock held, ``writable`` checked: ``data`` to the socket now, the rest by the loop."""
+        sock = transport.get_extra_info("socket")
+        try:
+            # The loop closes this socket only on a later iteration than the one in which the
+            # transport starts closing, which ``writable``, under the lock, saw not begun: the
+            # descriptor is still this connection's.
+            written = os.write(sock.fileno(), data)
+        except (BlockingIOError, InterruptedError):
+            written = 0
+        except OSError:
+            written = 0  # the loop's write meets the same error and closes as usual
+        if written < len(data):
+            self._unsent = data[written:]
+            loop.call_soon_threadsafe(self._flush_held, transport)
+
+    def _flush_held(self, transport: asyncio.Transport) -> None:
+        with self.lock:
+            self.flush(transport)
