@@ -83,9 +83,9 @@ def http_router(service: InferenceService) -> APIRouter:
         bytes (msgpack bin; a base64 string in JSON) instead of the uint8 array. The reply uses
         the same encoding unless ``Accept`` asks otherwise."""
         chunks = body_chunks(request)
-        content, media_type = await infer_endpoint(
-            model, request.headers, chunks, connection_of(request)
-        )
+        reply = await infer_endpoint(model, request.headers, chunks, connection_of(request))
+        assert reply is not None  # only a worker-thread send (never asked for here) returns None
+        content, media_type = reply
         return Response(content, media_type=media_type)
 
     return router

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import AsyncIterator, Awaitable, Callable, Hashable, Mapping, MutableMapping
+from functools import partial
 from typing import Any
 
 from starlette.responses import JSONResponse
@@ -31,9 +32,11 @@ from geco_server.http.body import (
     read_capped,
     timeout_of,
 )
+from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import ServerError, Unavailable
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
+from geco_server.runtime.thread_writes import HTTP_WORKER_SEND
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +45,7 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+Headers = list[tuple[bytes, bytes]]
 
 PREFIX, SUFFIX = "/v1/models/", "/infer"
 
@@ -73,8 +77,13 @@ class InferEndpoint:
         headers: Mapping[str, str],
         chunks: AsyncIterator[bytes],
         connection: Hashable,
-    ) -> tuple[bytes, str]:
-        """The reply's bytes and media type; a refusal raises its ``ServerError``."""
+        from_worker: Callable[[bytes, str], bool] | None = None,
+    ) -> tuple[bytes, str] | None:
+        """The reply's bytes and media type; a refusal raises its ``ServerError``.
+
+        ``from_worker(content, media_type)``: sends the reply from the model's worker thread
+        (``http/protocol.py``) if it can; None is returned when it did.
+        """
         service = self.service
         with service.count("http") as count:
             service.check_key(headers.get("authorization"))
@@ -97,13 +106,23 @@ class InferEndpoint:
                 payload = await self.decoder.run(
                     len(body), connection, decode_body, body, content_type, model_limits
                 )
+            accept = headers.get("accept", "")
+            sent: list[bool] = []
+
+            def reply(result: InferResult) -> None:  # the worker thread (Job.on_done)
+                assert from_worker is not None
+                sent.append(from_worker(*encode_reply(accept, result.fields(), msgpack)))
+
             result = await service.infer(
                 self.splitters[name](payload),
                 model=name,
                 timeout_s=timeout_of(headers.get(TIMEOUT_HEADER)),
                 connection=connection,
+                reply=None if from_worker is None else reply,
             )
-            return encode_reply(headers.get("accept", ""), result.fields(), msgpack)
+            if sent and sent[0]:
+                return None
+            return encode_reply(accept, result.fields(), msgpack)
 
 
 class InferRoute:
@@ -124,8 +143,10 @@ class InferRoute:
         for name, value in scope["headers"]:  # the first of a repeated header, as starlette
             headers.setdefault(name.decode("latin-1"), value.decode("latin-1"))
         connection = ("http", scope.get("client") or id(scope))
+        extension = scope.get("extensions", {}).get(HTTP_WORKER_SEND)  # http/protocol.py's
+        from_worker = None if extension is None else partial(_send_from, extension)
         try:
-            content, media_type = await self.endpoint(model, headers, _chunks(receive), connection)
+            reply = await self.endpoint(model, headers, _chunks(receive), connection, from_worker)
         except ServerError as exc:
             await _send(send, exc.status, _json(exc.body()), "application/json", exc.headers())
             return
@@ -133,7 +154,8 @@ class InferRoute:
             log.exception("unexpected error on POST %s", scope["path"])
             await _send(send, 500, _json(ServerError("internal error").body()), "application/json")
             return
-        await _send(send, 200, content, media_type)
+        if reply is not None:  # else the worker thread sent it
+            await _send(send, 200, *reply)
 
 
 async def _chunks(receive: Receive) -> AsyncIterator[bytes]:
@@ -152,11 +174,21 @@ def _json(body: Any) -> bytes:
     return bytes(JSONResponse(body).body)
 
 
-async def _send(
-    send: Send, status: int, body: bytes, media_type: str, extra: Mapping[str, str] | None = None
-) -> None:
+def _headers(body: bytes, media_type: str, extra: Mapping[str, str] | None = None) -> Headers:
     headers = [(b"content-length", str(len(body)).encode()), (b"content-type", media_type.encode())]
     for name, value in (extra or {}).items():
         headers.append((name.lower().encode("latin-1"), value.encode("latin-1")))
+    return headers
+
+
+async def _send(
+    send: Send, status: int, body: bytes, media_type: str, extra: Mapping[str, str] | None = None
+) -> None:
+    headers = _headers(body, media_type, extra)
     await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
+
+
+def _send_from(extension: Callable[[int, Headers, bytes], bool], body: bytes, media: str) -> bool:
+    """A 200 reply through the protocol's worker-thread send, with ``_send``'s headers."""
+    return extension(200, _headers(body, media), body)

@@ -21,10 +21,10 @@ from typing import Any
 
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
-try:
-    from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+try:  # uvicorn's httptools protocol, able to answer from the model's worker thread
+    from geco_server.http.protocol import WorkerReplyProtocol
 except ImportError:  # httptools is not installed: h11 it is
-    HttpToolsProtocol = None  # type: ignore[assignment,misc]
+    WorkerReplyProtocol = None  # type: ignore[assignment,misc]
 
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.errors import Overloaded
@@ -33,8 +33,9 @@ log = logging.getLogger(__name__)
 
 
 def http_protocol() -> type[asyncio.Protocol]:
-    """uvicorn's fastest HTTP protocol here: httptools' when installed, else h11's."""
-    return HttpToolsProtocol if HttpToolsProtocol is not None else H11Protocol
+    """uvicorn's fastest HTTP protocol here: httptools' when installed (with the worker's
+    reply, ``http/protocol.py``), else h11's."""
+    return WorkerReplyProtocol if WorkerReplyProtocol is not None else H11Protocol
 
 
 def slow_client_protocol(timeout_s: float, base: type[Any] | None = None) -> type[asyncio.Protocol]:

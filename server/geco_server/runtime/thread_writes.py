@@ -18,6 +18,13 @@ import os
 import threading
 from collections.abc import Iterator
 
+#: The ASGI extension under which ``http/protocol.py`` offers its worker-thread send (here, so
+#: that the app can look it up without importing httptools):
+#: ``send(status, headers, body) -> bool``, callable from any thread; True when the whole
+#: response was sent (or handed to the loop, in order): the app sends nothing more.
+#: ``headers`` must carry ``content-length`` and be lower case, as the app's own are.
+HTTP_WORKER_SEND = "geco.http.send_from_thread"
+
 
 class ThreadWrites:
     def __init__(self) -> None:
