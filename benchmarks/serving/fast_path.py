@@ -1,12 +1,14 @@
-"""Issue 19's one-request fast path: a WebSocket reply sent from the worker thread vs the loop.
+"""Issue 19's one-request fast path: a reply sent from the worker thread vs from the loop.
 
 Two measurements, each with its variants taking turns in one run:
 
-- **One robot, one server.** A server of this checkout in which only sessions on ``/`` are
-  offered the worker's send (``protocol.WORKER_SEND``); sessions on ``/ws/{model}`` answer from
-  the event loop, as before the fast path. The stock openpi client alternates blocks between
-  one session of each kind on the same seeds, so the two paths share the process, the worker
-  and the minute; latencies are paired per seed, and the server's CPU is counted per request.
+- **One robot, one server.** A server of this checkout in which some sessions are not offered
+  the worker's send and answer from the event loop, as before the fast path: on WebSocket the
+  sessions on ``/ws/{model}`` (``/`` keeps it), on HTTP the requests whose ``Authorization``
+  is ``Api-Key loop-path`` (both HTTP clients send a key; the server checks none). One client
+  per (transport, path) takes turns in blocks on the same seeds — the stock openpi client,
+  and ``geco_client`` over HTTP msgpack — so both paths share the process, the worker and the
+  minute; latencies are paired per seed, and the server's CPU is counted per request.
   (Comparing two server processes, as ``one_robot.py --tree`` does, also measures how each
   process happened to be placed: its unchanged transports differ by ±0.2 ms from run to run.)
 - **Many robots** (``--robots N``, with ``--base PATH`` a checkout without the fast path):
@@ -27,11 +29,17 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 #: Argument that makes this file the server (patched as described above) instead of the bench.
-SERVE = "--serve-loop-path-on-named-route"
+SERVE = "--serve-with-loop-path-variants"
+TRANSPORTS = ("websocket", "http")
+
+
+LOOP_KEY = "loop-path"  # the HTTP requests answered from the loop carry this API key
 
 
 def serve(argv: list[str]) -> None:
-    """geco_server.main where sessions on ``/ws/{model}`` are not offered the worker's send."""
+    """geco_server.main with the loop's reply for ``/ws/{model}`` and ``Api-Key loop-path``."""
+    from geco_server.http import protocol as http_protocol
+    from geco_server.runtime.thread_writes import HTTP_WORKER_SEND
     from geco_server.websocket import protocol
 
     connect = protocol.LockstepWebSocketProtocol.handle_connect
@@ -42,9 +50,24 @@ def serve(argv: list[str]) -> None:
         if scope is not None and scope["path"] != "/":
             scope["extensions"].pop(protocol.WORKER_SEND, None)
 
+    headers_complete = http_protocol.WorkerReplyProtocol.on_headers_complete
+
+    def on_headers_complete(self: http_protocol.WorkerReplyProtocol) -> None:
+        headers_complete(self)
+        if (b"authorization", f"Api-Key {LOOP_KEY}".encode()) in self.headers:
+            self.scope.get("extensions", {}).pop(HTTP_WORKER_SEND, None)  # type: ignore[attr-defined]
+
     protocol.LockstepWebSocketProtocol.handle_connect = handle_connect  # type: ignore[method-assign]
+    http_protocol.WorkerReplyProtocol.on_headers_complete = on_headers_complete  # type: ignore[method-assign]
     sys.argv = ["geco-server", *argv]
     runpy.run_module("geco_server.main", run_name="__main__", alter_sys=True)
+
+
+def _http(port: int, model: str, obs: dict[str, Any], key: str) -> Any:
+    import geco_client
+
+    policy = geco_client.connect(f"http://127.0.0.1:{port}", key, 30.0, model=model)
+    return (lambda seed: policy.infer({**obs, "seed": seed})), policy.close
 
 
 def one_robot(requests: int, work: Path) -> dict[str, Any]:
@@ -70,8 +93,10 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
     try:
         servers.wait_ready(proc, started, f"http://127.0.0.1:{http_port}/readyz", log)
         made = {
-            "worker": clients.websocket(http_port, obs),  # "/": offered the worker's send
-            "loop": clients.websocket(http_port, obs, model=name),  # "/ws/{model}": not
+            "websocket/worker": clients.websocket(http_port, obs),  # "/": the worker's send
+            "websocket/loop": clients.websocket(http_port, obs, model=name),  # "/ws/{model}"
+            "http/worker": _http(http_port, name, obs, "worker-path"),
+            "http/loop": _http(http_port, name, obs, LOOP_KEY),
         }
         server_cpu = process_cpu_clock(proc.pid)
         cpu = {k: {"server": server_cpu, "client": client_cpu} for k in made}
@@ -86,7 +111,8 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
     finally:
         servers.stop(proc)
     out: dict[str, Any] = {k: {**summarize(ms[k]), "cpu_ms": cpu_ms[k]} for k in made}
-    out["worker_minus_loop"] = paired_median(ms["worker"], ms["loop"])
+    for t in TRANSPORTS:
+        out[f"{t}/worker_minus_loop"] = paired_median(ms[f"{t}/worker"], ms[f"{t}/loop"])
     return out
 
 
@@ -144,13 +170,16 @@ def main() -> None:
         one = one_robot(args.requests, Path(work))
         print("| one robot, one server | p50 ms | p99 ms | server CPU ms/req | client CPU ms/req |")
         print("|---|---:|---:|---:|---:|")
-        for k, label in (("worker", "reply from the worker"), ("loop", "reply from the loop")):
-            s = one[k]
-            print(f"| {label} | {s['p50_ms']} | {s['p99_ms']} | {s['cpu_ms']['server']:.3f} | "
-                  f"{s['cpu_ms']['client']:.3f} |")  # fmt: skip
-        d = one["worker_minus_loop"]
-        print(f"\nworker − loop, paired per seed: {d['median_ms']:+.3f} ms, 95 % "
-              f"[{d['ci95_ms'][0]:+.3f}, {d['ci95_ms'][1]:+.3f}]")  # fmt: skip
+        for t in TRANSPORTS:
+            for path in ("worker", "loop"):
+                s = one[f"{t}/{path}"]
+                print(f"| {t}, reply from the {path} | {s['p50_ms']} | {s['p99_ms']} | "
+                      f"{s['cpu_ms']['server']:.3f} | {s['cpu_ms']['client']:.3f} |")  # fmt: skip
+        print()
+        for t in TRANSPORTS:
+            d = one[f"{t}/worker_minus_loop"]
+            print(f"{t}: worker − loop, paired per seed: {d['median_ms']:+.3f} ms, 95 % "
+                  f"[{d['ci95_ms'][0]:+.3f}, {d['ci95_ms'][1]:+.3f}]")  # fmt: skip
         if args.robots:
             many = many_robots(args.robots, args.base.resolve(), Path(work))
             print(f"\n| {args.robots} robots | req/s | p50 ms | p99 ms |\n|---|---:|---:|---:|")

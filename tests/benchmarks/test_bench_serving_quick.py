@@ -104,5 +104,7 @@ def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
         capture_output=True, text=True, timeout=150, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    assert "| reply from the worker |" in done.stdout and "| reply from the loop |" in done.stdout
-    assert "worker − loop, paired per seed:" in done.stdout
+    for transport in ("websocket", "http"):
+        assert f"| {transport}, reply from the worker |" in done.stdout
+        assert f"| {transport}, reply from the loop |" in done.stdout
+        assert f"{transport}: worker − loop, paired per seed:" in done.stdout
