@@ -108,3 +108,15 @@ def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
         assert f"| {transport}, reply from the worker |" in done.stdout
         assert f"| {transport}, reply from the loop |" in done.stdout
         assert f"{transport}: worker − loop, paired per seed:" in done.stdout
+
+
+@pytest.mark.slow  # three servers in processes of their own
+@pytest.mark.timeout(120)
+def test_ws_servers_benchmark_measures_each_websocket_layer() -> None:
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT.with_name("ws_servers.py")), "--requests", "20"],
+        capture_output=True, text=True, timeout=90, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    for server in ("uvicorn-raw", "uvicorn-starlette", "websockets"):
+        assert f"| {server} |" in done.stdout
