@@ -348,7 +348,8 @@ def test_a_busy_worker_leaves_the_answer_to_the_loop(policy):
         try:
             long_seen: list = []
             short_seen: list = []
-            long_job = _answered_early(_job(policy, loop, max_steps=300, tolerance=0.0), long_seen)
+            long_job = _job(policy, loop, max_steps=5000, tolerance=0.0)  # outlasts the short one
+            long_job = _answered_early(long_job, long_seen)
             long_task = asyncio.ensure_future(scheduler.submit(long_job))
             await async_wait_for(lambda: long_job.started, WAIT_S, "the long job to start")
             short_job = _answered_early(_job(policy, loop, max_steps=1, seed=5), short_seen)
