@@ -12,8 +12,9 @@ Two measurements, each with its variants taking turns in one run:
   (Comparing two server processes, as ``one_robot.py --tree`` does, also measures how each
   process happened to be placed: its unchanged transports differ by ±0.2 ms from run to run.)
 - **Many robots** (``--robots N``, with ``--base PATH`` a checkout without the fast path):
-  N concurrent stock clients against ours and against the base's server, rounds alternating,
-  with openpi-server beside them; the fast path must not cost throughput or p99.
+  N concurrent stock clients, rounds rotating between the same server's two session kinds
+  (with and without the fast path, one process), the base's server and openpi-server; the
+  fast path must not cost throughput or p99.
 
 ``python benchmarks/serving/fast_path.py [--requests N] [--robots 16 --base /tmp/base]``
 """
@@ -21,9 +22,11 @@ Two measurements, each with its variants taking turns in one run:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import runpy
 import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -70,18 +73,11 @@ def _http(port: int, model: str, obs: dict[str, Any], key: str) -> Any:
     return (lambda seed: policy.infer({**obs, "seed": seed})), policy.close
 
 
-def one_robot(requests: int, work: Path) -> dict[str, Any]:
-    import clients
+@contextlib.contextmanager
+def patched_server(repo: Path, work: Path) -> Iterator[tuple[int, int]]:
+    """This file's server (see ``serve``) on free loopback ports: (its pid, its HTTP port)."""
     import servers
-    from common import FULL, interleaved, paired_median, process_cpu_clock, summarize
-    from common import this_process_cpu as client_cpu
-    from run import _observation, _policy
 
-    from models import state_repository
-
-    repo = state_repository(work)
-    name, policy = _policy(repo, "cpu")
-    obs = _observation(policy)
     http_port, grpc_port = servers.free_ports(2)
     cmd = [
         sys.executable, __file__, SERVE, "--model-repository", str(repo),
@@ -92,13 +88,30 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
     proc, started = servers.launch(cmd, log)
     try:
         servers.wait_ready(proc, started, f"http://127.0.0.1:{http_port}/readyz", log)
+        yield proc.pid, http_port
+    finally:
+        servers.stop(proc)
+
+
+def one_robot(requests: int, work: Path) -> dict[str, Any]:
+    import clients
+    from common import FULL, interleaved, paired_median, process_cpu_clock, summarize
+    from common import this_process_cpu as client_cpu
+    from run import _observation, _policy
+
+    from models import state_repository
+
+    repo = state_repository(work)
+    name, policy = _policy(repo, "cpu")
+    obs = _observation(policy)
+    with patched_server(repo, work) as (pid, http_port):
         made = {
             "websocket/worker": clients.websocket(http_port, obs),  # "/": the worker's send
             "websocket/loop": clients.websocket(http_port, obs, model=name),  # "/ws/{model}"
             "http/worker": _http(http_port, name, obs, "worker-path"),
             "http/loop": _http(http_port, name, obs, LOOP_KEY),
         }
-        server_cpu = process_cpu_clock(proc.pid)
+        server_cpu = process_cpu_clock(pid)
         cpu = {k: {"server": server_cpu, "client": client_cpu} for k in made}
         cpu_ms: dict[str, dict[str, float]] = {}
         try:
@@ -108,16 +121,18 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
         finally:
             for _, close in made.values():
                 close()
-    finally:
-        servers.stop(proc)
     out: dict[str, Any] = {k: {**summarize(ms[k]), "cpu_ms": cpu_ms[k]} for k in made}
     for t in TRANSPORTS:
         out[f"{t}/worker_minus_loop"] = paired_median(ms[f"{t}/worker"], ms[f"{t}/loop"])
     return out
 
 
-def many_robots(robots: int, base: Path, work: Path) -> dict[str, Any]:
+def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, Any]:
+    """``robots`` concurrent stock clients, rounds rotating between: this file's server with
+    the fast path and without it (its two session kinds, one process), a base checkout's
+    server, and openpi-server."""
     import clients
+    import numpy as np
     from common import FULL, load, merge_rounds
     from run import _observation, _policy
     from servers import Launcher
@@ -127,25 +142,30 @@ def many_robots(robots: int, base: Path, work: Path) -> dict[str, Any]:
     repo = state_repository(work)
     name, policy = _policy(repo, "cpu")
     obs = _observation(policy)
-    with Launcher(work, 1, "cpu") as launch:
-        launch.geco("state-iteration", repo, "iteration")
+    with patched_server(repo, work) as (_, port), Launcher(work, 1, "cpu") as launch:
         launch.geco("state-base", repo, "iteration", tree=base)
         launch.openpi("openpi-peer", repo / name)
-        ours, theirs_base, peer = launch.wait()
-        ports = {"ours": ours.http_port, "base": theirs_base.http_port, "openpi": peer.http_port}
-        rounds: dict[str, list[dict[str, Any]]] = {v: [] for v in ports}
-        for r in range(2 * FULL.rounds):
-            order = list(ports) if r % 2 == 0 else list(ports)[::-1]
-            for v in order:
-                rounds[v].append(
-                    load(
-                        lambda v=v: clients.websocket(ports[v], obs),
-                        robots,
-                        FULL.per_client,
-                        FULL.load_timeout_s,
-                    )
-                )
-    return {v: merge_rounds(rounds[v]) for v in ports}
+        theirs_base, peer = launch.wait()
+        make = {
+            "ours, fast path": lambda: clients.websocket(port, obs),
+            "ours, loop path": lambda: clients.websocket(port, obs, model=name),
+            "base": lambda: clients.websocket(theirs_base.http_port, obs),
+            "openpi": lambda: clients.websocket(peer.http_port, obs),
+        }
+        names = list(make)
+        done: dict[str, list[dict[str, Any]]] = {v: [] for v in names}
+        for r in range(rounds):
+            for v in names[r % len(names) :] + names[: r % len(names)]:
+                done[v].append(load(make[v], robots, FULL.per_client, FULL.load_timeout_s))
+    out: dict[str, Any] = {v: merge_rounds(done[v]) for v in names}
+    # Round by round, taken side by side: the machine's drift between rounds cancels.
+    rate = {v: np.array([d["requests"] / d["seconds"] for d in done[v]]) for v in names}
+    out["per_round_ratio"] = {
+        f"{a} / {b}": round(float(np.median(rate[a] / rate[b])), 3)
+        for a, b in (("ours, fast path", "ours, loop path"), ("ours, fast path", "base"),
+                     ("ours, loop path", "base"), ("ours, fast path", "openpi"))
+    }  # fmt: skip
+    return out
 
 
 def main() -> None:
@@ -161,6 +181,7 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=1000, help="per path, one robot")
     parser.add_argument("--robots", type=int, default=0, help="also N concurrent robots")
     parser.add_argument("--base", type=Path, help="a checkout without the fast path (--robots)")
+    parser.add_argument("--rounds", type=int, default=6, help="load rounds per server (--robots)")
     args = parser.parse_args()
     if args.robots and not (args.base and (args.base / "server" / "geco_server").is_dir()):
         raise SystemExit("--robots needs --base PATH, a checkout to compare with")
@@ -181,13 +202,14 @@ def main() -> None:
             print(f"{t}: worker − loop, paired per seed: {d['median_ms']:+.3f} ms, 95 % "
                   f"[{d['ci95_ms'][0]:+.3f}, {d['ci95_ms'][1]:+.3f}]")  # fmt: skip
         if args.robots:
-            many = many_robots(args.robots, args.base.resolve(), Path(work))
+            many = many_robots(args.robots, args.base.resolve(), Path(work), args.rounds)
             print(f"\n| {args.robots} robots | req/s | p50 ms | p99 ms |\n|---|---:|---:|---:|")
+            ratios = many.pop("per_round_ratio")
             for v, s in many.items():
                 print(f"| {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |")
-            ratio = many["ours"]["throughput_rps"] / many["base"]["throughput_rps"]
-            peer = many["ours"]["throughput_rps"] / many["openpi"]["throughput_rps"]
-            print(f"\nours / base throughput {ratio:.3f}×; ours / openpi-server {peer:.2f}×")
+            print("\nthroughput, the median of per-round ratios:")
+            for pair, r in ratios.items():
+                print(f"- {pair}: {r}×")
 
 
 if __name__ == "__main__":
