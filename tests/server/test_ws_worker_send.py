@@ -183,9 +183,14 @@ def test_no_thread_send_on_a_closed_connection_or_over_tls() -> None:
     asyncio.run(main())
 
 
+#: Steps of the toy model that keep the worker busy long enough to begin a drain meanwhile.
+LONG_STEPS = 8000
+
+
 @pytest.fixture(scope="module")
 def toy_service(toy_repository: Path) -> Iterator[Any]:
-    service = build_service(ServerSettings(model_repository=str(toy_repository)))
+    settings = ServerSettings(model_repository=str(toy_repository), max_steps_limit=LONG_STEPS)
+    service = build_service(settings)
     service.start()
     try:
         yield service
@@ -193,26 +198,52 @@ def toy_service(toy_repository: Path) -> Iterator[Any]:
         service.stop()
 
 
-def test_a_lone_robot_is_answered_from_the_worker_thread(
-    toy_service: Any, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
-
-    sent: list[tuple[str, bool]] = []  # (thread, sent) of every call of the worker's send
+@pytest.fixture
+def sent(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, bool]]:
+    """(thread, sent) of every call of the protocol's worker-thread send."""
+    calls: list[tuple[str, bool]] = []
     send_from_thread = LockstepWebSocketProtocol.send_from_thread
 
     def recorded(self: LockstepWebSocketProtocol, data: bytes) -> bool:
         ok = send_from_thread(self, data)
-        sent.append((threading.current_thread().name, ok))
+        calls.append((threading.current_thread().name, ok))
         return ok
 
     monkeypatch.setattr(LockstepWebSocketProtocol, "send_from_thread", recorded)
-    app = DrainingWebSockets(OpenpiWebSockets(toy_service, create_app(toy_service)))
+    return calls
+
+
+def serving(service: Any, robot: Callable[[int], Any], during: Any = None) -> Any:
+    """The openpi route's stack on a free loopback port while ``robot(port)`` runs on a thread;
+    ``during(app)``: a coroutine run beside it on the server's loop."""
+    app = DrainingWebSockets(OpenpiWebSockets(service, create_app(service)))
     config = uvicorn.Config(
         app, host="127.0.0.1", port=0, ws=LockstepWebSocketProtocol, lifespan="off",
         log_config=None, access_log=False,
     )  # fmt: skip
     server = uvicorn.Server(config)
+
+    async def main() -> Any:
+        serving = asyncio.ensure_future(server.serve())
+        try:
+            await async_wait_for(lambda: server.started, WAIT_S, "the server to start")
+            port = server.servers[0].sockets[0].getsockname()[1]
+            running = asyncio.ensure_future(asyncio.to_thread(robot, port))
+            if during is not None:
+                await during(app)
+            return await running
+        finally:
+            server.should_exit = True
+            await asyncio.wait_for(serving, WAIT_S)
+
+    return asyncio.run(main())
+
+
+def test_a_lone_robot_is_answered_from_the_worker_thread(
+    toy_service: Any, sent: list[tuple[str, bool]]
+) -> None:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
     name, policy = toy_service.model(None)
     observations = [toy_observation(i % 3, seed=i) for i in range(5)]
 
@@ -223,17 +254,7 @@ def test_a_lone_robot_is_answered_from_the_worker_thread(
         finally:
             client._ws.close()
 
-    async def main() -> list[dict[str, Any]]:
-        serving = asyncio.ensure_future(server.serve())
-        try:
-            await async_wait_for(lambda: server.started, WAIT_S, "the server to start")
-            port = server.servers[0].sockets[0].getsockname()[1]
-            return await asyncio.to_thread(robot, port)
-        finally:
-            server.should_exit = True
-            await asyncio.wait_for(serving, WAIT_S)
-
-    replies = asyncio.run(main())
+    replies = serving(toy_service, robot)
     assert sent == [(f"scheduler-{name}", True)] * len(observations)
     for obs, reply in zip(observations, replies, strict=True):
         seeded = {k: v for k, v in obs.items() if k != "seed"}
@@ -241,3 +262,36 @@ def test_a_lone_robot_is_answered_from_the_worker_thread(
         assert reply["nfe"] == direct.nfe
         np.testing.assert_allclose(reply["actions"], direct.actions, atol=1e-5)
         assert reply["server_timing"]["infer_ms"] > 0
+
+
+def test_a_drain_closes_the_session_right_after_the_workers_answer(
+    toy_service: Any, sent: list[tuple[str, bool]]
+) -> None:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    from geco_client import msgpack_numpy
+
+    request = toy_observation(0, seed=1, max_steps=LONG_STEPS, tolerance=0.0)
+
+    def robot(port: int) -> tuple[dict[str, Any], int | None]:
+        with connect(f"ws://127.0.0.1:{port}/", compression=None, max_size=None) as ws:
+            ws.recv()  # the metadata frame
+            ws.send(msgpack_numpy.packb(request))
+            reply = msgpack_numpy.unpackb(ws.recv())
+            try:
+                ws.recv(timeout=WAIT_S)
+            except TimeoutError:
+                return reply, None  # still open: the drain did not close it
+            except ConnectionClosed as closed:
+                return reply, closed.rcvd.code if closed.rcvd else None
+            return reply, None
+
+    async def drain_while_computing(app: DrainingWebSockets) -> None:
+        await async_wait_for(lambda: toy_service.in_flight == 1, WAIT_S, "the request to run")
+        app.begin_drain()  # the session is busy: closed once its answer is out
+
+    reply, code = serving(toy_service, robot, drain_while_computing)
+    assert reply["nfe"] == LONG_STEPS
+    assert sent == [(f"scheduler-{toy_service.model(None)[0]}", True)]  # the worker's answer
+    assert code == 1012

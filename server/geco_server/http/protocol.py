@@ -94,6 +94,8 @@ class WorkerReplyProtocol(HttpToolsProtocol):
             return
         cycle.response_complete = True
         cycle.message_event.set()
+        if not cycle.keep_alive:  # a shutdown began after the worker's write
+            self.transport.close()
         cycle.on_response()  # the keep-alive timer, or the next pipelined request
 
     # --- every loop-side path that writes or changes the connection, under the lock ----------

@@ -14,7 +14,11 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
+from geco_server.websocket.protocol import WORKER_SENT
+
 CLOSE_CODE = 1012  # service restart
+#: What marks the answer a busy session owed: its send, or the note that the worker sent it.
+REPLIES = ("websocket.send", WORKER_SENT)
 _DISCONNECTED = {"type": "websocket.disconnect", "code": CLOSE_CODE}
 
 
@@ -75,8 +79,8 @@ class DrainingWebSockets:
             await send(message)
             if message["type"] == "websocket.accept":
                 session.accepted = True
-            elif message["type"] == "websocket.send" and session.busy:
-                session.busy = False  # the answer it owed
+            elif message["type"] in REPLIES and session.busy:
+                session.busy = False  # the answer it owed (sent now, or by the model's worker)
                 if self.draining:
                     await session.close()
 
