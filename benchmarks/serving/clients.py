@@ -72,8 +72,10 @@ def http_msgpack(port: int, model: str, obs: dict[str, Any]) -> Client:
     return call, client.close
 
 
-def http_geco_client(port: int, model: str, obs: dict[str, Any]) -> Client:
-    policy = geco_client.connect(f"http://127.0.0.1:{port}", model=model, timeout=30.0)
+def http_geco_client(
+    port: int, model: str, obs: dict[str, Any], api_key: str | None = None
+) -> Client:
+    policy = geco_client.connect(f"http://127.0.0.1:{port}", api_key, model=model, timeout=30.0)
 
     def call(seed: int) -> object:
         return policy.infer({**obs, "seed": seed})

@@ -66,13 +66,6 @@ def serve(argv: list[str]) -> None:
     runpy.run_module("geco_server.main", run_name="__main__", alter_sys=True)
 
 
-def _http(port: int, model: str, obs: dict[str, Any], key: str) -> Any:
-    import geco_client
-
-    policy = geco_client.connect(f"http://127.0.0.1:{port}", key, 30.0, model=model)
-    return (lambda seed: policy.infer({**obs, "seed": seed})), policy.close
-
-
 @contextlib.contextmanager
 def patched_server(repo: Path, work: Path) -> Iterator[tuple[int, int]]:
     """This file's server (see ``serve``) on free loopback ports: (its pid, its HTTP port)."""
@@ -108,8 +101,8 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
         made = {
             "websocket/worker": clients.websocket(http_port, obs),  # "/": the worker's send
             "websocket/loop": clients.websocket(http_port, obs, model=name),  # "/ws/{model}"
-            "http/worker": _http(http_port, name, obs, "worker-path"),
-            "http/loop": _http(http_port, name, obs, LOOP_KEY),
+            "http/worker": clients.http_geco_client(http_port, name, obs, "worker-path"),
+            "http/loop": clients.http_geco_client(http_port, name, obs, LOOP_KEY),
         }
         server_cpu = process_cpu_clock(pid)
         cpu = {k: {"server": server_cpu, "client": client_cpu} for k in made}

@@ -96,27 +96,29 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
     assert footprint["client"]["imports_torch"] is False
 
 
+def _script_output(name: str, *args: str, timeout_s: float) -> str:
+    """What ``benchmarks/serving/NAME`` prints, run with ``args``; it must exit 0."""
+    done = subprocess.run(
+        [sys.executable, str(SCRIPT.with_name(name)), *args],
+        capture_output=True, text=True, timeout=timeout_s, cwd=ROOT,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done.stdout
+
+
 @pytest.mark.slow  # a real server and the stock client in processes of their own
 @pytest.mark.timeout(180)
 def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
-    done = subprocess.run(
-        [sys.executable, str(SCRIPT.with_name("fast_path.py")), "--requests", "12"],
-        capture_output=True, text=True, timeout=150, cwd=ROOT,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    out = _script_output("fast_path.py", "--requests", "12", timeout_s=150)
     for transport in ("websocket", "http"):
-        assert f"| {transport}, reply from the worker |" in done.stdout
-        assert f"| {transport}, reply from the loop |" in done.stdout
-        assert f"{transport}: worker − loop, paired per seed:" in done.stdout
+        assert f"| {transport}, reply from the worker |" in out
+        assert f"| {transport}, reply from the loop |" in out
+        assert f"{transport}: worker − loop, paired per seed:" in out
 
 
 @pytest.mark.slow  # three servers in processes of their own
 @pytest.mark.timeout(120)
 def test_ws_servers_benchmark_measures_each_websocket_layer() -> None:
-    done = subprocess.run(
-        [sys.executable, str(SCRIPT.with_name("ws_servers.py")), "--requests", "20"],
-        capture_output=True, text=True, timeout=90, cwd=ROOT,
-    )  # fmt: skip
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    out = _script_output("ws_servers.py", "--requests", "20", timeout_s=90)
     for server in ("uvicorn-raw", "uvicorn-starlette", "websockets"):
-        assert f"| {server} |" in done.stdout
+        assert f"| {server} |" in out

@@ -4,13 +4,18 @@ loopback ports for HTTP and gRPC, serving ``tiny_checkpoint`` as model ``toy``.
 ``server`` is one server with default flags for the whole session; ``limits_server`` runs one
 request at a time with a queue of one (deadline and overload tests); ``secure_server`` has
 TLS and an API key; ``server_factory`` starts servers for one test. See ``grpc_support.py``.
+
+For the in-process stacks of the one-request fast path: ``toy_service`` (an ``InferenceService``
+over ``toy``, its worker running, long requests allowed) and ``record_worker_sends``.
 """
 
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from grpc_support import (
@@ -20,6 +25,9 @@ from grpc_support import (
     ServerProcess,
     make_certificate,
 )
+
+from geco_server.main import build_service
+from geco_server.runtime.settings import ServerSettings
 
 
 @pytest.fixture(scope="session")
@@ -57,3 +65,36 @@ def tls_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 @pytest.fixture(scope="session")
 def secure_server(session_factory: ServerFactory, tls_files: tuple[Path, Path]) -> ServerProcess:
     return session_factory(tls=tls_files, api_key=API_KEY)
+
+
+@pytest.fixture(scope="module")
+def toy_service(toy_repository: Path) -> Iterator[Any]:
+    settings = ServerSettings(model_repository=str(toy_repository), max_steps_limit=LONG_STEPS)
+    service = build_service(settings)
+    service.start()
+    try:
+        yield service
+    finally:
+        service.stop()
+
+
+@pytest.fixture
+def record_worker_sends(
+    monkeypatch: pytest.MonkeyPatch,
+) -> Callable[[type], list[tuple[str, bool]]]:
+    """``record(protocol_class)``: from then on, (thread, sent) of every call of the class's
+    ``send_from_thread``, which still does what it did."""
+
+    def record(protocol: type) -> list[tuple[str, bool]]:
+        calls: list[tuple[str, bool]] = []
+        send_from_thread = protocol.send_from_thread
+
+        def recorded(self: Any, *args: Any) -> bool:
+            ok = send_from_thread(self, *args)
+            calls.append((threading.current_thread().name, ok))
+            return ok
+
+        monkeypatch.setattr(protocol, "send_from_thread", recorded)
+        return calls
+
+    return record

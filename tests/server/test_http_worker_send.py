@@ -10,9 +10,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import socket
-import threading
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -27,37 +25,16 @@ from geco_server.http.app import create_app
 from geco_server.http.infer import InferRoute
 from geco_server.http.limits import slow_client_protocol
 from geco_server.http.protocol import WorkerReplyProtocol
-from geco_server.main import build_service
-from geco_server.runtime.settings import ServerSettings
 
 pytestmark = pytest.mark.timeout(120)
 WAIT_S = 10.0
 MSGPACK = {"content-type": "application/msgpack"}
 
 
-@pytest.fixture(scope="module")
-def toy_service(toy_repository: Path) -> Iterator[Any]:
-    service = build_service(ServerSettings(model_repository=str(toy_repository)))
-    service.start()
-    try:
-        yield service
-    finally:
-        service.stop()
-
-
 @pytest.fixture
-def sent(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, bool]]:
+def sent(record_worker_sends: Any) -> list[tuple[str, bool]]:
     """(thread, sent) of every call of the protocol's worker-thread send."""
-    calls: list[tuple[str, bool]] = []
-    send_from_thread = WorkerReplyProtocol.send_from_thread
-
-    def recorded(self: WorkerReplyProtocol, *args: Any) -> bool:
-        ok = send_from_thread(self, *args)
-        calls.append((threading.current_thread().name, ok))
-        return ok
-
-    monkeypatch.setattr(WorkerReplyProtocol, "send_from_thread", recorded)
-    return calls
+    return record_worker_sends(WorkerReplyProtocol)
 
 
 def serving(service: Any, clients: Callable[[int], Any]) -> Any:

@@ -13,14 +13,14 @@ import asyncio
 import contextlib
 import socket
 import threading
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import pytest
 import uvicorn
 from integration.support import observation as toy_observation
+from server_harness import LONG_STEPS  # toy_service's limit: steps that keep its worker busy
 from uvicorn.config import Config
 from uvicorn.server import ServerState
 from waiting import async_wait_for
@@ -31,8 +31,6 @@ from websockets.uri import parse_uri
 
 from geco.policy import InferenceRequest
 from geco_server.http.app import create_app
-from geco_server.main import build_service
-from geco_server.runtime.settings import ServerSettings
 from geco_server.websocket.draining import DrainingWebSockets
 from geco_server.websocket.openpi import OpenpiWebSockets
 from geco_server.websocket.protocol import WORKER_SEND, LockstepWebSocketProtocol
@@ -183,34 +181,10 @@ def test_no_thread_send_on_a_closed_connection_or_over_tls() -> None:
     asyncio.run(main())
 
 
-#: Steps of the toy model that keep the worker busy long enough to begin a drain meanwhile.
-LONG_STEPS = 8000
-
-
-@pytest.fixture(scope="module")
-def toy_service(toy_repository: Path) -> Iterator[Any]:
-    settings = ServerSettings(model_repository=str(toy_repository), max_steps_limit=LONG_STEPS)
-    service = build_service(settings)
-    service.start()
-    try:
-        yield service
-    finally:
-        service.stop()
-
-
 @pytest.fixture
-def sent(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, bool]]:
+def sent(record_worker_sends: Any) -> list[tuple[str, bool]]:
     """(thread, sent) of every call of the protocol's worker-thread send."""
-    calls: list[tuple[str, bool]] = []
-    send_from_thread = LockstepWebSocketProtocol.send_from_thread
-
-    def recorded(self: LockstepWebSocketProtocol, data: bytes) -> bool:
-        ok = send_from_thread(self, data)
-        calls.append((threading.current_thread().name, ok))
-        return ok
-
-    monkeypatch.setattr(LockstepWebSocketProtocol, "send_from_thread", recorded)
-    return calls
+    return record_worker_sends(LockstepWebSocketProtocol)
 
 
 def serving(service: Any, robot: Callable[[int], Any], during: Any = None) -> Any:

@@ -22,7 +22,7 @@ from typing import Any
 
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
-from geco_server.runtime.thread_writes import HTTP_WORKER_SEND, ThreadWrites
+from geco_server.runtime.thread_writes import HTTP_WORKER_SEND, SharedConnection, ThreadWrites
 
 Headers = list[tuple[bytes, bytes]]
 
@@ -42,11 +42,7 @@ class _LockedWrites:
         return getattr(self._transport, name)
 
 
-class WorkerReplyProtocol(HttpToolsProtocol):
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._writes = ThreadWrites()
-
+class WorkerReplyProtocol(SharedConnection, HttpToolsProtocol):
     def on_headers_complete(self) -> None:
         super().on_headers_complete()
         cycle = self.cycle
@@ -98,21 +94,8 @@ class WorkerReplyProtocol(HttpToolsProtocol):
             self.transport.close()
         cycle.on_response()  # the keep-alive timer, or the next pipelined request
 
-    # --- every loop-side path that writes or changes the connection, under the lock ----------
-
-    def data_received(self, data: bytes) -> None:
-        with self._writes.loop_side(self.transport):
-            super().data_received(data)
+    # --- the loop-side writes of its own, under the lock (and SharedConnection's) ----------
 
     def send_400_response(self, msg: str) -> None:
         with self._writes.loop_side(self.transport):
             super().send_400_response(msg)
-
-    def shutdown(self) -> None:
-        with self._writes.loop_side(self.transport):
-            super().shutdown()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        with self._writes.lock:
-            self._writes.drop()
-            super().connection_lost(exc)

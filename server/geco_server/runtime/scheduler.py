@@ -81,7 +81,6 @@ class Scheduler:
         self._abandon = False  # the grace period is over: answer what is left UNAVAILABLE
         self._thread = threading.Thread(target=self._run, name=f"scheduler-{name}", daemon=True)
         self._mean_compute_s = 0.05  # for the Retry-After hint; updated as jobs finish
-        self._busy = False  # rows stay in the optimisation after the answers being handed out
 
     # --- the front-end side (event loop) ----------------------------------------------------
 
@@ -213,7 +212,6 @@ class Scheduler:
                     if done:
                         gone = {id(f) for f in done}
                         flights = [f for f in flights if id(f) not in gone]
-                        self._busy = bool(flights)
                         finishing = [f.job for f in done]
                         outputs = self.policy.finish_rows(
                             [f.row for f in done if f.row is not None],
@@ -221,7 +219,8 @@ class Scheduler:
                             [f.warm for f in done],
                             [f.probe_row for f in done],
                         )
-                        self._resolve_all(list(zip(finishing, outputs, strict=True)))
+                        answers = list(zip(finishing, outputs, strict=True))
+                        self._resolve_all(answers, still_running=bool(flights))
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
                 for job in dict.fromkeys([*jobs, *finishing, *(f.job for f in flights)]):
@@ -352,9 +351,12 @@ class Scheduler:
         )
         self._resolve_all(list(zip(jobs, outputs, strict=True)))
 
-    def _resolve_all(self, done: list[tuple[Job, PolicyOutput]]) -> None:
+    def _resolve_all(
+        self, done: list[tuple[Job, PolicyOutput]], still_running: bool = False
+    ) -> None:
         """Hand finished jobs to their event loops: one wake-up per loop, not one per job —
         each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop.
+        ``still_running``: rows stay in the optimisation after these answers.
 
         The one-request fast path: when one job finishes and nothing else waits for the worker
         (no row left in the optimisation, nothing queued), the worker answers it from here
@@ -369,7 +371,7 @@ class Scheduler:
             (job, JobResult(output, job.started - job.enqueued, finished - job.started))
             for job, output in done
         ]
-        if len(results) == 1 and not self._pending and not self._busy:
+        if len(results) == 1 and not self._pending and not still_running:
             job, result = results[0]
             if job.on_done is not None:
                 _answer_early(job.on_done, result)

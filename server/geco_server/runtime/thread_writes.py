@@ -85,3 +85,28 @@ class ThreadWrites:
     def _flush_held(self, transport: asyncio.Transport) -> None:
         with self.lock:
             self.flush(transport)
+
+
+class SharedConnection(asyncio.Protocol):
+    """Mixin for a uvicorn protocol whose socket a worker thread may write to: reading, the
+    server's shutdown and the connection's loss run under :attr:`_writes`'s lock (a subclass
+    also locks its own write paths, and offers the worker's send)."""
+
+    transport: asyncio.Transport
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self._writes = ThreadWrites()
+
+    def data_received(self, data: bytes) -> None:
+        with self._writes.loop_side(self.transport):
+            super().data_received(data)
+
+    def shutdown(self) -> None:
+        with self._writes.loop_side(self.transport):
+            super().shutdown()  # type: ignore[misc]  # uvicorn's protocols have it
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        with self._writes.lock:
+            self._writes.drop()
+            super().connection_lost(exc)

@@ -24,7 +24,7 @@ from typing import Any
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.exceptions import InvalidState
 
-from geco_server.runtime.thread_writes import ThreadWrites
+from geco_server.runtime.thread_writes import SharedConnection
 
 #: Messages that may wait for the app before reading pauses (uvicorn's own value is 0).
 BACKLOG = 1
@@ -36,11 +36,7 @@ WORKER_SEND = "geco.websocket.send_from_thread"
 WORKER_SENT = "geco.websocket.sent_from_thread"
 
 
-class LockstepWebSocketProtocol(WebSocketsSansIOProtocol):
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self._writes = ThreadWrites()  # the sans-I/O connection state and the socket's writes
-
+class LockstepWebSocketProtocol(SharedConnection, WebSocketsSansIOProtocol):
     # --- lock-step reading ------------------------------------------------------------------
 
     def send_receive_event_to_app(self) -> None:
@@ -86,11 +82,7 @@ class LockstepWebSocketProtocol(WebSocketsSansIOProtocol):
         finally:
             writes.release()
 
-    # --- every loop-side path that touches the connection, under the lock --------------------
-
-    def data_received(self, data: bytes) -> None:
-        with self._writes.loop_side(self.transport):
-            super().data_received(data)
+    # --- the loop-side paths that touch the connection, under the lock (and SharedConnection's)
 
     async def send(self, message: Any) -> None:
         if message["type"] == WORKER_SENT:
@@ -107,12 +99,3 @@ class LockstepWebSocketProtocol(WebSocketsSansIOProtocol):
     def keepalive_timeout(self) -> None:
         with self._writes.loop_side(self.transport):
             super().keepalive_timeout()
-
-    def shutdown(self) -> None:
-        with self._writes.loop_side(self.transport):
-            super().shutdown()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        with self._writes.lock:
-            self._writes.drop()
-            super().connection_lost(exc)
