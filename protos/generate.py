@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PROTO_ROOT = ROOT / "protos"
 #: The .proto sources, relative to ``protos/``.
-PROTOS = ("geco/v1/policy.proto", "inference/grpc_inference.proto")
+PROTOS = ("geco/v1/policy.proto", "inference/grpc_inference.proto", "lerobot/services.proto")
 #: Where the sources live in the Python package namespace.
 PACKAGE_PREFIX = "geco_client/proto"
 #: The generated files, relative to the output folder.
