@@ -4,7 +4,8 @@ WebSocket and gRPC (one process, one event loop, the same schedulers) until SIGT
 Shutdown on SIGTERM or SIGINT: readiness goes false at once (gRPC health NOT_SERVING), the
 listeners stop taking new connections, in-flight requests finish (up to
 ``--shutdown-grace-s``), then the schedulers drain and the process exits 0. A WebSocket
-session is closed with 1012 once it owes no answer (``websocket/draining.py``).
+session is closed with 1012 once it owes no answer (``websocket/draining.py``). With
+``--lame-duck-s`` the drain waits that long first, unready but still serving (``lame_duck.py``).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
 from geco_server.http.infer import InferRoute
 from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
+from geco_server.lame_duck import LameDuck
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
 from geco_server.runtime.metrics import ServerMetrics
@@ -111,8 +113,9 @@ async def serve(settings: ServerSettings) -> None:
     # of the FastAPI app that serves the rest and the OpenAPI schema.
     app = InferRoute(service, create_app(service))
     websockets = DrainingWebSockets(OpenpiWebSockets(service, app))
+    lame_duck = LameDuck(websockets, service)
     config = uvicorn.Config(
-        websockets,
+        lame_duck if settings.lame_duck_s > 0 else websockets,
         host=settings.host,
         port=settings.http_port,
         log_config=None,
@@ -140,7 +143,16 @@ async def serve(settings: ServerSettings) -> None:
     loop = asyncio.get_running_loop()
 
     async def drain_then_exit(signum: int) -> None:
-        log.info("received %s: draining in-flight requests", signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        if settings.lame_duck_s > 0:
+            log.info(
+                "received %s: lame duck for %g s (unready, serving)", name, settings.lame_duck_s
+            )
+            await lame_duck.begin(grpc_server)
+            await lame_duck.wait(settings.lame_duck_s)
+            log.info("lame duck over: draining in-flight requests")
+        else:
+            log.info("received %s: draining in-flight requests", name)
         service.begin_drain()
         websockets.begin_drain()
         await grpc_server.begin_drain()
@@ -153,6 +165,9 @@ async def serve(settings: ServerSettings) -> None:
     def begin_shutdown(signum: int) -> None:
         if service.draining:
             server.force_exit = True  # a second signal: stop now
+            return
+        if draining:  # a second signal in the lame-duck phase: drain now
+            lame_duck.cut_short()
             return
         draining.add(loop.create_task(drain_then_exit(signum)))
 

@@ -96,6 +96,15 @@ class ServerSettings(BaseModel):
     shutdown_grace_s: float = Field(
         30.0, ge=0, description="seconds in-flight requests get to finish after SIGTERM"
     )
+    # 0: the drain begins at SIGTERM (a drain-aware balancer, or Kubernetes' preStop, took the
+    # replica out first). Behind a balancer that only health-checks, set it above the time
+    # that balancer takes to notice (deploy/ sets it; benchmarks/rolling measures it).
+    lame_duck_s: float = Field(
+        0.0,
+        ge=0,
+        description="after SIGTERM: seconds unready (/readyz 503, gRPC health NOT_SERVING) "
+        "but still serving, before the drain",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "info", description="debug, info, warning or error"
     )
