@@ -362,23 +362,46 @@ class ContrastScore(_Strict):
     late: Standardisation = Field(description="Of log r_late on in-distribution calls.")
 
 
+#: The planning call kinds an episode test is calibrated per (``geco_client.episode.CALL_KINDS``).
+CallKind = Literal["first", "cold", "warm", "warm_prefix"]
+
+
 class EpisodeTestConfig(_Strict):
     """The episode-level test (``geco_client.episode``): a CUSUM over an episode's calls on
-    the served score, standardised per start kind and per known prompt."""
+    the served score, standardised per call kind and per known prompt."""
 
     kind: Literal["cusum"] = "cusum"
     threshold: float = Field(gt=0.0, description="h: the test fires when S exceeds it.")
     drift: float = Field(1.0, ge=0.0, description="k: the evidence per call allowed.")
     transform: Literal["log", "identity"] = "identity"
-    cold: Standardisation = Field(description="Of g(score) on cold calls (all prompts).")
-    warm: Standardisation = Field(description="Of g(score) on warm calls (all prompts).")
-    prompts: dict[str, dict[str, Standardisation]] = Field(
+    kinds: dict[CallKind, Standardisation] = Field(
+        description="Of g(score) per call kind (all prompts): 'first' (an episode's first "
+        "call), 'cold' (a cold replan), 'warm', 'warm_prefix' (warm, holding a prefix). A kind "
+        "left out is not calibrated: its calls add no evidence."
+    )
+    prompts: dict[str, dict[CallKind, Standardisation]] = Field(
         default_factory=dict,
-        description="Per known prompt: {'cold': …, 'warm': …} (a missing kind or an unknown "
-        "prompt takes the all-prompt statistics).",
+        description="Per known prompt and call kind (a missing kind or an unknown prompt takes "
+        "the all-prompt statistics).",
     )
     budget: float = Field(0.05, gt=0.0, lt=1.0, description="Per-episode false-alarm budget.")
     calibration: dict[str, float | int | str] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _before_call_kinds(cls, data: Any) -> Any:
+        """A config written before call kinds: its ``cold`` statistics were fitted on
+        episodes' first calls, its ``warm`` ones on warm calls."""
+        if not isinstance(data, Mapping) or "kinds" in data or "cold" not in data:
+            return data
+        names = {"cold": "first", "warm": "warm"}
+        out = {k: v for k, v in data.items() if k not in names}
+        out["kinds"] = {new: data[old] for old, new in names.items() if old in data}
+        out["prompts"] = {
+            p: {names.get(k, k): v for k, v in by_kind.items()}
+            for p, by_kind in (data.get("prompts") or {}).items()
+        }
+        return out
 
 
 class OODConfig(_Strict):

@@ -1,18 +1,20 @@
 """The episode-level OOD test: a one-sided CUSUM over the planning calls of an episode.
 
 A stateless server scores each call; the robot holds the episode. Per call the served
-``ood_score`` is standardised with the statistics of in-distribution calls of the same start
-kind (an episode's first call is cold, the rest warm-started, and the two differ in scale) and,
-for a prompt the model knows, of that prompt (tasks differ in their typical score)::
+``ood_score`` is standardised with the statistics of in-distribution calls of the same **call
+kind** (``CALL_KINDS``: an episode's first call, a cold replan, a warm start, a warm start that
+holds a committed prefix; their scores differ in scale) and, for a prompt the model knows, of
+that prompt (tasks differ in their typical score)::
 
-    z_j = (g(score_j) − μ) / σ                  g = identity or log
+    z_j = (g(score_j) − μ_kind) / σ_kind        g = identity or log
     S_j = max(0, S_{j−1} + z_j − k)             S_{−1} = 0
     fire at the first j with S_j > h
 
-k (the drift) is the evidence per call a familiar episode may carry; h is calibrated on
-in-distribution episodes (``calibrate``) so that the false-alarm rate per episode stays within
-``budget`` with the stated confidence. The parameters travel in the model's metadata
-(``ood.episode``), so ``OODWatchdog`` needs none.
+A call of a kind the model has no statistics for adds no evidence (S_j = S_{j−1}): it is not
+judged by another kind's statistics. k (the drift) is the evidence per call a familiar episode
+may carry; h is calibrated on in-distribution episodes (``calibrate``) so that the false-alarm
+rate per episode stays within ``budget`` with the stated confidence. The parameters travel in
+the model's metadata (``ood.episode``), so ``OODWatchdog`` needs none.
 
 Pure Python and NumPy: the robot side runs it without torch.
 """
@@ -27,17 +29,49 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "CALL_KINDS",
     "Alarm",
     "Call",
     "EpisodeDetector",
     "EpisodeTest",
     "calibrate",
+    "call_kind",
     "first_alarm",
     "peak",
     "upper_bound",
 ]
 
 Stats = tuple[float, float]  # (μ, σ)
+
+#: The kinds of planning call, as they go on the wire: an episode's first call (cold), a cold
+#: replan after it, a warm start with no held prefix (``inference_delay`` 0), a warm start
+#: holding a committed prefix (``inference_delay`` d > 0).
+CALL_KINDS = ("first", "cold", "warm", "warm_prefix")
+#: How a checkpoint written before call kinds named its two statistics.
+_OLD_KINDS = {"cold": "first", "warm": "warm"}
+
+
+def call_kind(
+    first: bool,
+    warm_started: bool | None,
+    prev_actions: bool = False,
+    inference_delay: int = 0,
+) -> str:
+    """The kind of one call, from what the robot sent and got back.
+
+    ``first``: the episode's first call; ``warm_started``: the reply's field (None when the
+    reply has none: then whether ``prev_actions`` were sent decides); ``inference_delay``: the
+    d the call was sent with. A call the server did not warm-start is cold whatever was sent."""
+    warm = prev_actions if warm_started is None else warm_started
+    if not warm:
+        return "first" if first else "cold"
+    return "warm_prefix" if inference_delay > 0 else "warm"
+
+
+def _check_kind(kind: str, where: str) -> str:
+    if kind not in CALL_KINDS:
+        raise ValueError(f"{where}: unknown call kind {kind!r}; kinds are {', '.join(CALL_KINDS)}")
+    return kind
 
 
 @dataclass(frozen=True)
@@ -47,8 +81,7 @@ class EpisodeTest:
     threshold: float  # h
     drift: float = 1.0  # k
     transform: str = "identity"  # g: "identity" or "log"
-    cold: Stats = (0.0, 1.0)  # of g(score) on cold calls, all prompts
-    warm: Stats = (0.0, 1.0)  # on warm-started calls, all prompts
+    kinds: Mapping[str, Stats] = field(default_factory=dict)  # call kind → (μ, σ), all prompts
     prompts: Mapping[str, Mapping[str, Stats]] = field(default_factory=dict)  # prompt → kind →
     budget: float = 0.05  # the per-episode false-alarm rate it was calibrated to
     calibration: Mapping[str, Any] = field(default_factory=dict)
@@ -56,27 +89,46 @@ class EpisodeTest:
     def __post_init__(self) -> None:
         if self.transform not in ("log", "identity"):
             raise ValueError(f"transform must be log or identity, got {self.transform!r}")
-        stats = [("cold", self.cold), ("warm", self.warm)]
-        stats += [(f"{p!r} {k}", s) for p, kinds in self.prompts.items() for k, s in kinds.items()]
-        for name, (_, std) in stats:
+        stats = [(k, k, s) for k, s in self.kinds.items()]
+        stats += [
+            (f"{p!r} {k}", k, s) for p, kinds in self.prompts.items() for k, s in kinds.items()
+        ]
+        for name, kind, (_, std) in stats:
+            _check_kind(kind, name)
             if not std > 0:
                 raise ValueError(f"the {name} standard deviation must be > 0, got {std}")
         if self.drift < 0 or not 0.0 < self.budget < 1.0:
             raise ValueError("drift must be ≥ 0 and budget in (0, 1)")
 
+    @property
+    def calibrated_kinds(self) -> tuple[str, ...]:
+        """The call kinds this test has statistics for, in ``CALL_KINDS`` order."""
+        return tuple(k for k in CALL_KINDS if k in self.kinds)
+
     @classmethod
     def from_wire(cls, spec: Mapping[str, Any]) -> EpisodeTest:
-        """From the metadata map (``ood.episode``) or a checkpoint's config."""
+        """From the metadata map (``ood.episode``) or a checkpoint's config. A map without
+        ``kinds`` is the format before call kinds: its ``cold`` statistics were fitted on
+        episodes' first calls (``first``), its ``warm`` ones on warm calls (``warm``)."""
+        if "kinds" in spec:
+            kinds = {str(k): _stats(s) for k, s in dict(spec["kinds"]).items()}
+            rename: Mapping[str, str] | None = None
+        else:
+            kinds = {new: _stats(spec[old]) for old, new in _OLD_KINDS.items() if old in spec}
+            rename = _OLD_KINDS
+        prompts = {
+            str(p): {
+                (rename.get(str(k), str(k)) if rename else str(k)): _stats(s)
+                for k, s in dict(by_kind).items()
+            }
+            for p, by_kind in dict(spec.get("prompts") or {}).items()
+        }
         return cls(
             threshold=float(spec["threshold"]),
             drift=float(spec["drift"]),
             transform=str(spec.get("transform", "identity")),
-            cold=_stats(spec["cold"]),
-            warm=_stats(spec["warm"]),
-            prompts={
-                str(p): {str(k): _stats(s) for k, s in kinds.items()}
-                for p, kinds in dict(spec.get("prompts") or {}).items()
-            },
+            kinds=kinds,
+            prompts=prompts,
             budget=float(spec.get("budget", 0.05)),
             calibration=dict(spec.get("calibration") or {}),
         )
@@ -90,8 +142,7 @@ class EpisodeTest:
             "threshold": self.threshold,
             "drift": self.drift,
             "transform": self.transform,
-            "cold": pair(self.cold),
-            "warm": pair(self.warm),
+            "kinds": {k: pair(s) for k, s in self.kinds.items()},
             "prompts": {
                 p: {k: pair(s) for k, s in kinds.items()} for p, kinds in self.prompts.items()
             },
@@ -99,10 +150,19 @@ class EpisodeTest:
             "calibration": dict(self.calibration),
         }
 
-    def standardise(self, score: float, warm: bool, prompt: str | None = None) -> float:
-        kind = "warm" if warm else "cold"
+    def stats(self, kind: str, prompt: str | None = None) -> Stats | None:
+        """(μ, σ) of ``kind``: the prompt's own where the model knows the prompt and has them,
+        else the all-prompt ones; None when the model has no calibration for ``kind``."""
+        _check_kind(kind, "standardise")
         own = self.prompts.get(prompt.strip()) if prompt is not None else None
-        mean, std = (own or {}).get(kind) or (self.warm if warm else self.cold)
+        return (own or {}).get(kind) or self.kinds.get(kind)
+
+    def standardise(self, score: float, kind: str, prompt: str | None = None) -> float | None:
+        """z of one call, or None for a kind without a calibration (it carries no evidence)."""
+        stats = self.stats(kind, prompt)
+        if stats is None:
+            return None
+        mean, std = stats
         return (_transform(score, self.transform) - mean) / std
 
 
@@ -115,8 +175,11 @@ class Call:
     """One planning call as the detector sees it."""
 
     score: float  # the reply's ood_score
-    warm: bool = False  # the reply's warm_started
+    kind: str = "first"  # its call kind (``call_kind``)
     prompt: str | None = None  # the instruction the robot sent
+
+    def __post_init__(self) -> None:
+        _check_kind(self.kind, "Call")
 
 
 @dataclass(frozen=True)
@@ -134,10 +197,12 @@ class EpisodeDetector:
         self.calls = 0
         self.alarm: Alarm | None = None
 
-    def update(self, score: float, warm: bool = False, prompt: str | None = None) -> bool:
-        """Add one call; True once the test has fired (it stays fired until ``reset``)."""
-        z = self.test.standardise(score, warm, prompt)
-        self.statistic = max(0.0, self.statistic + z - self.test.drift)
+    def update(self, score: float, kind: str, prompt: str | None = None) -> bool:
+        """Add one call; True once the test has fired (it stays fired until ``reset``). A
+        call of a kind the test has no statistics for leaves S as it was."""
+        z = self.test.standardise(score, kind, prompt)
+        if z is not None:
+            self.statistic = max(0.0, self.statistic + z - self.test.drift)
         if self.alarm is None and self.statistic > self.test.threshold:
             self.alarm = Alarm(self.calls, self.statistic)
         self.calls += 1
@@ -157,7 +222,9 @@ def path(calls: Sequence[Call], test: EpisodeTest) -> list[float]:
     """S_j over an episode's calls."""
     level, out = 0.0, []
     for c in calls:
-        level = max(0.0, level + test.standardise(c.score, c.warm, c.prompt) - test.drift)
+        z = test.standardise(c.score, c.kind, c.prompt)
+        if z is not None:
+            level = max(0.0, level + z - test.drift)
         out.append(level)
     return out
 
@@ -204,8 +271,8 @@ def _binomial_cdf(m: int, n: int, p: float) -> float:
     return min(1.0, math.exp(top) * sum(math.exp(t - top) for t in terms))
 
 
-def _fit(values: Sequence[float]) -> Stats | None:
-    if len(values) < 2:
+def _fit(values: Sequence[float], least: int = 2) -> Stats | None:
+    if len(values) < max(least, 2):
         return None
     return float(np.mean(values)), max(float(np.std(values)), 1e-6)
 
@@ -218,35 +285,39 @@ def calibrate(
     confidence: float = 0.9,
     per_prompt: bool = True,
     calibration: Mapping[str, Any] | None = None,
+    min_prompt_calls: int = 10,
 ) -> EpisodeTest:
     """Fit the test on in-distribution episodes.
 
-    (μ, σ) of g(score) per start kind over all calls, and per known prompt when ``per_prompt``;
-    then h: the lowest episode peak such that the Clopper–Pearson upper bound (at
-    ``confidence``) on the rate of episodes peaking above it is within ``budget`` — a margin
-    for the tail the calibration set did not see, so held-out episodes keep the budget."""
+    (μ, σ) of g(score) per call kind over all calls (a kind with fewer than 2 calls stays
+    uncalibrated), and per known prompt and kind with at least ``min_prompt_calls`` calls when
+    ``per_prompt``; then h: the lowest episode peak such that the Clopper–Pearson upper bound
+    (at ``confidence``) on the rate of episodes peaking above it is within ``budget`` — a
+    margin for the tail the calibration set did not see, so held-out episodes keep the budget.
+    The episodes may mix loops (cold, warm, real-time replanning): h then holds for the mix."""
     if not 0.0 < budget < 1.0 or not 0.0 < confidence < 1.0:
         raise ValueError(f"budget and confidence must lie in (0, 1), got {budget}, {confidence}")
     if len(episodes) < 2:
         raise ValueError(f"calibration needs at least 2 episodes, got {len(episodes)}")
 
-    def values(warm: bool, prompt: str | None = None) -> list[float]:
+    def values(kind: str, prompt: str | None = None) -> list[float]:
         return [
             _transform(c.score, transform)
             for e in episodes
             for c in e
-            if c.warm is warm and (prompt is None or c.prompt == prompt)
+            if c.kind == kind and (prompt is None or c.prompt == prompt)
         ]
 
-    cold, warm = _fit(values(False)) or (0.0, 1.0), _fit(values(True)) or (0.0, 1.0)
+    kinds = {k: s for k in CALL_KINDS if (s := _fit(values(k))) is not None}
     prompts: dict[str, dict[str, Stats]] = {}
     if per_prompt:
         for prompt in sorted({c.prompt for e in episodes for c in e if c.prompt is not None}):
-            kinds = {"cold": _fit(values(False, prompt)), "warm": _fit(values(True, prompt))}
-            fitted = {k: s for k, s in kinds.items() if s is not None}
+            fitted = {
+                k: s for k in kinds if (s := _fit(values(k, prompt), min_prompt_calls)) is not None
+            }
             if fitted:
                 prompts[prompt] = fitted
-    unfitted = EpisodeTest(math.inf, drift, transform, cold, warm, prompts)
+    unfitted = EpisodeTest(math.inf, drift, transform, kinds, prompts)
     peaks = sorted((peak(e, unfitted) for e in episodes), reverse=True)
     n = len(peaks)
     allowed = 0  # the upper bound grows with the alarm count: the largest count within budget
@@ -259,4 +330,4 @@ def calibrate(
         "confidence": confidence,
         **(calibration or {}),
     }
-    return EpisodeTest(threshold, drift, transform, cold, warm, prompts, budget, provenance)
+    return EpisodeTest(threshold, drift, transform, kinds, prompts, budget, provenance)

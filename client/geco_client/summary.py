@@ -24,10 +24,12 @@ StopCall = Callable[[Sequence[float], "str | None"], "int | None"]
 
 def episode_stop_call(spec: Mapping[str, Any] | None) -> StopCall | None:
     """The hook for a model's calibrated episode-level test (its metadata's ``ood.episode``,
-    ``geco_client.episode``), or None when it has none. Each scored frame counts as one cold
-    call (recorded frames are scored without warm starts). The test is calibrated on warm-started
-    replanning every ``steps_per_call`` steps, so on recorded frames its stop call is
-    indicative, not held to the calibrated false-alarm rate."""
+    ``geco_client.episode``), or None when it has none. Recorded frames are scored without warm
+    starts, so frame 0 counts as an episode's first call (kind ``first``) and every later frame
+    as a cold replan (``cold``); a model without ``cold`` statistics judges the first frame
+    only. The test is calibrated on replanning every ``steps_per_call`` control steps, so on
+    frames recorded at another rate its stop call is indicative, not held to the calibrated
+    false-alarm rate."""
     if not spec:
         return None
     try:
@@ -38,7 +40,10 @@ def episode_stop_call(spec: Mapping[str, Any] | None) -> StopCall | None:
         return None  # a test this client cannot read: the column is left out
 
     def stop_call(scores: Sequence[float], prompt: str | None) -> int | None:
-        return first_alarm([Call(float(s), False, prompt) for s in scores], test)
+        calls = [
+            Call(float(s), "first" if j == 0 else "cold", prompt) for j, s in enumerate(scores)
+        ]
+        return first_alarm(calls, test)
 
     return stop_call
 

@@ -11,20 +11,31 @@ Two rules over the planning calls of an episode:
   false-alarm rate is per call (``ood.call_false_alarm_rate``, 10 % by default), so over an
   episode of many calls it stops many good episodes: keep it for dashboards and experiments.
 
+In episode mode each call is judged with the statistics of its own call kind
+(``geco_client.episode.call_kind``: the episode's first call, a cold replan, a warm start, a
+warm start holding a prefix), read from what was sent (``prev_actions``, ``inference_delay``)
+and the reply's ``warm_started``. A kind the model has no calibration for adds no evidence: the
+watchdog logs a warning the first time it sees one (naming the kind and the kinds the model
+has), and does not stop episodes on statistics fitted to another kind. Each reply gains
+``call_kind``.
+
 ``stop`` records the call (0-based, in this episode), its control step (``call × replan_steps``
-unless the loop that runs the episode knows better), the score and, in episode mode, the test
-statistic at the alarm.
+unless the loop that runs the episode knows better), the score, its call kind and, in episode
+mode, the test statistic at the alarm.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
-from geco_client.episode import EpisodeDetector, EpisodeTest
+from geco_client.episode import EpisodeDetector, EpisodeTest, call_kind
 from geco_client.policy import BasePolicy
 
 __all__ = ["OODStop", "OODWatchdog"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -35,6 +46,7 @@ class OODStop:
     step: int | None = None  # the control step of that call
     statistic: float | None = None  # episode mode: the test statistic S at the alarm
     mode: str = "call"  # "episode" or "call"
+    kind: str | None = None  # the call kind of that call (``geco_client.episode.CALL_KINDS``)
 
 
 class OODWatchdog(BasePolicy):
@@ -65,8 +77,11 @@ class OODWatchdog(BasePolicy):
         self._prompt_key: str | None = None
         self._detector: EpisodeDetector | None = None
         self._resolved = False
+        self._model = ""
         self.calls = 0
         self.stop: OODStop | None = None
+        #: Call kinds seen without a calibration (each was warned about once).
+        self.uncalibrated: set[str] = set()
 
     @property
     def should_stop(self) -> bool:
@@ -87,6 +102,7 @@ class OODWatchdog(BasePolicy):
         if self._resolved:
             return
         meta = self.policy.get_server_metadata()
+        self._model = str(meta.get("model", ""))
         self._prompt_key = next(
             (f["key"] for f in meta.get("observation_spec", ()) if f.get("kind") == "prompt"),
             None,
@@ -111,14 +127,22 @@ class OODWatchdog(BasePolicy):
         self._resolve()
         reply = self.policy.infer(obs)
         score = float(reply["ood_score"])
+        warm = reply.get("warm_started")
+        kind = call_kind(
+            self.calls == 0,
+            None if warm is None else bool(warm),
+            obs.get("prev_actions") is not None,
+            int(obs.get("inference_delay") or 0),
+        )
         statistic: float | None = None
         if self._detector is not None:
             prompt = obs.get(self._prompt_key) if self._prompt_key else None
             if isinstance(prompt, bytes):
                 prompt = prompt.decode("utf-8", "replace")
-            warm = bool(reply.get("warm_started", False))
+            if kind not in self._detector.test.kinds:
+                self._warn_uncalibrated(kind)
             flagged = self._detector.update(
-                score, warm, prompt if isinstance(prompt, str) else None
+                score, kind, prompt if isinstance(prompt, str) else None
             )
             statistic = self._detector.statistic
         elif self.score_threshold is None:
@@ -128,11 +152,27 @@ class OODWatchdog(BasePolicy):
         if flagged and self.stop is None:
             step = self.calls * self._replan_steps if self._replan_steps else None
             self.stop = OODStop(
-                self.calls, score, self.score_threshold, step, statistic, str(self._mode)
+                self.calls, score, self.score_threshold, step, statistic, str(self._mode), kind
             )
         self.calls += 1
         reply["ood_stop"] = self.stop is not None
+        reply["call_kind"] = kind
         return reply
+
+    def _warn_uncalibrated(self, kind: str) -> None:
+        if kind in self.uncalibrated:
+            return
+        self.uncalibrated.add(kind)
+        assert self._test is not None
+        log.warning(
+            "OODWatchdog: model %r has no episode-test calibration for %r calls (it has: %s); "
+            "these calls add no evidence, so the OOD stop does not watch them. Replan as the "
+            "model was calibrated, or recalibrate it for %r calls.",
+            self._model,
+            kind,
+            ", ".join(self._test.calibrated_kinds) or "none",
+            kind,
+        )
 
     def reset(self) -> None:
         self.calls, self.stop = 0, None

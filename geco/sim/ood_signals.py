@@ -17,10 +17,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 
-from geco.config import ContrastScore, EpisodeTestConfig, OODConfig, Standardisation
+from geco.config import CallKind, ContrastScore, EpisodeTestConfig, OODConfig, Standardisation
 from geco.ood import contrast_score, early_residual, fit_contrast
 from geco.sim.envs import PROMPTS
 from geco.sim.rollout import EpisodeResult
@@ -93,9 +94,15 @@ def signal(name: str, c: CallTrace, contrasts: Contrasts) -> float:
 def episode_calls(
     e: EpisodeResult, name: str, contrasts: Contrasts, early_step: int = EARLY_STEP
 ) -> list[episodic.Call]:
+    """The episode as the detector sees it; these rollouts hold no prefix (d = 0), so a call is
+    ``warm``, or cold: the episode's ``first`` or a ``cold`` replan."""
     return [
-        episodic.Call(signal(name, c, contrasts), c.warm, c.prompt)
-        for c in call_traces(e, early_step)
+        episodic.Call(
+            signal(name, c, contrasts),
+            "warm" if c.warm else "first" if j == 0 else "cold",
+            c.prompt,
+        )
+        for j, c in enumerate(call_traces(e, early_step))
     ]
 
 
@@ -119,12 +126,19 @@ def episode_config(test: episodic.EpisodeTest) -> EpisodeTestConfig:
         threshold=test.threshold,
         drift=test.drift,
         transform="log" if test.transform == "log" else "identity",
-        cold=std(test.cold),
-        warm=std(test.warm),
-        prompts={p: {k: std(s) for k, s in kinds.items()} for p, kinds in test.prompts.items()},
+        kinds={_kind(k): std(s) for k, s in test.kinds.items()},
+        prompts={
+            p: {_kind(k): std(s) for k, s in kinds.items()} for p, kinds in test.prompts.items()
+        },
         budget=test.budget,
         calibration={str(k): v for k, v in test.calibration.items()},
     )
+
+
+def _kind(name: str) -> CallKind:
+    if name not in episodic.CALL_KINDS:
+        raise ValueError(f"unknown call kind {name!r}")
+    return cast(CallKind, name)
 
 
 def served_ood(

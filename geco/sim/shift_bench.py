@@ -211,7 +211,9 @@ def run_shift_benchmark(
             e: EpisodeResult, n: str = name, ct: float = cold_thr, wt: float = warm_thr
         ) -> int | None:
             calls = sig.episode_calls(e, n, contrasts)
-            return next((j for j, c in enumerate(calls) if c.score > (wt if c.warm else ct)), None)
+            return next(
+                (j for j, c in enumerate(calls) if c.score > (wt if c.kind == "warm" else ct)), None
+            )
 
         detectors[f"per-call flag ({name})"] = _per_episode(
             runs, first_flag, info.steps_per_call, s

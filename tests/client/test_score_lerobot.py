@@ -158,7 +158,8 @@ def test_dataset_batches_decode_the_cameras_a_model_reads() -> None:
 
 def test_the_episode_table_runs_the_episode_level_test() -> None:
     episode = pytest.importorskip("geco_client.episode")
-    test = episode.EpisodeTest(threshold=2.0, drift=0.5, cold=(1.0, 1.0), warm=(1.0, 1.0))
+    kinds = {"first": (1.0, 1.0), "cold": (1.0, 1.0), "warm": (1.0, 1.0)}
+    test = episode.EpisodeTest(threshold=2.0, drift=0.5, kinds=kinds)
     stop_call = episode_stop_call(test.wire())
     assert stop_call is not None
     quiet, loud = [1.0] * 6, [1.0, 1.0, 4.0, 4.0, 4.0, 1.0]  # z = 0, then 3 a call
@@ -170,4 +171,11 @@ def test_the_episode_table_runs_the_episode_level_test() -> None:
     table = episode_table(rows, stop_call, {0: "close the drawer", 1: "close the drawer"})
     # CUSUM: S = 0, 0, 2.5 (> h = 2 at call 2) for the loud episode; never for the quiet one.
     assert [r["detector_stop_call"] for r in table] == [None, 2]
+    # Frames after the first are cold replans, judged with the cold statistics: where cold
+    # replans typically score 4, the loud episode is familiar; a model with no cold statistics
+    # judges the first frame only.
+    for cold in ({"cold": (4.0, 1.0)}, {}):
+        other = episode.EpisodeTest(threshold=2.0, drift=0.5, kinds={"first": (1.0, 1.0), **cold})
+        hook = episode_stop_call(other.wire())
+        assert hook is not None and hook(loud, "close the drawer") is None
     assert episode_stop_call(None) is None and episode_stop_call({"kind": "cusum"}) is None
