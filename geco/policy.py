@@ -1,28 +1,22 @@
 """The policy: a checkpoint behind ``infer(requests)``, in robot units.
 
-This module holds ``InferenceRequest`` (one planning call: an observation and optional
-K_max, τ and seed), ``PolicyOutput`` (actions, NFE, convergence, OOD score and flag, the seed
-used, the residual trace and OOD signals) and ``GeCOPolicy``, built from a config and model or
-``from_checkpoint``. The policy validates and normalises observations (``ObservationPreparer``,
-prompt lookup included), draws each request's initial noise from its own seed, picks the
-sampler (the GeCO descent, its field replayed from CUDA graphs on a GPU, or rectified-flow
-Euler steps), unnormalises the actions and sets the OOD flag; the math lives in
-``geco.sampler`` and ``geco.ood``.
+This module holds ``InferenceRequest`` (one planning call: an observation and optional K_max,
+τ, seed and warm start), ``PolicyOutput`` (actions, NFE, convergence, OOD score and flag, the
+seed used, the residual trace and OOD signals) and ``GeCOPolicy``, built from a config and model
+or ``from_checkpoint``.
 
-``infer`` is the simple path. The pieces it is made of are public so a server scheduler can
-interleave rows of many requests in one ``GeCOOptimization``: ``prepare`` and
-``encode_prepared`` (or ``encode``, both at once), ``resolve`` (a request's K_max, τ, seed),
-``initial_noise``, ``optimization``, ``finish`` / ``finish_rows`` (finished rows to outputs),
-and ``sample_rf`` for rectified-flow checkpoints.
+Every call is planned first: ``plan(request)`` validates the warm start, fills the defaults of
+the call's kind and returns a ``geco.plan.CallPlan`` (its rows and budgets, its OOD score rule,
+the calibration that judges it). ``infer`` and the server's scheduler both execute plans
+through an ``executor()`` (``geco.execution``); the method's variant (``geco.variants``: GeCO's
+descent or rectified flow's Euler steps) decides what differs between the two.
 
-Warm starts (``InferenceRequest.prev_actions`` / ``inference_delay``, checked by
-``check_warm_start``): ``warm_start`` turns the robot's unexecuted actions into the row's
-initial iterate and its ``WarmRow`` (schedule offset, frozen prefix, soft prior) as the
-checkpoint's ``sampler.warm_start`` says. A warm call's OOD score is, by ``ood_score``, the
-field norm at the warm iterate (its first evaluation: the default, free), the final residual
-of a cold probe row (``probe_row``) or its own final residual (which starts next to a zero of
-the field and separates little); ``finish_rows`` copies ``prev_actions[:d]`` into the output
-bit for bit after unnormalisation.
+The pieces an executor is made of stay public: ``prepare`` / ``encode_prepared`` (the
+condition, once per call), ``initial_noise`` (a call's own noise from its seed), ``warm_start``
+(the robot's unexecuted actions as the row's initial iterate and ``WarmRow``: schedule offset,
+held prefix, soft prior, as ``sampler.warm_start`` says), ``outputs`` (finished rows to
+outputs: one unnormalisation for all, the held prefix copied bit for bit, the plan's score rule
+and calibration) and ``sample_rf``.
 """
 
 from __future__ import annotations
@@ -31,7 +25,7 @@ import os
 import secrets
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -44,15 +38,21 @@ from geco.model import GeCOModel
 from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
-from geco.ood import OODSignals, contrast_score, early_residual, is_ood, ood_signals
+from geco.ood import OODSignals, is_ood
+from geco.plan import CallKind, CallPlan, RowPlan, WarmPrior
 from geco.sampler import (
     GeCOOptimization,
     RowResult,
     WarmRow,
+    float32_schedule,
     fm_loss_proxy,
     rf_euler_sample,
     rf_euler_warm,
 )
+from geco.variants import variant_of
+
+if TYPE_CHECKING:
+    from geco.execution import CallExecutor
 
 MAX_SEED = 2**63 - 1
 
@@ -71,6 +71,8 @@ class InferenceRequest:
     #: d: how many of ``prev_actions`` execute while this call runs; the output's first d
     #: actions are exactly ``prev_actions[:d]``.
     inference_delay: int = 0
+    #: The call is an episode's first (a cold call; its kind is ``first``, not ``cold``).
+    episode_start: bool = False
 
 
 @dataclass(frozen=True)
@@ -100,6 +102,7 @@ class PolicyOutput:
     #: probe runs beside the warm row in the same batch; ``ood_score`` and ``signals`` are its.
     probe_nfe: int = 0
     probe_residual_norms: tuple[float, ...] = field(default=())  # the probe row's r_k
+    kind: CallKind = CallKind.COLD  # the call's kind (its plan's)
 
 
 class GeCOPolicy:
@@ -118,9 +121,11 @@ class GeCOPolicy:
         self.model = model.to(self.device).eval()
         self.normalizer = Normalizer(cfg.normalization)
         self.preparer = ObservationPreparer(cfg.observation, self.normalizer, cfg.encoder)
+        self.variant = variant_of(cfg)
         self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
         use_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
-        self._field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field
+        self.field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field
+        self.step_sizes = float32_schedule(cfg.sampler.step_sizes)  # η_k, once per policy
 
     @classmethod
     def from_checkpoint(
@@ -132,9 +137,61 @@ class GeCOPolicy:
     @property
     def default_max_steps(self) -> int:
         """K_max for GeCO; the fixed Euler step count N for rectified flow."""
-        if self.cfg.objective.kind == "rf":
-            return self.cfg.sampler.rf_steps
-        return self.cfg.sampler.max_steps
+        return self.variant.default_max_steps(self.cfg)
+
+    # --- planning -------------------------------------------------------------------------
+
+    def plan(self, request: InferenceRequest) -> CallPlan:
+        """The call's plan: its kind, rows and budgets, seed, score rule and calibration.
+        ``ObservationError`` names a bad ``prev_actions`` or ``inference_delay``; the
+        observation itself is checked by ``prepare``."""
+        prior = None
+        if request.prev_actions is not None:
+            checked = self.check_warm_start(request.prev_actions, request.inference_delay)
+            prior = WarmPrior(checked, int(request.inference_delay))
+        elif request.inference_delay:
+            raise ObservationError(
+                "inference_delay",
+                "needs 'prev_actions': the actions that execute while this call runs",
+            )
+        warm = prior is not None
+        kind = CallKind.of(
+            warm=warm,
+            inference_delay=prior.inference_delay if prior is not None else 0,
+            episode_start=request.episode_start,
+        )
+        max_steps, tolerance = self.variant.budget(
+            self.cfg, request.max_steps, request.tolerance, warm
+        )
+        rows: tuple[RowPlan, ...] = (RowPlan(max_steps, tolerance),)
+        probe = self.variant.probe(self.cfg, max_steps, tolerance) if warm else None
+        if probe is not None:
+            rows += (probe,)
+        seed = request.seed if request.seed is not None else secrets.randbelow(MAX_SEED)
+        return CallPlan(
+            kind=kind,
+            seed=seed,
+            rows=rows,
+            score=self.variant.score_rule(self.cfg, warm),
+            calibration=self.calibration(kind),
+            warm=prior,
+        )
+
+    def calibration(self, kind: CallKind) -> OODConfig:
+        """The thresholds that set the ``ood`` flag of a call of ``kind``: the checkpoint's
+        ``ood`` for cold calls; for warm ones ``sampler.warm_start.ood``, else the cold
+        thresholds where the warm score is the cold probe's, else none (never flagged)."""
+        if not kind.warm:
+            return self.cfg.ood
+        ws = self.cfg.sampler.warm_start
+        if ws.ood is not None:
+            return ws.ood
+        cold_probe = ws.ood_score == "probe" and ws.probe.max_steps is None
+        return self.cfg.ood if cold_probe else OODConfig()
+
+    def executor(self) -> CallExecutor:
+        """A fresh executor of this policy's plans (``geco.execution``)."""
+        return self.variant.executor(self)
 
     # --- pieces ---------------------------------------------------------------------------
 
@@ -158,29 +215,8 @@ class GeCOPolicy:
         return torch.randn(shape, generator=generator).to(self.device)
 
     def optimization(self) -> GeCOOptimization:
-        return GeCOOptimization(self._field, self.cfg.sampler.step_sizes)
-
-    def budget(
-        self, max_steps: int | None, tolerance: float | None, warm: bool
-    ) -> tuple[int, float]:
-        """(K_max, τ) of a call: what it asked for, else the defaults of its start kind (a
-        GeCO warm call's are ``sampler.warm_start.max_steps`` / ``tolerance`` where set)."""
-        ws = self.cfg.sampler.warm_start
-        if warm and self.cfg.objective.kind == "geco":
-            max_steps = ws.max_steps if max_steps is None else max_steps
-            tolerance = ws.tolerance if tolerance is None else tolerance
-        if max_steps is None:
-            max_steps = self.default_max_steps
-        if tolerance is None:
-            tolerance = self.cfg.sampler.tolerance
-        return max_steps, tolerance
-
-    def resolve(self, request: InferenceRequest) -> tuple[int, float, int]:
-        """(K_max, τ, seed) of a request, defaults filled in."""
-        warm = request.prev_actions is not None
-        max_steps, tolerance = self.budget(request.max_steps, request.tolerance, warm)
-        seed = request.seed if request.seed is not None else secrets.randbelow(MAX_SEED)
-        return max_steps, tolerance, seed
+        """A bare descent over this policy's field and schedule (rows joined by hand)."""
+        return GeCOOptimization(self.field, self.step_sizes)
 
     def check_warm_start(self, prev_actions: Any, inference_delay: int = 0) -> np.ndarray:
         """``prev_actions`` as a float32 ``[n, D]`` copy, or ``ObservationError`` naming
@@ -225,17 +261,18 @@ class GeCOPolicy:
             raise ObservationError("inference_delay", f"must be ≤ steps_per_call = {spc}, got {d}")
         return actions
 
-    def warm_start(self, prev_actions: np.ndarray, inference_delay: int, seed: int) -> WarmStart:
-        """The initial iterate and sampler settings of a warm row (``prev_actions`` checked).
+    def warm_start(self, prior: WarmPrior, seed: int, noise: Tensor | None = None) -> WarmStart:
+        """The initial iterate and sampler settings of a warm row.
 
         ``x0[:n]`` is ``prev_actions`` normalised; past n it is extended as
-        ``sampler.warm_start.extension`` says (for rectified flow this is the clean prior of
-        its SDEdit start, see ``sample_rf``)."""
+        ``sampler.warm_start.extension`` says (``noise``: the call's own, drawn from ``seed``
+        when not given; for rectified flow ``x0`` is the clean prior of its SDEdit start, see
+        ``sample_rf``)."""
         ws = self.cfg.sampler.warm_start
         horizon = self.cfg.action.horizon
+        prev_actions, d = prior.prev_actions, prior.inference_delay
         prev = torch.from_numpy(np.ascontiguousarray(prev_actions, dtype=np.float32))
-        n, d = prev.shape[0], int(inference_delay)
-        noise = self.initial_noise(seed).cpu()
+        n = prev.shape[0]
         x0 = torch.empty(horizon, self.cfg.action.dim)
         x0[:n] = self.normalizer.normalize_actions(prev)
         if n < horizon:
@@ -244,11 +281,12 @@ class GeCOPolicy:
             elif ws.extension == "zero":
                 x0[n:] = self.normalizer.normalize_actions(torch.zeros(1, prev.shape[1]))
             else:
-                x0[n:] = noise[n:]
-        if self.cfg.objective.kind == "rf":
+                noise = self.initial_noise(seed) if noise is None else noise
+                x0[n:] = noise.cpu()[n:]
+        if not self.variant.warm_rows:
             return WarmStart(prev_actions, d, x0.to(self.device), None)
         frozen = d if ws.hold == "frozen" else 0
-        prior = weights = None
+        prior_x = weights = None
         if ws.overlap == "hard":
             frozen = max(d, min(n, horizon - 1))
         elif ws.overlap == "soft" and n > d and ws.soft_weight > 0:
@@ -256,11 +294,11 @@ class GeCOPolicy:
             weights[d:n] = ws.soft_weight * soft_mask(n - d)
             if ws.hold == "output":  # the prefix descends too: pull it as hard as the first
                 weights[:d] = ws.soft_weight
-            prior = x0.clone()
+            prior_x = x0.clone()
         row = WarmRow(
             offset=ws.offset,
             frozen=frozen,
-            prior=prior,
+            prior=prior_x,
             weights=weights,
             step_sizes=ws.step_sizes,
             secant=ws.secant,
@@ -268,98 +306,42 @@ class GeCOPolicy:
         )
         return WarmStart(prev_actions, d, x0.to(self.device), row)
 
-    def probe_row(self, max_steps: int, tolerance: float) -> tuple[int, float] | None:
-        """(K_max, τ) of a warm call's cold probe row, or None without one. The probe starts
-        from the request's own noise (``initial_noise(seed)``), as the cold call would."""
-        ws = self.cfg.sampler.warm_start
-        if ws.ood_score not in ("probe", "contrast") or self.cfg.objective.kind == "rf":
-            return None
-        if ws.probe.max_steps is None:
-            return max_steps, tolerance
-        return ws.probe.max_steps, ws.probe.tolerance
-
-    @property
-    def warm_ood(self) -> OODConfig:
-        """The thresholds that judge a warm call's OOD score (``sampler.warm_start.ood``)."""
-        ws = self.cfg.sampler.warm_start
-        if ws.ood is not None:
-            return ws.ood
-        cold_probe = ws.ood_score == "probe" and ws.probe.max_steps is None
-        return self.cfg.ood if cold_probe else OODConfig()
-
-    def warm_residuals(self, row: RowResult, probe: RowResult | None) -> tuple[float, ...]:
-        """The residual trace a warm call's OOD signals are read from (see ``ood_score``)."""
-        kind = self.cfg.sampler.warm_start.ood_score
-        if kind == "probe" and probe is not None:
-            return probe.residual_norms
-        if kind in ("first_residual", "contrast"):
-            return row.residual_norms[:1]
-        return row.residual_norms
-
-    def contrast(
-        self, cfg: OODConfig, row: RowResult, probe: RowResult | None, warm: bool
-    ) -> float | None:
-        """The served contrast score (``ood.contrast``), or None when the model serves the
-        plain norm. A cold call reads r_early and r_final from its own trace; a warm call
-        r_early from its cold probe row and r_late at the warm iterate."""
-        c = cfg.contrast
-        if c is None:
-            return None
-        if not warm:
-            trace = row.residual_norms
-            return contrast_score(early_residual(trace, c.early_step), trace[-1], c)
-        if probe is None or self.cfg.sampler.warm_start.ood_score != "contrast":
-            return None
-        early = early_residual(probe.residual_norms, c.early_step)
-        return contrast_score(early, row.residual_norms[0], c)
-
-    def finish(self, row: RowResult, seed: int) -> PolicyOutput:
-        return self.finish_rows([row], [seed])[0]
-
-    def finish_rows(
+    def outputs(
         self,
+        plans: Sequence[CallPlan],
         rows: Sequence[RowResult],
-        seeds: Sequence[int],
-        warm: Sequence[WarmStart | None] | None = None,
-        probes: Sequence[RowResult | None] | None = None,
+        warm: Sequence[WarmStart | None],
+        probes: Sequence[RowResult | None],
     ) -> list[PolicyOutput]:
-        """Outputs of finished rows: one unnormalisation and one host copy for all of them
-        (a server's worker finishes several rows per step; each torch op is a GIL hand-off).
+        """Outputs of finished calls: one unnormalisation and one host copy for all of them
+        (a server's worker finishes several calls per step; each torch op is a GIL hand-off).
 
-        ``warm[i]``: row i was warm-started; its first d actions become ``prev_actions[:d]``
-        exactly and its OOD signals come from ``warm_residuals`` (``probes[i]``: its cold
-        probe row, if it had one), judged by ``warm_ood``."""
+        A warm call's first d actions become ``prev_actions[:d]`` exactly. Each call's OOD
+        signals come from its plan's score rule (``probes[i]``: its cold probe row, if it had
+        one), judged by its plan's calibration."""
         if not rows:
             return []
         stacked = torch.stack([row.actions for row in rows]).float()
         robot = self.normalizer.unnormalize_actions(stacked).cpu().numpy().astype(np.float32)
-        warm = warm if warm is not None else [None] * len(rows)
-        probes = probes if probes is not None else [None] * len(rows)
         outputs = []
-        for row, seed, actions, w, probe in zip(rows, seeds, robot, warm, probes, strict=True):
+        for plan, row, actions, w, probe in zip(plans, rows, robot, warm, probes, strict=True):
             if w is not None and w.inference_delay:
                 actions[: w.inference_delay] = w.prev_actions[: w.inference_delay]
-            if w is not None:
-                cfg = self.warm_ood
-                score = self.contrast(cfg, row, probe, warm=True)
-                signals = ood_signals(self.warm_residuals(row, probe), cfg, score)
-            else:
-                cfg = self.cfg.ood
-                score = self.contrast(cfg, row, None, warm=False)
-                signals = ood_signals(row.residual_norms, cfg, score)
+            signals = plan.score.signals(row, probe, plan.calibration)
             outputs.append(
                 PolicyOutput(
                     actions=actions,
                     nfe=row.nfe,
                     converged=row.converged,
                     ood_score=signals.score,
-                    ood=is_ood(signals, cfg),
-                    seed=seed,
+                    ood=is_ood(signals, plan.calibration),
+                    seed=plan.seed,
                     residual_norms=row.residual_norms,
                     signals=signals,
                     warm_started=w is not None,
                     probe_nfe=probe.nfe if probe is not None else 0,
                     probe_residual_norms=probe.residual_norms if probe is not None else (),
+                    kind=plan.kind,
                 )
             )
         return outputs
@@ -368,62 +350,16 @@ class GeCOPolicy:
 
     @torch.inference_mode()
     def infer(self, requests: Sequence[InferenceRequest]) -> list[PolicyOutput]:
-        """Plan for a batch of requests; rows keep their own K_max, τ, seed and warm start.
-
-        A request with ``prev_actions`` is warm-started (``warm_start``); its cold probe row
-        (``probe_row``) joins the same optimisation, so warm, cold and probe rows share every
-        field evaluation."""
-        prev: list[np.ndarray | None] = []
-        for r in requests:
-            if r.prev_actions is None and r.inference_delay:
-                raise ObservationError("inference_delay", "needs prev_actions")
-            checked = None
-            if r.prev_actions is not None:
-                checked = self.check_warm_start(r.prev_actions, r.inference_delay)
-            prev.append(checked)
-        cond = self.encode([r.observation for r in requests])
-        resolved = [self.resolve(r) for r in requests]
-        warm = [
-            None if p is None else self.warm_start(p, r.inference_delay, seed)
-            for p, r, (_, _, seed) in zip(prev, requests, resolved, strict=True)
-        ]
-        noise = [self.initial_noise(seed) for _, _, seed in resolved]
-        x0 = torch.stack([w.x0 if w is not None else e for w, e in zip(warm, noise, strict=True)])
-        if self.cfg.objective.kind == "rf":
-            steps = [r.max_steps or self.default_max_steps for r in requests]
-            return self.sample_rf(x0, cond, steps, [seed for *_, seed in resolved], warm)
-        b = len(requests)
-        opt = self.optimization()
-        opt.join(
-            range(b),
-            x0,
-            cond,
-            [k for k, _, _ in resolved],
-            [t for _, t, _ in resolved],
-            [w.row if w is not None else None for w in warm],
-        )
-        probe_ids: dict[int, int] = {}  # probe row id → request index
-        probe_x0, probe_k, probe_tau = [], [], []
-        for i, w in enumerate(warm):
-            settings = None if w is None else self.probe_row(resolved[i][0], resolved[i][1])
-            if settings is not None:
-                probe_ids[b + len(probe_ids)] = i
-                probe_x0.append(noise[i])
-                probe_k.append(settings[0])
-                probe_tau.append(settings[1])
-        if probe_ids:
-            opt.join(list(probe_ids), torch.stack(probe_x0), cond[list(probe_ids.values())],
-                     probe_k, probe_tau)  # fmt: skip
-        rows: dict[int, RowResult] = {}
-        while opt.active:
-            rows.update((r.row_id, r) for r in opt.step())
-        self.rows_evaluated += opt.rows_evaluated
-        probes: list[RowResult | None] = [None] * b
-        for pid, i in probe_ids.items():
-            probes[i] = rows[pid]
-        return self.finish_rows(
-            [rows[i] for i in range(b)], [seed for *_, seed in resolved], warm, probes
-        )
+        """Plan and execute a batch of requests; rows keep their own K_max, τ, seed and warm
+        start, and a warm call's probe row shares every field evaluation with the others."""
+        plans = [self.plan(r) for r in requests]
+        batch = self.prepare([r.observation for r in requests])
+        executor = self.executor()
+        executor.join(list(enumerate(plans)), batch)
+        answers: dict[Any, PolicyOutput] = {}
+        while executor.active_rows:
+            answers.update(executor.step())
+        return [answers[i] for i in range(len(requests))]
 
     @torch.inference_mode()
     def sample_rf(

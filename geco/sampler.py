@@ -85,7 +85,7 @@ class GeCOOptimization:
 
     def __init__(self, field: Field, step_sizes: Sequence[float]) -> None:
         self.field = field
-        self.step_sizes = _float32(step_sizes)
+        self.step_sizes = float32_schedule(step_sizes)
         self.rows_evaluated = 0  # Σ NFE over everything this object ran
         self._x: Tensor | None = None  # [A, T, D] active iterates
         self._cond: Tensor | None = None  # [A, N, E]
@@ -159,7 +159,8 @@ class GeCOOptimization:
                 self._prior = torch.cat([self._prior, prior])
         self._offset += [w.offset for w in rows]
         self._schedule += [
-            self.step_sizes if w.step_sizes is None else _float32(w.step_sizes) for w in rows
+            self.step_sizes if w.step_sizes is None else float32_schedule(w.step_sizes)
+            for w in rows
         ]
         self._warm += warm_rows
         self._secant += [w.secant for w in rows]
@@ -329,11 +330,12 @@ def _is_cold(w: WarmRow) -> bool:
     return w.offset == 0 and w.frozen == 0 and no_pull and plain
 
 
-def _float32(step_sizes: Sequence[float]) -> list[float]:
-    """η_k as float32 values, so the update rounds exactly as a float32 tensor of them would."""
+def float32_schedule(step_sizes: Sequence[float]) -> list[float]:
+    """η_k as float32 values, so the update rounds exactly as a float32 tensor of them would
+    (numpy's and torch's double → float32 conversions both round to nearest)."""
     if not step_sizes:
         raise ValueError("step_sizes must not be empty")
-    return [float(torch.tensor(e, dtype=torch.float32)) for e in step_sizes]
+    return np.asarray(step_sizes, dtype=np.float64).astype(np.float32).tolist()
 
 
 #: ``field(x [b, T, D], cond [b, N, E], t [b]) -> [b, T, D]``.

@@ -220,7 +220,8 @@ def _cold_by_hand(policy):
     rows = []
     while opt.active:
         rows += opt.step()
-    (b,) = policy.finish_rows(rows, [11])
+    plan = policy.plan(InferenceRequest(_obs(1), seed=11, max_steps=7))
+    (b,) = policy.outputs([plan], rows, [None], [None])
     return b
 
 
@@ -289,7 +290,7 @@ def test_a_warm_start_from_the_converged_chunk_of_the_same_observation_is_quick(
     horizon, dim = policy.cfg.action.horizon, policy.cfg.action.dim
     target = torch.linspace(-0.5, 0.5, horizon * dim).reshape(horizon, dim)
     analytic = GeCOPolicy(policy.cfg, policy.model)
-    analytic._field = lambda x, cond: 20.0 * (x - target)
+    analytic.field = lambda x, cond: 20.0 * (x - target)
     request = InferenceRequest(_obs(1), seed=8, max_steps=30, tolerance=0.4)
     (cold,) = analytic.infer([request])
     assert cold.converged and cold.nfe > 2
@@ -358,17 +359,19 @@ def test_a_warm_calls_default_budget_is_the_warm_starts_own(policy):
     call keeps the sampler's, and a budget the request sets wins either way."""
     cfg = replace(policy.cfg, sampler={"warm_start": {"max_steps": 2, "tolerance": 0.0}})
     budgeted = GeCOPolicy(cfg, policy.model)
-    assert budgeted.budget(None, None, warm=True) == (2, 0.0)
-    assert budgeted.budget(None, None, warm=False) == (
-        cfg.sampler.max_steps,
-        cfg.sampler.tolerance,
-    )
-    assert budgeted.budget(5, 1.0, warm=True) == (5, 1.0)
-    assert policy.budget(None, None, warm=True) == (
-        policy.cfg.sampler.max_steps,
-        policy.cfg.sampler.tolerance,
-    )
     prev = _prev(policy, policy.cfg.action.horizon - policy.cfg.action.steps_per_call)
+
+    def budget(p, prev_actions=None, max_steps=None, tolerance=None):
+        request = InferenceRequest(
+            _obs(0), prev_actions=prev_actions, max_steps=max_steps, tolerance=tolerance
+        )
+        plan = p.plan(request)
+        return plan.max_steps, plan.tolerance
+
+    assert budget(budgeted, prev) == (2, 0.0)
+    assert budget(budgeted) == (cfg.sampler.max_steps, cfg.sampler.tolerance)
+    assert budget(budgeted, prev, 5, 1.0) == (5, 1.0)
+    assert budget(policy, prev) == (policy.cfg.sampler.max_steps, policy.cfg.sampler.tolerance)
     warm, asked, cold = budgeted.infer(
         [
             InferenceRequest(_obs(0), seed=3, prev_actions=prev),

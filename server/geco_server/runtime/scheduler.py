@@ -1,24 +1,26 @@
 """One scheduler per model: owns the torch model on a worker thread and batches across clients.
 
-Front ends (on the event loop) validate a request into prepared tensors and ``await
-submit(job)``; the worker thread does all torch work, so the event loop never blocks on a model.
+Front ends (on the event loop) validate a request, plan it (``GeCOPolicy.plan``: its rows,
+budgets, score and calibration) and ``await submit(job)``; the worker thread executes the plans
+(``GeCOPolicy.executor``) and does all torch work, so the event loop never blocks on a model.
+The scheduler decides only when calls start: how many rows each takes is the plan's.
 
 Batching modes:
 
-- ``iteration`` (default, GeCO only): because the field has no time input, a request that
-  arrives while a batch is mid-optimisation joins it at the next step, and converged rows leave
-  at once (per-row early exit). Rows keep their own K_max, τ and seed. A warm job (one with
-  ``prev_actions``) joins as its warm row (its own initial iterate, schedule offset and frozen
-  prefix) plus, when the checkpoint's ``sampler.warm_start.ood_score`` is ``probe``, a cold
-  probe row for the same observation whose residuals give the reply's OOD score; the job is
-  answered when both have finished. Warm, probe and cold rows of any jobs share every step.
-- ``batch``: a batch runs to completion before the next starts; the next gathers up to
-  ``max_batch_size`` queued requests, waiting at most ``max_queue_delay_us`` for stragglers.
-- ``none``: one request at a time (what openpi's server does), for comparison.
+- ``iteration`` (default, where the method's executor lets calls join mid-run — GeCO's
+  descent): because the field has no time input, a call that arrives while others are
+  mid-optimisation joins them at the next step, and finished rows leave at once (per-row early
+  exit). Rows keep their own K_max, τ, seed and warm start, and a call is answered when all its
+  rows (its own and, for a warm call the model probes, the probe row) have finished.
+- ``batch``: a batch runs to completion before the next starts; the next gathers queued calls
+  up to ``max_batch_size`` rows, waiting at most ``max_queue_delay_us`` for stragglers.
+- ``none``: one call at a time (what openpi's server does), for comparison.
 
-An idle worker starts at once. The queue is bounded: a full queue refuses at once with
-``Overloaded``; a request whose deadline passed while queued is dropped before compute with
-``DeadlineExceeded``. Rectified-flow models (time-conditioned) always use ``batch``.
+In every mode a compute step holds at most ``max_batch_size`` rows, counted from the plans; a
+single call is never split, so a call with more rows than the cap runs alone. An idle worker
+starts at once. The queue is bounded: a full queue refuses at once with ``Overloaded``; a
+request whose deadline passed while queued is dropped before compute with ``DeadlineExceeded``.
+Rectified-flow models (whose executor cannot take calls mid-run) always use ``batch``.
 """
 
 from __future__ import annotations
@@ -28,17 +30,16 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Callable
-from typing import Literal
+from collections.abc import Callable, Hashable
+from typing import Literal, cast
 
 import torch
 from torch import Tensor
 
-from geco.policy import GeCOPolicy, PolicyOutput, WarmStart
-from geco.sampler import GeCOOptimization
+from geco.execution import CallExecutor
+from geco.policy import GeCOPolicy, PolicyOutput
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unavailable
 from geco_server.runtime.jobs import (
-    Flight,
     Job,
     JobResult,
     SchedulerObserver,
@@ -65,8 +66,8 @@ class Scheduler:
         mode: BatchingMode = "iteration",
         observer: SchedulerObserver | None = None,
     ) -> None:
-        if policy.cfg.objective.kind == "rf" and mode == "iteration":
-            mode = "batch"  # a time-conditioned sampler cannot take rows mid-schedule
+        if mode == "iteration" and not policy.executor().joins_mid_run:
+            mode = "batch"  # e.g. a time-conditioned sampler cannot take rows mid-schedule
         self.policy = policy
         self.name = name
         self.mode: BatchingMode = mode
@@ -162,92 +163,54 @@ class Scheduler:
             self._loop()
 
     def _loop(self) -> None:
-        opt = self.policy.optimization()
-        rows: dict[int, tuple[Flight, bool]] = {}  # row id → (its job's flight, is the probe)
-        flights: list[Flight] = []  # jobs in the optimisation, in joining order
-        next_id = 0
+        executor: CallExecutor = self.policy.executor()
         while True:
             with self._wake:
-                idle = not self._pending and not flights
-                while not self._pending and not flights and not self._stopping:
+                running = executor.active_rows
+                idle = not self._pending and not running
+                while not self._pending and not executor.active_rows and not self._stopping:
                     self._wake.wait()
-                if self._stopping and not self._pending and not flights:
+                if self._stopping and not self._pending and not executor.active_rows:
                     return
                 if self._abandon:
-                    left = [*self._pending, *(f.job for f in flights)]
+                    left = [*self._pending, *_jobs(executor.running())]
                     self._pending.clear()
-                    flights.clear()
                     for job in left:
                         fail(job, Unavailable("the server stopped before this was computed"))
                     return
-                if self.mode != "iteration" and not flights and not idle:
+                if self.mode != "iteration" and not running and not idle:
                     # Batch mode, worker just finished a batch: give concurrent requests a
-                    # moment to fill the next one. An idle worker starts at once (DESIGN §6).
+                    # moment to fill the next one. An idle worker starts at once.
                     self._gather_stragglers()
-                taken = self._take(len(rows), bool(flights))
+                taken = self._take(executor.active_rows)
                 if taken:  # the gauge changes only when jobs leave the queue
                     self.observer.queue_depth(len(self._pending))
             jobs = self._drop_expired(taken)
-            finishing: list[Job] = []  # left the optimisation this step, not yet answered
+            finished: list[tuple[Job, PolicyOutput]] = []  # left the executor, not yet answered
             try:
-                if self.policy.cfg.objective.kind == "rf":
-                    self._run_rf(jobs)
-                    continue
                 if jobs:
-                    joined = self._join(opt, next_id, jobs)
-                    next_id += len(joined)
-                    rows.update(joined)
-                    flights += list(dict.fromkeys(f for f, _ in joined.values()))
-                if flights:
-                    self.observer.batch(opt.active)
-                    done: list[Flight] = []
-                    for r in opt.step():
-                        flight, is_probe = rows.pop(r.row_id)
-                        if is_probe:
-                            flight.probe_row = r
-                        else:
-                            flight.row = r
-                        if flight.complete:
-                            done.append(flight)
-                    if done:
-                        gone = {id(f) for f in done}
-                        flights = [f for f in flights if id(f) not in gone]
-                        finishing = [f.job for f in done]
-                        outputs = self.policy.finish_rows(
-                            [f.row for f in done if f.row is not None],
-                            [f.job.seed for f in done],
-                            [f.warm for f in done],
-                            [f.probe_row for f in done],
-                        )
-                        answers = list(zip(finishing, outputs, strict=True))
-                        self._resolve_all(answers, still_running=bool(flights))
+                    executor.join([(job, job.plan) for job in jobs], _batch(jobs))
+                if executor.active_rows:
+                    self.observer.batch(executor.active_rows)
+                    finished = [(cast(Job, tag), out) for tag, out in executor.step()]
+                    self._resolve_all(finished, still_running=executor.active_rows > 0)
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
-                for job in dict.fromkeys([*jobs, *finishing, *(f.job for f in flights)]):
+                in_flight = [*jobs, *(job for job, _ in finished), *_jobs(executor.running())]
+                for job in dict.fromkeys(in_flight):
                     fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
-                flights.clear()
-                rows.clear()
-                opt = self.policy.optimization()
+                executor = self.policy.executor()
 
-    def _rows_needed(self, job: Job) -> int:
-        """Rows of the optimisation a job takes: its own, plus a warm job's probe row."""
-        if job.prev_actions is None or self.policy.cfg.objective.kind == "rf":
-            return 1
-        return 2 if self.policy.cfg.sampler.warm_start.ood_score == "probe" else 1
-
-    def _take(self, active_rows: int, running: bool) -> list[Job]:
-        """Jobs to start now (lock held): as many as fit in ``max_batch_size`` rows; batch
-        modes only between batches. A batch that is empty takes at least one job."""
-        if self.mode != "iteration" and running:
+    def _take(self, active_rows: int) -> list[Job]:
+        """Jobs to start now (lock held): as many as fit in ``max_batch_size`` rows beside
+        the ``active_rows`` already running (batch modes: only between batches). A step with
+        nothing running takes at least one job, whatever its rows."""
+        if self.mode != "iteration" and active_rows:
             return []
-        if self.mode != "iteration":
-            # Batch modes count requests, as before warm starts (a probe row rides along).
-            count = min(self.max_batch_size, len(self._pending))
-            return [self._pending.popleft() for _ in range(count)]
         taken: list[Job] = []
         free = self.max_batch_size - active_rows
         while self._pending:
-            need = self._rows_needed(self._pending[0])
+            need = self._pending[0].plan.row_count
             if need > free and (taken or active_rows):
                 break
             taken.append(self._pending.popleft())
@@ -281,76 +244,6 @@ class Scheduler:
                 alive.append(job)
         return alive
 
-    def _prepare(self, jobs: list[Job]) -> tuple[Tensor, Tensor, list[WarmStart | None]]:
-        keys = jobs[0].batch.keys()
-        if len(jobs) == 1:
-            batch = jobs[0].batch  # nothing to concatenate: no copy of the camera frames
-        else:
-            batch = {k: torch.cat([j.batch[k] for j in jobs]) for k in keys}
-        cond = self.policy.encode_prepared(batch)  # once per planning call
-        warm = [
-            None
-            if j.prev_actions is None
-            else self.policy.warm_start(j.prev_actions, j.inference_delay, j.seed)
-            for j in jobs
-        ]
-        x0 = torch.stack(
-            [
-                self.policy.initial_noise(j.seed) if w is None else w.x0
-                for j, w in zip(jobs, warm, strict=True)
-            ]
-        )
-        return x0, cond, warm
-
-    def _join(
-        self, opt: GeCOOptimization, first_id: int, jobs: list[Job]
-    ) -> dict[int, tuple[Flight, bool]]:
-        """Join the jobs' rows (and their probe rows); returns row id → (flight, is probe)."""
-        x0, cond, warm = self._prepare(jobs)
-        flights = []
-        probes: list[int] = []  # index into jobs
-        probe_settings: list[tuple[int, float]] = []
-        for i, (job, w) in enumerate(zip(jobs, warm, strict=True)):
-            settings = None if w is None else self.policy.probe_row(job.max_steps, job.tolerance)
-            flights.append(Flight(job, w, probe=settings is not None))
-            if settings is not None:
-                probes.append(i)
-                probe_settings.append(settings)
-        ids = list(range(first_id, first_id + len(jobs)))
-        opt.join(
-            ids,
-            x0,
-            cond,
-            [j.max_steps for j in jobs],
-            [j.tolerance for j in jobs],
-            [w.row if w is not None else None for w in warm],
-        )
-        joined = {row_id: (flight, False) for row_id, flight in zip(ids, flights, strict=True)}
-        if probes:
-            probe_ids = list(range(first_id + len(jobs), first_id + len(jobs) + len(probes)))
-            noise = torch.stack([self.policy.initial_noise(jobs[i].seed) for i in probes])
-            opt.join(
-                probe_ids,
-                noise,
-                cond[probes],
-                [k for k, _ in probe_settings],
-                [t for _, t in probe_settings],
-            )
-            joined.update(
-                (pid, (flights[i], True)) for pid, i in zip(probe_ids, probes, strict=True)
-            )
-        return joined
-
-    def _run_rf(self, jobs: list[Job]) -> None:
-        if not jobs:
-            return
-        x0, cond, warm = self._prepare(jobs)
-        self.observer.batch(len(jobs))
-        outputs = self.policy.sample_rf(
-            x0, cond, [j.max_steps for j in jobs], [j.seed for j in jobs], warm
-        )
-        self._resolve_all(list(zip(jobs, outputs, strict=True)))
-
     def _resolve_all(
         self, done: list[tuple[Job, PolicyOutput]], still_running: bool = False
     ) -> None:
@@ -382,6 +275,19 @@ class Scheduler:
             by_loop.setdefault(job.loop, []).append((job.future, result))
         for loop, answers in by_loop.items():
             loop.call_soon_threadsafe(set_results, answers)
+
+
+def _jobs(tags: list[Hashable]) -> list[Job]:
+    """The executor's tags: this scheduler tags every call with its job."""
+    return [cast(Job, tag) for tag in tags]
+
+
+def _batch(jobs: list[Job]) -> dict[str, Tensor]:
+    """The jobs' prepared observations as one batch (one job's: as it is, no copy of its
+    camera frames)."""
+    if len(jobs) == 1:
+        return jobs[0].batch
+    return {k: torch.cat([j.batch[k] for j in jobs]) for k in jobs[0].batch}
 
 
 def _answer_early(on_done: Callable[[JobResult], None], result: JobResult) -> None:

@@ -11,14 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import logging
-import secrets
 import time
 from collections.abc import Callable, Hashable
 from dataclasses import replace
-from typing import Any
 
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy
+from geco.policy import GeCOPolicy, InferenceRequest
 from geco_server.codec.images import decode_images
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
@@ -31,7 +29,6 @@ from geco_server.runtime.errors import (
 )
 from geco_server.runtime.metadata import ModelMetadata, OodSetup
 from geco_server.runtime.metrics import ServerMetrics
-from geco_server.runtime.parameters import MAX_SEED
 from geco_server.runtime.repository import Repository
 from geco_server.runtime.scheduler import Job, JobResult, Scheduler, SchedulerObserver
 from geco_server.runtime.settings import ServerSettings
@@ -99,7 +96,7 @@ class InferenceService:
                 max_queue_size=self.settings.max_queue_size,
                 mode=self.settings.batching,
                 observer=_MetricsObserver(
-                    self.metrics, name, stops_early=policy.cfg.objective.kind == "geco"
+                    self.metrics, name, stops_early=policy.variant.stops_early
                 ),
             )
             self.metrics.set_queue_capacity(name, self.settings.max_queue_size)
@@ -199,37 +196,30 @@ class InferenceService:
         return early[0] if early else _infer_result(name, policy, request, result, started)
 
     def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
+        """The request validated and planned (``GeCOPolicy.plan``), ready for the scheduler."""
         params = request.parameters
-        prev_actions = None
         try:
             batch = policy.prepare([dict(request.observation)])
-            if params.prev_actions is not None:
-                prev_actions = policy.check_warm_start(params.prev_actions, params.inference_delay)
+            plan = policy.plan(
+                InferenceRequest(
+                    request.observation,
+                    max_steps=params.max_steps,
+                    tolerance=params.tolerance,
+                    seed=params.seed,
+                    prev_actions=params.prev_actions,
+                    inference_delay=params.inference_delay,
+                )
+            )
         except ObservationError as exc:
             raise InvalidRequest(str(exc), key=exc.key) from exc
-        if prev_actions is None and params.inference_delay:
-            raise InvalidRequest(
-                "parameter 'inference_delay' needs 'prev_actions': the actions that execute "
-                "while this call runs",
-                key="inference_delay",
-            )
         timeout = params.timeout if params.timeout is not None else timeout_s
-        warm: dict[str, Any] = {}  # a cold job keeps the scheduler's defaults
-        if prev_actions is not None:
-            warm = {"prev_actions": prev_actions, "inference_delay": params.inference_delay}
         loop = asyncio.get_running_loop()
-        max_steps, tolerance = policy.budget(
-            params.max_steps, params.tolerance, prev_actions is not None
-        )
         return Job(
             batch=batch,
-            max_steps=max_steps,
-            tolerance=tolerance,
-            seed=secrets.randbelow(MAX_SEED) if params.seed is None else params.seed,
+            plan=plan,
             deadline=None if timeout is None else time.monotonic() + timeout,
             loop=loop,
             future=loop.create_future(),
-            **warm,
         )
 
 

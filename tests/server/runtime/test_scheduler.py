@@ -33,13 +33,21 @@ def policy(tiny_checkpoint):
     return GeCOPolicy.from_checkpoint(tiny_checkpoint)
 
 
-def _job(policy, loop, label=0, max_steps=30, tolerance=0.4, seed=0, timeout=None):
+def _job(
+    policy, loop, label=0, max_steps=30, tolerance=0.4, seed=0, timeout=None, prev=None, delay=0
+):
     obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
-    return Job(
-        batch=policy.prepare([obs]),
+    request = InferenceRequest(
+        obs,
         max_steps=max_steps,
         tolerance=tolerance,
         seed=seed,
+        prev_actions=prev,
+        inference_delay=delay,
+    )
+    return Job(
+        batch=policy.prepare([obs]),
+        plan=policy.plan(request),
         deadline=None if timeout is None else time.monotonic() + timeout,
         loop=loop,
         future=loop.create_future(),
@@ -215,10 +223,7 @@ def _prev(policy, n, seed=0):
 
 
 def _warm_job(policy, loop, prev, delay=0, **kwargs):
-    job = _job(policy, loop, **kwargs)
-    job.prev_actions = policy.check_warm_start(prev, delay)
-    job.inference_delay = delay
-    return job
+    return _job(policy, loop, prev=prev, delay=delay, **kwargs)
 
 
 def test_warm_and_cold_jobs_share_steps_and_match_the_policy_alone(policy):
@@ -289,7 +294,7 @@ def test_a_warm_job_takes_two_rows_with_its_probe(policy):
         scheduler = Scheduler(probed, "toy", max_batch_size=2, observer=recorder)
         scheduler.start()
         try:
-            job = _warm_job(policy, loop, _prev(policy, 2), max_steps=3, tolerance=0.0)
+            job = _warm_job(probed, loop, _prev(policy, 2), max_steps=3, tolerance=0.0)
             result = await scheduler.submit(job)
             return result, recorder.batches
         finally:

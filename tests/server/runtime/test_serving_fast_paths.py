@@ -1,7 +1,7 @@
 """The serving fast paths give the same answers as the plain ones they replace.
 
 numpy state normalisation on the event loop vs the torch ``Normalizer``; one batched pass of a
-shared image encoder over all views vs one call per view; ``finish_rows`` over several rows vs
+shared image encoder over all views vs one call per view; ``outputs`` over several calls vs
 ``finish`` row by row; the malloc thresholds of ``geco_server.runtime.allocator``.
 """
 
@@ -17,7 +17,7 @@ import torch
 from geco.config import EncoderConfig, ObservationFeature, ObservationSpec
 from geco.encoders import ImageEncoder, ObservationEncoder
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy
+from geco.policy import GeCOPolicy, InferenceRequest
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.warmup import neutral_observation
 
@@ -73,7 +73,7 @@ def test_shared_image_encoder_batches_views_like_one_call_per_view() -> None:
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
 
 
-def test_finish_rows_equals_finish_row_by_row(policy: GeCOPolicy) -> None:
+def test_outputs_of_several_calls_equal_them_one_by_one(policy: GeCOPolicy) -> None:
     obs = [neutral_observation(policy.cfg) for _ in range(3)]
     seeds = [7, 8, 9]
     with torch.inference_mode():  # as the server's worker runs
@@ -85,8 +85,12 @@ def test_finish_rows_equals_finish_row_by_row(policy: GeCOPolicy) -> None:
         for _ in range(3):  # the budget: every row is done after its 3 steps
             rows += opt.step()
         assert not opt.active
-        together = policy.finish_rows(rows, seeds)
-        alone_outputs = [policy.finish(row, seed) for row, seed in zip(rows, seeds, strict=True)]
+        plans = [policy.plan(InferenceRequest(o, seed=s)) for o, s in zip(obs, seeds, strict=True)]
+        together = policy.outputs(plans, rows, [None] * 3, [None] * 3)
+        alone_outputs = [
+            policy.outputs([plan], [row], [None], [None])[0]
+            for plan, row in zip(plans, rows, strict=True)
+        ]
     assert len(rows) == 3
     for row, seed, out, alone in zip(rows, seeds, together, alone_outputs, strict=True):
         assert row.nfe == 3

@@ -1,0 +1,203 @@
+"""Executing plans: the method's samplers behind one interface.
+
+A ``CallExecutor`` takes planned calls (``join``), advances them one field evaluation at a
+time (``step``) and hands back each call's ``PolicyOutput`` as soon as all its rows are done.
+``GeCOPolicy.infer`` runs one to completion; the server's scheduler keeps one running and joins
+arriving calls between steps where the sampler allows it (``joins_mid_run``).
+
+- ``DescentExecutor``: GeCO's descent (``geco.sampler.GeCOOptimization``). Cold rows start
+  from the call's noise; warm rows from its ``WarmStart`` (a warm descent: schedule offset,
+  held prefix, soft prior); a probe row from the call's noise. Rows of any calls share every
+  step, and a call may join while others are mid-descent.
+- ``EulerExecutor``: rectified flow's fixed-step Euler sampler; the calls joined since the
+  last step run as one batch in the next step (a time-conditioned field cannot take rows
+  mid-schedule).
+
+Each call is answered with its tag, so a caller finds its own (the scheduler tags with jobs).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Hashable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Protocol
+
+import torch
+from torch import Tensor
+
+from geco.plan import CallPlan
+from geco.sampler import GeCOOptimization, RowResult
+
+if TYPE_CHECKING:
+    from geco.policy import GeCOPolicy, PolicyOutput, WarmStart
+
+Batch = Mapping[str, Tensor]
+
+
+class CallExecutor(Protocol):
+    #: Calls may join between steps of calls already running (iteration-level batching).
+    joins_mid_run: bool
+
+    @property
+    def active_rows(self) -> int:
+        """Rows the next step evaluates."""
+        ...
+
+    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+        """Start ``calls`` (tag, plan) on their prepared observations (leading dimension = one
+        per call, in order)."""
+        ...
+
+    def step(self) -> list[tuple[Hashable, PolicyOutput]]:
+        """One step; the calls it finished, as (tag, output)."""
+        ...
+
+    def running(self) -> list[Hashable]:
+        """Tags of the calls joined and not yet answered."""
+        ...
+
+
+@dataclass(eq=False)
+class _Flight:
+    """A call in the descent: its plan, its warm start, and the rows it still waits for."""
+
+    tag: Hashable
+    plan: CallPlan
+    warm: WarmStart | None
+    row: RowResult | None = None
+    probe: RowResult | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.row is not None and (self.plan.probe is None or self.probe is not None)
+
+
+class DescentExecutor:
+    joins_mid_run = True
+
+    def __init__(self, policy: GeCOPolicy) -> None:
+        self.policy = policy
+        self.optimization = GeCOOptimization(policy.field, policy.step_sizes)
+        self._rows: dict[int, tuple[_Flight, bool]] = {}  # row id → (its call, is the probe)
+        self._flights: list[_Flight] = []  # calls in the descent, in joining order
+        self._next_id = 0
+
+    @property
+    def active_rows(self) -> int:
+        return self.optimization.active
+
+    def running(self) -> list[Hashable]:
+        return [f.tag for f in self._flights]
+
+    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+        if not calls:
+            return
+        policy = self.policy
+        cond = policy.encode_prepared(batch)  # once per planning call
+        flights: list[_Flight] = []
+        x0: list[Tensor] = []
+        probes: list[int] = []  # index of the call of each probe row
+        probe_x0: list[Tensor] = []
+        for i, (tag, plan) in enumerate(calls):
+            noise = policy.initial_noise(plan.seed)
+            warm = None
+            if plan.warm is not None:
+                warm = policy.warm_start(plan.warm, plan.seed, noise)
+            flights.append(_Flight(tag, plan, warm))
+            x0.append(noise if warm is None else warm.x0)
+            if plan.probe is not None:
+                probes.append(i)
+                probe_x0.append(noise)
+        own = [f.plan.rows[0] for f in flights]
+        probe_rows = [flights[i].plan.rows[1] for i in probes]
+        first = self._next_id
+        ids = list(range(first, first + len(flights) + len(probes)))
+        self._next_id += len(ids)
+        rows_cond = cond if not probes else torch.cat([cond, cond[probes]])
+        self.optimization.join(
+            ids,
+            torch.stack(x0 + probe_x0),
+            rows_cond,
+            [r.max_steps for r in own + probe_rows],
+            [r.tolerance for r in own + probe_rows],
+            [f.warm.row if f.warm is not None else None for f in flights] + [None] * len(probes),
+        )
+        for row_id, flight in zip(ids, flights, strict=False):
+            self._rows[row_id] = (flight, False)
+        for row_id, i in zip(ids[len(flights) :], probes, strict=True):
+            self._rows[row_id] = (flights[i], True)
+        self._flights += flights
+
+    def step(self) -> list[tuple[Hashable, PolicyOutput]]:
+        if not self.optimization.active:
+            return []
+        evaluated = self.optimization.rows_evaluated
+        done: list[_Flight] = []
+        for r in self.optimization.step():
+            flight, is_probe = self._rows.pop(r.row_id)
+            if is_probe:
+                flight.probe = r
+            else:
+                flight.row = r
+            if flight.complete:
+                done.append(flight)
+        self.policy.rows_evaluated += self.optimization.rows_evaluated - evaluated
+        if not done:
+            return []
+        gone = {id(f) for f in done}
+        self._flights = [f for f in self._flights if id(f) not in gone]
+        outputs = self.policy.outputs(
+            [f.plan for f in done],
+            [f.row for f in done if f.row is not None],
+            [f.warm for f in done],
+            [f.probe for f in done],
+        )
+        return [(f.tag, out) for f, out in zip(done, outputs, strict=True)]
+
+
+class EulerExecutor:
+    joins_mid_run = False
+
+    def __init__(self, policy: GeCOPolicy) -> None:
+        self.policy = policy
+        self._calls: list[tuple[Hashable, CallPlan]] = []
+        self._batches: list[Batch] = []
+
+    @property
+    def active_rows(self) -> int:
+        return len(self._calls)
+
+    def running(self) -> list[Hashable]:
+        return [tag for tag, _ in self._calls]
+
+    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+        if calls:
+            self._calls += calls
+            self._batches.append(batch)
+
+    def step(self) -> list[tuple[Hashable, PolicyOutput]]:
+        if not self._calls:
+            return []
+        calls, batches = self._calls, self._batches
+        self._calls, self._batches = [], []
+        policy = self.policy
+        if len(batches) == 1:
+            batch = batches[0]
+        else:
+            batch = {k: torch.cat([b[k] for b in batches]) for k in batches[0]}
+        cond = policy.encode_prepared(batch)
+        plans = [plan for _, plan in calls]
+        warm = [None if p.warm is None else policy.warm_start(p.warm, p.seed) for p in plans]
+        x0 = torch.stack(
+            [
+                policy.initial_noise(p.seed) if w is None else w.x0
+                for p, w in zip(plans, warm, strict=True)
+            ]
+        )
+        outputs = policy.sample_rf(
+            x0, cond, [p.max_steps for p in plans], [p.seed for p in plans], warm
+        )
+        return [
+            (tag, replace(out, kind=plan.kind))
+            for (tag, plan), out in zip(calls, outputs, strict=True)
+        ]
