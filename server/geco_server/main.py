@@ -27,6 +27,7 @@ from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
 from geco_server.http.infer import InferRoute
 from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
+from geco_server.lerobot.server import start_lerobot
 from geco_server.lame_duck import LameDuck
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
@@ -106,6 +107,7 @@ async def serve(settings: ServerSettings) -> None:
     service.start()
     try:
         grpc_port = await grpc_server.start()
+        lerobot = await start_lerobot(service, settings)  # None unless --lerobot-port
     except BaseException:
         await asyncio.to_thread(service.stop)
         raise
@@ -187,6 +189,8 @@ async def serve(settings: ServerSettings) -> None:
     try:
         await server.serve()
     finally:
+        if lerobot is not None:
+            await lerobot.stop(settings.shutdown_grace_s)
         await grpc_server.stop(settings.shutdown_grace_s)
         await asyncio.to_thread(service.stop)
         logging.getLogger("uvicorn.error").removeFilter(refusals)

@@ -17,6 +17,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 _DEVICE = re.compile(r"cpu|cuda(:\d+)?")
+#: How a model's scheduler batches requests (``runtime/scheduler.Scheduler``).
+BatchingMode = Literal["iteration", "batch", "none"]
 
 
 class ServerSettings(BaseModel):
@@ -46,7 +48,7 @@ class ServerSettings(BaseModel):
     max_queue_size: int = Field(
         256, gt=0, description="queued requests per model before 503 / RESOURCE_EXHAUSTED"
     )
-    batching: Literal["iteration", "batch", "none"] = Field(
+    batching: BatchingMode = Field(
         "iteration", description="iteration (join mid-optimisation), batch, or none"
     )
     max_request_bytes: int = Field(
@@ -104,6 +106,29 @@ class ServerSettings(BaseModel):
         ge=0,
         description="after SIGTERM: seconds unready (/readyz 503, gRPC health NOT_SERVING) "
         "but still serving, before the drain",
+    )
+    # LeRobot's async inference (server/geco_server/lerobot): plaintext and keyless, as the
+    # stock RobotClient speaks, so off unless a port is given and on loopback unless told.
+    lerobot_port: int | None = Field(
+        None,
+        ge=0,
+        le=65535,
+        description="serve LeRobot's transport.AsyncInference (RobotClient) on this port",
+    )
+    lerobot_host: str = Field(
+        "127.0.0.1", description="address of --lerobot-port (see SECURITY.md before changing)"
+    )
+    lerobot_models: str | None = Field(
+        None,
+        description="aliases a RobotClient's pretrained_name_or_path may name: NAME=MODEL,…",
+    )
+    lerobot_action_order: str | None = Field(
+        None, description="the order of the action dimensions sent to LeRobot: 3,0,1,2"
+    )
+    lerobot_similarity_atol: float = Field(
+        1.0,
+        ge=0,
+        description="LeRobot's similar-observation filter: state L2 distance (0: off)",
     )
     log_level: Literal["debug", "info", "warning", "error"] = Field(
         "info", description="debug, info, warning or error"

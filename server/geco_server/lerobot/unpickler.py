@@ -1,0 +1,200 @@
+"""The allow-list unpickler of LeRobot payloads: a pickle runs none of the sender's code.
+
+:func:`load` admits exactly:
+
+- LeRobot's ``RemotePolicyConfig`` and ``TimedObservation`` (both release lines' modules),
+  mapped onto the inert holders of ``messages.py`` (lerobot is never imported);
+- numpy arrays and scalars through their reconstructors in numpy 1 and 2 spellings
+  (``numpy.core.multiarray._reconstruct`` / ``numpy._core.multiarray._reconstruct``, ``scalar``,
+  ``numeric._frombuffer``, ``numpy.ndarray``, ``numpy.dtype``). None of them is numpy's own
+  function: each is a stand-in that checks its arguments (a plain numeric dtype, a byte string
+  of exactly the size the shape needs) and builds the array itself with ``np.frombuffer``, so
+  numpy's ``__setstate__`` never sees the sender's state;
+- the opcodes of builtin containers and scalars (they name no global).
+
+Anything else is refused with :class:`RefusedPickle` (INVALID_ARGUMENT, counted by
+``reason``): any other global (``os``, ``subprocess``, ``builtins``, ``torch``'s tensor and
+storage rebuilders, ``torch.storage._load_from_bytes`` — a nested unrestricted load — …), a
+persistent id, an extension code, and any stream that fails to decode.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import pickle
+from typing import Any
+
+import numpy as np
+
+from geco_server.lerobot.messages import HELPERS_MODULES, MESSAGE_CLASSES, Inert
+from geco_server.runtime.errors import InvalidRequest
+
+#: Why a pickle was refused: the ``reason`` label of ``geco_lerobot_refused_pickles_total``.
+REASONS = ("global", "persistent_id", "malformed", "type", "too_large")
+
+#: The numeric dtypes an array or scalar may have (no object, string, void or structured).
+DTYPES = frozenset(
+    np.dtype(code).str[1:]
+    for code in ("?", "i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8", "f2", "f4", "f8")
+)
+MAX_NDIM = 4
+
+
+class RefusedPickle(InvalidRequest):
+    """A payload the allow-list unpickler does not admit; ``reason`` is one of :data:`REASONS`."""
+
+    def __init__(self, reason: str, message: str, key: str | None = None) -> None:
+        super().__init__(message, key=key)
+        self.reason = reason
+
+
+class _NdarrayType:
+    """What ``numpy.ndarray`` resolves to: a token ``_reconstruct`` accepts, not the class."""
+
+
+NDARRAY = _NdarrayType()
+
+
+class PickledDtype:
+    """``numpy.dtype(spec, align, copy)`` of a plain numeric dtype; its state may only set
+    the byte order."""
+
+    def __init__(self, spec: Any, align: Any = False, copy: Any = True) -> None:
+        if not isinstance(spec, str) or spec.lstrip("<>|=") not in DTYPES:
+            raise RefusedPickle("type", f"dtype {spec!r} is not a plain numeric dtype")
+        self.dtype = np.dtype(spec)
+
+    def __setstate__(self, state: Any) -> None:
+        if not isinstance(state, tuple) or len(state) < 2 or state[1] not in ("<", ">", "|", "="):
+            raise RefusedPickle("type", "a dtype's pickled state is not a plain byte order")
+        if any(item is not None for item in state[2:5]):
+            raise RefusedPickle("type", "structured dtypes are not accepted")
+        if state[1] in ("<", ">"):
+            self.dtype = self.dtype.newbyteorder(state[1])
+
+
+class PickledArray:
+    """``_reconstruct(ndarray, (0,), b'b')`` then ``__setstate__``: the array built here."""
+
+    def __init__(self) -> None:
+        self.array: np.ndarray | None = None
+
+    def __setstate__(self, state: Any) -> None:
+        if not isinstance(state, tuple) or len(state) != 5:
+            raise RefusedPickle("type", "an array's pickled state is not (version, shape, …)")
+        _, shape, dtype, fortran, raw = state
+        self.array = _array(raw, dtype, shape, "F" if fortran else "C")
+
+
+def _shape(shape: Any) -> tuple[int, ...]:
+    if (
+        not isinstance(shape, tuple)
+        or len(shape) > MAX_NDIM
+        or not all(type(n) is int and 0 <= n < 2**31 for n in shape)
+    ):
+        raise RefusedPickle("type", f"an array's shape must be ≤ {MAX_NDIM} sizes, got {shape!r}")
+    return shape
+
+
+def _array(raw: Any, dtype: Any, shape: Any, order: str) -> np.ndarray:
+    if not isinstance(dtype, PickledDtype):
+        raise RefusedPickle("type", "an array's dtype was not pickled as numpy.dtype")
+    dims = _shape(shape)
+    if not isinstance(raw, bytes | bytearray):
+        raise RefusedPickle("type", "an array's data must be bytes (no object arrays)")
+    size = math.prod(dims) * dtype.dtype.itemsize
+    if len(raw) != size:
+        raise RefusedPickle("type", f"an array of shape {dims} needs {size} bytes, got {len(raw)}")
+    flat = np.frombuffer(bytes(raw), dtype=dtype.dtype)
+    return flat.reshape(dims, order="F" if order == "F" else "C").astype(
+        dtype.dtype.newbyteorder("="), copy=True
+    )
+
+
+def _reconstruct(cls: Any, shape: Any, typecode: Any) -> PickledArray:
+    if cls is not NDARRAY or shape != (0,) or typecode not in (b"b", "b"):
+        raise RefusedPickle("type", "numpy's _reconstruct is accepted for a plain ndarray only")
+    return PickledArray()
+
+
+def _scalar(dtype: Any, raw: Any = None) -> np.generic:
+    if not isinstance(dtype, PickledDtype) or not isinstance(raw, bytes):
+        raise RefusedPickle("type", "a numpy scalar must be a numeric dtype and its bytes")
+    if len(raw) != dtype.dtype.itemsize:
+        raise RefusedPickle("type", "a numpy scalar's bytes do not match its dtype")
+    value: np.generic = np.frombuffer(raw, dtype=dtype.dtype)[0]
+    return value
+
+
+def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
+    return _array(buffer, dtype, shape, "F" if order == "F" else "C")
+
+
+_NUMPY: dict[str, Any] = {
+    "multiarray._reconstruct": _reconstruct,
+    "multiarray.scalar": _scalar,
+    "numeric._frombuffer": _frombuffer,
+}
+ALLOWED: dict[tuple[str, str], Any] = {
+    ("numpy", "ndarray"): NDARRAY,
+    ("numpy", "dtype"): PickledDtype,
+}
+for _prefix in ("numpy.core", "numpy._core"):
+    for _path, _stand_in in _NUMPY.items():
+        _module, _name = _path.split(".")
+        ALLOWED[(f"{_prefix}.{_module}", _name)] = _stand_in
+for _helpers in HELPERS_MODULES:
+    for _name, _cls in MESSAGE_CLASSES.items():
+        ALLOWED[(_helpers, _name)] = _cls
+
+
+class _AllowListUnpickler(pickle.Unpickler):
+    def __init__(self, data: bytes) -> None:
+        super().__init__(io.BytesIO(data))
+        self.helpers: str | None = None  # the LeRobot module the message classes came from
+
+    def find_class(self, module: str, name: str) -> Any:
+        target = ALLOWED.get((module, name))
+        if target is None:
+            raise RefusedPickle("global", f"the pickle names {module}.{name}, which is refused")
+        if module in HELPERS_MODULES:
+            if self.helpers not in (None, module):
+                raise RefusedPickle("global", "the pickle mixes two LeRobot layouts")
+            self.helpers = module
+        return target
+
+    def persistent_load(self, pid: Any) -> Any:
+        raise RefusedPickle("persistent_id", "persistent ids are refused")
+
+
+def load(data: bytes, expected: type[Inert]) -> tuple[Inert, str]:
+    """Decode ``data`` to an instance of ``expected`` and the LeRobot module that named it.
+
+    Raises :class:`RefusedPickle` for anything the allow-list does not admit.
+    """
+    unpickler = _AllowListUnpickler(data)
+    try:
+        obj = unpickler.load()
+    except RefusedPickle:
+        raise
+    except Exception as exc:  # any failure of a hostile or broken stream: refused, not a crash
+        raise RefusedPickle(
+            "malformed", f"the payload is not a valid pickle ({type(exc).__name__})"
+        ) from None
+    name = next(k for k, v in MESSAGE_CLASSES.items() if v is expected)
+    if type(obj) is not expected or unpickler.helpers is None:
+        raise RefusedPickle("type", f"the payload is not a LeRobot {name}")
+    missing = obj.missing()
+    if missing:
+        raise RefusedPickle("type", f"the {name} has no {', '.join(missing)}")
+    return obj, unpickler.helpers
+
+
+def unwrap(value: Any) -> Any:
+    """A decoded value as numpy or Python: a reconstructed array out of its holder."""
+    if isinstance(value, PickledArray):
+        if value.array is None:
+            raise RefusedPickle("type", "an array was reconstructed without its state")
+        return value.array
+    return value
