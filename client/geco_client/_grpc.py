@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from geco_client._tracecontext import trace_headers
 from geco_client._transport import PARAMETER_KEYS, Dropped, Transport
 from geco_client.errors import (
     ClientError,
@@ -96,7 +97,8 @@ class GrpcTransport(Transport):
             raise Dropped(f"{self.url}: not connected")
         message = self._request(request)
         try:
-            reply = self._stub.Infer(message, timeout=timeout_s, metadata=self._metadata)
+            metadata = self._metadata + tuple(trace_headers().items())
+            reply = self._stub.Infer(message, timeout=timeout_s, metadata=metadata)
         except grpc.RpcError as exc:
             error = _rpc_error(self.url, exc)
             if isinstance(error, Dropped):

@@ -16,6 +16,7 @@ from typing import Any
 from urllib.parse import quote
 
 from geco_client import msgpack_numpy
+from geco_client._tracecontext import trace_headers
 from geco_client._transport import Dropped, Transport, decode_reply
 from geco_client.errors import RequestTimeout, ServerUnavailable, error_for
 
@@ -110,7 +111,8 @@ class HttpTransport(Transport):
             conn.timeout = timeout_s
             if conn.sock is not None:
                 conn.sock.settimeout(timeout_s)
-            conn.request(method, path, body=body, headers={**self._headers, **headers})
+            sent = {**self._headers, **headers, **trace_headers()}
+            conn.request(method, path, body=body, headers=sent)
             if conn.sock is not None:  # what is left of the call's time, for the reply
                 conn.sock.settimeout(max(deadline - time.monotonic(), 0.001))
             response = conn.getresponse()

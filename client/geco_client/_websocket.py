@@ -16,6 +16,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 from websockets.sync.client import ClientConnection, connect
 
 from geco_client import msgpack_numpy
+from geco_client._tracecontext import trace_headers
 from geco_client._transport import Dropped, Transport, decode_reply, parse_error_text
 from geco_client.errors import (
     ClientError,
@@ -47,7 +48,7 @@ class WebsocketTransport(Transport):
             ws = self._stack.enter_context(
                 connect(
                     self.url,
-                    additional_headers=self._headers,
+                    additional_headers={**self._headers, **trace_headers()},  # the session's
                     open_timeout=timeout_s,
                     ssl=self._ssl,
                     proxy=None,

@@ -27,14 +27,17 @@ from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
 from geco_server.http.infer import InferRoute
 from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
-from geco_server.lerobot.server import start_lerobot
 from geco_server.lame_duck import LameDuck
+from geco_server.lerobot.server import start_lerobot
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
 from geco_server.runtime.metrics import ServerMetrics
 from geco_server.runtime.repository import RepositoryError, load_repository
 from geco_server.runtime.service import InferenceService
 from geco_server.runtime.settings import ServerSettings, parse_settings
+from geco_server.tracing import asgi as traced_asgi
+from geco_server.tracing import grpc_interceptors
+from geco_server.tracing import setup as setup_tracing
 from geco_server.websocket.draining import DrainingWebSockets
 from geco_server.websocket.openpi import OpenpiWebSockets
 from geco_server.websocket.protocol import LockstepWebSocketProtocol
@@ -103,7 +106,9 @@ def build_service(settings: ServerSettings) -> InferenceService:
 async def serve(settings: ServerSettings) -> None:
     started = time.perf_counter()
     service = build_service(settings)
-    grpc_server = GrpcServer(service, settings)  # checks the TLS files before the warm-up
+    tracing = setup_tracing(service)  # None unless the OTEL_* variables ask for traces
+    # checks the TLS files before the warm-up
+    grpc_server = GrpcServer(service, settings, grpc_interceptors(tracing))
     service.start()
     try:
         grpc_port = await grpc_server.start()
@@ -117,7 +122,7 @@ async def serve(settings: ServerSettings) -> None:
     websockets = DrainingWebSockets(OpenpiWebSockets(service, app))
     lame_duck = LameDuck(websockets, service)
     config = uvicorn.Config(
-        lame_duck if settings.lame_duck_s > 0 else websockets,
+        traced_asgi(lame_duck if settings.lame_duck_s > 0 else websockets, tracing),
         host=settings.host,
         port=settings.http_port,
         log_config=None,
@@ -193,6 +198,8 @@ async def serve(settings: ServerSettings) -> None:
             await lerobot.stop(settings.shutdown_grace_s)
         await grpc_server.stop(settings.shutdown_grace_s)
         await asyncio.to_thread(service.stop)
+        if tracing is not None:
+            await asyncio.to_thread(tracing.shutdown)
         logging.getLogger("uvicorn.error").removeFilter(refusals)
         log.info("stopped")
 

@@ -72,9 +72,11 @@ class Server(ServerProcess):
         return {HTTP_PORT: self.http_port, GRPC_PORT: self.grpc_port}[shipped_port]
 
 
-def start_server(repository: Path, workdir: Path, *flags: str) -> Server:
-    """``python -m geco_server.main`` on free loopback ports, waited on until /readyz is 200;
-    stop it with ``server.stop()``."""
+def start_server(
+    repository: Path, workdir: Path, *flags: str, env: dict[str, str] | None = None
+) -> Server:
+    """``python -m geco_server.main`` on free loopback ports (``env``: variables added to its
+    environment), waited on until /readyz is 200; stop it with ``server.stop()``."""
     factory = ServerFactory(
         repository,
         workdir,
@@ -82,7 +84,7 @@ def start_server(repository: Path, workdir: Path, *flags: str) -> Server:
         ready_timeout_s=READY_TIMEOUT_S,
         process_type=Server,
     )
-    server = factory(*flags)
+    server = factory(*flags, env=env)
     assert isinstance(server, Server)
     return server
 

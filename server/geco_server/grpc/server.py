@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import grpc
@@ -116,7 +117,13 @@ def address(host: str, port: int) -> str:
 
 
 class GrpcServer:
-    def __init__(self, service: InferenceService, settings: ServerSettings) -> None:
+    def __init__(
+        self,
+        service: InferenceService,
+        settings: ServerSettings,
+        outer_interceptors: Sequence[grpc.aio.ServerInterceptor] = (),
+    ) -> None:
+        """``outer_interceptors`` run before the server's own (tracing's context reader)."""
         self.service = service
         self.settings = settings
         self.streams = StreamRegistry()
@@ -127,6 +134,7 @@ class GrpcServer:
         limits = served_limits(service)  # what the served models' requests can need
         self.server = grpc.aio.server(
             interceptors=[
+                *outer_interceptors,
                 # Outermost first: calls beyond the cap are refused (and counted) before the key.
                 CallLimitInterceptor(service, settings.max_grpc_calls),
                 ApiKeyInterceptor(service, open_methods(settings)),
