@@ -104,3 +104,12 @@ lerobot-check: setup lerobot-venv
 		--episodes 2 --format lerobot --cameras corner --image-size 32 --no-progress
 	$(LEROBOT_VENV)/bin/python benchmarks/metaworld/lerobot_check.py $(RUN_DIR)/lerobot-collect
 	$(PY) benchmarks/metaworld/from_lerobot.py $(LEROBOT_FLAGS)
+
+# LeRobot's async-inference RobotClient in the same side environment (tests/lerobot: the stock
+# client drives a Meta-World robot against a real geco-serve): requirements-async.txt on top
+# of lerobot-venv, without declared dependencies. The tests/lerobot tests skip without it.
+$(LEROBOT_VENV)/.async-installed: $(LEROBOT_VENV)/.installed tests/fixtures/lerobot/requirements-async.txt
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet --no-deps -r tests/fixtures/lerobot/requirements-async.txt
+	touch $@
+.PHONY: lerobot-async-venv
+lerobot-async-venv: $(LEROBOT_VENV)/.async-installed
