@@ -512,6 +512,20 @@ class WarmStartConfig(_Strict):
         return value
 
 
+class ReplanningConfig(_Strict):
+    """How the model wants a robot to replan: the calls it was tuned and calibrated for.
+
+    Served in the model's metadata (``replanning``); ``geco_client.ActionChunkBroker`` and
+    ``geco-robot`` follow it unless told otherwise. Steps per call are ``action.steps_per_call``.
+    """
+
+    mode: Literal["cold", "warm"] = Field(
+        "cold",
+        description="cold: every call from noise; warm: each replan sends the unexecuted rest "
+        "of the last chunk as prev_actions (a field fine-tuned on warm iterates wants this).",
+    )
+
+
 class GeCOConfig(_Strict):
     """The whole of a checkpoint's ``config.json``."""
 
@@ -527,6 +541,7 @@ class GeCOConfig(_Strict):
     action: ActionSpec
     normalization: NormalizationConfig
     ood: OODConfig = OODConfig()
+    replanning: ReplanningConfig = ReplanningConfig()
     provenance: dict[str, str | int | float] = Field(default_factory=dict)
 
     @field_validator("format_version")

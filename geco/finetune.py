@@ -59,6 +59,8 @@ def warm_finetune_config(
     return replace(
         geco,
         objective=objective,
+        # A field tuned on warm iterates is meant to be called warm: its metadata says so.
+        replanning={"mode": "warm" if warm_fraction > 0 else geco.replanning.mode},
         provenance={**base, "finetuned_from": str(source or geco.name)},
     )
 

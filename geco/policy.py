@@ -50,11 +50,10 @@ from geco.sampler import (
     rf_euler_warm,
 )
 from geco.variants import variant_of
+from geco_client.wire import MAX_SEED
 
 if TYPE_CHECKING:
     from geco.execution import CallExecutor
-
-MAX_SEED = 2**63 - 1
 
 
 @dataclass(frozen=True)

@@ -18,10 +18,15 @@ from geco.sampler import RowResult
 
 
 class ScoreRule(Protocol):
-    #: The wire name of the rule (``ood_score`` in the model's metadata).
-    name: str
-    #: The rule reads a cold probe row's trace, so the plan must give the call one.
-    needs_probe: bool
+    @property
+    def name(self) -> str:
+        """The rule's name (``sampler.warm_start.ood_score`` spells the warm ones)."""
+        ...
+
+    @property
+    def needs_probe(self) -> bool:
+        """The rule reads a cold probe row's trace, so the plan must give the call one."""
+        ...
 
     def signals(self, row: RowResult, probe: RowResult | None, cfg: OODConfig) -> OODSignals: ...
 

@@ -1,9 +1,12 @@
 """``ActionChunkBroker``: one action per control step from the last planned chunk.
 
 The server plans a chunk of ``horizon`` actions; the robot executes ``replan_steps`` of them
-(the model's ``steps_per_call`` by default) and asks again. Modes:
+(the model's ``steps_per_call`` by default) and asks again. With no options the broker replans
+the way the model says it was tuned and calibrated to be called (its metadata's
+``replanning``: ``mode`` cold or warm, ``steps_per_call``); an explicit ``warm_start=False``
+or ``True`` overrides it. Modes:
 
-- default: the call blocks the control step at which the chunk runs out of executed steps;
+- cold: the call blocks the control step at which the chunk runs out of executed steps;
 - ``prefetch=True``: the next chunk is requested ``prefetch_lead`` control steps before the
   switch, from that step's observation, on a background thread; its first ``prefetch_lead``
   actions are then in the past and execution starts at index ``prefetch_lead``;
@@ -41,7 +44,10 @@ class ActionChunkBroker(BasePolicy):
     """Wraps a chunk policy; ``infer`` returns ``actions`` of shape ``[action_dim]`` plus the
     chunk's reply fields (``nfe``, ``ood``, …), ``replanned`` (whether this step switched to a
     new chunk), ``chunk_step`` (the index of this action in its chunk) and, in real-time mode,
-    ``inference_delay`` (the d the chunk was asked with)."""
+    ``inference_delay`` (the d the chunk was asked with).
+
+    ``warm_start``: None follows the model's metadata (``replanning.mode``); True or False
+    forces warm or cold replanning."""
 
     def __init__(
         self,
@@ -50,14 +56,16 @@ class ActionChunkBroker(BasePolicy):
         *,
         prefetch: bool = False,
         prefetch_lead: int = 1,
-        warm_start: bool = False,
+        warm_start: bool | None = None,
         real_time: bool = False,
         delay_window: int = 5,
         complete: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
-        action = policy.get_server_metadata().get("action_spec") or {}
+        metadata = policy.get_server_metadata()
+        action = metadata.get("action_spec") or {}
+        advice = metadata.get("replanning") or {}
         if replan_steps is None:
-            replan_steps = action.get("steps_per_call")
+            replan_steps = advice.get("steps_per_call", action.get("steps_per_call"))
             if replan_steps is None:
                 raise ValueError("replan_steps is needed: the policy's metadata has none")
         horizon = action.get("horizon")
@@ -79,6 +87,8 @@ class ActionChunkBroker(BasePolicy):
         self.prefetch = prefetch
         self.prefetch_lead = prefetch_lead
         self.real_time = real_time
+        if warm_start is None:  # the model's advice; a server without it: cold
+            warm_start = advice.get("mode") == "warm"
         self.warm_start = warm_start or real_time
         self.complete = complete
         self._executor: ThreadPoolExecutor | None = None

@@ -95,3 +95,24 @@ def test_invalid_settings(shared_server: ServerProcess) -> None:
             ActionChunkBroker(remote, 8, prefetch=True, prefetch_lead=9)
         with pytest.raises(ValueError, match="horizon"):
             ActionChunkBroker(remote, 12, prefetch=True, prefetch_lead=6)
+
+
+@pytest.mark.parametrize("transport", ["ws", "http", "grpc"])
+def test_the_defaults_follow_the_models_metadata(
+    shared_server: ServerProcess, transport: str
+) -> None:
+    """With no options the broker replans as the model's metadata says: the bundled model
+    (fine-tuned for warm replanning) warm, the toy model cold; ``warm_start=False`` still
+    forces cold. The advice reaches the client on every transport."""
+    with geco_client.connect(urls(shared_server)[transport], API_KEY) as remote:
+        advice = remote.get_server_metadata()["replanning"]
+        assert advice["mode"] == "warm" and advice["steps_per_call"] == 8
+        for options, warm in [({}, True), ({"warm_start": False}, False)]:
+            recording = Recording(StepTag(remote))
+            broker = ActionChunkBroker(recording, **options)
+            drive(broker, 9)
+            assert broker.warm_start is warm
+            assert [reply["warm_started"] for _, reply in recording.calls] == [False, warm]
+    with geco_client.connect(urls(shared_server, "toy")[transport], API_KEY) as toy:
+        assert toy.get_server_metadata()["replanning"]["mode"] == "cold"
+        assert ActionChunkBroker(toy).warm_start is False

@@ -62,8 +62,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--connect-timeout", type=float, default=30.0, help="retry window")
     parser.add_argument("--replan-steps", type=int, default=None, help="default: the model's")
     parser.add_argument("--prefetch", action="store_true", help="plan the next chunk ahead")
-    parser.add_argument(
-        "--warm-start", action="store_true", help="send the unexecuted actions as prev_actions"
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument(
+        "--warm-start",
+        dest="warm_start",
+        action="store_const",
+        const=True,
+        default=None,
+        help="send the unexecuted actions as prev_actions (default: as the model's metadata "
+        "says it was tuned to be called)",
+    )
+    start.add_argument(
+        "--cold",
+        dest="warm_start",
+        action="store_const",
+        const=False,
+        help="replan every call from noise, whatever the model's metadata says",
     )
     parser.add_argument(
         "--real-time",
@@ -189,13 +203,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     link = SlowedPolicy(remote, args.latency_ms / 1e3) if args.latency_ms else remote
     watchdog = OODWatchdog(link, args.ood_threshold, mode=args.ood_rule)
-    if args.stop_on_ood and not (args.warm_start or args.real_time) and watchdog.mode == "episode":
-        print(
-            "note: the model's episode test is calibrated on warm-started replanning; without "
-            "--warm-start every replanning call is cold and the false-alarm rate is not the "
-            "calibrated one",
-            file=sys.stderr,
-        )
     broker = ActionChunkBroker(
         watchdog,
         args.replan_steps,
@@ -207,7 +214,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     views = Views.of_spec(meta.get("observation_spec") or ())  # before mujoco is imported
     print(
         f"connected to {remote.url}: model {meta.get('model')} v{meta.get('version')}, "
-        f"replanning every {broker.replan_steps} of {meta['action_spec']['horizon']} actions"
+        f"replanning {'warm' if broker.warm_start else 'cold'} every {broker.replan_steps} of "
+        f"{meta['action_spec']['horizon']} actions"
         + "".join(f", camera {camera} {size}x{size}" for _, camera, size in views.cameras)
         + (f", state {views.state_dim}-D" if views.state_dim != STATE_DIM else ""),
         flush=True,

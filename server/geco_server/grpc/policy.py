@@ -189,6 +189,11 @@ def metadata_message(service: InferenceService, model: str | None) -> pb.ModelMe
         default_model=service.repository.default,
         json=encode_json(meta.wire()).decode(),
         image_encodings=list(meta.image_encodings),
+        replanning=pb.Replanning(
+            mode=meta.replanning.mode,
+            steps_per_call=meta.replanning.steps_per_call,
+            calibrated_kinds=list(meta.replanning.calibrated_kinds),
+        ),
     )
     if meta.ood.score_threshold is not None:
         message.ood.score_threshold = meta.ood.score_threshold

@@ -10,7 +10,7 @@ from typing import Any
 from geco.policy import GeCOPolicy
 from geco_server import __version__
 from geco_server.oip.codec import FEATURE_DATATYPE, OUTPUTS, TRACE_OUTPUT, output_datatype
-from geco_server.runtime.metadata import IMAGE_ENCODINGS
+from geco_server.runtime.metadata import IMAGE_ENCODINGS, Replanning
 from geco_server.runtime.service import InferenceService
 
 SERVER_NAME = "geco-serve"
@@ -37,6 +37,7 @@ def output_metadata(policy: GeCOPolicy) -> list[dict[str, Any]]:
 
 def model_properties(policy: GeCOPolicy) -> dict[str, str]:
     cfg = policy.cfg
+    replanning = Replanning.of(policy)
     return {
         "objective": cfg.objective.kind,
         "network": cfg.network.kind,
@@ -55,6 +56,10 @@ def model_properties(policy: GeCOPolicy) -> dict[str, str]:
         "residual_norms": "output only with the parameter return_trace",
         "prev_actions": "optional FP32 input [B, n, action_dim] (robot units): warm start from "
         "the robot's unexecuted actions; parameter inference_delay: how many execute meanwhile",
+        # How the model wants to be called (runtime/metadata.Replanning).
+        "replanning_mode": replanning.mode,
+        "replanning_steps_per_call": str(replanning.steps_per_call),
+        "replanning_calibrated_kinds": ",".join(replanning.calibrated_kinds),
     }
 
 

@@ -3,7 +3,7 @@
 ``ModelMetadata.of(name, policy)`` is built once per model at start; the WebSocket metadata
 frame and ``GET /v1/models/{model}`` send :meth:`ModelMetadata.wire` (a map), ``geco.v1``
 renders the same fields into its ``ModelMetadata`` message, and the Open Inference Protocol
-reads the specs from it.
+reads the specs from it and serves the replanning advice as model properties.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any
 
 from geco.config import OODConfig
 from geco.policy import GeCOPolicy
+from geco_client.episode import EpisodeTest
 
 #: What an image feature's value may be: the raw uint8 array, or JPEG or PNG bytes
 #: (``codec/images.py``).
@@ -73,6 +74,33 @@ class OodSetup:
 
 
 @dataclass(frozen=True)
+class Replanning:
+    """How the model wants to be called (``ReplanningConfig``): cold or warm replans, the
+    actions executed per call, and the call kinds its episode-level OOD test has statistics
+    for (``geco_client.episode.CALL_KINDS``)."""
+
+    mode: str
+    steps_per_call: int
+    calibrated_kinds: tuple[str, ...]
+
+    @classmethod
+    def of(cls, policy: GeCOPolicy) -> Replanning:
+        cfg = policy.cfg
+        kinds: tuple[str, ...] = ()
+        if cfg.ood.episode is not None:
+            spec = cfg.ood.episode.model_dump(mode="json")
+            kinds = EpisodeTest.from_wire(spec).calibrated_kinds
+        return cls(cfg.replanning.mode, cfg.action.steps_per_call, kinds)
+
+    def wire(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode,
+            "steps_per_call": self.steps_per_call,
+            "calibrated_kinds": list(self.calibrated_kinds),
+        }
+
+
+@dataclass(frozen=True)
 class ModelMetadata:
     model: str  # the name it is served under (its folder)
     name: str  # the checkpoint's own name
@@ -84,6 +112,7 @@ class ModelMetadata:
     action: ActionSpec
     sampler: SamplerDefaults
     ood: OodSetup
+    replanning: Replanning
 
     @classmethod
     def of(cls, name: str, policy: GeCOPolicy) -> ModelMetadata:
@@ -106,6 +135,7 @@ class ModelMetadata:
                 policy.default_max_steps, cfg.sampler.tolerance, tuple(cfg.sampler.step_sizes)
             ),
             ood=OodSetup.of(cfg.ood),
+            replanning=Replanning.of(policy),
         )
 
     @property
@@ -153,4 +183,5 @@ class ModelMetadata:
                 "call_false_alarm_rate": self.ood.call_false_alarm_rate,
                 "episode": self.ood.episode,
             },
+            "replanning": self.replanning.wire(),
         }

@@ -17,19 +17,9 @@ from typing import Any
 import numpy as np
 
 from geco.config import ObservationSpec
+from geco_client.wire import MAX_SEED, PARAMETER_KEYS
 from geco_server.runtime.dataplane import InferRequest, RequestParameters
 from geco_server.runtime.errors import InvalidRequest
-
-PARAMETER_KEYS = (
-    "max_steps",
-    "tolerance",
-    "seed",
-    "return_trace",
-    "timeout",
-    "prev_actions",
-    "inference_delay",
-)
-MAX_SEED = 2**63 - 1
 
 
 def split_request(payload: Any, spec: ObservationSpec, max_steps_limit: int) -> InferRequest:

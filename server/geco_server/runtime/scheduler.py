@@ -31,7 +31,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Hashable
-from typing import Literal, cast
+from typing import cast
 
 import torch
 from torch import Tensor
@@ -47,10 +47,10 @@ from geco_server.runtime.jobs import (
     set_exception,
     set_results,
 )
+from geco_server.runtime.settings import BatchingMode
 
 log = logging.getLogger(__name__)
 
-BatchingMode = Literal["iteration", "batch", "none"]
 #: Seconds ``stop`` waits for the worker to fail what is left once the grace period is over.
 ABANDON_JOIN_S = 5.0
 

@@ -104,6 +104,10 @@ def test_get_metadata(server: ServerProcess) -> None:
     # tests/server/runtime/test_repository.py).
     assert meta.ood.score == "norm" and not meta.ood.episode_test
     assert json.loads(meta.json)["ood"]["episode"] is None
+    # How the model wants to be called: the toy checkpoint was not tuned for warm replanning.
+    assert (meta.replanning.mode, meta.replanning.steps_per_call) == ("cold", 2)
+    assert list(meta.replanning.calibrated_kinds) == []
+    assert json.loads(meta.json)["replanning"]["mode"] == "cold"
     missing = server.policy_stub().GetMetadata
     assert code_of(lambda: missing(pb.GetMetadataRequest(model="nope"), timeout=5)) == (
         grpc.StatusCode.NOT_FOUND

@@ -75,6 +75,8 @@ def test_tritonclient_http_health_and_metadata(server: ServerProcess) -> None:
         outputs = {o["name"]: o for o in model["outputs"]}
         assert outputs["actions"]["shape"] == [-1, HORIZON, ACTION_DIM]
         assert set(OUTPUTS) <= set(outputs)
+        assert model["properties"]["replanning_mode"] == "cold"
+        assert model["properties"]["replanning_steps_per_call"] == "2"
         config = client.get_model_config(MODEL)
         assert config["max_batch_size"] >= 1 and config["input"][0]["name"] == STATE_KEY
     finally:

@@ -68,6 +68,13 @@ def test_the_bundled_mt10_model_serves_its_ood_calibration():
     properties = model_properties(policy)
     assert properties["ood_score"] == "contrast"
     assert EpisodeTest.from_wire(json.loads(properties["ood_episode_test"])) == test
+    # It was fine-tuned for warm replanning, and says so with the kinds its test knows.
+    replanning = meta.wire()["replanning"]
+    assert replanning["mode"] == "warm" and replanning["steps_per_call"] == 8
+    assert replanning["calibrated_kinds"] == list(test.calibrated_kinds)
+    assert properties["replanning_mode"] == "warm"
+    assert properties["replanning_calibrated_kinds"] == ",".join(test.calibrated_kinds)
     # A model without a calibrated episode test says so.
     toy = ModelMetadata.of("toy-multimodal", repository.policies["toy-multimodal"]).wire()
     assert toy["ood"]["episode"] is None and toy["ood"]["score"] == "norm"
+    assert toy["replanning"] == {"mode": "cold", "steps_per_call": 4, "calibrated_kinds": []}

@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 from waiting import async_wait_for
 
 from geco.policy import GeCOPolicy, InferenceRequest
@@ -386,3 +387,100 @@ def test_a_failing_early_answer_leaves_the_job_to_the_loop(policy, caplog):
     result = _run(main())
     assert result.output.nfe >= 1
     assert "answering from the worker thread failed" in caplog.text
+
+
+def _variant(policy, name):
+    """The tiny policy as each variant the scheduler must execute like ``infer``."""
+    from geco.config import replace
+    from geco.model import GeCOModel
+
+    if name == "rf":
+        cfg = replace(policy.cfg, objective={"kind": "rf"}, network={"time_conditioning": True})
+        torch.manual_seed(0)
+        return GeCOPolicy(cfg, GeCOModel(cfg))
+    warm_start = {
+        "plain": {},
+        "probe": {"ood_score": "probe", "probe": {"max_steps": 3, "tolerance": 0.0}},
+        "contrast": {"ood_score": "contrast", "probe": {"max_steps": 3, "tolerance": 0.0}},
+    }[name]
+    return GeCOPolicy(replace(policy.cfg, sampler={"warm_start": warm_start}), policy.model)
+
+
+@pytest.mark.parametrize("variant", ["plain", "probe", "contrast", "rf"])
+@pytest.mark.parametrize("kind", ["first", "cold", "warm", "warm_prefix"])
+def test_the_scheduler_executes_a_plan_exactly_as_infer_does(policy, variant, kind):
+    """One call at a time through the scheduler: the same actions (bit for bit), NFE, score,
+    flag, probe and kind as ``GeCOPolicy.infer`` for the same request and seed."""
+    model = _variant(policy, variant)
+    horizon = model.cfg.action.horizon
+    obs = {STATE_KEY: label_state(2, 3), "prompt": "go to target 2"}
+    warm = kind.startswith("warm")
+    request = InferenceRequest(
+        obs,
+        seed=11,
+        prev_actions=_prev(model, horizon - 1, 4) if warm else None,
+        inference_delay=1 if kind == "warm_prefix" else 0,
+        episode_start=kind == "first",
+    )
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(model, "toy")
+        scheduler.start()
+        try:
+            job = Job(
+                batch=model.prepare([obs]),
+                plan=model.plan(request),
+                deadline=None,
+                loop=loop,
+                future=loop.create_future(),
+            )
+            return await scheduler.submit(job)
+        finally:
+            scheduler.stop()
+
+    served = _run(main()).output
+    (direct,) = model.infer([request])
+    assert served.actions.tobytes() == direct.actions.tobytes()
+    assert (served.nfe, served.converged, served.ood, served.kind) == (
+        direct.nfe,
+        direct.converged,
+        direct.ood,
+        direct.kind,
+    )
+    assert served.ood_score == direct.ood_score and served.seed == direct.seed == 11
+    assert served.residual_norms == direct.residual_norms
+    assert (served.probe_nfe, served.probe_residual_norms) == (
+        direct.probe_nfe,
+        direct.probe_residual_norms,
+    )
+    assert served.warm_started == warm and served.kind.value == kind
+
+
+@pytest.mark.parametrize("mode", ["iteration", "batch"])
+def test_no_step_holds_more_rows_than_the_cap_with_the_contrast_probe(policy, mode):
+    """Warm calls of a model that scores them with the contrast take two rows each (their own
+    and the probe): the scheduler counts both, so no step exceeds ``max_batch_size``."""
+    model = _variant(policy, "contrast")
+    cap = 4
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        recorder = Recorder()
+        scheduler = Scheduler(model, "toy", max_batch_size=cap, mode=mode, observer=recorder)
+        scheduler.start()
+        try:
+            jobs = [
+                _job(model, loop, label=i % 3, seed=i, max_steps=3, prev=_prev(model, 3, i))
+                if i % 4
+                else _job(model, loop, label=i % 3, seed=i, max_steps=5)
+                for i in range(16)
+            ]
+            await asyncio.gather(*(scheduler.submit(j) for j in jobs))
+            return recorder.batches
+        finally:
+            scheduler.stop()
+
+    batches = _run(main())
+    assert max(batches) <= cap
+    assert cap in batches  # the cap was reached: the test saw concurrent warm calls

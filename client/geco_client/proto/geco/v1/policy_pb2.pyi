@@ -182,8 +182,18 @@ class OodSetup(_message.Message):
     episode_test: bool
     def __init__(self, detector: _Optional[str] = ..., score_threshold: _Optional[float] = ..., calibrated: _Optional[bool] = ..., score: _Optional[str] = ..., call_false_alarm_rate: _Optional[float] = ..., episode_test: _Optional[bool] = ...) -> None: ...
 
+class Replanning(_message.Message):
+    __slots__ = ("mode", "steps_per_call", "calibrated_kinds")
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    STEPS_PER_CALL_FIELD_NUMBER: _ClassVar[int]
+    CALIBRATED_KINDS_FIELD_NUMBER: _ClassVar[int]
+    mode: str
+    steps_per_call: int
+    calibrated_kinds: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, mode: _Optional[str] = ..., steps_per_call: _Optional[int] = ..., calibrated_kinds: _Optional[_Iterable[str]] = ...) -> None: ...
+
 class ModelMetadata(_message.Message):
-    __slots__ = ("model", "name", "version", "objective", "network", "observation", "prompts", "action", "sampler", "ood", "models", "default_model", "json", "image_encodings")
+    __slots__ = ("model", "name", "version", "objective", "network", "observation", "prompts", "action", "sampler", "ood", "models", "default_model", "json", "image_encodings", "replanning")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -198,6 +208,7 @@ class ModelMetadata(_message.Message):
     DEFAULT_MODEL_FIELD_NUMBER: _ClassVar[int]
     JSON_FIELD_NUMBER: _ClassVar[int]
     IMAGE_ENCODINGS_FIELD_NUMBER: _ClassVar[int]
+    REPLANNING_FIELD_NUMBER: _ClassVar[int]
     model: str
     name: str
     version: str
@@ -212,4 +223,5 @@ class ModelMetadata(_message.Message):
     default_model: str
     json: str
     image_encodings: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, model: _Optional[str] = ..., name: _Optional[str] = ..., version: _Optional[str] = ..., objective: _Optional[str] = ..., network: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[ObservationFeature, _Mapping]]] = ..., prompts: _Optional[_Iterable[str]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., sampler: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., ood: _Optional[_Union[OodSetup, _Mapping]] = ..., models: _Optional[_Iterable[str]] = ..., default_model: _Optional[str] = ..., json: _Optional[str] = ..., image_encodings: _Optional[_Iterable[str]] = ...) -> None: ...
+    replanning: Replanning
+    def __init__(self, model: _Optional[str] = ..., name: _Optional[str] = ..., version: _Optional[str] = ..., objective: _Optional[str] = ..., network: _Optional[str] = ..., observation: _Optional[_Iterable[_Union[ObservationFeature, _Mapping]]] = ..., prompts: _Optional[_Iterable[str]] = ..., action: _Optional[_Union[ActionSpec, _Mapping]] = ..., sampler: _Optional[_Union[SamplerDefaults, _Mapping]] = ..., ood: _Optional[_Union[OodSetup, _Mapping]] = ..., models: _Optional[_Iterable[str]] = ..., default_model: _Optional[str] = ..., json: _Optional[str] = ..., image_encodings: _Optional[_Iterable[str]] = ..., replanning: _Optional[_Union[Replanning, _Mapping]] = ...) -> None: ...
