@@ -286,6 +286,7 @@ def calibrate(
     per_prompt: bool = True,
     calibration: Mapping[str, Any] | None = None,
     min_prompt_calls: int = 10,
+    groups: Sequence[str] | None = None,
 ) -> EpisodeTest:
     """Fit the test on in-distribution episodes.
 
@@ -294,11 +295,16 @@ def calibrate(
     ``per_prompt``; then h: the lowest episode peak such that the Clopper–Pearson upper bound
     (at ``confidence``) on the rate of episodes peaking above it is within ``budget`` — a
     margin for the tail the calibration set did not see, so held-out episodes keep the budget.
-    The episodes may mix loops (cold, warm, real-time replanning): h then holds for the mix."""
+    The episodes may mix loops (cold, warm, real-time replanning): with ``groups`` (each
+    episode's loop) h is the largest of the groups' own thresholds, so the bound holds for each
+    loop on its own, not only for the mix."""
     if not 0.0 < budget < 1.0 or not 0.0 < confidence < 1.0:
         raise ValueError(f"budget and confidence must lie in (0, 1), got {budget}, {confidence}")
     if len(episodes) < 2:
         raise ValueError(f"calibration needs at least 2 episodes, got {len(episodes)}")
+    labels = ["all"] * len(episodes) if groups is None else [str(g) for g in groups]
+    if len(labels) != len(episodes):
+        raise ValueError(f"groups: {len(labels)} labels for {len(episodes)} episodes")
 
     def values(kind: str, prompt: str | None = None) -> list[float]:
         return [
@@ -318,16 +324,27 @@ def calibrate(
             if fitted:
                 prompts[prompt] = fitted
     unfitted = EpisodeTest(math.inf, drift, transform, kinds, prompts)
-    peaks = sorted((peak(e, unfitted) for e in episodes), reverse=True)
-    n = len(peaks)
-    allowed = 0  # the upper bound grows with the alarm count: the largest count within budget
-    while allowed + 1 < n and upper_bound(allowed + 1, n, confidence) <= budget:
-        allowed += 1
-    threshold = max(peaks[allowed], 1e-6)  # exactly ``allowed`` episodes peak above it (no ties)
-    provenance = {
-        "episodes": n,
+    peaks = [peak(e, unfitted) for e in episodes]
+    by_group = {g: [p for p, lg in zip(peaks, labels, strict=True) if lg == g] for g in labels}
+    threshold = max(_budget_threshold(p, budget, confidence) for p in by_group.values())
+    provenance: dict[str, Any] = {
+        "episodes": len(peaks),
         "alarms": sum(p > threshold for p in peaks),
         "confidence": confidence,
-        **(calibration or {}),
     }
+    if groups is not None:
+        for g, p in by_group.items():
+            provenance[f"episodes_{g}"] = len(p)
+            provenance[f"alarms_{g}"] = sum(v > threshold for v in p)
+    provenance.update(calibration or {})
     return EpisodeTest(threshold, drift, transform, kinds, prompts, budget, provenance)
+
+
+def _budget_threshold(peaks: Sequence[float], budget: float, confidence: float) -> float:
+    """The lowest peak h such that the upper bound on the rate of episodes peaking above it
+    is within ``budget`` (the bound grows with the alarm count: the largest count within it)."""
+    ordered = sorted(peaks, reverse=True)
+    n, allowed = len(ordered), 0
+    while allowed + 1 < n and upper_bound(allowed + 1, n, confidence) <= budget:
+        allowed += 1
+    return max(ordered[allowed], 1e-6)  # exactly ``allowed`` episodes peak above it (no ties)

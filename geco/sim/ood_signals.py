@@ -25,7 +25,7 @@ from geco.config import CallKind, ContrastScore, EpisodeTestConfig, OODConfig, S
 from geco.ood import contrast_score, early_residual, fit_contrast
 from geco.sim.envs import PROMPTS
 from geco.sim.rollout import EpisodeResult
-from geco.sim.shifts import MISMATCH
+from geco.sim.shifts import MISMATCH, SCENE_TASK
 from geco_client import episode as episodic
 
 EARLY_STEP = 2  # r₂: the strongest early residual (benchmarks/metaworld/OOD.md)
@@ -42,6 +42,8 @@ class CallTrace:
 
 
 def prompt_sent(e: EpisodeResult) -> str:
+    if e.shift == "scene":
+        return PROMPTS[SCENE_TASK[e.task]]
     return PROMPTS[MISMATCH[e.task]] if e.shift == "instruction" else PROMPTS[e.task]
 
 

@@ -6,8 +6,9 @@ Splits (documented in ``benchmarks/metaworld/OOD.md``):
   task from ``CALIBRATION_SEED`` on — layouts no table reports. They fit the contrast's
   standardisations, the per-call thresholds and the episode test;
 - **ID test**: MT10, ``episodes`` layouts per task from ``seed`` on (the Table 1 layouts);
-- **shifts** (``geco.sim.shifts``): ``task`` (the held-out tasks, ``ood_episodes`` each),
-  ``layout``, ``sensor`` and ``instruction`` (MT10 scenes, ``shift_episodes`` per task each).
+- **shifts** (``geco.sim.shifts``): ``task`` and ``scene`` (the held-out tasks' scenes under
+  their own or an MT10 instruction, ``ood_episodes`` each), ``layout``, ``sensor`` and
+  ``instruction`` (MT10 scenes, ``shift_episodes`` per task each).
 
 Every episode runs as a robot runs the served model by default: warm-started replanning
 (``Chunking(mode="warm")``), with a cold probe row traced beside each warm call, so the served
@@ -38,7 +39,7 @@ from geco.sim.evaluate import EvalPool, run_episodes
 from geco.sim.ood import time_saved
 from geco.sim.planner import PlannerSpec, make_planner
 from geco.sim.rollout import Chunking, EpisodeResult, EvalSettings, episode_specs
-from geco.sim.shifts import SHIFTS
+from geco.sim.shifts import HELD_OUT_SHIFTS, SHIFTS
 from geco_client import episode as episodic
 
 CALIBRATION_SEED = 700_000  # calibration layouts: EVAL_SEED_BASE + 700000 on (no table uses them)
@@ -94,8 +95,8 @@ def _specs(s: ShiftSettings) -> dict[str, list[Any]]:
         "none": episode_specs(s.id_tasks, s.episodes, s.seed),
     }
     for shift in s.shifts:
-        if shift == "task":
-            groups[shift] = episode_specs(s.ood_tasks, s.ood_episodes, s.seed, shift="task")
+        if shift in HELD_OUT_SHIFTS:
+            groups[shift] = episode_specs(s.ood_tasks, s.ood_episodes, s.seed, shift=shift)
         else:
             seed = s.seed + SHIFT_SEED
             groups[shift] = episode_specs(s.id_tasks, s.shift_episodes, seed, shift=shift)
@@ -328,6 +329,7 @@ def write_served(path: str | os.PathLike[str], report: dict[str, Any]) -> None:
 SHIFT_NAMES = {
     "none": "ID test",
     "task": "task shift",
+    "scene": "scene shift",
     "layout": "layout shift",
     "sensor": "sensor shift",
     "instruction": "instruction mismatch",

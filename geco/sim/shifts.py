@@ -3,6 +3,8 @@ what the MT10 policy was trained on.
 
 - ``none``: an MT10 task, a fresh layout from the demonstrated ranges, its own instruction;
 - ``task``: a held-out task (``HELD_OUT``) under its own, never-seen instruction;
+- ``scene``: a held-out task's scene under a known MT10 instruction (``SCENE_TASK``: the MT10
+  task nearest to it): the instruction is familiar, only the scene is new;
 - ``layout``: an MT10 task under its known instruction, objects and goal placed *outside* the
   ranges its demonstrations were drawn from (every varying coordinate of Meta-World's layout
   vector pushed beyond its range by ``LAYOUT_MARGIN`` of the range's width, at least
@@ -29,7 +31,9 @@ import numpy as np
 
 from geco.sim.envs import MT10, PROMPT_KEY, PROMPTS, STATE_KEY, observation
 
-SHIFTS = ("none", "task", "layout", "sensor", "instruction", "lighting")
+SHIFTS = ("none", "task", "scene", "layout", "sensor", "instruction", "lighting")
+#: The shift kinds that run the held-out tasks' scenes.
+HELD_OUT_SHIFTS = ("task", "scene")
 #: The shift kinds that run MT10 scenes (``task`` runs the held-out tasks).
 MT10_SHIFTS = ("layout", "sensor", "instruction", "lighting")
 
@@ -44,6 +48,15 @@ LIGHT_TINT = np.array([0.15, 0.08, 0.0])  # added to the headlight's ambient: a 
 #: env → its model's own (light diffuse, headlight diffuse, headlight ambient), once shifted.
 _LIGHTS: weakref.WeakKeyDictionary[Any, tuple[np.ndarray, ...]] = weakref.WeakKeyDictionary()
 
+#: ``scene``: the MT10 task whose instruction each held-out scene is sent with (the nearest).
+SCENE_TASK: dict[str, str] = {
+    "button-press-v3": "button-press-topdown-v3",
+    "faucet-open-v3": "window-open-v3",
+    "handle-pull-v3": "drawer-open-v3",
+    "dial-turn-v3": "reach-v3",
+    "hammer-v3": "pick-place-v3",
+}
+
 _TASKS = list(MT10)
 MISMATCH: dict[str, str] = {t: _TASKS[(i + 1) % len(_TASKS)] for i, t in enumerate(_TASKS)}
 
@@ -53,8 +66,10 @@ def check_shift(shift: str, task: str) -> None:
         raise ValueError(f"unknown shift {shift!r}; choose from {', '.join(SHIFTS)}")
     if shift in MT10_SHIFTS and task not in MT10:
         raise ValueError(f"shift {shift!r} runs MT10 tasks, got {task!r}")
-    if shift == "task" and task in MT10:
-        raise ValueError(f"shift 'task' runs tasks outside MT10, got {task!r}")
+    if shift in HELD_OUT_SHIFTS and task in MT10:
+        raise ValueError(f"shift {shift!r} runs tasks outside MT10, got {task!r}")
+    if shift == "scene" and task not in SCENE_TASK:
+        raise ValueError(f"shift 'scene' has no MT10 instruction for {task!r}")
 
 
 def outside_layout(low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -120,4 +135,6 @@ def observe(state: np.ndarray, task: str, shift: str) -> dict[str, Any]:
         obs[STATE_KEY] = seen
     elif shift == "instruction":
         obs[PROMPT_KEY] = PROMPTS[MISMATCH[task]]
+    elif shift == "scene":
+        obs[PROMPT_KEY] = PROMPTS[SCENE_TASK[task]]
     return obs

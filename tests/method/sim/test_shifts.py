@@ -7,9 +7,9 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from geco.sim.envs import MT10, PROMPT_KEY, PROMPTS, STATE_KEY, TaskEnv
+from geco.sim.envs import HELD_OUT, MT10, PROMPT_KEY, PROMPTS, STATE_KEY, TaskEnv
 from geco.sim.rollout import episode_specs
-from geco.sim.shifts import MISMATCH, SENSOR_DIMS, SENSOR_OFFSET, observe, reset
+from geco.sim.shifts import MISMATCH, SCENE_TASK, SENSOR_DIMS, SENSOR_OFFSET, observe, reset
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -42,6 +42,17 @@ def test_sensor_and_instruction_shifts_change_only_what_the_policy_sees() -> Non
     assert wrong[PROMPT_KEY] == PROMPTS[MISMATCH["push-v3"]] != PROMPTS["push-v3"]
     assert np.array_equal(wrong[STATE_KEY], state)
     assert sorted(MISMATCH.values()) == sorted(MT10) and all(k != v for k, v in MISMATCH.items())
+
+
+def test_scene_shift_sends_a_held_out_scene_under_an_mt10_instruction() -> None:
+    state = np.arange(39, dtype=np.float32)
+    seen = observe(state, "hammer-v3", "scene")
+    assert seen[PROMPT_KEY] == PROMPTS[SCENE_TASK["hammer-v3"]] == MT10["pick-place-v3"]
+    assert np.array_equal(seen[STATE_KEY], state)
+    assert set(SCENE_TASK) == set(HELD_OUT) and set(SCENE_TASK.values()) <= set(MT10)
+    with pytest.raises(ValueError, match="outside MT10"):
+        episode_specs(("reach-v3",), 1, shift="scene")
+    assert {s.shift for s in episode_specs(("dial-turn-v3",), 2, shift="scene")} == {"scene"}
 
 
 def test_shift_kinds_are_checked_against_their_tasks() -> None:
