@@ -11,19 +11,9 @@ import numpy as np
 
 from geco_client import msgpack_numpy
 from geco_client.errors import ServerError, ServerUnavailable
+from geco_client.wire import PARAMETER_KEYS as PARAMETER_KEYS  # the transports' import
 
 T = TypeVar("T")
-
-#: Per-request parameters the server takes besides the observation keys.
-PARAMETER_KEYS = (
-    "max_steps",
-    "tolerance",
-    "seed",
-    "return_trace",
-    "timeout",
-    "prev_actions",
-    "inference_delay",
-)
 
 
 class Dropped(ServerUnavailable):

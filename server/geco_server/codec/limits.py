@@ -48,10 +48,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from geco.observation import MAX_PROMPT_CHARS
+from geco_client.wire import PARAMETER_KEYS
 from geco_server.codec.tensors import MAX_DIMS
 from geco_server.runtime.errors import InvalidRequest, ModelNotFound, Overloaded, ServerError
 from geco_server.runtime.metadata import ModelMetadata
-from geco_server.runtime.parameters import PARAMETER_KEYS
 from geco_server.runtime.settings import ServerSettings
 
 #: A prompt's largest UTF-8 encoding, and its largest JSON one (a character outside the BMP

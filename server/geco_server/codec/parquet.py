@@ -21,15 +21,19 @@ from __future__ import annotations
 
 import io
 from collections.abc import Iterator, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from geco_server.codec.limits import DecodeLimits, Limit
 from geco_server.runtime.errors import InvalidRequest
 
-if TYPE_CHECKING:
-    from geco_server.codec.items import ItemSource
+
+class Progress(Protocol):
+    """Where a decoder reports how far into the body it has read (``codec/items.ItemSource``)."""
+
+    position: int
+
 
 PARQUET_TYPES = ("application/vnd.apache.parquet", "application/x-parquet", "application/parquet")
 #: Columns passed on to each result rather than to the model.
@@ -39,7 +43,7 @@ BATCH_ROWS = 256
 
 
 def parquet_items(
-    source: ItemSource,
+    source: Progress,
     body: bytes,
     limits: DecodeLimits,
     max_body_bytes: int,

@@ -29,6 +29,7 @@ from geco.training import TrainConfig, Trainer
 from geco_client import msgpack_numpy
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.inference import grpc_inference_pb2 as ipb
+from geco_client.wire import PARAMETER_KEYS
 from geco_server.codec import items as scoring_items
 from geco_server.codec.bodies import check_json, decode_body, decode_frame
 from geco_server.codec.limits import DecodeLimits, Limit, LimitExceeded
@@ -43,7 +44,6 @@ from geco_server.runtime.metadata import (
     OodSetup,
     SamplerDefaults,
 )
-from geco_server.runtime.parameters import PARAMETER_KEYS
 from geco_server.runtime.settings import ServerSettings
 
 SETTINGS = ServerSettings()
