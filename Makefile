@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 RUN_DIR ?= runs/demo
 
-.PHONY: setup lint test run toy-model bench clean image lerobot-venv lerobot-fixture lerobot-check
+.PHONY: setup lint check test run toy-model bench clean image lerobot-venv lerobot-fixture lerobot-check
 
 setup: $(VENV)/.installed
 
@@ -29,8 +29,20 @@ lint: setup
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy
 
+# The suite on two pytest-xdist workers (at most; one on a one-core machine), a module per work
+# unit (tests/conftest.py); PYTEST_WORKERS= runs it in one process.
+PYTEST_WORKERS ?= -n auto --maxprocesses 2 --dist loadgroup
+# The heavy kinds (pyproject's markers) that `make check` leaves to `make test`.
+HEAVY := image or deploy or fresh_venv or bench_smoke or rollout
+
+# The edit-test loop: lint, types, and every test but the heavy kinds (no image build, fresh
+# venv, benchmark run or Meta-World rollout); a few minutes.
+check: lint
+	$(PY) -m pytest -q $(PYTEST_WORKERS) -m "not ($(HEAVY))"
+
+# The whole suite, as CI runs it, naming its 25 slowest steps.
 test: lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(PYTEST_WORKERS) --durations=25
 
 # The main job: serve every checkpoint under models/ (HTTP + WebSocket on 127.0.0.1:8000,
 # gRPC on 8001).

@@ -13,6 +13,12 @@ them afterwards:
     def test_x(server_factory):
         srv = server_factory("--batching", "none", "--max-batch-size", "1")
         srv.client().post("/v1/models/toy/infer", json=...)
+
+Two lanes (the Makefile): ``make check`` deselects the heavy kinds (:data:`HEAVY_MARKERS`,
+pyproject's markers), ``make test`` runs everything. Both run on pytest-xdist workers with
+``--dist loadgroup``: each module is one work unit (its module-scoped servers start once), every
+test of the container image shares one unit (one build, on one worker), and under xdist the
+units holding heavy tests are handed out first, so the longest ones do not start last.
 """
 
 from __future__ import annotations
@@ -52,6 +58,17 @@ PROCESS_FIXTURES = frozenset({
 #: folder is not here, so the warning fails its tests.
 STOCK_PEER_FOLDERS = frozenset({"integration", "reliability", "security"})
 WEBSOCKETS_CONNECT_WARNING = "ignore:connect\\(\\) must be used:DeprecationWarning"
+
+#: The heavy kinds (pyproject's markers): what ``make check`` deselects.
+HEAVY_MARKERS = ("image", "deploy", "fresh_venv", "bench_smoke", "rollout")
+#: Fixtures that make a test one of the heavy kinds: a test using one must carry that marker
+#: (checked at collection), so no heavy test slips into ``make check`` unmarked.
+HEAVY_FIXTURES = {
+    "image": "image", "container": "image", "compose_stack": "image",  # tests/deploy
+    "client_venv": "fresh_venv",  # tests/client/test_fresh_venv.py
+}  # fmt: skip
+#: The xdist group of every test that builds or runs the container image.
+IMAGE_GROUP = "container-image"
 
 #: The settings ``tiny_checkpoint`` is trained with.
 TINY_TRAIN = TrainConfig(steps=5, batch_size=16, progress=False, save_every=100)
@@ -117,10 +134,39 @@ def module_server_factory(
         factory.close()
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+# tryfirst: pytest-xdist reads the xdist_group marks in its own hook of the same name.
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        if PROCESS_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if PROCESS_FIXTURES & fixtures:
             item.add_marker(pytest.mark.slow)
         path = Path(item.fspath)
         if TESTS in path.parents and path.relative_to(TESTS).parts[0] in STOCK_PEER_FOLDERS:
             item.add_marker(pytest.mark.filterwarnings(WEBSOCKETS_CONNECT_WARNING))
+        unmarked = {
+            kind for name, kind in HEAVY_FIXTURES.items()
+            if name in fixtures and item.get_closest_marker(kind) is None
+        }  # fmt: skip
+        if unmarked:
+            raise pytest.UsageError(
+                f"{item.nodeid} uses {sorted(fixtures & set(HEAVY_FIXTURES))}: mark it "
+                f"{' and '.join(f'@pytest.mark.{kind}' for kind in sorted(unmarked))}"
+            )
+        if item.get_closest_marker("xdist_group") is None:
+            group = IMAGE_GROUP if item.get_closest_marker("image") else item.nodeid.split("::")[0]
+            item.add_marker(pytest.mark.xdist_group(group))
+    if hasattr(config, "workerinput"):  # an xdist worker: the units with heavy tests first
+        heavy = {_group(item) for item in items if _is_heavy(item)}
+        items.sort(key=lambda item: _group(item) not in heavy)
+
+
+def _group(item: pytest.Item) -> str:
+    mark = item.get_closest_marker("xdist_group")
+    if mark is None:
+        return "default"
+    return str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+
+
+def _is_heavy(item: pytest.Item) -> bool:
+    return any(item.get_closest_marker(kind) is not None for kind in HEAVY_MARKERS)

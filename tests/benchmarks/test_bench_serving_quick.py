@@ -21,6 +21,7 @@ TIMEOUT_S = 240
 
 @pytest.mark.slow  # real servers and clients in processes of their own
 @pytest.mark.timeout(TIMEOUT_S + 60)  # the script's own bound, then the checks
+@pytest.mark.bench_smoke
 def test_quick_run_writes_every_section(tmp_path: Path) -> None:
     done = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],
@@ -108,6 +109,7 @@ def _script_output(name: str, *args: str, timeout_s: float) -> str:
 
 @pytest.mark.slow  # a real server and the stock client in processes of their own
 @pytest.mark.timeout(180)
+@pytest.mark.bench_smoke
 def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
     out = _script_output("fast_path.py", "--requests", "12", timeout_s=150)
     for transport in ("websocket", "http"):
@@ -118,6 +120,7 @@ def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
 
 @pytest.mark.slow  # three servers in processes of their own
 @pytest.mark.timeout(120)
+@pytest.mark.bench_smoke
 def test_ws_servers_benchmark_measures_each_websocket_layer() -> None:
     out = _script_output("ws_servers.py", "--requests", "20", timeout_s=90)
     for server in ("uvicorn-raw", "uvicorn-starlette", "websockets"):

@@ -59,6 +59,7 @@ def client_venv(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.timeout(600)  # its own bounds: venv 120 s + pip install 300 s + the run 120 s
+@pytest.mark.fresh_venv
 def test_the_client_alone_talks_to_the_server_on_every_transport(
     client_venv: Path, shared_server: ServerProcess, tmp_path: Path
 ) -> None:

@@ -23,6 +23,7 @@ def robot(*args: str, timeout_s: float = 180.0) -> subprocess.CompletedProcess[s
 
 
 @pytest.mark.parametrize("transport", ["ws", "grpc"])
+@pytest.mark.rollout
 def test_episodes_of_two_mt10_tasks(
     shared_server: ServerProcess, transport: str, tmp_path: Path
 ) -> None:
@@ -46,6 +47,7 @@ def test_episodes_of_two_mt10_tasks(
     ("transport", "flags"),
     [("ws", ["--warm-start"]), ("grpc", ["--real-time", "--latency-ms", "20"])],
 )
+@pytest.mark.rollout
 def test_warm_start_and_real_time_modes_succeed(
     shared_server: ServerProcess, transport: str, flags: list[str], tmp_path: Path
 ) -> None:
@@ -66,6 +68,7 @@ def test_warm_start_and_real_time_modes_succeed(
         assert max(c["inference_delay"] for c in calls) >= 1
 
 
+@pytest.mark.rollout
 def test_watchdog_stops_an_out_of_distribution_task(
     shared_server: ServerProcess, tmp_path: Path
 ) -> None:
@@ -93,6 +96,7 @@ def test_watchdog_stops_an_out_of_distribution_task(
         assert not episode["success"]
 
 
+@pytest.mark.rollout
 def test_the_episode_test_leaves_in_distribution_episodes_running(
     shared_server: ServerProcess, tmp_path: Path
 ) -> None:
@@ -106,6 +110,7 @@ def test_the_episode_test_leaves_in_distribution_episodes_running(
     assert report["success"] >= 2 / 3
 
 
+@pytest.mark.rollout
 def test_client_threshold_replaces_the_server_flag(
     shared_server: ServerProcess, tmp_path: Path
 ) -> None:
@@ -161,6 +166,7 @@ def _offscreen_rendering() -> str | None:
     return None
 
 
+@pytest.mark.rollout
 def test_render_writes_a_gif_with_captions(shared_server: ServerProcess, tmp_path: Path) -> None:
     why = _offscreen_rendering()
     if why:
@@ -181,6 +187,7 @@ def test_render_writes_a_gif_with_captions(shared_server: ServerProcess, tmp_pat
     assert len(np.unique(scene, axis=0)) > 10  # a rendered scene, not a blank frame
 
 
+@pytest.mark.rollout
 def test_geco_eval_runs_through_the_client(shared_server: ServerProcess) -> None:
     env = {**os.environ, "GECO_API_KEY": API_KEY}
     # --batch 1: one episode at a time, as the shared server queues a single request.

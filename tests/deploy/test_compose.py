@@ -207,6 +207,8 @@ def compose_stack(image: BuiltImage) -> Iterator[tuple[ComposeTool, int, int]]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(int(BUILD_TIMEOUT_S) + 240)
+@pytest.mark.image
+@pytest.mark.deploy
 def test_compose_tool_brings_up_the_server_and_prometheus_scrapes_it(
     compose_stack: tuple[ComposeTool, int, int],
     prometheus_binary: str,

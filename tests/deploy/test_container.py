@@ -30,6 +30,7 @@ from .processes import grpc_health
 from .shipped import MODEL
 
 pytestmark = [
+    pytest.mark.image,
     pytest.mark.slow,
     # the stock openpi client connects with websockets' deprecated non-context-manager form
     pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning"),

@@ -165,6 +165,7 @@ def image_root(tmp_path: Path) -> Iterator[Path]:
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)  # pip installs the image's dependencies: minutes on a cold cache
+@pytest.mark.fresh_venv
 def test_dockerfile_install_and_start_steps_in_a_fresh_venv(
     image_root: Path, tmp_path: Path
 ) -> None:

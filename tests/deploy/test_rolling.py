@@ -26,6 +26,8 @@ sys.path.insert(0, str(ROOT / "benchmarks" / "rolling"))
 import rolling
 
 pytestmark = [
+    pytest.mark.deploy,
+    pytest.mark.image,  # replicas of the image where an engine runs
     pytest.mark.slow,
     # the stock openpi client connects with websockets' deprecated non-context-manager form
     pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning"),

@@ -19,6 +19,7 @@ TIMEOUT_S = 300
 
 @pytest.mark.slow  # trains two tiny models and runs ~40 short evaluations (~35 s)
 @pytest.mark.timeout(TIMEOUT_S + 60)
+@pytest.mark.bench_smoke
 def test_quick_run_writes_every_table(tmp_path: Path) -> None:
     done = subprocess.run(
         [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],

@@ -121,6 +121,7 @@ def test_skip_bad_models_serves_the_rest_and_reports_it(
 
 
 @pytest.mark.slow  # the soak benchmark starts its own server and clients
+@pytest.mark.bench_smoke
 def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> None:
     """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost."""
     out = tmp_path / "soak"

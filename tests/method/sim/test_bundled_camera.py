@@ -40,6 +40,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
         factory.close()
 
 
+@pytest.mark.rollout
 def test_geco_robot_drives_the_camera_model_with_jpeg_frames(
     server: ServerProcess, tmp_path: Path
 ) -> None:
@@ -61,6 +62,7 @@ def test_geco_robot_drives_the_camera_model_with_jpeg_frames(
         assert len(episode["calls"]) == -(-episode["steps"] // 8)
 
 
+@pytest.mark.rollout
 def test_geco_eval_through_the_server_reaches_the_cards_rate(
     server: ServerProcess, tmp_path: Path
 ) -> None:

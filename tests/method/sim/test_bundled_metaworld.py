@@ -34,6 +34,7 @@ def test_the_bundled_checkpoint_loads_with_its_calibration():
 
 
 @pytest.mark.slow
+@pytest.mark.rollout
 def test_a_short_evaluation_matches_the_model_card():
     settings = EvalSettings(
         tasks=TASKS, episodes=EPISODES, seed=7_000, batch=EPISODES, progress=False

@@ -162,6 +162,7 @@ def test_evaluation_renders_at_planning_calls_only(dataset: EpisodeDataset, tmp_
     assert report["rendered"] == [["corner3", 24]] * calls
 
 
+@pytest.mark.bench_smoke
 def test_camera_benchmark_quick_runs_every_stage(tmp_path: Path) -> None:
     out, page = tmp_path / "run", tmp_path / "CAMERA.md"
     command = [sys.executable, "benchmarks/metaworld/camera.py", "--quick", "--out", str(out),

@@ -43,6 +43,7 @@ def _run(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.bench_smoke
 def test_quick_benchmark_end_to_end(tmp_path: Path) -> None:
     out = tmp_path / "bench"
     run = _run(out)
@@ -119,6 +120,7 @@ def test_roc_points_and_histogram(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.bench_smoke
 def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) -> None:
     checkpoint = tmp_path / "mt10"
     bundled = ROOT / "models" / "geco-metaworld-mt10"
@@ -143,6 +145,7 @@ def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) ->
 
 
 @pytest.mark.slow
+@pytest.mark.bench_smoke
 def test_alpha_check_trains_one_ablation_model_and_tabulates_it(tmp_path: Path) -> None:
     command = [sys.executable, "benchmarks/metaworld/alpha_check.py", "--quick", "--alpha", "1.0",
                "--taus", "2,16", "--out", str(tmp_path)]  # fmt: skip
