@@ -10,7 +10,8 @@
   function: each is a stand-in that checks its arguments (a plain numeric dtype, a byte string
   of exactly the size the shape needs) and builds the array itself with ``np.frombuffer``, so
   numpy's ``__setstate__`` never sees the sender's state;
-- the opcodes of builtin containers and scalars (they name no global).
+- the opcodes of builtin containers and scalars (they name no global), and protocol 2's
+  ``bytes`` (``_codecs.encode(text, "latin1")``, checked to be exactly that).
 
 Anything else is refused with :class:`RefusedPickle` (INVALID_ARGUMENT, counted by
 ``reason``): any other global (``os``, ``subprocess``, ``builtins``, ``torch``'s tensor and
@@ -23,6 +24,8 @@ from __future__ import annotations
 import io
 import math
 import pickle
+import pickletools
+import warnings
 from typing import Any
 
 import numpy as np
@@ -39,6 +42,23 @@ DTYPES = frozenset(
     for code in ("?", "i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8", "f2", "f4", "f8")
 )
 MAX_NDIM = 4
+#: Opcodes one payload may hold. A stock observation or setup has a few hundred (big arrays are
+#: one opcode each); the bound keeps a crafted dict of colliding keys from costing seconds.
+MAX_OPCODES = 10_000
+#: Opcodes no LeRobot payload has: persistent ids, the extension registry, protocol 0/1 calls
+#: and out-of-band buffers.
+REFUSED_OPCODES = {
+    "PERSID": "persistent_id",
+    "BINPERSID": "persistent_id",
+    "EXT1": "global",
+    "EXT2": "global",
+    "EXT4": "global",
+    "INST": "global",
+    "OBJ": "global",
+    "NEXT_BUFFER": "malformed",
+    "READONLY_BUFFER": "malformed",
+}
+MEMO_PUTS = ("PUT", "BINPUT", "LONG_BINPUT")
 
 
 class RefusedPickle(InvalidRequest):
@@ -127,6 +147,13 @@ def _scalar(dtype: Any, raw: Any = None) -> np.generic:
     return value
 
 
+def _latin1(text: Any, encoding: Any = "latin1") -> bytes:
+    """Protocol 2's spelling of ``bytes``: ``_codecs.encode(text, "latin1")``, nothing else."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise RefusedPickle("type", "_codecs.encode is accepted for protocol 2's bytes only")
+    return text.encode("latin-1")
+
+
 def _frombuffer(buffer: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
     return _array(buffer, dtype, shape, "F" if order == "F" else "C")
 
@@ -139,6 +166,7 @@ _NUMPY: dict[str, Any] = {
 ALLOWED: dict[tuple[str, str], Any] = {
     ("numpy", "ndarray"): NDARRAY,
     ("numpy", "dtype"): PickledDtype,
+    ("_codecs", "encode"): _latin1,
 }
 for _prefix in ("numpy.core", "numpy._core"):
     for _path, _stand_in in _NUMPY.items():
@@ -168,11 +196,37 @@ class _AllowListUnpickler(pickle.Unpickler):
         raise RefusedPickle("persistent_id", "persistent ids are refused")
 
 
+def prescan(data: bytes) -> None:
+    """Read the opcodes without running them: refuse what no LeRobot payload has, more than
+    :data:`MAX_OPCODES`, and a memo index beyond the opcodes so far (the unpickler would grow
+    its memo to that size: ``LONG_BINPUT 2**31`` is a 16 GiB allocation in 6 bytes)."""
+    count = 0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pickletools on a bad protocol-0 string escape
+            for opcode, arg, _ in pickletools.genops(data):
+                count += 1
+                if count > MAX_OPCODES:
+                    raise RefusedPickle("too_large", f"the payload has over {MAX_OPCODES} opcodes")
+                refused = REFUSED_OPCODES.get(opcode.name)
+                if refused is not None:
+                    raise RefusedPickle(refused, f"the payload uses the {opcode.name} opcode")
+                if opcode.name in MEMO_PUTS and not (isinstance(arg, int) and 0 <= arg <= count):
+                    raise RefusedPickle("malformed", "the payload's memo index is out of range")
+    except RefusedPickle:
+        raise
+    except Exception as exc:
+        raise RefusedPickle(
+            "malformed", f"the payload is not a valid pickle ({type(exc).__name__})"
+        ) from None
+
+
 def load(data: bytes, expected: type[Inert]) -> tuple[Inert, str]:
     """Decode ``data`` to an instance of ``expected`` and the LeRobot module that named it.
 
     Raises :class:`RefusedPickle` for anything the allow-list does not admit.
     """
+    prescan(data)
     unpickler = _AllowListUnpickler(data)
     try:
         obj = unpickler.load()
