@@ -1,4 +1,9 @@
-"""``--api-key-file``: every data-plane route checks the key; health and metrics stay open."""
+"""``--api-key-file``: every data-plane route checks the key; health and metrics stay open.
+
+The served stack in process (``tests/inprocess.py``): HTTP through starlette's TestClient,
+openpi's WebSocket as an in-memory session, as its client sends the key (``Authorization:
+Api-Key …``). ``tests/security/test_access.py`` checks keys on a real server on every transport.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +12,11 @@ from pathlib import Path
 
 import httpx
 import pytest
-import websockets.exceptions
-import websockets.sync.client
+from inprocess import InProcessServer, WebSocketDenialResponse
 
-from .support import (
-    MODEL,
-    ServerFactory,
-    ServerProcess,
-    assert_actions,
-    error_of,
-    json_observation,
-    observation,
-    openpi_policy,
-)
+from geco_client import msgpack_numpy
+
+from .support import MODEL, assert_actions, error_of, json_observation, observation
 
 KEY = "k"
 INFER = f"/v1/models/{MODEL}/infer"
@@ -27,15 +24,19 @@ INFER = f"/v1/models/{MODEL}/infer"
 
 @pytest.fixture(scope="module")
 def server(
-    module_server_factory: ServerFactory, tmp_path_factory: pytest.TempPathFactory
-) -> ServerProcess:
+    toy_repository: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[InProcessServer]:
     key_file: Path = tmp_path_factory.mktemp("keys") / "api-keys"
     key_file.write_text(f"# the test key\n{KEY}\n\nanother-key\n")
-    return module_server_factory("--api-key-file", str(key_file))
+    served = InProcessServer.start(toy_repository, "--api-key-file", str(key_file))
+    try:
+        yield served
+    finally:
+        served.stop()
 
 
 @pytest.fixture(scope="module")
-def client(server: ServerProcess) -> Iterator[httpx.Client]:
+def client(server: InProcessServer) -> Iterator[httpx.Client]:
     with server.client() as c:
         yield c
 
@@ -85,33 +86,32 @@ def test_health_and_metrics_stay_open(client: httpx.Client, path: str) -> None:
     assert client.get(path).status_code == 200
 
 
-def test_openpi_client_without_a_key_is_refused_at_the_handshake(server: ServerProcess) -> None:
-    with pytest.raises(websockets.exceptions.InvalidStatus) as info, openpi_policy(server):
+def test_openpi_client_without_a_key_is_refused_at_the_handshake(server: InProcessServer) -> None:
+    with pytest.raises(WebSocketDenialResponse) as info, server.websocket("/"):
         pass
-    assert info.value.response.status_code == 401
-    assert b"UNAUTHENTICATED" in info.value.response.body
+    assert info.value.status_code == 401
+    assert b"UNAUTHENTICATED" in info.value.content
 
 
-def test_openpi_client_with_a_wrong_key_is_refused(server: ServerProcess) -> None:
-    refused = pytest.raises(websockets.exceptions.InvalidStatus)
-    with refused as info, openpi_policy(server, api_key="wrong"):
+def test_openpi_client_with_a_wrong_key_is_refused(server: InProcessServer) -> None:
+    refused = pytest.raises(WebSocketDenialResponse)
+    with refused as info, server.websocket("/", headers={"Authorization": "Api-Key wrong"}):
         pass
-    assert info.value.response.status_code == 401
+    assert info.value.status_code == 401
 
 
-def test_openpi_client_with_the_key_works(server: ServerProcess) -> None:
-    with openpi_policy(server, api_key=KEY) as policy:
-        assert policy.get_server_metadata()["model"] == MODEL
-        response = policy.infer(observation(2))
-        assert_actions(response["actions"])
+def test_openpi_client_with_the_key_works(server: InProcessServer) -> None:
+    with server.websocket("/", headers={"Authorization": f"Api-Key {KEY}"}) as ws:
+        assert msgpack_numpy.unpackb(ws.receive_bytes())["model"] == MODEL
+        ws.send_bytes(msgpack_numpy.packb(observation(2)))
+        assert_actions(msgpack_numpy.unpackb(ws.receive_bytes())["actions"])
 
 
-def test_named_model_websocket_route_checks_the_key_too(server: ServerProcess) -> None:
-    url = f"{server.ws_url}/ws/{MODEL}"
-    refused = pytest.raises(websockets.exceptions.InvalidStatus)
-    with refused as info, websockets.sync.client.connect(url, open_timeout=10):
+def test_named_model_websocket_route_checks_the_key_too(server: InProcessServer) -> None:
+    path = f"/ws/{MODEL}"
+    refused = pytest.raises(WebSocketDenialResponse)
+    with refused as info, server.websocket(path):
         pass
-    assert info.value.response.status_code == 401
-    headers = {"Authorization": f"Bearer {KEY}"}
-    with websockets.sync.client.connect(url, additional_headers=headers, open_timeout=10) as ws:
-        assert isinstance(ws.recv(timeout=10), bytes)  # the metadata frame
+    assert info.value.status_code == 401
+    with server.websocket(path, headers={"Authorization": f"Bearer {KEY}"}) as ws:
+        assert isinstance(ws.receive_bytes(), bytes)  # the metadata frame

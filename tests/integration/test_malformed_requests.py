@@ -1,8 +1,12 @@
 """Malformed requests get the exact status, name the offending key, and disturb no one else.
 
-A good client (its own thread, its own WebSocket connection) keeps planning on the same server
-during the whole table: every test gives it a few turns, which it plans while the test sends
-its malformed requests; the last test checks it was answered every time and still is.
+The served stack in process (``tests/inprocess.py``): HTTP through starlette's TestClient,
+openpi's WebSocket as in-memory sessions. A good client (its own thread, its own WebSocket
+session) keeps planning on the same service during the whole table: every test gives it a few
+turns, which it plans while the test sends its malformed requests; the last test checks it was
+answered every time and still is. What needs a socket — uvicorn refusing a WebSocket frame over
+the size limit at its header, the stock openpi client reading an error frame — runs on a real
+server (``real_server``).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -20,6 +25,7 @@ import numpy as np
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from inprocess import InProcessServer
 from server_harness import wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY
@@ -39,16 +45,16 @@ from .support import (
 INFER = f"/v1/models/{MODEL}/infer"
 JSON = "application/json"
 MSGPACK = "application/msgpack"
-SMALL_LIMIT = 2048  # --max-request-bytes of the second server
+SMALL_LIMIT = 2048  # --max-request-bytes of the small servers
 TURNS_PER_TEST = 3  # requests the good client sends during each test
 
 
 @dataclass
 class Background:
-    """A good openpi client that plans once per turn it is given, until stopped (bounded in
+    """A good openpi session that plans once per turn it is given, until stopped (bounded in
     count and time)."""
 
-    server: ServerProcess
+    server: InProcessServer
     given: int = 0
     answered: int = 0
     failures: list[str] = field(default_factory=list)
@@ -63,13 +69,15 @@ class Background:
     def run(self) -> None:
         deadline = time.monotonic() + 120
         try:
-            with openpi_policy(self.server) as policy:
+            with self.server.websocket("/") as session:
+                assert msgpack_numpy.unpackb(session.receive_bytes())["model"] == MODEL
                 for i in range(100_000):
                     if self.stop.is_set() or time.monotonic() > deadline:
                         return
                     if not self.turns.acquire(timeout=1.0):
                         continue  # no turn yet: look at `stop` again
-                    response = policy.infer(observation(i, seed=i))
+                    session.send_bytes(msgpack_numpy.packb(observation(i, seed=i)))
+                    response = msgpack_numpy.unpackb(session.receive_bytes())
                     assert_actions(response["actions"])
                     self.answered += 1
         except Exception as exc:
@@ -77,17 +85,31 @@ class Background:
 
 
 @pytest.fixture(scope="module")
-def server(module_server_factory: ServerFactory) -> ServerProcess:
-    return module_server_factory()
+def server(toy_repository: Path) -> Iterator[InProcessServer]:
+    served = InProcessServer.start(toy_repository)
+    try:
+        yield served
+    finally:
+        served.stop()
 
 
 @pytest.fixture(scope="module")
-def small_server(module_server_factory: ServerFactory) -> ServerProcess:
+def small_server(toy_repository: Path) -> Iterator[InProcessServer]:
+    served = InProcessServer.start(toy_repository, "--max-request-bytes", str(SMALL_LIMIT))
+    try:
+        yield served
+    finally:
+        served.stop()
+
+
+@pytest.fixture(scope="module")
+def real_server(module_server_factory: ServerFactory) -> ServerProcess:
+    """A real server process with the small request limit."""
     return module_server_factory("--max-request-bytes", str(SMALL_LIMIT))
 
 
 @pytest.fixture(scope="module")
-def background(server: ServerProcess) -> Iterator[Background]:
+def background(server: InProcessServer) -> Iterator[Background]:
     good = Background(server)
     good.thread = threading.Thread(target=good.run, name="good-client", daemon=True)
     good.thread.start()
@@ -104,7 +126,7 @@ def _good_client_turns(background: Background) -> None:
 
 
 @pytest.fixture(scope="module")
-def client(server: ServerProcess, background: Background) -> Iterator[httpx.Client]:
+def client(server: InProcessServer, background: Background) -> Iterator[httpx.Client]:
     with server.client() as c:
         yield c
 
@@ -241,7 +263,7 @@ def test_http_malformed_request(
 
 
 @pytest.mark.parametrize("chunked", [False, True], ids=["content-length", "chunked"])
-def test_oversize_body_is_413(small_server: ServerProcess, chunked: bool) -> None:
+def test_oversize_body_is_413(small_server: InProcessServer, chunked: bool) -> None:
     body = _json(prompt="x" * (SMALL_LIMIT + 100))
     content: Any = iter([body[:1000], body[1000:]]) if chunked else body
     with small_server.client() as c:
@@ -257,15 +279,15 @@ def test_oversize_body_is_413(small_server: ServerProcess, chunked: bool) -> Non
 
 
 def test_oversize_websocket_message_closes_only_that_connection(
-    small_server: ServerProcess,
+    real_server: ServerProcess,
 ) -> None:
-    with websockets.sync.client.connect(small_server.ws_url, open_timeout=10) as ws:
+    with websockets.sync.client.connect(real_server.ws_url, open_timeout=10) as ws:
         ws.recv(timeout=10)
         ws.send(b"\x00" * (SMALL_LIMIT + 1))
         with pytest.raises(websockets.exceptions.ConnectionClosed) as info:
             ws.recv(timeout=10)
     assert info.value.rcvd is not None and info.value.rcvd.code == 1009  # message too big
-    with openpi_policy(small_server) as policy:
+    with openpi_policy(real_server) as policy:
         assert_actions(policy.infer(observation(0))["actions"])
 
 
@@ -282,8 +304,8 @@ def test_oversize_websocket_message_closes_only_that_connection(
         ),
     ],
 )
-def test_http_body_that_breaks_the_decoder_is_400(server: ServerProcess, body: bytes) -> None:
-    # A connection of its own: a 500 resets the connection it came on.
+def test_http_body_that_breaks_the_decoder_is_400(server: InProcessServer, body: bytes) -> None:
+    # A client of its own (on a real server, a 500 resets the connection it came on).
     with server.client() as fresh:
         response = fresh.post(INFER, content=body, headers={"content-type": JSON})
         assert response.status_code == 400, response.text
@@ -330,11 +352,25 @@ WS_CASES: list[tuple[str, bytes | str, str, str | None]] = [
 
 
 @pytest.fixture(scope="module")
-def ws(server: ServerProcess, background: Background) -> Iterator[Any]:
-    with websockets.sync.client.connect(server.ws_url, open_timeout=10, max_size=None) as conn:
-        metadata = msgpack_numpy.unpackb(conn.recv(timeout=10))
+def ws(server: InProcessServer, background: Background) -> Iterator[Any]:
+    with server.websocket("/") as session:
+        metadata = msgpack_numpy.unpackb(session.receive_bytes())
         assert metadata["model"] == MODEL
-        yield conn
+        yield session
+
+
+def _send(ws: Any, frame: bytes | str) -> None:
+    if isinstance(frame, str):
+        ws.send_text(frame)
+    else:
+        ws.send_bytes(frame)
+
+
+def _recv(ws: Any) -> bytes | str:
+    """The next frame the session sends: text or bytes."""
+    message = ws.receive()
+    assert message["type"] == "websocket.send", message
+    return message["text"] if message.get("text") is not None else message["bytes"]
 
 
 @pytest.mark.parametrize(
@@ -343,8 +379,8 @@ def ws(server: ServerProcess, background: Background) -> Iterator[Any]:
 def test_websocket_malformed_frame_gets_an_error_text_frame(
     ws: Any, frame: bytes | str, text: str, key: str | None
 ) -> None:
-    ws.send(frame)
-    reply = ws.recv(timeout=10)
+    _send(ws, frame)
+    reply = _recv(ws)
     assert isinstance(reply, str), "expected an error text frame"
     assert reply.startswith("INVALID_ARGUMENT: "), reply
     assert text in reply
@@ -352,23 +388,23 @@ def test_websocket_malformed_frame_gets_an_error_text_frame(
         assert repr(key) in reply, reply
     assert "Traceback" not in reply
     # Lock-step protocol: the same connection answers the next good request.
-    ws.send(_good_frame(2))
-    _answer(ws.recv(timeout=10))
+    ws.send_bytes(_good_frame(2))
+    _answer(_recv(ws))
 
 
 def test_websocket_ragged_state_is_invalid_argument(ws: Any) -> None:
-    ws.send(msgpack_numpy.packb({STATE_KEY: [[1.0], [1.0, 0.0]], PROMPT_KEY: "go to target 0"}))
-    reply = ws.recv(timeout=10)
-    ws.send(_good_frame(0))
-    _answer(ws.recv(timeout=10))  # the connection survives either way
+    ws.send_bytes(
+        msgpack_numpy.packb({STATE_KEY: [[1.0], [1.0, 0.0]], PROMPT_KEY: "go to target 0"})
+    )
+    reply = _recv(ws)
+    ws.send_bytes(_good_frame(0))
+    _answer(_recv(ws))  # the connection survives either way
     assert isinstance(reply, str) and reply.startswith("INVALID_ARGUMENT"), reply
     assert repr(STATE_KEY) in reply
 
 
-def test_openpi_client_raises_runtime_error_naming_the_key(
-    server: ServerProcess, background: Background
-) -> None:
-    with openpi_policy(server) as policy:
+def test_openpi_client_raises_runtime_error_naming_the_key(real_server: ServerProcess) -> None:
+    with openpi_policy(real_server) as policy:
         with pytest.raises(RuntimeError, match="'observation/state'"):
             policy.infer({PROMPT_KEY: "go to target 0"})
         assert_actions(policy.infer(observation(1))["actions"])

@@ -3,12 +3,15 @@ both ports, and no client-chosen model path.
 
 Extends ``tests/integration/test_api_key.py`` (the native HTTP routes and openpi's WebSocket
 client) and ``tests/server/grpc/test_grpc_ops.py`` (gRPC and OIP REST over TLS with a key).
+Protected probes run on the served stack in process (``tests/inprocess.py``); keys on every
+transport, the log and TLS on real servers.
 """
 
 from __future__ import annotations
 
 import ssl
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import grpc
@@ -17,7 +20,8 @@ import pytest
 import websockets.exceptions
 import websockets.sync.client
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from server_harness import ServerFactory, ServerProcess, make_certificate, wait_for
+from inprocess import InProcessServer
+from server_harness import ServerFactory, ServerProcess, make_certificate
 
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client import msgpack_numpy
@@ -38,21 +42,6 @@ PROBES = ["/healthz", "/readyz", "/v2/health/live", "/v2/health/ready", f"/v2/mo
 DOCS = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
 
 
-def _wait_ready(server: ServerProcess, headers: dict[str, str]) -> ServerProcess:
-    with server.client(timeout=2) as http:
-        try:
-            wait_for(
-                lambda: http.get("/readyz", headers=headers).status_code == 200,
-                30,
-                "GET /readyz 200 with the key",
-                interval_s=0.05,
-                ignore=(httpx.HTTPError,),
-            )
-        except AssertionError as exc:
-            raise AssertionError(f"{exc}; log tail:\n{server.log()[-2000:]}") from None
-    return server
-
-
 @pytest.fixture(scope="module")
 def keyed(module_server_factory: ServerFactory) -> ServerProcess:
     """A key-protected server logging at debug level (to show keys never reach the log)."""
@@ -60,10 +49,18 @@ def keyed(module_server_factory: ServerFactory) -> ServerProcess:
 
 
 @pytest.fixture(scope="module")
-def locked(module_server_factory: ServerFactory) -> ServerProcess:
-    """A key-protected server with the probes and /metrics protected too."""
-    server = module_server_factory("--auth-health", "--auth-metrics", api_key=KEY, wait=False)
-    return _wait_ready(server, GOOD)
+def locked(
+    toy_repository: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[InProcessServer]:
+    """A key-protected service with the probes and /metrics protected too (in process)."""
+    keys = tmp_path_factory.mktemp("locked-keys") / "keys.txt"
+    keys.write_text(f"# test keys\n{KEY}\n")
+    flags = ("--auth-health", "--auth-metrics", "--api-key-file", str(keys))
+    served = InProcessServer.start(toy_repository, *flags, grpc=True)
+    try:
+        yield served
+    finally:
+        served.stop()
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +109,7 @@ def test_probes_and_metrics_are_open_by_default(http: httpx.Client, path: str) -
 
 
 @pytest.mark.parametrize("path", [*PROBES, "/metrics"])
-def test_auth_health_and_auth_metrics_protect_them(locked: ServerProcess, path: str) -> None:
+def test_auth_health_and_auth_metrics_protect_them(locked: InProcessServer, path: str) -> None:
     with locked.client() as http:
         assert http.get(path).status_code == 401
         refused = http.get(path, headers={"Authorization": f"Bearer {WRONG}"})
@@ -120,7 +117,7 @@ def test_auth_health_and_auth_metrics_protect_them(locked: ServerProcess, path: 
         assert http.get(path, headers=GOOD).status_code == 200
 
 
-def test_auth_health_protects_the_grpc_probes(locked: ServerProcess) -> None:
+def test_auth_health_protects_the_grpc_probes(locked: InProcessServer) -> None:
     channel = locked.channel()
     health = health_pb2_grpc.HealthStub(channel)
     oip = grpc_inference_pb2_grpc.GRPCInferenceServiceStub(channel)

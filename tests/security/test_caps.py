@@ -1,6 +1,8 @@
-"""Resource caps, each configurable with a safe default and each enforced on a real server:
-connections (HTTP + WebSocket), gRPC calls, WebSocket message size, gRPC message size, and
-rows per Open Inference Protocol request. Request bytes over HTTP and K_max are
+"""Resource caps, each configurable with a safe default and each enforced: connections (HTTP +
+WebSocket) and WebSocket message size by uvicorn on a real server; gRPC calls, gRPC message
+size and rows per Open Inference Protocol request by the served stack in process
+(``tests/inprocess.py``: the gRPC server on a loopback port, HTTP through starlette's
+TestClient). Request bytes over HTTP and K_max are
 ``tests/integration/test_malformed_requests.py``'s; the client timeout is
 ``tests/reliability/test_faults.py``'s."""
 
@@ -8,12 +10,14 @@ from __future__ import annotations
 
 import argparse
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import grpc
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from inprocess import InProcessServer
 from server_harness import ServerFactory, wait_for
 
 from geco.toy import PROMPT_KEY, STATE_KEY
@@ -76,8 +80,24 @@ def test_connection_cap_refuses_websocket_and_http_beyond_it(server_factory: Ser
         assert http.get("/readyz").status_code == 200
 
 
-def test_grpc_call_cap_is_resource_exhausted(server_factory: ServerFactory) -> None:
-    server = server_factory("--max-grpc-calls", "2")
+@pytest.fixture
+def in_process(toy_repository: Path) -> Iterator[Callable[..., InProcessServer]]:
+    """``in_process(*flags)``: the served stack with gRPC, stopped after the test."""
+    started: list[InProcessServer] = []
+
+    def start(*flags: str) -> InProcessServer:
+        started.append(InProcessServer.start(toy_repository, *flags, grpc=True))
+        return started[-1]
+
+    try:
+        yield start
+    finally:
+        for server in started:
+            server.stop()
+
+
+def test_grpc_call_cap_is_resource_exhausted(in_process: Callable[..., InProcessServer]) -> None:
+    server = in_process("--max-grpc-calls", "2")
     stub = policy_pb2_grpc.PolicyServiceStub(server.channel())
     # Two open streams hold both slots (their request iterators do not end before `release`).
     release = threading.Event()
@@ -110,8 +130,8 @@ def test_websocket_message_cap_closes_that_connection_only(server_factory: Serve
         assert "actions" in msgpack_numpy.unpackb(ws.recv(timeout=30))
 
 
-def test_grpc_message_cap_and_oip_row_cap(server_factory: ServerFactory) -> None:
-    server = server_factory("--max-request-bytes", "4096", "--max-batch-size", "2")
+def test_grpc_message_cap_and_oip_row_cap(in_process: Callable[..., InProcessServer]) -> None:
+    server = in_process("--max-request-bytes", "4096", "--max-batch-size", "2")
     stub = policy_pb2_grpc.PolicyServiceStub(server.channel())
     with pytest.raises(grpc.RpcError) as err:
         stub.Infer(_request(prompt="x" * 8000), timeout=10)
