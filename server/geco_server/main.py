@@ -22,7 +22,7 @@ from collections.abc import Sequence
 
 import uvicorn
 
-from geco_server.codec.limits import served_limits
+from geco_server.codec.served import ServedCodec
 from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
 from geco_server.http.infer import InferRoute
@@ -100,7 +100,10 @@ def build_service(settings: ServerSettings) -> InferenceService:
     metrics = ServerMetrics(
         max_nfe=max(p.cfg.sampler.max_steps for p in repository.policies.values())
     )
-    return InferenceService(repository, settings, metrics, keys)
+    # What decoding the models' requests needs, worked out once from their specs: every
+    # transport reads it from the service.
+    codec = ServedCodec.build(repository.metadata, settings, repository.default)
+    return InferenceService(repository, settings, metrics, keys, codec)
 
 
 async def serve(settings: ServerSettings) -> None:
@@ -129,7 +132,7 @@ async def serve(settings: ServerSettings) -> None:
         access_log=False,
         # The largest frame any served model can take (codec/limits.py), at most the flag's:
         # a bigger frame is refused at its header, before it is received and unmasked.
-        ws_max_size=served_limits(service).ws_message_bytes,
+        ws_max_size=service.codec.limits.ws_message_bytes,
         # uvicorn answers 503 once this many connections are open (it counts the asking one).
         limit_concurrency=settings.max_connections + 1,
         http=slow_client_protocol(settings.client_timeout_s),
@@ -198,6 +201,7 @@ async def serve(settings: ServerSettings) -> None:
             await lerobot.stop(settings.shutdown_grace_s)
         await grpc_server.stop(settings.shutdown_grace_s)
         await asyncio.to_thread(service.stop)
+        service.codec.close()
         if tracing is not None:
             await asyncio.to_thread(tracing.shutdown)
         logging.getLogger("uvicorn.error").removeFilter(refusals)

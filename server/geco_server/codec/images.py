@@ -32,7 +32,6 @@ import enum
 import io
 import math
 import struct
-import weakref
 from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -40,9 +39,9 @@ from typing import Any
 import numpy as np
 
 from geco_server.codec.limits import max_encoded_bytes
-from geco_server.codec.offload import decoder_for
+from geco_server.codec.offload import Decoder
 from geco_server.runtime.errors import InvalidRequest
-from geco_server.runtime.metadata import IMAGE_ENCODINGS
+from geco_server.runtime.metadata import IMAGE_ENCODINGS, ModelMetadata
 
 __all__ = ["IMAGE_ENCODINGS", "ImageRefusal", "decode_image", "decode_images", "read_header"]
 
@@ -311,39 +310,31 @@ def decode_all(
 # --- the data plane's hook ------------------------------------------------------------------
 
 
-_SPECS: weakref.WeakKeyDictionary[Any, dict[str, dict[str, ImageSpec]]] = (
-    weakref.WeakKeyDictionary()
-)
-
-
-def image_specs(service: Any, model: str) -> dict[str, ImageSpec]:
-    """The image features of ``service``'s ``model``, worked out once."""
-    models = _SPECS.setdefault(service, {})
-    specs = models.get(model)
-    if specs is None:
-        meta = service.repository.metadata[model]
-        specs = {
-            f.key: ImageSpec(f.key, tuple(f.shape))
-            for f in meta.observation
-            if f.kind == "image" and len(f.shape) in (2, 3)
-        }
-        models[model] = specs
-    return specs
+def image_specs(meta: ModelMetadata) -> dict[str, ImageSpec]:
+    """The image features of a model (those an encoded image may stand for)."""
+    return {
+        f.key: ImageSpec(f.key, tuple(f.shape))
+        for f in meta.observation
+        if f.kind == "image" and len(f.shape) in (2, 3)
+    }
 
 
 async def decode_images(
-    service: Any, model: str, observation: Mapping[str, Any], connection: Hashable | None = None
+    specs: Mapping[str, ImageSpec],
+    decoder: Decoder,
+    observation: Mapping[str, Any],
+    connection: Hashable | None = None,
 ) -> Mapping[str, Any]:
-    """``observation`` with every encoded image decoded (the same object when none is): on
-    the loop when their pixels are few, else in the decode pool within its budget."""
-    specs = image_specs(service, model)
+    """``observation`` with every encoded image of ``specs`` decoded (the same object when
+    none is): on the loop when their pixels are few, else in ``decoder``'s pool within its
+    budget."""
     if not specs:
         return observation
     keys = [k for k in specs if k in observation and is_encoded(observation[k])]
     if not keys:
         return observation
     size = sum(specs[k].elements for k in keys)
-    return await decoder_for(service).run(
+    return await decoder.run(
         size,
         connection if connection is not None else object(),
         decode_all,

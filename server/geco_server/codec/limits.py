@@ -31,7 +31,8 @@ nested five deep) is refused at the cost of reading its first bytes:
   elements) are checked again before any tensor is decoded.
 
 :meth:`DecodeLimits.for_models` computes them once, at start, per model (the default model's
-serves the default routes); :func:`served_limits` caches that per service. Every refusal is a
+serves the default routes), into the ``limits`` of the server's ``codec/served.ServedCodec``,
+which ``main`` builds with the service and the transports read. Every refusal is a
 row of :class:`Limit` (400 / ``INVALID_ARGUMENT``, a :class:`LimitExceeded`) naming the limit
 and the model, answered after :data:`REFUSAL_DELAY_S` (:func:`refusal_delay`).
 """
@@ -42,7 +43,6 @@ import asyncio
 import contextlib
 import enum
 import math
-import weakref
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -339,20 +339,6 @@ class ServedLimits:
             raise ModelNotFound(
                 f"model {name!r} not found; serving {sorted(self.models)}"
             ) from None
-
-
-_SERVED: weakref.WeakKeyDictionary[Any, ServedLimits] = weakref.WeakKeyDictionary()
-
-
-def served_limits(service: Any) -> ServedLimits:
-    """The limits of ``service``'s models, computed the first time (at start) and kept."""
-    limits = _SERVED.get(service)
-    if limits is None:
-        limits = DecodeLimits.for_models(
-            service.repository.metadata, service.settings, service.repository.default
-        )
-        _SERVED[service] = limits
-    return limits
 
 
 def check_count(what: str, things: str, size: int, limit: int, model: str | None) -> None:

@@ -4,8 +4,9 @@ Every transport decodes on the event loop that also serves every other robot, so
 that takes milliseconds delays everyone's replies by as much. Bodies are first bounded by the
 served models' specs (``limits.py``), which keeps one decode cheap; what may still cost more
 than a fraction of a millisecond — a body over :data:`OFFLOAD_BYTES` (camera images, OIP
-batches, scoring files) — runs in :func:`decode_pool`, a process-wide pool of
-:data:`POOL_WORKERS` threads, through :class:`Decoder.run`.
+batches, scoring files) — runs in the server's :class:`Decoder`, a pool of :data:`POOL_WORKERS`
+threads (``codec/served.ServedCodec.decoder``, built with the service), through
+:meth:`Decoder.run`.
 
 The GIL: msgpack, ``json`` and protobuf parse in C holding the GIL, so a thread does not make
 one long C call cheaper for the loop; what it buys is that a decode made of many calls (the
@@ -24,8 +25,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import threading
-import weakref
 from collections import deque
 from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
@@ -42,18 +41,6 @@ OFFLOAD_BYTES = 64 * 1024
 POOL_WORKERS = 2
 #: Seconds a big decode waits for room in the budget before it is refused (503).
 WAIT_S = 1.0
-
-_pool: ThreadPoolExecutor | None = None
-_pool_lock = threading.Lock()
-
-
-def decode_pool() -> ThreadPoolExecutor:
-    """The process-wide decode pool, created on first use."""
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(POOL_WORKERS, thread_name_prefix="geco-decode")
-        return _pool
 
 
 @dataclass
@@ -130,11 +117,19 @@ class DecodeBudget:
 
 
 class Decoder:
-    """Runs one decode: on the loop when its input is small, else in the pool, in budget."""
+    """Runs one decode: on the loop when its input is small, else in its pool, in budget.
+
+    The pool's threads start on the first big decode; :meth:`close` ends them.
+    """
 
     def __init__(self, budget: DecodeBudget, offload_bytes: int = OFFLOAD_BYTES) -> None:
         self.budget = budget
         self.offload_bytes = offload_bytes
+        self.pool = ThreadPoolExecutor(POOL_WORKERS, thread_name_prefix="geco-decode")
+
+    def close(self) -> None:
+        """Let the decodes running finish, and start no more."""
+        self.pool.shutdown(wait=False, cancel_futures=True)
 
     async def run(
         self, size: int, connection: Hashable, fn: Callable[..., T], *args: Any, **kwargs: Any
@@ -143,9 +138,7 @@ class Decoder:
         if size <= self.offload_bytes:
             return fn(*args, **kwargs)
         await self.budget.acquire(size, connection)
-        future = asyncio.get_running_loop().run_in_executor(
-            decode_pool(), lambda: fn(*args, **kwargs)
-        )
+        future = asyncio.get_running_loop().run_in_executor(self.pool, lambda: fn(*args, **kwargs))
         try:
             result = await asyncio.shield(future)
         except asyncio.CancelledError:
@@ -157,15 +150,3 @@ class Decoder:
             raise
         self.budget.release(size, connection)
         return result
-
-
-_DECODERS: weakref.WeakKeyDictionary[Any, Decoder] = weakref.WeakKeyDictionary()
-
-
-def decoder_for(service: Any) -> Decoder:
-    """``service``'s decoder (its budget is ``--max-request-bytes`` bytes in decode)."""
-    decoder = _DECODERS.get(service)
-    if decoder is None:
-        decoder = Decoder(DecodeBudget(service.settings.max_request_bytes))
-        _DECODERS[service] = decoder
-    return decoder

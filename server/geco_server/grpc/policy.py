@@ -24,7 +24,7 @@ from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
 from geco_server.codec import tensors
 from geco_server.codec.bodies import encode_json
-from geco_server.codec.limits import check_count, refusal_delay, served_limits
+from geco_server.codec.limits import check_count, refusal_delay
 from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
@@ -79,7 +79,7 @@ def infer_request(
 ) -> InferRequest:
     """The data plane's typed request; the call's deadline caps the ``timeout_s`` parameter."""
     name, policy = service.model(request.model or None)
-    limits = served_limits(service).of(name)
+    limits = service.codec.limits.of(name)
     # protobuf has parsed the message (within the receive limit the specs derive); count
     # before decoding: no more tensors than the model declares.
     size = len(request.observation) + len(request.encoded_images)

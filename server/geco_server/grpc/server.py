@@ -40,7 +40,6 @@ from grpc_reflection.v1alpha import reflection
 
 from geco_client.proto.geco.v1 import policy_pb2_grpc
 from geco_client.proto.inference import grpc_inference_pb2_grpc
-from geco_server.codec.limits import served_limits
 from geco_server.grpc import policy as grpc_policy
 from geco_server.grpc.bounds import WireBoundsInterceptor, request_shapes
 from geco_server.grpc.interceptors import (
@@ -131,7 +130,7 @@ class GrpcServer:
         self.port: int | None = None
         self.credentials = server_credentials(settings)
         self._watcher: asyncio.Task[None] | None = None
-        limits = served_limits(service)  # what the served models' requests can need
+        limits = service.codec.limits  # what the served models' requests can need
         self.server = grpc.aio.server(
             interceptors=[
                 *outer_interceptors,

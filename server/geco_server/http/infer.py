@@ -23,8 +23,7 @@ from typing import Any
 from starlette.responses import JSONResponse
 
 from geco_server.codec.bodies import decode_body, is_msgpack
-from geco_server.codec.limits import refusal_delay, served_limits
-from geco_server.codec.offload import decoder_for
+from geco_server.codec.limits import refusal_delay
 from geco_server.http.body import (
     TIMEOUT_HEADER,
     disconnected,
@@ -63,8 +62,8 @@ class InferEndpoint:
 
     def __init__(self, service: InferenceService) -> None:
         self.service = service
-        self.limits = served_limits(service)  # once, at start: what each model's bodies hold
-        self.decoder = decoder_for(service)
+        self.limits = service.codec.limits  # once, at start: what each model's bodies hold
+        self.decoder = service.codec.decoder
         limit = service.settings.max_steps_limit
         self.splitters = {  # each model's key sets, worked out once
             name: RequestSplitter(policy.cfg.observation, limit)

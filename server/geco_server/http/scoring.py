@@ -40,8 +40,7 @@ from fastapi.responses import StreamingResponse
 from geco_client.summary import episode_stop_call, summarize
 from geco_server.codec.bodies import encode_json
 from geco_server.codec.items import CHUNK_BYTES, NDJSON, item_source
-from geco_server.codec.limits import refusal_delay, served_limits
-from geco_server.codec.offload import decoder_for
+from geco_server.codec.limits import refusal_delay
 from geco_server.http.body import connection_of, read_body
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.errors import InvalidRequest, ServerError, Unavailable
@@ -69,13 +68,13 @@ async def decode_items(
     source = item_source(
         body,
         content_type,
-        served_limits(service).of(name),
+        service.codec.limits.of(name),
         service.settings.max_request_bytes,
         tasks,
         metadata.prompt_key,
         [f.key for f in metadata.observation],
     )
-    decoder = decoder_for(service)
+    decoder = service.codec.decoder
     items: list[Any] = []
     while True:
         size = min(len(body), CHUNK_BYTES)

@@ -22,8 +22,7 @@ import grpc
 from geco_client.proto.inference import grpc_inference_pb2 as pb
 from geco_client.proto.inference import grpc_inference_pb2_grpc as pb_grpc
 from geco_server.codec import tensors
-from geco_server.codec.limits import DecodeLimits, check_count, refusal_delay, served_limits
-from geco_server.codec.offload import decoder_for
+from geco_server.codec.limits import DecodeLimits, check_count, refusal_delay
 from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
@@ -180,8 +179,8 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     def __init__(self, service: InferenceService, streams: StreamRegistry) -> None:
         self.service = service
         self.streams = streams
-        self.limits = served_limits(service)  # once, at start
-        self.decoder = decoder_for(service)
+        self.limits = service.codec.limits  # once, at start
+        self.decoder = service.codec.decoder
 
     async def _infer(
         self,

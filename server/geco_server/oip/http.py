@@ -29,9 +29,7 @@ from fastapi.responses import JSONResponse, Response
 
 from geco_server.codec.limits import (
     refusal_delay,
-    served_limits,
 )
-from geco_server.codec.offload import decoder_for
 from geco_server.http.body import connection_of, read_body
 from geco_server.oip import metadata as oip_metadata
 from geco_server.oip.dispatch import infer_rows, resolve_model, row_requests
@@ -75,8 +73,8 @@ def oip_errors(
 
 def oip_router(service: InferenceService) -> APIRouter:
     router = APIRouter(tags=["open inference protocol"])
-    limits = served_limits(service)  # once, at start: what each model's requests may hold
-    decoder = decoder_for(service)
+    limits = service.codec.limits  # once, at start: what each model's requests may hold
+    decoder = service.codec.decoder
 
     def require_key(request: Request) -> None:
         service.check_key(request.headers.get("authorization"))

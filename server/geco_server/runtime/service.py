@@ -17,7 +17,7 @@ from dataclasses import replace
 
 from geco.errors import ObservationError
 from geco.policy import GeCOPolicy, InferenceRequest
-from geco_server.codec.images import decode_images
+from geco_server.codec.served import ServedCodec
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
 from geco_server.runtime.dataplane import InferRequest, InferResult, Timings
@@ -70,11 +70,15 @@ class InferenceService:
         settings: ServerSettings,
         metrics: ServerMetrics,
         api_keys: frozenset[str] = frozenset(),
+        codec: ServedCodec | None = None,
     ) -> None:
         self.repository = repository
         self.settings = settings
         self.metrics = metrics
         self.api_keys = api_keys
+        #: What decoding the models' requests needs (limits, decoder, image features); the
+        #: transports read it. Built from the repository when not given.
+        self.codec = codec or ServedCodec.build(repository.metadata, settings, repository.default)
         self.schedulers: dict[str, Scheduler] = {}
         self.ready = False
         self.draining = False
@@ -179,7 +183,7 @@ class InferenceService:
             if self.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
             name, policy = self.model(model)
-            observation = await decode_images(self, name, request.observation, connection)
+            observation = await self.codec.decode_images(name, request.observation, connection)
             if observation is not request.observation:
                 request = replace(request, observation=observation)
             job = self._job(policy, request, timeout_s)

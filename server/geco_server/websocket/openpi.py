@@ -34,8 +34,7 @@ from typing import Any
 from geco.policy import GeCOPolicy
 from geco_client import msgpack_numpy
 from geco_server.codec.bodies import decode_frame
-from geco_server.codec.limits import REFUSAL_DELAY_S, LimitExceeded, served_limits
-from geco_server.codec.offload import decoder_for
+from geco_server.codec.limits import REFUSAL_DELAY_S, LimitExceeded
 from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError
 from geco_server.runtime.parameters import RequestSplitter
@@ -73,8 +72,8 @@ class OpenpiWebSockets:
         self.service = service
         self.app = app
         self.limit = service.settings.max_connections
-        self.limits = served_limits(service)  # once, at start: what each model's frames hold
-        self.decoder = decoder_for(service)
+        self.limits = service.codec.limits  # once, at start: what each model's frames hold
+        self.decoder = service.codec.decoder
         self.sessions = 0  # open sessions; uvicorn's --max-connections cap skips upgrades
         self.oversized = ReconnectDelay()
 

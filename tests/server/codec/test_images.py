@@ -1,4 +1,4 @@
-"""The encoded-image hook of the data plane (``codec/images.decode_images``) and what the other
+"""The encoded-image hook of the data plane (``ServedCodec.decode_images``) and what the other
 codecs give encoded images: OIP ``BYTES`` inputs, limits, metadata. Decoding itself is fuzzed
 in ``tests/security/test_fuzz_images.py`` and run end to end in
 ``tests/integration/test_encoded_images.py``."""
@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import threading
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -18,6 +17,7 @@ from geco_client.images import encode_jpeg, encode_png
 from geco_server.codec import images
 from geco_server.codec.limits import MIN_ENCODED_BYTES, DecodeLimits, max_encoded_bytes
 from geco_server.codec.offload import OFFLOAD_BYTES
+from geco_server.codec.served import ServedCodec
 from geco_server.oip import codec as oip
 from geco_server.runtime.errors import InvalidRequest
 from geco_server.runtime.metadata import (
@@ -25,6 +25,7 @@ from geco_server.runtime.metadata import (
     FeatureSpec,
     ModelMetadata,
     OodSetup,
+    Replanning,
     SamplerDefaults,
 )
 from geco_server.runtime.settings import ServerSettings
@@ -37,6 +38,7 @@ def metadata(name: str, *features: FeatureSpec) -> ModelMetadata:
         model=name, name=name, version="1", objective="geco", network="mlp",
         observation=features, prompts=("go",), action=ActionSpec("actions", 8, 2, 4),
         sampler=SamplerDefaults(10, 0.1, (0.1,)), ood=OodSetup("score", None),
+        replanning=Replanning("cold", 4, ()),
     )  # fmt: skip
 
 
@@ -49,12 +51,9 @@ BIG = FeatureSpec("big", "image", "uint8", (144, 160, 3))  # 69 120 bytes: over 
 SMALL = FeatureSpec("small", "image", "uint8", (8, 12, 3))
 
 
-class _Service:
-    """What the hook reads of a service: its models' metadata and its settings."""
-
-    def __init__(self, *features: FeatureSpec) -> None:
-        self.repository = SimpleNamespace(metadata={"cams": metadata("cams", *features)})
-        self.settings = ServerSettings()
+def _codec(*features: FeatureSpec) -> ServedCodec:
+    """The codec state of a server serving one model, ``cams``, with ``features``."""
+    return ServedCodec.build({"cams": metadata("cams", *features)}, ServerSettings())
 
 
 def test_large_images_decode_in_the_pool_and_small_ones_on_the_loop(
@@ -69,12 +68,12 @@ def test_large_images_decode_in_the_pool_and_small_ones_on_the_loop(
         return real(*args)
 
     monkeypatch.setattr(images, "decode_all", spy)
-    service = _Service(SMALL, BIG)
+    codec = _codec(SMALL, BIG)
     small = np.full((8, 12, 3), 7, np.uint8)
     big = np.full((144, 160, 3), 9, np.uint8)
 
     async def run(obs: dict[str, Any]) -> Any:
-        return await images.decode_images(service, "cams", obs)
+        return await codec.decode_images("cams", obs)
 
     out = asyncio.run(run({"small": encode_png(small), "big": big}))
     assert np.array_equal(out["small"], small) and out["big"] is big

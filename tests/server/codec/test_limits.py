@@ -42,6 +42,7 @@ from geco_server.runtime.metadata import (
     FeatureSpec,
     ModelMetadata,
     OodSetup,
+    Replanning,
     SamplerDefaults,
 )
 from geco_server.runtime.settings import ServerSettings
@@ -61,6 +62,7 @@ def metadata(name: str, *features: FeatureSpec, horizon: int = 8, dim: int = 2) 
         action=ActionSpec("actions", horizon, dim, horizon // 2),
         sampler=SamplerDefaults(10, 0.1, (0.1,)),
         ood=OodSetup("score", None),
+        replanning=Replanning("cold", horizon // 2, ()),
     )
 
 

@@ -19,6 +19,7 @@ from geco_server.runtime.metadata import (
     FeatureSpec,
     ModelMetadata,
     OodSetup,
+    Replanning,
     SamplerDefaults,
 )
 from geco_server.runtime.settings import ServerSettings
@@ -38,6 +39,7 @@ META = ModelMetadata(
     ),
     prompts=tuple(TASKS), action=ActionSpec("actions", 16, 4, 8),
     sampler=SamplerDefaults(10, 0.1, (0.1,)), ood=OodSetup("score", None),
+    replanning=Replanning("cold", 8, ()),
 )  # fmt: skip
 KEYS = [f.key for f in META.observation]
 
