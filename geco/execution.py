@@ -113,7 +113,12 @@ class DescentExecutor:
         first = self._next_id
         ids = list(range(first, first + len(flights) + len(probes)))
         self._next_id += len(ids)
-        rows_cond = cond if not probes else torch.cat([cond, cond[probes]])
+        if not probes:
+            rows_cond = cond
+        elif len(probes) == len(flights):  # every call probes (all warm): one copy
+            rows_cond = cond.repeat(2, 1, 1)
+        else:
+            rows_cond = torch.cat([cond, cond[probes]])
         self.optimization.join(
             ids,
             torch.stack(x0 + probe_x0),

@@ -115,16 +115,27 @@ class GeCOPolicy:
         device: str | torch.device = "cpu",
         cuda_graphs: bool | None = None,
     ):
-        self.cfg = cfg
+        self.cfg = cfg  # also sets what is derived from its objective and sampler
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.normalizer = Normalizer(cfg.normalization)
         self.preparer = ObservationPreparer(cfg.observation, self.normalizer, cfg.encoder)
-        self.variant = variant_of(cfg)
         self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
         use_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
         self.field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field
-        self.step_sizes = float32_schedule(cfg.sampler.step_sizes)  # η_k, once per policy
+
+    @property
+    def cfg(self) -> GeCOConfig:
+        return self._cfg
+
+    @cfg.setter
+    def cfg(self, cfg: GeCOConfig) -> None:
+        """A new config (a benchmark may swap the sampler's settings) renews what is derived
+        from it here: the variant, the float32 schedule and the soft-pull weights."""
+        self._cfg = cfg
+        self.variant = variant_of(cfg)
+        self.step_sizes = float32_schedule(cfg.sampler.step_sizes)  # η_k, once per config
+        self._soft_weight_cache: dict[tuple[int, int], Tensor] = {}
 
     @classmethod
     def from_checkpoint(
@@ -289,10 +300,7 @@ class GeCOPolicy:
         if ws.overlap == "hard":
             frozen = max(d, min(n, horizon - 1))
         elif ws.overlap == "soft" and n > d and ws.soft_weight > 0:
-            weights = torch.zeros(horizon)
-            weights[d:n] = ws.soft_weight * soft_mask(n - d)
-            if ws.hold == "output":  # the prefix descends too: pull it as hard as the first
-                weights[:d] = ws.soft_weight
+            weights = self._soft_weights(n, d)
             prior_x = x0.clone()
         row = WarmRow(
             offset=ws.offset,
@@ -304,6 +312,20 @@ class GeCOPolicy:
             measure_from=d,
         )
         return WarmStart(prev_actions, d, x0.to(self.device), row)
+
+    def _soft_weights(self, n: int, d: int) -> Tensor:
+        """The soft pull's weights ``[T]`` of a warm row with n actions given, d held: RTC's
+        soft mask over the overlap after the prefix, the prefix pulled as hard as the first
+        (``hold = output``) or not at all. Made once per (n, d); never written to."""
+        weights = self._soft_weight_cache.get((n, d))
+        if weights is None:
+            ws = self.cfg.sampler.warm_start
+            weights = torch.zeros(self.cfg.action.horizon)
+            weights[d:n] = ws.soft_weight * soft_mask(n - d)
+            if ws.hold == "output":  # the prefix descends too: pull it as hard as the first
+                weights[:d] = ws.soft_weight
+            self._soft_weight_cache[(n, d)] = weights
+        return weights
 
     def outputs(
         self,

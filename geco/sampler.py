@@ -74,41 +74,103 @@ class RowResult:
         return self.residual_norms[-1]
 
 
+@dataclass
+class _Rows:
+    """The state of the active rows, one entry (or tensor row) per row, kept aligned: every
+    join concatenates all of it and every retirement selects all of it (``concat``, ``select``).
+
+    The warm tensors (``free``, ``measured``, ``pull``, ``prior``) exist only while a warm row
+    is active (``None``: every row is cold, and a step is the cold path's arithmetic); ``last``
+    (the previous step's iterate and direction) only while a row takes secant steps.
+    """
+
+    ids: list[int]
+    k: list[int]  # evaluations done
+    max_steps: list[int]
+    tolerance: list[float]  # compared in float32, as the norms are computed
+    offset: list[int]  # schedule offset (0: cold)
+    schedule: list[list[float]]  # η per row (the shared list unless the row has its own)
+    secant: list[tuple[float, float] | None]
+    warm: list[bool]
+    norms: list[list[float]]
+    x: Tensor  # [A, T, D] iterates
+    cond: Tensor  # [A, N, E]
+    free: Tensor | None = None  # [A, T, 1]: 0 on held actions
+    measured: Tensor | None = None  # [A, T, 1]: 0 on actions left out of the norm
+    pull: Tensor | None = None  # [A, T, 1]: the soft pull's weights
+    prior: Tensor | None = None  # [A, T, D]: what it pulls towards
+    last_x: Tensor | None = None  # [A, T, D]
+    last_g: Tensor | None = None  # [A, T, D]
+    #: Whether ``free`` / ``measured`` hold any zero (multiplying by ones is exact, so a
+    #: step skips the product when they do not).
+    holds: bool = False
+    masks: bool = False
+
+    _LISTS = ("ids", "k", "max_steps", "tolerance", "offset", "schedule", "secant", "warm", "norms")
+    _TENSORS = ("x", "cond", "free", "measured", "pull", "prior", "last_x", "last_g")
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def any_secant(self) -> bool:
+        return any(b is not None for b in self.secant)
+
+    def with_warm_tensors(self) -> None:
+        """Give cold rows the neutral warm tensors (no hold, no pull), before a warm row joins."""
+        if self.free is None:
+            self.free, self.measured, self.pull, self.prior = _neutral(len(self), self.x)
+
+    def concat(self, other: _Rows) -> None:
+        for name in self._LISTS:
+            getattr(self, name).extend(getattr(other, name))
+        for name in self._TENSORS:
+            mine, theirs = getattr(self, name), getattr(other, name)
+            if mine is not None and theirs is not None:
+                setattr(self, name, torch.cat([mine, theirs]))
+        self.holds = self.holds or other.holds
+        self.masks = self.masks or other.masks
+
+    def select(self, kept: list[int]) -> None:
+        """Keep only rows ``kept`` (ascending). A contiguous run is a slice, not a gather."""
+        for name in self._LISTS:
+            values = getattr(self, name)
+            setattr(self, name, [values[i] for i in kept])
+        first, last = kept[0], kept[-1]
+        if last - first + 1 == len(kept):
+            index: slice | Tensor = slice(first, last + 1)
+        else:
+            index = torch.tensor(kept).to(self.x.device, non_blocking=True)
+        for name in self._TENSORS:
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, value[index])
+        if not any(self.warm):  # the cold path again
+            self.free = self.measured = self.pull = self.prior = None
+            self.holds = self.masks = False
+        if not self.any_secant:
+            self.last_x = self.last_g = None
+
+
 class GeCOOptimization:
     """Algorithm 1 over a changing set of rows: ``a ← a − η_k f(a, s)`` until ``‖f‖ < τ``.
 
     Per-row bookkeeping (k, K_max, τ, r_k) lives in Python lists on the host, not in tensors:
     at the batch sizes a server sees (1–32 rows) a dozen tiny tensor ops per step cost more
     than the decisions they encode, and the norms must come to the host anyway for early exit.
-    So a step is one field evaluation, one norm reduction, one host sync and one update.
+    So a step is one field evaluation, one norm reduction, one host sync and one update; the
+    warm terms are applied only while a warm row is active, and only those that change a value.
     """
 
     def __init__(self, field: Field, step_sizes: Sequence[float]) -> None:
         self.field = field
         self.step_sizes = float32_schedule(step_sizes)
         self.rows_evaluated = 0  # Σ NFE over everything this object ran
-        self._x: Tensor | None = None  # [A, T, D] active iterates
-        self._cond: Tensor | None = None  # [A, N, E]
-        self._k: list[int] = []  # evaluations done per active row
-        self._max_steps: list[int] = []
-        self._tolerance: list[float] = []
-        self._ids: list[int] = []
-        self._norms: list[list[float]] = []
-        self._offset: list[int] = []  # schedule offset per active row (0: cold)
-        self._warm: list[bool] = []
-        self._schedule: list[list[float]] = []  # η per row (the shared list unless warm)
-        self._secant: list[tuple[float, float] | None] = []
-        self._last: tuple[Tensor, Tensor] | None = None  # (x, g) of the previous step, if secant
-        # Per active row, only while a warm row is active: the free-action mask [A, T, 1],
-        # the soft pull's weights [A, T, 1] and prior [A, T, D]. None: the cold path.
-        self._free: Tensor | None = None
-        self._measured: Tensor | None = None
-        self._pull: Tensor | None = None
-        self._prior: Tensor | None = None
+        self._rows: _Rows | None = None
 
     @property
     def active(self) -> int:
-        return len(self._ids)
+        return 0 if self._rows is None else len(self._rows)
 
     def join(
         self,
@@ -136,83 +198,57 @@ class GeCOOptimization:
                     f"got {w}"
                 )
         warm_rows = [not _is_cold(w) for w in rows]
-        joined_warm = any(warm_rows)
-        if joined_warm and self._free is None and self.active:
-            extras = self._cold_extras(self.active, self._x)
-            self._free, self._measured, self._pull, self._prior = extras
-        if self._x is None or self.active == 0:
-            self._x, self._cond = x0, cond
-        else:
-            assert self._cond is not None
-            self._x = torch.cat([self._x, x0])
-            self._cond = torch.cat([self._cond, cond])
-        if joined_warm or self._free is not None:
-            free, measured, pull, prior = self._extras(rows, x0)
-            if self._free is None or self.active == 0:
-                self._free, self._measured, self._pull, self._prior = free, measured, pull, prior
-            else:
-                assert self._measured is not None
-                assert self._pull is not None and self._prior is not None
-                self._free = torch.cat([self._free, free])
-                self._measured = torch.cat([self._measured, measured])
-                self._pull = torch.cat([self._pull, pull])
-                self._prior = torch.cat([self._prior, prior])
-        self._offset += [w.offset for w in rows]
-        self._schedule += [
-            self.step_sizes if w.step_sizes is None else float32_schedule(w.step_sizes)
-            for w in rows
-        ]
-        self._warm += warm_rows
-        self._secant += [w.secant for w in rows]
-        if self._last is not None:  # rows joining a secant batch: no previous step yet
-            self._last = (torch.cat([self._last[0], x0]), torch.cat([self._last[1], x0 * 0]))
-        self._k += [0] * len(row_ids)
-        self._max_steps += [int(k) for k in max_steps]
-        # τ compared in float32, as the norms are computed.
         with np.errstate(over="ignore"):  # τ beyond float32 becomes inf, as in torch
-            self._tolerance += [float(np.float32(t)) for t in tolerance]
-        self._ids += list(row_ids)
-        self._norms += [[] for _ in row_ids]
-
-    @staticmethod
-    def _cold_extras(n: int, like: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        assert like is not None
-        _, horizon, dim = like.shape
-        free = torch.ones(n, horizon, 1, dtype=like.dtype, device=like.device)
-        measured = torch.ones(n, horizon, 1, dtype=like.dtype, device=like.device)
-        pull = torch.zeros(n, horizon, 1, dtype=like.dtype, device=like.device)
-        prior = torch.zeros(n, horizon, dim, dtype=like.dtype, device=like.device)
-        return free, measured, pull, prior
-
-    @staticmethod
-    def _extras(rows: Sequence[WarmRow], x0: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        free, measured, pull, prior = GeCOOptimization._cold_extras(len(rows), x0)
-        for i, w in enumerate(rows):
-            free[i, : w.frozen] = 0.0
-            measured[i, : max(w.frozen, w.measure_from)] = 0.0
-            if w.prior is not None and w.weights is not None:
-                weights = w.weights.to(x0.device, x0.dtype).clone()
-                weights[: w.frozen] = 0.0
-                pull[i, :, 0] = weights
-                prior[i] = w.prior.to(x0.device, x0.dtype)
-        return free, measured, pull, prior
+            tolerances = [float(np.float32(t)) for t in tolerance]
+        new = _Rows(
+            ids=list(row_ids),
+            k=[0] * len(row_ids),
+            max_steps=[int(k) for k in max_steps],
+            tolerance=tolerances,
+            offset=[w.offset for w in rows],
+            schedule=[
+                self.step_sizes if w.step_sizes is None else float32_schedule(w.step_sizes)
+                for w in rows
+            ],
+            secant=[w.secant for w in rows],
+            warm=warm_rows,
+            norms=[[] for _ in row_ids],
+            x=x0,
+            cond=cond,
+        )
+        current = self._rows
+        if any(warm_rows) or (current is not None and current.free is not None):
+            new.free, new.measured, new.pull, new.prior = _neutral(len(rows), x0)
+            _apply_warm(new, rows)
+            if current is not None:
+                current.with_warm_tensors()
+        if current is None:
+            self._rows = new  # a secant row's previous step is set by the first step
+            return
+        if current.last_x is not None:  # rows joining a secant batch: no previous step yet
+            new.last_x, new.last_g = x0, x0 * 0
+        current.concat(new)
 
     def step(self) -> list[RowResult]:
         """One field evaluation of every active row; returns the rows that finished."""
-        if self.active == 0:
+        rows = self._rows
+        if rows is None:
             return []
-        assert self._x is not None and self._cond is not None
-        v = self.field(self._x, self._cond)  # [A, T, D]
-        self.rows_evaluated += self.active
+        x = rows.x
+        v = self.field(x, rows.cond)  # [A, T, D]
+        self.rows_evaluated += len(rows)
         measured = v
-        if self._free is not None:  # warm rows active: pull towards the prior, hold the prefix
-            assert self._measured is not None
-            assert self._pull is not None and self._prior is not None
-            v = (v + self._pull * (self._x - self._prior)) * self._free
-            measured = v * self._measured
-        secant: list[float | None] = [None] * self.active
-        if self._last is not None:  # with the norms in the same host sync: ⟨s, y⟩, ⟨y, y⟩
-            s_, y_ = (self._x - self._last[0]).flatten(1), (v - self._last[1]).flatten(1)
+        if rows.free is not None:  # warm rows active: pull towards the prior, hold the prefix
+            assert rows.pull is not None and rows.prior is not None
+            assert rows.measured is not None
+            v = v + rows.pull * (x - rows.prior)
+            if rows.holds:
+                v = v * rows.free
+            measured = v * rows.measured if rows.masks else v
+        secant: list[float | None] | None = None
+        if rows.last_x is not None:  # with the norms in the same host sync: ⟨s, y⟩, ⟨y, y⟩
+            assert rows.last_g is not None
+            s_, y_ = (x - rows.last_x).flatten(1), (v - rows.last_g).flatten(1)
             sums = torch.stack(
                 [
                     torch.linalg.vector_norm(measured.flatten(1), dim=1),
@@ -222,7 +258,7 @@ class GeCOOptimization:
             ).tolist()
             norms = sums[0]
             secant = [
-                self._secant_eta(i, sy, yy)
+                self._secant_eta(rows, i, sy, yy)
                 for i, (sy, yy) in enumerate(zip(sums[1], sums[2], strict=True))
             ]
         else:
@@ -230,76 +266,88 @@ class GeCOOptimization:
         etas: list[float] = []
         finished: list[int] = []
         converged: list[bool] = []
+        k, tolerance, max_steps = rows.k, rows.tolerance, rows.max_steps
         for i, n in enumerate(norms):
-            self._norms[i].append(n)
-            self._k[i] += 1
-            done = n < self._tolerance[i]
+            rows.norms[i].append(n)
+            k[i] += 1
+            done = n < tolerance[i]
             converged.append(done)
             # Converged rows keep a_k (Algorithm 1 breaks before the update); the others step.
-            schedule = self._schedule[i]
-            index = min(self._k[i] - 1 + self._offset[i], len(schedule) - 1)
-            step = secant[i]
-            etas.append(0.0 if done else schedule[index] if step is None else step)
-            if done or self._k[i] >= self._max_steps[i]:
+            if done:
+                etas.append(0.0)
+            elif secant is not None and (eta := secant[i]) is not None:
+                etas.append(eta)
+            else:
+                schedule = rows.schedule[i]
+                etas.append(schedule[min(k[i] - 1 + rows.offset[i], len(schedule) - 1)])
+            if done or k[i] >= max_steps[i]:
                 finished.append(i)
-        if any(b is not None for b in self._secant):
-            self._last = (self._x, v)
-        if all(e == etas[0] for e in etas):  # the common case: one η for the whole batch
-            if etas[0] != 0.0:
-                self._x = self._x - v * etas[0]
+        if rows.any_secant:
+            rows.last_x, rows.last_g = x, v
+        eta0 = etas[0]
+        if all(e == eta0 for e in etas):  # the common case: one η for the whole batch
+            if eta0 != 0.0:
+                rows.x = x - v * eta0
         else:
             per_row = torch.tensor(etas, dtype=v.dtype).to(v.device, non_blocking=True)
-            self._x = self._x - v * per_row[:, None, None]
+            rows.x = x - v * per_row[:, None, None]
         return self._retire(finished, converged) if finished else []
 
-    def _secant_eta(self, i: int, sy: float, yy: float) -> float | None:
-        bounds = self._secant[i]
-        if bounds is None or self._k[i] == 0 or not yy > 0.0:
+    @staticmethod
+    def _secant_eta(rows: _Rows, i: int, sy: float, yy: float) -> float | None:
+        bounds = rows.secant[i]
+        if bounds is None or rows.k[i] == 0 or not yy > 0.0:
             return None
         eta = min(max(sy / yy, bounds[0]), bounds[1])
         return float(np.float32(eta))
 
     def _retire(self, finished: list[int], converged: list[bool]) -> list[RowResult]:
-        assert self._x is not None and self._cond is not None
+        rows = self._rows
+        assert rows is not None
         results = [
             RowResult(
-                row_id=self._ids[i],
-                actions=self._x[i],
-                nfe=self._k[i],
+                row_id=rows.ids[i],
+                actions=rows.x[i],
+                nfe=rows.k[i],
                 converged=converged[i],
-                residual_norms=tuple(self._norms[i]),
+                residual_norms=tuple(rows.norms[i]),
             )
             for i in finished
         ]
-        gone = set(finished)
-        kept = [i for i in range(self.active) if i not in gone]
-        if kept:
-            index = torch.tensor(kept).to(self._x.device, non_blocking=True)
-            self._x, self._cond = self._x[index], self._cond[index]
-            if self._free is not None:
-                assert self._measured is not None
-                assert self._pull is not None and self._prior is not None
-                self._free, self._measured = self._free[index], self._measured[index]
-                self._pull, self._prior = self._pull[index], self._prior[index]
+        if len(finished) == len(rows):
+            self._rows = None
         else:
-            self._x = self._cond = None
-        self._offset = [self._offset[i] for i in kept]
-        self._schedule = [self._schedule[i] for i in kept]
-        self._secant = [self._secant[i] for i in kept]
-        if self._last is not None:
-            if kept and any(b is not None for b in self._secant):
-                self._last = (self._last[0][index], self._last[1][index])
-            else:
-                self._last = None
-        self._warm = [self._warm[i] for i in kept]
-        if self._free is not None and not any(self._warm):
-            self._free = self._measured = self._pull = self._prior = None  # the cold path
-        self._k = [self._k[i] for i in kept]
-        self._max_steps = [self._max_steps[i] for i in kept]
-        self._tolerance = [self._tolerance[i] for i in kept]
-        self._ids = [self._ids[i] for i in kept]
-        self._norms = [self._norms[i] for i in kept]
+            gone = set(finished)
+            rows.select([i for i in range(len(rows)) if i not in gone])
         return results
+
+
+def _neutral(n: int, like: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Warm tensors of rows that neither hold, leave out nor pull anything."""
+    _, horizon, dim = like.shape
+    free = torch.ones(n, horizon, 1, dtype=like.dtype, device=like.device)
+    measured = torch.ones(n, horizon, 1, dtype=like.dtype, device=like.device)
+    pull = torch.zeros(n, horizon, 1, dtype=like.dtype, device=like.device)
+    prior = torch.zeros(n, horizon, dim, dtype=like.dtype, device=like.device)
+    return free, measured, pull, prior
+
+
+def _apply_warm(new: _Rows, rows: Sequence[WarmRow]) -> None:
+    """Write the rows' holds, measured parts and soft pulls into ``new``'s warm tensors."""
+    assert new.free is not None and new.measured is not None
+    assert new.pull is not None and new.prior is not None
+    for i, w in enumerate(rows):
+        if w.frozen:
+            new.free[i, : w.frozen] = 0.0
+            new.holds = True
+        if max(w.frozen, w.measure_from):
+            new.measured[i, : max(w.frozen, w.measure_from)] = 0.0
+            new.masks = True
+        if w.prior is not None and w.weights is not None:
+            weights = w.weights.to(new.x.device, new.x.dtype).clone()
+            weights[: w.frozen] = 0.0
+            new.pull[i, :, 0] = weights
+            new.prior[i] = w.prior.to(new.x.device, new.x.dtype)
 
 
 def geco_optimize(
