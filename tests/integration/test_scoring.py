@@ -1,20 +1,26 @@
-"""Batch offline scoring: ``POST /v1/models/toy/score`` in JSON lines, msgpack and .npz."""
+"""Batch offline scoring: ``POST /v1/models/toy/score`` in JSON lines, msgpack and .npz.
+
+The served stack in process (``tests/inprocess.py``, HTTP through starlette's TestClient); the
+route on a real server is ``tests/client/test_score.py``'s (``geco-score``).
+"""
 
 from __future__ import annotations
 
 import io
 import json
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
+from inprocess import InProcessServer
 
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state
 from geco_client import msgpack_numpy
 
-from .support import MODEL, NUM_LABELS, ServerProcess, assert_actions, error_of, json_observation
+from .support import MODEL, NUM_LABELS, assert_actions, error_of, json_observation
 
 N = 300
 SCORE = f"/v1/models/{MODEL}/score"
@@ -23,8 +29,17 @@ BAD_SHAPE, BAD_MISSING = 7, 150  # the items made bad in the JSON-lines body
 
 
 @pytest.fixture(scope="module")
-def client(default_server: ServerProcess) -> Iterator[httpx.Client]:
-    with default_server.client(timeout=60.0) as c:
+def server(toy_repository: Path) -> Iterator[InProcessServer]:
+    served = InProcessServer.start(toy_repository)
+    try:
+        yield served
+    finally:
+        served.stop()
+
+
+@pytest.fixture(scope="module")
+def client(server: InProcessServer) -> Iterator[httpx.Client]:
+    with server.client() as c:
         yield c
 
 
@@ -209,9 +224,9 @@ def _npy_body() -> bytes:
     [b"PK\x03\x04" + b"\x00" * 60, _npy_body()],
     ids=["corrupt-zip", "plain-npy"],
 )
-def test_unreadable_npz_is_400_not_500(default_server: ServerProcess, body: bytes) -> None:
-    # A fresh connection: a 500 from this server may also reset the connection it came on.
-    with default_server.client() as fresh:
+def test_unreadable_npz_is_400_not_500(server: InProcessServer, body: bytes) -> None:
+    # A client of its own (on a real server, a 500 may also reset the connection it came on).
+    with server.client() as fresh:
         response = fresh.post(SCORE, content=body, headers={"content-type": "application/x-npz"})
     assert response.status_code == 400, response.text
     assert error_of(response)["code"] == "INVALID_ARGUMENT"
