@@ -42,7 +42,7 @@ LOOP_KEY = "loop-path"  # the HTTP requests answered from the loop carry this AP
 def serve(argv: list[str]) -> None:
     """geco_server.main with the loop's reply for ``/ws/{model}`` and ``Api-Key loop-path``."""
     from geco_server.http import protocol as http_protocol
-    from geco_server.runtime.thread_writes import HTTP_WORKER_SEND
+    from geco_server.http.thread_writes import HTTP_WORKER_SEND
     from geco_server.websocket import protocol
 
     connect = protocol.LockstepWebSocketProtocol.handle_connect

@@ -51,7 +51,7 @@ async def _uvicorn(port: int, starlette: bool) -> None:
     from starlette.websockets import WebSocket
 
     from geco_client import msgpack_numpy
-    from geco_server.http.limits import slow_client_protocol
+    from geco_server.http.connections import slow_client_protocol
     from geco_server.websocket.protocol import LockstepWebSocketProtocol
 
     reply = _reply()

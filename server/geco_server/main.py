@@ -25,8 +25,8 @@ import uvicorn
 from geco_server.codec.served import ServedCodec
 from geco_server.grpc.server import GrpcServer, GrpcStartError
 from geco_server.http.app import create_app
+from geco_server.http.connections import ConnectionCapCounter, slow_client_protocol
 from geco_server.http.infer import InferRoute
-from geco_server.http.limits import ConnectionCapCounter, slow_client_protocol
 from geco_server.lame_duck import LameDuck
 from geco_server.lerobot.server import start_lerobot
 from geco_server.runtime.allocator import keep_large_buffers

@@ -2,7 +2,7 @@
 
 The served stack in process — the toy model's scheduler and worker, the raw infer route in
 front of the FastAPI app, uvicorn with the server's own HTTP protocol (``http/protocol.py``
-under the header deadline of ``http/limits.py``) on loopback — and plain HTTP/1.1 clients.
+under the header deadline of ``http/connections.py``) on loopback — and plain HTTP/1.1 clients.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from waiting import async_wait_for
 from geco.policy import InferenceRequest
 from geco_client import msgpack_numpy
 from geco_server.http.app import create_app
+from geco_server.http.connections import slow_client_protocol
 from geco_server.http.infer import InferRoute
-from geco_server.http.limits import slow_client_protocol
 from geco_server.http.protocol import WorkerReplyProtocol
 
 pytestmark = pytest.mark.timeout(120)

@@ -17,7 +17,7 @@ from geco.checkpoint import load_config
 from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_server.grpc.policy import response_message
-from geco_server.http.limits import http_protocol, slow_client_protocol
+from geco_server.http.connections import http_protocol, slow_client_protocol
 from geco_server.runtime.dataplane import InferResult, Timings
 from geco_server.runtime.errors import InvalidRequest
 from geco_server.runtime.parameters import DEFAULTS, RequestSplitter, split_request

@@ -1,7 +1,7 @@
 """The served protocols at the lowest uvicorn pyproject allows.
 
 The fast paths subclass uvicorn's private protocol classes (``websocket/protocol.py``,
-``http/protocol.py``, ``http/limits.py``), so pyproject pins uvicorn at both ends. Here the
+``http/protocol.py``, ``http/connections.py``), so pyproject pins uvicorn at both ends. Here the
 floor release is pip-installed alone (no dependencies: the rest is this environment's) into a
 throwaway folder put first on the path of a pytest run of the tests that drive those classes
 over real sockets in process: the WebSocket worker send and lock-step reading, the HTTP worker

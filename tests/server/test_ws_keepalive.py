@@ -1,7 +1,7 @@
 """The WebSocket keep-alive of the served protocol (``websocket/protocol.py``, uvicorn's sans-I/O
 one underneath): it pings an idle session, keeps one whose client answers, and closes one whose
 client has gone silent (1011) once the ping timeout passes — what ``--client-timeout-s`` leaves
-to the WebSocket ping timeout (``http/limits.py``).
+to the WebSocket ping timeout (``http/connections.py``).
 
 The protocol runs over a real loopback TCP connection on a real event loop; the client is
 websockets' sans-I/O protocol on a raw socket, so the test decides whether a ping is answered.

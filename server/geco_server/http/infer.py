@@ -31,11 +31,11 @@ from geco_server.http.body import (
     read_capped,
     timeout_of,
 )
+from geco_server.http.thread_writes import HTTP_WORKER_SEND
 from geco_server.runtime.dataplane import InferResult
 from geco_server.runtime.errors import ServerError, Unavailable
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
-from geco_server.runtime.thread_writes import HTTP_WORKER_SEND
 
 log = logging.getLogger(__name__)
 

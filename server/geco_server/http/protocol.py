@@ -5,7 +5,7 @@ finishes a lone request, the infer route's answer is written by that thread at o
 (:meth:`WorkerReplyProtocol.send_from_thread`, offered to the app as the ASGI extension
 :data:`HTTP_WORKER_SEND`), instead of after a wake-up of the event loop and its cold run
 through the response. The loop then closes the request/response cycle as uvicorn does after a
-body (keep-alive timer, the next pipelined request). ``runtime/thread_writes.py`` keeps the two
+body (keep-alive timer, the next pipelined request). ``http/thread_writes.py`` keeps the two
 threads' writes apart: every loop-side path that writes or changes the connection's state holds
 its lock, which the worker only tries.
 
@@ -22,7 +22,7 @@ from typing import Any
 
 from uvicorn.protocols.http.httptools_impl import STATUS_LINE, HttpToolsProtocol
 
-from geco_server.runtime.thread_writes import HTTP_WORKER_SEND, SharedConnection, ThreadWrites
+from geco_server.http.thread_writes import HTTP_WORKER_SEND, SharedConnection, ThreadWrites
 
 Headers = list[tuple[bytes, bytes]]
 

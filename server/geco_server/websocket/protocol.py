@@ -12,7 +12,7 @@ Two changes to ``WebSocketsSansIOProtocol``:
 - **A reply sent from the model's worker thread** (:meth:`send_from_thread`, offered to the
   app as the ASGI extension :data:`WORKER_SEND`). Answering from the event loop costs a
   cross-thread wake-up of the loop and then its cold run through the reply; the worker, which
-  has just computed the answer, can frame and write it at once. ``runtime/thread_writes.py``
+  has just computed the answer, can frame and write it at once. ``http/thread_writes.py``
   keeps the two threads' writes apart: every loop-side path that touches the connection's
   sans-I/O state or writes to the socket holds its lock, which the worker only tries.
 """
@@ -24,7 +24,7 @@ from typing import Any
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 from websockets.exceptions import InvalidState
 
-from geco_server.runtime.thread_writes import SharedConnection
+from geco_server.http.thread_writes import SharedConnection
 
 #: Messages that may wait for the app before reading pauses (uvicorn's own value is 0).
 BACKLOG = 1
