@@ -1,5 +1,6 @@
 """Golden outputs of the bundled checkpoints: a fixed observation and seed give the stored
-actions (within 1e-5), NFE, convergence, residual norms and OOD flag, in-process.
+actions (within 1e-5), NFE, convergence, residual norms and OOD flag, in-process, for every
+kind of call: cold, warm (``prev_actions``) and warm with a held prefix (``inference_delay``).
 
 A change to the method, the sampler, the checkpoint format or the normalisation that moves an
 answer fails here. If the change is meant to move them, regenerate the file with
@@ -55,7 +56,15 @@ def test_every_bundled_model_has_golden_cases() -> None:
 @pytest.mark.parametrize("case", CASES, ids=[f"{c['model']}-{c['case']}" for c in CASES])
 def test_golden_output(case: dict[str, Any]) -> None:
     p = policy(case["model"])
-    (out,) = p.infer([InferenceRequest(_input(p, case["observation"]), seed=case["seed"])])
+    prev = case.get("prev_actions")
+    request = InferenceRequest(
+        _input(p, case["observation"]),
+        seed=case["seed"],
+        prev_actions=None if prev is None else np.asarray(prev, dtype=np.float32),
+        inference_delay=case.get("inference_delay", 0),
+    )
+    (out,) = p.infer([request])
+    assert out.warm_started == (prev is not None)
     expected = case["expected"]
     assert (out.nfe, out.converged, out.ood) == (
         expected["nfe"],

@@ -11,7 +11,10 @@ say so in the commit: ``tests/method/test_golden.py`` compares against the file 
 Each case is one planning call at the checkpoint's own sampler defaults (K_max, τ): the
 model's neutral observation (the mean state of its normalisation statistics and its first
 prompt, as the server's warm-up uses) and an observation drawn from a seeded generator (the
-mean plus half a standard deviation of noise per dimension, another prompt). A case whose
+mean plus half a standard deviation of noise per dimension, another prompt); then, for each
+call kind that starts elsewhere, a warm replan of each (``prev_actions``: that cold call's
+actions after ``steps_per_call``) and one holding a committed prefix (``inference_delay`` 2),
+at the warm start's own defaults, its probe row included where the model has one. A case whose
 residual norm comes within ``MARGIN`` of τ, or whose OOD score within ``MARGIN`` of the
 threshold, is refused: its NFE or flag could flip on rounding, so pick another seed.
 """
@@ -38,6 +41,8 @@ CASES = [
     ("geco-metaworld-mt10-camera", "neutral", None, 0, 0),
     ("geco-metaworld-mt10-camera", "seeded", 20240, 3, 7),
 ]
+#: Warm cases: (case name, the cold case whose tail is prev_actions, inference_delay).
+WARM_CASES = [("warm", "seeded", 0), ("warm_prefix", "neutral", 2)]
 MARGIN = 1e-3  # relative
 
 
@@ -80,6 +85,32 @@ def as_input(cfg: Any, obs: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def check_margins(where: str, out: Any, tau: float, threshold: float | None) -> None:
+    """Refuse a case whose NFE or flag could flip on rounding (see the module's docstring)."""
+    for norm in out.residual_norms:
+        if abs(norm - tau) < MARGIN * tau:
+            raise SystemExit(f"{where}: a norm {norm} is within {MARGIN:g} of τ {tau}")
+    if threshold is not None and abs(out.ood_score - threshold) < MARGIN * abs(threshold):
+        raise SystemExit(f"{where}: OOD score {out.ood_score} is at the threshold")
+
+
+def case(model: str, name: str, obs: dict[str, Any], seed: int, out: Any) -> dict[str, Any]:
+    return {
+        "model": model,
+        "case": name,
+        "observation": obs,
+        "seed": seed,
+        "expected": {
+            "actions": out.actions.tolist(),
+            "nfe": out.nfe,
+            "converged": out.converged,
+            "ood_score": out.ood_score,
+            "ood": out.ood,
+            "residual_norms": list(out.residual_norms),
+        },
+    }
+
+
 def main() -> None:
     sys.path.insert(0, str(ROOT))
     from geco.policy import GeCOPolicy, InferenceRequest
@@ -96,30 +127,36 @@ def main() -> None:
         cfg = policy.cfg
         obs = observation(cfg, obs_seed, prompt)
         (out,) = policy.infer([InferenceRequest(as_input(cfg, obs), seed=seed)])
-        tau = cfg.sampler.tolerance
-        for norm in out.residual_norms:
-            if abs(norm - tau) < MARGIN * tau:
-                raise SystemExit(f"{model}/{name}: a norm {norm} is within {MARGIN:g} of τ {tau}")
-        threshold = cfg.ood.score_threshold
-        if threshold is not None and abs(out.ood_score - threshold) < MARGIN * threshold:
-            raise SystemExit(f"{model}/{name}: OOD score {out.ood_score} is at the threshold")
-        cases.append(
-            {
-                "model": model,
-                "case": name,
-                "observation": obs,
-                "seed": seed,
-                "expected": {
-                    "actions": out.actions.tolist(),
-                    "nfe": out.nfe,
-                    "converged": out.converged,
-                    "ood_score": out.ood_score,
-                    "ood": out.ood,
-                    "residual_norms": list(out.residual_norms),
-                },
-            }
-        )
+        check_margins(f"{model}/{name}", out, cfg.sampler.tolerance, cfg.ood.score_threshold)
+        cases.append(case(model, name, obs, seed, out))
         print(f"{model}/{name}: nfe {out.nfe}, converged {out.converged}, ood {out.ood}")
+    for model in dict.fromkeys(m for m, *_ in CASES):
+        if only and model not in only:
+            cases += [old[(model, name)] for name, _, _ in WARM_CASES]
+            continue
+        policy = GeCOPolicy.from_checkpoint(ROOT / "models" / model)
+        cfg = policy.cfg
+        ws = cfg.sampler.warm_start
+        tau = ws.tolerance if ws.tolerance is not None else cfg.sampler.tolerance
+        threshold = ws.ood.score_threshold if ws.ood is not None else None
+        cold = {c["case"]: c for c in cases if c["model"] == model}
+        for name, source, delay in WARM_CASES:
+            base = cold[source]
+            prev = np.asarray(base["expected"]["actions"], dtype=np.float32)
+            prev = prev[cfg.action.steps_per_call :]
+            request = InferenceRequest(
+                as_input(cfg, base["observation"]),
+                seed=base["seed"],
+                prev_actions=prev,
+                inference_delay=delay,
+            )
+            (out,) = policy.infer([request])
+            check_margins(f"{model}/{name}", out, tau, threshold)
+            entry = case(model, name, base["observation"], base["seed"], out)
+            entry["prev_actions"] = prev.tolist()
+            entry["inference_delay"] = delay
+            cases.append(entry)
+            print(f"{model}/{name}: nfe {out.nfe}, ood score {out.ood_score:.4f}, ood {out.ood}")
     text = json.dumps({"tolerance": 1e-5, "cases": cases}, indent=1)
     # One line per innermost list of numbers (an action row, a state, the norms).
     text = re.sub(
