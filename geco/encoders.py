@@ -219,7 +219,7 @@ def to_separate_unknown(
 ) -> tuple[GeCOConfig, dict[str, Tensor]]:
     """A ``unknown_prompt="null"`` table checkpoint as ``"separate"``: the config switched and
     the unknown-prompt row added (index ``len(prompts) + 1``); every other tensor is the same
-    object, so known prompts and the null token embed exactly as before."""
+    object, so known prompts and the null token embed exactly as in ``cfg``."""
     enc = cfg.encoder
     if enc.prompt_encoder != "table" or enc.unknown_prompt != "null":
         raise ValueError(

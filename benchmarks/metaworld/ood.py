@@ -1,4 +1,4 @@
-"""The OOD benchmark of issue 15 on Meta-World: ``geco ood`` over every shift kind for the
+"""The OOD benchmark on Meta-World: ``geco ood`` over every shift kind for the
 bundled model (with the rectified-flow baseline), the prompt-handling comparison and the
 sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
 

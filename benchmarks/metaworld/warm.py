@@ -823,7 +823,7 @@ def _design_page(d: dict[str, Any]) -> list[str]:
 
 def served_ood(d: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
     """``d`` with the checkpoint's OOD design for warm calls where ``ood.py`` calibrated the
-    contrast score into it (issue 15 supersedes this page's OOD choice)."""
+    contrast score into it (``ood.py``'s calibration supersedes this page's OOD choice)."""
     ws = load_config(checkpoint).sampler.warm_start
     d = {**d, "design_probe_budget": d["probe_budget"]}
     if ws.ood_score != "contrast" or ws.ood is None or ws.probe.max_steps is None:

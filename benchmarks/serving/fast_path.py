@@ -1,9 +1,9 @@
-"""Issue 19's one-request fast path: a reply sent from the worker thread vs from the loop.
+"""The one-request fast path: a reply sent from the worker thread vs from the loop.
 
 Two measurements, each with its variants taking turns in one run:
 
 - **One robot, one server.** A server of this checkout in which some sessions are not offered
-  the worker's send and answer from the event loop, as before the fast path: on WebSocket the
+  the worker's send and answer from the event loop, as without the fast path: on WebSocket the
   sessions on ``/ws/{model}`` (``/`` keeps it), on HTTP the requests whose ``Authorization``
   is ``Api-Key loop-path`` (both HTTP clients send a key; the server checks none). One client
   per (transport, path) takes turns in blocks on the same seeds — the stock openpi client,

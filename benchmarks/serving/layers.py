@@ -1,6 +1,6 @@
 """The cost of the layers a request crosses, alone: HTTP parsers, WebSocket routes.
 
-Not part of ``run.py``: a microbenchmark behind issue 19's choices, run on its own
+Not part of ``run.py``: a microbenchmark behind the request paths' choices, run on its own
 (``python benchmarks/serving/layers.py [--requests N]``). Each figure is the median CPU time
 per request, in one thread and one event loop, of the layer under test around a trivial
 application, so the model, the scheduler and the network are out of the picture and the

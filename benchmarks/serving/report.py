@@ -12,7 +12,7 @@ TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
 TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model
 TARGET_PEER_SPEEDUP = 4.0  # our throughput / openpi-server's at 16 clients
 TARGET_CLIENTS = 16
-# Issue 19, one robot (section 6): ours over WebSocket vs openpi-server, added p50 per transport.
+# One robot (section 6): ours over WebSocket vs openpi-server, added p50 per transport.
 TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, stock client
 #: The issue's added-p50 targets. HTTP's is measured through our own client (the robot's);
 #: the httpx row beside it shows what a generic client adds on its side.
@@ -43,7 +43,7 @@ def _clients_at(table: dict[str, Any], n: int) -> str | None:
 
 
 def one_robot_targets(section: dict[str, Any]) -> list[tuple[str, bool, str]]:
-    """Issue 19's one-robot rows: throughput and p99 against openpi-server, added p50s."""
+    """The one-robot rows: throughput and p99 against openpi-server, added p50s."""
     ws, peer, floor = section["websocket"], section["openpi_server"], section["in_process"]
     speed = section["websocket_vs_openpi"]["throughput_ratio"]
     out = [

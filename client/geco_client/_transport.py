@@ -95,7 +95,7 @@ def normalize_reply(raw: Mapping[str, Any]) -> dict[str, Any]:
         "ood_score": float(raw["ood_score"]),
         "ood": bool(raw["ood"]),
         "converged": bool(raw["converged"]),
-        # A server from before warm starts does not send it: no call of its was warm.
+        # A server without warm starts leaves it out: none of its calls was warm.
         "warm_started": bool(raw.get("warm_started", False)),
         "model": str(raw["model"]),
         "version": str(raw["version"]),

@@ -8,7 +8,7 @@ a shorter probe is a prefix of a longer one — so one rollout scores every desi
 - ``contrast`` (served): ``z(log r_late) − z(log r_early)``; a cold call (the episode's first)
   reads r_early = r₂ and r_late = its final residual from its own trace, a warm call r_early =
   its probe's r₂ and r_late = ‖f‖ at the warm iterate (``geco.ood.contrast_score``);
-- ``norm``: issue 14's served score (cold: the final residual; warm: ‖f‖ at the warm iterate);
+- ``norm``: GeCO's served norm score (cold: the final residual; warm: ‖f‖ at the warm iterate);
 - ``nfe``: the evaluations the action row used;
 - ``early``: −r₂ (the early residual alone, sign-flipped: familiar conditions pull harder).
 """

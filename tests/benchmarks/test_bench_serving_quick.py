@@ -41,7 +41,7 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
             assert section[t]["n"] == section["requests"], (kind, t)
             assert section[t]["p50_ms"] > 0 and section[t]["ratio_p50"] > 0
 
-    one = results["one_robot"]  # issue 19: the floor, ours per transport, openpi-server
+    one = results["one_robot"]  # the floor, ours per transport, openpi-server
     variants = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
                 "grpc_unary")  # fmt: skip
     for variant in variants:

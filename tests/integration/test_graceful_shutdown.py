@@ -1,7 +1,7 @@
 """SIGTERM drains: readiness false, new requests 503 UNAVAILABLE, in-flight ones finish, exit 0.
 
 One scenario (``drain`` below) runs once on its own server; each test checks one promise of
-DESIGN §6 / ``main.py`` against what the scenario recorded.
+``main.py``'s drain against what the scenario recorded.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""A stock ``openpi_client.WebsocketClientPolicy`` against the real server (DESIGN §5)."""
+"""A stock ``openpi_client.WebsocketClientPolicy`` against the real server."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Prompt encoders (issue 15, part 3): the table with a null or a separate unknown row, and the
+"""Prompt encoders: the table with a null or a separate unknown row, and the
 hashed n-gram encoder that embeds every instruction, a new one included."""
 
 import json

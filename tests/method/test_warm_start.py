@@ -212,7 +212,7 @@ def test_without_prev_actions_the_call_is_the_cold_call(policy):
 
 
 def _cold_by_hand(policy):
-    """The cold call as the sampler ran it before warm starts existed."""
+    """A cold call written out by hand: noise in, the plain descent, no warm start."""
     opt = policy.optimization()
     opt.join([0], policy.initial_noise(11)[None], policy.encode([_obs(1)]), [7], [
         policy.cfg.sampler.tolerance

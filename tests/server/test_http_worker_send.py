@@ -1,4 +1,4 @@
-"""Issue 19's one-request fast path over HTTP: the infer reply written by the worker thread.
+"""The one-request fast path over HTTP: the infer reply written by the worker thread.
 
 The served stack in process — the toy model's scheduler and worker, the raw infer route in
 front of the FastAPI app, uvicorn with the server's own HTTP protocol (``http/protocol.py``

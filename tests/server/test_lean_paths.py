@@ -1,4 +1,4 @@
-"""Issue 19's leaner request paths, in-process: the raw WebSocket route's path matching, the
+"""The lean request paths, in process: the raw WebSocket route's path matching, the
 per-model request splitter, the gRPC reply built in place, and the header deadline on both of
 uvicorn's HTTP protocols (through the real protocol classes)."""
 

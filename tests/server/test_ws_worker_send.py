@@ -1,4 +1,4 @@
-"""Issue 19's one-request fast path on the wire: a reply sent from the model's worker thread.
+"""The one-request fast path on the wire: a reply sent from the model's worker thread.
 
 The protocol (``websocket/protocol.py``) runs over a real loopback TCP connection on a real
 event loop; the far end is a WebSocket client built on websockets' own sans-I/O protocol, so

@@ -11,7 +11,7 @@ refused INVALID_ARGUMENT naming it, having cost a scan of the fields up to the b
 
 Messages of at most :data:`SCAN_FROM_BYTES` bytes are not scanned: parsing them is cheap
 whatever they hold. Anything the scan does not understand (a truncated or malformed message)
-it leaves to protobuf, which refuses it as before (``interceptors.StrictDecodingInterceptor``).
+it leaves to protobuf, which refuses it (``interceptors.StrictDecodingInterceptor``).
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ class Timings:
 
 @dataclass(frozen=True)
 class InferResult:
-    """One answered call (DESIGN §5): ``actions`` float32 ``[H, D]`` in robot units."""
+    """One answered call: ``actions`` float32 ``[H, D]`` in robot units."""
 
     model: str
     version: str

@@ -1,4 +1,4 @@
-"""Prometheus metrics for the server (DESIGN.md §7), all named ``geco_*``.
+"""Prometheus metrics for the server, all named ``geco_*``.
 
 One :class:`ServerMetrics` owns its own ``CollectorRegistry`` rather than the process-global
 default, so tests (and several servers in one process) never collide on metric names.
@@ -51,7 +51,7 @@ __all__ = [
     "nfe_buckets",
 ]
 
-#: Request outcomes: one per error class of DESIGN.md §5, and ``cancelled`` for a client that
+#: Request outcomes: one per ``ServerError`` class (``runtime/errors.py``), and ``cancelled`` for a client that
 #: went away before its answer (``runtime/accounting.py`` decides which).
 OUTCOMES = (
     "ok",

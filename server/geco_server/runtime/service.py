@@ -1,7 +1,7 @@
 """The one data plane every transport calls: validate, schedule, answer.
 
 ``InferenceService.infer(request, model=…)`` takes a typed ``InferRequest`` (``dataplane.py``)
-and returns a typed ``InferResult`` (DESIGN §5; ``actions`` float32 in robot units) or raises a
+and returns a typed ``InferResult`` (``actions`` float32 in robot units) or raises a
 ``ServerError``. Validation against the model happens here, before anything is queued, so a
 bad request never reaches the model or disturbs other clients. Every transport counts its
 requests through ``count(transport)`` (``accounting.py``), refusals before this point included.

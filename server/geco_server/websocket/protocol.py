@@ -8,7 +8,7 @@ Two changes to ``WebSocketsSansIOProtocol``:
   GIL and waits to get it back from the model's worker thread — measured as ~10 % of the event
   loop's time with 16 clients. A lock-step client never has a second message in flight, so
   reading pauses only when a message arrives while an earlier one is still waiting for the
-  app; a client that pipelines is throttled exactly as before, one message later.
+  app; a client that pipelines is throttled as by uvicorn's protocol, one message later.
 - **A reply sent from the model's worker thread** (:meth:`send_from_thread`, offered to the
   app as the ASGI extension :data:`WORKER_SEND`). Answering from the event loop costs a
   cross-thread wake-up of the loop and then its cold run through the reply; the worker, which

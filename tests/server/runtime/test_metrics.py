@@ -1,4 +1,4 @@
-"""ServerMetrics: names, labels and buckets as DESIGN.md §7 fixes them, read back from render()."""
+"""ServerMetrics: the names, labels and buckets it promises, read back from render()."""
 
 from __future__ import annotations
 
