@@ -51,8 +51,8 @@ __all__ = [
     "nfe_buckets",
 ]
 
-#: Request outcomes: one per ``ServerError`` class (``runtime/errors.py``), and ``cancelled`` for a client that
-#: went away before its answer (``runtime/accounting.py`` decides which).
+#: Request outcomes: one per ``ServerError`` class (``runtime/errors.py``), and ``cancelled``
+#: for a client that went away before its answer (``runtime/accounting.py`` decides which).
 OUTCOMES = (
     "ok",
     "cancelled",
