@@ -23,6 +23,9 @@ def strategic_merge(target: Any, patch: Any, key: str = "") -> Any:
     if isinstance(target, dict) and isinstance(patch, dict):
         merged = dict(target)
         for k, v in patch.items():
+            if v is None:  # a null in a patch deletes the field
+                merged.pop(k, None)
+                continue
             merged[k] = strategic_merge(target[k], v, k) if k in target else copy.deepcopy(v)
         return merged
     if isinstance(target, list) and isinstance(patch, list) and key in MERGE_BY_NAME:

@@ -2,8 +2,8 @@
 the manifests name checked against the running server.
 
 Native kinds validate against the Kubernetes JSON schemas that ``kubernetes-validate`` ships
-(strict: unknown fields fail), at the oldest Kubernetes the manifests support (1.30: the
-preStop ``sleep`` action) and at the newest the package knows. The custom resources
+(strict: unknown fields fail), at the oldest Kubernetes the manifests support (1.30) and
+at the newest the package knows. The custom resources
 (ServiceMonitor, PrometheusRule, InferenceService) have no schema there: their embedded pod
 specs validate against the core schemas and the rest is checked field by field here.
 Overlays are rendered with ``kubectl kustomize`` where kubectl exists (it does on these
@@ -16,6 +16,8 @@ import argparse
 import re
 import shutil
 import socket
+import subprocess
+import sys
 from collections.abc import Iterator, Mapping
 from functools import cache
 from typing import Any
@@ -264,8 +266,8 @@ def test_termination_grace_matches_the_drain(overlay: str) -> None:
     settings = _settings_of(_one(docs, "ConfigMap")["data"])
     pod = _one(docs, "Deployment")["spec"]["template"]["spec"]
     (container,) = pod["containers"]
-    pre_stop = container["lifecycle"]["preStop"]["sleep"]["seconds"]
-    wanted = pre_stop + settings.shutdown_grace_s + STOP_MARGIN_S
+    assert "lifecycle" not in container  # the lame duck is the server's own (no preStop)
+    wanted = settings.lame_duck_s + settings.shutdown_grace_s + STOP_MARGIN_S
     assert pod["terminationGracePeriodSeconds"] == wanted
     grpc_isvc = _one(_kserve_docs(), "InferenceService", "geco-serve-grpc")
     env = {e["name"]: e["value"] for e in grpc_isvc["spec"]["predictor"]["containers"][0]["env"]}
@@ -335,6 +337,13 @@ def test_every_probe_answers_on_the_server(server: Server) -> None:
                 elif "tcpSocket" in probe:
                     port = server.port_for(_resolve_port(container, probe["tcpSocket"]["port"]))
                     socket.create_connection(("127.0.0.1", port), timeout=5).close()
+                elif "exec" in probe:  # the image's Python, here on the test server's port
+                    argv = [
+                        sys.executable if a == "python" else a for a in probe["exec"]["command"]
+                    ]
+                    argv = [a.replace(f":{HTTP_PORT}/", f":{server.http_port}/") for a in argv]
+                    done = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+                    assert done.returncode == 0, (where, kind, argv, done.stderr)
                 else:
                     raise AssertionError(f"{where} {kind}: unknown probe {probe}")
                 checked.append((where, kind))
@@ -393,16 +402,17 @@ def test_hpa_custom_metrics_are_exported(server: Server) -> None:
 @pytest.mark.parametrize("overlay", ["base", *K8S_OVERLAYS])
 def test_rollout_takes_pods_out_of_rotation_before_the_drain(overlay: str) -> None:
     """What benchmarks/rolling taught (tests/deploy/test_rolling.py): a pod leaves the
-    endpoints while preStop sleeps, before SIGTERM makes it refuse work; the next old pod
-    goes only once a new one is Ready and has had time to reach the proxies."""
+    endpoints while it is a lame duck (unready, still serving), before the drain makes it
+    refuse work; the next old pod goes only once a new one is Ready and has had time to
+    reach the proxies."""
     deployment = _one(rendered()[overlay], "Deployment")
     spec = deployment["spec"]
     rolling_update = spec["strategy"]["rollingUpdate"]
     assert spec["strategy"]["type"] == "RollingUpdate"
     assert (rolling_update["maxUnavailable"], rolling_update["maxSurge"]) == (0, 1)
     (container,) = spec["template"]["spec"]["containers"]
-    pre_stop = container["lifecycle"]["preStop"]["sleep"]["seconds"]
-    assert pre_stop >= 5  # endpoint removal reaches kube-proxy and ingresses in seconds
-    assert spec["minReadySeconds"] >= pre_stop
+    lame_duck_s = _settings_of(_one(rendered()[overlay], "ConfigMap")["data"]).lame_duck_s
+    assert lame_duck_s >= 5  # endpoint removal reaches kube-proxy and ingresses in seconds
+    assert spec["minReadySeconds"] >= lame_duck_s
     readiness = container["readinessProbe"]
     assert readiness["periodSeconds"] * readiness["failureThreshold"] <= 10

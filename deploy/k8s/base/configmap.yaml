@@ -17,8 +17,11 @@ data:
   GECO_BATCHING: iteration
   GECO_MAX_BATCH_SIZE: "32"
   GECO_MAX_QUEUE_SIZE: "256"
-  # Drain on SIGTERM: keep terminationGracePeriodSeconds (deployment.yaml) at
-  # preStop sleep + this + 5 s.
+  # On SIGTERM: first 5 s unready but still serving (the lame duck: the pod leaves the
+  # Service's endpoints, and any balancer that only health-checks sees /readyz 503 and gRPC
+  # health NOT_SERVING), then the drain, 30 s at most for in-flight requests. Keep
+  # terminationGracePeriodSeconds (deployment.yaml) at the two + 5 s.
+  GECO_LAME_DUCK_S: "5"
   GECO_SHUTDOWN_GRACE_S: "30"
   GECO_LOG_FORMAT: json
   GECO_LOG_LEVEL: info

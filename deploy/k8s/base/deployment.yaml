@@ -4,10 +4,14 @@
 #
 # Rollouts lose no request (benchmarks/rolling: 3 replicas behind a load balancer, 16 robots
 # on every transport, each replica drained and restarted in turn: 0 lost, 0 errors) when:
-# - a pod leaves the endpoints BEFORE it refuses anything: the server refuses new work the
-#   moment SIGTERM arrives (503 / UNAVAILABLE / a 503 WebSocket handshake), and a refused gRPC
-#   call is not retried by the proxies in between. A terminating pod leaves the Service's
-#   endpoints while preStop sleeps, so SIGTERM comes after kube-proxy/ingress stopped routing.
+# - a pod leaves the endpoints BEFORE it refuses anything: a draining server refuses new
+#   work (503 / UNAVAILABLE / a 503 WebSocket handshake), and a refused gRPC call is not
+#   retried by the proxies in between. So on SIGTERM the server is a lame duck first
+#   (GECO_LAME_DUCK_S, configmap.yaml): unready but serving, while the terminating pod leaves
+#   the Service's endpoints and kube-proxy/ingresses (and balancers that only health-check
+#   it) stop routing to it; only then does it drain. The same phase as a preStop sleep, inside
+#   the server, so it also holds where no preStop runs (podman kube play) and turns the
+#   probes unready for whoever polls them.
 # - the next old pod goes only once the new one takes traffic: maxUnavailable 0, one surge
 #   pod, and minReadySeconds for the new endpoint to reach every proxy.
 # - WebSocket clients reconnect: a session is pinned to its pod, and the drain closes it with
@@ -25,7 +29,7 @@ spec:
   replicas: 2
   revisionHistoryLimit: 5
   # A new pod counts as available (and the next old one may go) 5 s after it is Ready: the
-  # time for its endpoint to reach the proxies, as the preStop sleep is for leaving them.
+  # time for its endpoint to reach the proxies, as the lame duck is for leaving them.
   minReadySeconds: 5
   selector:
     matchLabels:
@@ -42,9 +46,9 @@ spec:
         app.kubernetes.io/component: server
         app.kubernetes.io/part-of: geco
     spec:
-      # preStop sleep 5 s (Service endpoints drop the pod before the drain starts) + drain
-      # GECO_SHUTDOWN_GRACE_S 30 s (in-flight requests finish) + 5 s to stop = 40 s. A drain
-      # takes ~1-4 s in practice (the rolling benchmark); the rest is headroom for slow calls.
+      # Lame duck GECO_LAME_DUCK_S 5 s (Service endpoints drop the pod before the drain
+      # starts) + drain GECO_SHUTDOWN_GRACE_S 30 s (in-flight requests finish) + 5 s to stop
+      # = 40 s. A drain takes ~1-4 s in practice (benchmarks/rolling); the rest is headroom.
       terminationGracePeriodSeconds: 40
       automountServiceAccountToken: false
       securityContext:
@@ -96,10 +100,6 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 5
             failureThreshold: 3
-          lifecycle:
-            preStop:
-              sleep:
-                seconds: 5
           resources:
             requests:
               cpu: "1"
