@@ -76,7 +76,7 @@ def test_watchdog_stops_an_out_of_distribution_task(
     call where the CUSUM over the episode's served scores first exceeds h, recomputed here
     from the calls' scores and the metadata's parameters."""
     from geco_client import connect
-    from geco_client.episode import Call, EpisodeTest, first_alarm
+    from geco_client.episode import Call, EpisodeTest, call_kind, first_alarm
     from geco_client.sim.envs import PROMPTS
 
     url = urls(shared_server)["ws"]
@@ -89,7 +89,14 @@ def test_watchdog_stops_an_out_of_distribution_task(
     for episode in json.loads(out.read_text())["episodes_detail"]:
         stop, calls = episode["ood_stop"], episode["calls"]
         assert stop is not None and stop["mode"] == "episode", episode["task"]
-        seen = [Call(c["ood_score"], c["warm_started"], PROMPTS[episode["task"]]) for c in calls]
+        kinds = [
+            call_kind(j == 0, c["warm_started"], inference_delay=c["inference_delay"])
+            for j, c in enumerate(calls)
+        ]
+        seen = [
+            Call(c["ood_score"], k, PROMPTS[episode["task"]])
+            for c, k in zip(calls, kinds, strict=True)
+        ]
         assert first_alarm(seen, test) == stop["call"] == len(calls) - 1
         assert stop["statistic"] > test.threshold and stop["threshold"] is None
         assert stop["step"] == calls[-1]["step"] == episode["steps"]  # stopped before executing
