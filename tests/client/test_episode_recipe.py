@@ -82,3 +82,15 @@ def test_loop_wrappers_send_a_prefix_and_another_prompt() -> None:
     assert recorder.calls == []
     with pytest.raises(ValueError, match="delay"):
         FixedDelay(echo, 0)
+
+
+@pytest.mark.parametrize("model", ["geco-metaworld-mt10"])
+def test_the_bundled_episode_test_has_every_call_kind(model: str) -> None:
+    from geco.checkpoint import load_config
+
+    episode = load_config(ROOT / "models" / model).ood.episode
+    assert episode is not None
+    test = EpisodeTest.from_wire(episode.model_dump(mode="json"))
+    assert test.calibrated_kinds == CALL_KINDS
+    assert all(set(kinds) == set(CALL_KINDS) for kinds in test.prompts.values())
+    assert test.budget == 0.05 and test.calibration["recipe"].startswith("python -m recipes.")
