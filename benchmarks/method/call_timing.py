@@ -37,9 +37,10 @@ VARIANTS = ("cold", "forced", "warm")
 
 @dataclass(frozen=True)
 class Timing:
-    """One variant in one round: median wall time per call and mean NFE per call."""
+    """One variant in one round: median wall time and thread CPU time per call, mean NFE."""
 
     p50_ms: float
+    cpu_p50_ms: float
     mean_nfe: float
 
 
@@ -67,15 +68,24 @@ def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
             }
         )
     times: dict[str, list[float]] = {v: [] for v in VARIANTS}
+    cpu: dict[str, list[float]] = {v: [] for v in VARIANTS}
     nfe: dict[str, list[int]] = {v: [] for v in VARIANTS}
     for _ in range(repeats):
         for requests in calls:
             for variant in VARIANTS:
-                started = time.perf_counter()
+                started, started_cpu = time.perf_counter(), time.thread_time()
                 (out,) = policy.infer([requests[variant]])
+                cpu[variant].append(time.thread_time() - started_cpu)
                 times[variant].append(time.perf_counter() - started)
                 nfe[variant].append(out.nfe)
-    return {v: Timing(float(np.median(times[v]) * 1e3), float(np.mean(nfe[v]))) for v in VARIANTS}
+    return {
+        v: Timing(
+            float(np.median(times[v]) * 1e3),
+            float(np.median(cpu[v]) * 1e3),
+            float(np.mean(nfe[v])),
+        )
+        for v in VARIANTS
+    }
 
 
 def run_tree(path: Path, layouts: int, repeats: int, seed: int) -> dict[str, Timing]:
@@ -98,35 +108,42 @@ def run_tree(path: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
 def report(results: dict[str, list[dict[str, Timing]]]) -> str:
     names = list(results)
     lines = [
-        "| tree | variant | p50 ms (median of rounds) | NFE | ms per NFE |",
-        "|---|---|---:|---:|---:|",
+        "| tree | variant | wall p50 ms | CPU p50 ms | NFE | CPU ms per NFE |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for name in names:
         for v in VARIANTS:
             ms = statistics.median(r[v].p50_ms for r in results[name])
+            cpu = statistics.median(r[v].cpu_p50_ms for r in results[name])
             nfe = statistics.mean(r[v].mean_nfe for r in results[name])
-            lines.append(f"| {name} | {v} | {ms:.3f} | {nfe:.2f} | {ms / nfe:.3f} |")
+            lines.append(f"| {name} | {v} | {ms:.3f} | {cpu:.3f} | {nfe:.2f} | {cpu / nfe:.3f} |")
     lines.append("")
-    for name in names:
-        rounds = results[name]
-        ratio_t = [r["cold"].p50_ms / r["forced"].p50_ms for r in rounds]
-        ratio_n = rounds[0]["cold"].mean_nfe / rounds[0]["forced"].mean_nfe
-        lines.append(
-            f"{name}: early exit / forced K_max: time {statistics.median(ratio_t):.3f} "
-            f"(rounds {', '.join(f'{x:.3f}' for x in ratio_t)}), NFE {ratio_n:.3f}; "
-            f"time / NFE ratio {statistics.median(ratio_t) / ratio_n:.3f}"
-        )
-    base = names[-1]
-    for name in names[:-1]:
-        for v in VARIANTS:
-            per_round = [
-                a[v].p50_ms / b[v].p50_ms for a, b in zip(results[name], results[base], strict=True)
-            ]
+    for clock in ("p50_ms", "cpu_p50_ms"):
+        for name in names:
+            rounds = results[name]
+            ratio_t = [getattr(r["cold"], clock) / getattr(r["forced"], clock) for r in rounds]
+            ratio_n = rounds[0]["cold"].mean_nfe / rounds[0]["forced"].mean_nfe
             lines.append(
-                f"{name} / {base}, {v} p50: {statistics.median(per_round):.3f} "
-                f"(rounds {', '.join(f'{x:.3f}' for x in per_round)})"
+                f"{name} ({clock}): early exit / forced K_max: time "
+                f"{statistics.median(ratio_t):.3f} (rounds {_list(ratio_t)}), NFE {ratio_n:.3f}; "
+                f"time / NFE {statistics.median(ratio_t) / ratio_n:.3f}"
             )
+        base = names[-1]
+        for name in names[:-1]:
+            for v in VARIANTS:
+                per_round = [
+                    getattr(a[v], clock) / getattr(b[v], clock)
+                    for a, b in zip(results[name], results[base], strict=True)
+                ]
+                lines.append(
+                    f"{name} / {base}, {v} {clock}: {statistics.median(per_round):.3f} "
+                    f"(rounds {_list(per_round)})"
+                )
     return "\n".join(lines)
+
+
+def _list(values: list[float]) -> str:
+    return ", ".join(f"{x:.3f}" for x in values)
 
 
 def main(argv: list[str] | None = None) -> int:
