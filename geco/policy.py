@@ -49,6 +49,7 @@ from geco.sampler import (
     rf_euler_sample,
     rf_euler_warm,
 )
+from geco.scores import ProbeTrace
 from geco.variants import variant_of
 from geco_client.wire import MAX_SEED
 
@@ -196,7 +197,8 @@ class GeCOPolicy:
         ws = self.cfg.sampler.warm_start
         if ws.ood is not None:
             return ws.ood
-        cold_probe = ws.ood_score == "probe" and ws.probe.max_steps is None
+        rule = self.variant.score_rule(self.cfg, warm=True)
+        cold_probe = isinstance(rule, ProbeTrace) and ws.probe.max_steps is None
         return self.cfg.ood if cold_probe else OODConfig()
 
     def executor(self) -> CallExecutor:
