@@ -12,20 +12,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from server_harness import ServerFactory, ServerProcess, free_port
-
-ROOT = Path(__file__).resolve().parents[2]
-SIDE_VENV = ROOT / ".venv-lerobot"
-ALIAS = "user/act_so100"
-
-
-class LeRobotServer:
-    def __init__(self, process: ServerProcess, port: int) -> None:
-        self.process, self.port = process, port
-
-    @property
-    def target(self) -> str:
-        return f"127.0.0.1:{self.port}"
+from served import ALIAS, ROOT, SIDE_VENV, LeRobotServer
+from server_harness import ServerFactory, free_port
 
 
 @pytest.fixture(scope="module")

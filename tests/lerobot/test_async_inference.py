@@ -11,8 +11,8 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from conftest import ALIAS, LeRobotServer
 from hostile import corpus
+from served import ALIAS, LeRobotServer
 from wire import STATE_NAMES, Robot, features, observation, pieces, policy_setup
 
 from geco_client.proto.lerobot import services_pb2

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import stock_client
-from conftest import LeRobotServer
+from served import LeRobotServer
 from wire import Robot
 
 from geco_client.proto.lerobot import services_pb2

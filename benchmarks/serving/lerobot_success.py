@@ -1,0 +1,121 @@
+"""Episode success through LeRobot's stock ``RobotClient`` beside ``geco-robot``'s, same tasks
+and layout seeds, one server.
+
+- ``geco-robot``: ``geco-robot grpc://… --warm-start`` (replans every ``steps_per_call`` = 8
+  of 16 actions, each warm-started from the unexecuted rest);
+- ``lerobot``: LeRobot 0.4.4's own client (``tests/lerobot/run_robot_client.py``, the side
+  environment of ``make lerobot-async-venv``) with ``--actions_per_chunk=8``, driving the
+  Meta-World robot of ``tests/lerobot/lerobot_robot_metaworld``; the server warm-starts its
+  replans the same way. LeRobot's similarity filter (atol 1) drops the observations sent
+  while the queue is half full, so it replans when the 8 actions run out, as ``geco-robot``.
+
+Both run the layout seeds ``EVAL_SEED_BASE + 0 … episodes − 1`` of every task, up to 200
+steps an episode; the noise seeds are the server's own on the LeRobot path, ``geco eval``'s on
+``geco-robot``'s. Prints per-task success of both and the difference (target: within 5
+points). CPU-heavy: run it with ``nice`` and few episodes::
+
+    nice -n 10 python -m benchmarks.serving.lerobot_success --episodes 3 [--tasks mt10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks.serving.common import ROOT
+from geco_client.sim.envs import resolve_tasks
+from geco_server.launcher import free_ports, launch, server_command, source_env
+
+sys.path.insert(0, str(ROOT / "tests" / "lerobot"))
+import stock_client  # LeRobot's own client, run in the side environment
+
+SIDE_PYTHON = ROOT / ".venv-lerobot" / "bin" / "python"
+MODEL = "geco-metaworld-mt10"
+
+
+def geco_robot(
+    grpc_port: int, tasks: tuple[str, ...], episodes: int, out: Path
+) -> dict[str, float]:
+    command = [
+        sys.executable, "-m", "geco_client.sim.robot", f"grpc://127.0.0.1:{grpc_port}",
+        "--task", ",".join(tasks), "--episodes", str(episodes), "--warm-start", "--quiet",
+        "--model", MODEL, "--json", str(out),
+    ]  # fmt: skip
+    subprocess.run(
+        command, check=True, env=source_env(ROOT), timeout=3600, stdout=subprocess.DEVNULL
+    )
+    report = json.loads(out.read_text())
+    return {task: t["success"] for task, t in report["per_task"].items()}
+
+
+def lerobot(port: int, tasks: tuple[str, ...], episodes: int, workdir: Path) -> dict[str, float]:
+    success: dict[str, float] = {}
+    for task in tasks:
+        run = stock_client.run(
+            SIDE_PYTHON, f"127.0.0.1:{port}", workdir / task, task,
+            model=MODEL, episodes=episodes, fps=200, timeout_s=1800,
+        )  # fmt: skip
+        if run.returncode != 0 or len(run.episodes) != episodes:
+            raise RuntimeError(f"{task}: the stock client failed:\n{run.log[-3000:]}")
+        success[task] = sum(bool(e["success"]) for e in run.episodes) / episodes
+    return success
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="mt10")
+    parser.add_argument("--episodes", type=int, default=3, help="per task and path")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = parser.parse_args(argv)
+    if not (ROOT / ".venv-lerobot" / ".async-installed").exists():
+        print("the LeRobot side environment is absent: make lerobot-async-venv", file=sys.stderr)
+        return 2
+    tasks = resolve_tasks(args.tasks)
+    http_port, grpc_port, lerobot_port = free_ports(3)
+    flags = ["--threads", "1", "--log-level", "warning", "--log-format", "text",
+             "--lerobot-port", str(lerobot_port)]  # fmt: skip
+    started = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        child = launch(
+            server_command(ROOT / "models", http_port, grpc_port, flags),
+            work / "server.log",
+            http_port=http_port,
+            grpc_port=grpc_port,
+            env=source_env(ROOT),
+        )
+        try:
+            child.wait_ready()
+            ours = geco_robot(grpc_port, tasks, args.episodes, work / "geco-robot.json")
+            theirs = lerobot(lerobot_port, tasks, args.episodes, work / "lerobot")
+        finally:
+            child.stop()
+    rows: list[dict[str, Any]] = []
+    print(f"{args.episodes} episodes per task and path (layout seeds from EVAL_SEED_BASE)")
+    print("| task | geco-robot | LeRobot RobotClient |")
+    print("|---|---:|---:|")
+    for task in tasks:
+        rows.append({"task": task, "geco_robot": ours[task], "lerobot": theirs[task]})
+        print(f"| {task} | {ours[task]:.2f} | {theirs[task]:.2f} |")
+    mean_ours = sum(ours.values()) / len(tasks)
+    mean_theirs = sum(theirs.values()) / len(tasks)
+    gap = round(100 * (mean_theirs - mean_ours), 1)
+    print(
+        f"mean success: geco-robot {mean_ours:.3f}, LeRobot {mean_theirs:.3f} "
+        f"({gap:+.1f} points; target within 5), {len(tasks) * args.episodes} episodes each, "
+        f"{time.perf_counter() - started:.0f} s"
+    )
+    if args.json:
+        payload = {"episodes": args.episodes, "tasks": rows, "gap_points": gap}
+        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
