@@ -45,6 +45,11 @@ def _train_flags() -> Flags:
             "steps": "optimiser steps",
             "batch_size": "global batch",
             "lr": "peak learning rate",
+            "warmup_steps": "steps of the learning rate's linear warm-up",
+            "weight_decay": "AdamW's weight decay",
+            "ema_decay": "decay of the weights' moving average (the checkpoint's weights)",
+            "grad_clip": "largest gradient norm",
+            "seed": "seed of the initialisation and the batches",
             "save_every": "checkpoint period in steps",
             "device": "cpu or cuda",
             "progress": "hide the progress bar",
@@ -73,7 +78,12 @@ def _objective_flags() -> Flags:
 def _model_flags() -> tuple[Flags, ...]:
     """What ``train`` builds: the objective, action chunk, encoder and name."""
     return (
-        Flags(ObjectiveConfig, "kind", flags={"kind": "--objective"}),
+        Flags(
+            ObjectiveConfig,
+            "kind",
+            flags={"kind": "--objective"},
+            help={"kind": "GeCO's field, or a rectified-flow (rf) baseline"},
+        ),
         Flags(
             ActionSpec,
             "horizon steps_per_call",
@@ -171,6 +181,10 @@ def _lerobot_mapping(args: argparse.Namespace) -> KeyMapping | None:
     )
 
 
+#: The network a recipe builds when none is named.
+_NETWORK = MLPConfig.model_fields["kind"].default
+
+
 def _train_arguments(parser: argparse.ArgumentParser) -> None:
     from geco.recipe import NETWORK_DEFAULTS
 
@@ -178,7 +192,8 @@ def _train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--network",
         choices=sorted(NETWORK_DEFAULTS),
-        default=MLPConfig.model_fields["kind"].default,
+        default=_NETWORK,
+        help=f"the field network (default {_NETWORK}, as geco.recipe.config_for_dataset's)",
     )
     parser.add_argument(
         "--network-config",

@@ -111,9 +111,9 @@ class Flags:
     ``help``: each flag's help text (the field's description when left out); ``defaults``:
     this command's own default where it differs from the source's; ``unset``: fields whose flag
     defaults to ``None`` and is left out of :meth:`values` when not given, so whoever takes the
-    values applies its own default (one that depends on other inputs); ``flags``: a flag name
-    other than ``--field-name``; ``required``: fields the command line must give;
-    ``choices``: the values a field accepts where its type does not say.
+    values applies its own default (one that depends on other inputs; the help says which);
+    ``flags``: a flag name other than ``--field-name``; ``required``: fields the command line
+    must give; ``choices``: the values a field accepts where its type does not say.
     """
 
     source: Any
@@ -135,6 +135,9 @@ class Flags:
     def flag(self, name: str) -> str:
         return self.flags.get(name, "--" + name.replace("_", "-"))
 
+    def _metavar(self, name: str) -> str:
+        return self.flag(name).lstrip("-").replace("-", "_").upper()
+
     def default(self, name: str) -> Any:
         """The value a field takes when its flag is not given."""
         if name in self.defaults:
@@ -155,7 +158,8 @@ class Flags:
                 continue
             required = name in self.required or default is REQUIRED
             value = None if name in self.unset or default is REQUIRED else default
-            if not required and default is not REQUIRED and default is not None:
+            shown = not required and name not in self.unset and default not in (REQUIRED, None)
+            if shown:
                 text = f"{text} (default {_text(default)})".strip()
             if kind.length is not None:
                 parser.add_argument(
@@ -163,13 +167,14 @@ class Flags:
                     dest=name,
                     default=None if value is None else _text(value),
                     required=required,
-                    metavar=name.upper() if kind.length < 0 else "LO,HI",
+                    metavar="LO,HI" if kind.length == 2 else self._metavar(name),
                     help=text or None,
                 )
                 continue
             parser.add_argument(
                 self.flag(name),
                 dest=name,
+                metavar=None if kind.choices or name in self.choices else self._metavar(name),
                 type=kind.scalar,
                 default=value,
                 required=required,
