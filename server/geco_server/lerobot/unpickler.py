@@ -25,7 +25,6 @@ import io
 import math
 import pickle
 import pickletools
-import warnings
 from typing import Any
 
 import numpy as np
@@ -196,29 +195,68 @@ class _AllowListUnpickler(pickle.Unpickler):
         raise RefusedPickle("persistent_id", "persistent ids are refused")
 
 
+#: Opcode byte -> (name, how its argument is laid out: pickletools' ``ArgumentDescriptor.n``;
+#: ``PAIR`` for the two newline-terminated strings of GLOBAL and INST).
+PAIR = -10
+_LAYOUT: dict[int, tuple[str, int]] = {
+    ord(op.code): (op.name, PAIR if op.name in ("GLOBAL", "INST") else (op.arg.n if op.arg else 0))
+    for op in pickletools.opcodes
+}
+_LENGTH_BYTES = {
+    pickletools.TAKEN_FROM_ARGUMENT1: (1, False),
+    pickletools.TAKEN_FROM_ARGUMENT4: (4, True),
+    pickletools.TAKEN_FROM_ARGUMENT4U: (4, False),
+    pickletools.TAKEN_FROM_ARGUMENT8U: (8, False),
+}
+
+
+def _memo_index(name: str, arg: bytes) -> int:
+    if name == "PUT":
+        return int(arg) if arg.isdigit() else -1
+    return int.from_bytes(arg, "little")
+
+
 def prescan(data: bytes) -> None:
-    """Read the opcodes without running them: refuse what no LeRobot payload has, more than
+    """Walk the opcodes without running them: refuse what no LeRobot payload has, more than
     :data:`MAX_OPCODES`, and a memo index beyond the opcodes so far (the unpickler would grow
     its memo to that size: ``LONG_BINPUT 2**31`` is a 16 GiB allocation in 6 bytes)."""
-    count = 0
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # pickletools on a bad protocol-0 string escape
-            for opcode, arg, _ in pickletools.genops(data):
-                count += 1
-                if count > MAX_OPCODES:
-                    raise RefusedPickle("too_large", f"the payload has over {MAX_OPCODES} opcodes")
-                refused = REFUSED_OPCODES.get(opcode.name)
-                if refused is not None:
-                    raise RefusedPickle(refused, f"the payload uses the {opcode.name} opcode")
-                if opcode.name in MEMO_PUTS and not (isinstance(arg, int) and 0 <= arg <= count):
-                    raise RefusedPickle("malformed", "the payload's memo index is out of range")
-    except RefusedPickle:
-        raise
-    except Exception as exc:
-        raise RefusedPickle(
-            "malformed", f"the payload is not a valid pickle ({type(exc).__name__})"
-        ) from None
+    at, end, count = 0, len(data), 0
+    while at < end:
+        layout = _LAYOUT.get(data[at])
+        if layout is None:
+            raise RefusedPickle("malformed", f"the payload has no opcode {data[at]:#x}")
+        name, n = layout
+        count += 1
+        if count > MAX_OPCODES:
+            raise RefusedPickle("too_large", f"the payload has over {MAX_OPCODES} opcodes")
+        refused = REFUSED_OPCODES.get(name)
+        if refused is not None:
+            raise RefusedPickle(refused, f"the payload uses the {name} opcode")
+        at += 1
+        arg_at = at
+        if n >= 0:
+            at += n
+        elif n in (pickletools.UP_TO_NEWLINE, PAIR):
+            for _ in range(2 if n == PAIR else 1):
+                line_end = data.find(b"\n", at)
+                if line_end < 0:
+                    raise RefusedPickle("malformed", f"the payload's {name} has no newline")
+                at = line_end + 1
+        else:
+            size, signed = _LENGTH_BYTES[n]
+            length = int.from_bytes(data[at : at + size], "little", signed=signed)
+            if length < 0:
+                raise RefusedPickle("malformed", f"the payload's {name} has a negative length")
+            at += size + length
+        if at > end:
+            raise RefusedPickle("malformed", "the payload is truncated")
+        if name in MEMO_PUTS:
+            arg = data[arg_at : at - 1] if name == "PUT" else data[arg_at:at]
+            if not 0 <= _memo_index(name, arg) <= count:
+                raise RefusedPickle("malformed", "the payload's memo index is out of range")
+        elif name == "STOP":
+            return
+    raise RefusedPickle("malformed", "the payload ends before its STOP")
 
 
 def load(data: bytes, expected: type[Inert]) -> tuple[Inert, str]:
