@@ -14,7 +14,10 @@ steps an episode; the noise seeds are the server's own on the LeRobot path, ``ge
 ``geco-robot``'s. Prints per-task success of both and the difference (target: within 5
 points). CPU-heavy: run it with ``nice`` and few episodes::
 
-    nice -n 10 python -m benchmarks.serving.lerobot_success --episodes 3 [--tasks mt10]
+    nice -n 10 python -m benchmarks.serving.lerobot_success --episodes 3 [--tasks mt10] [--robots 4]
+
+``--robots 4`` runs four LeRobot clients at once (four tasks) and reports how many scheduler
+steps computed more than one row (``geco_batch_size``).
 """
 
 from __future__ import annotations
@@ -25,8 +28,11 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 from typing import Any
+
+from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.serving.common import ROOT
 from geco_client.sim.envs import resolve_tasks
@@ -54,23 +60,49 @@ def geco_robot(
     return {task: t["success"] for task, t in report["per_task"].items()}
 
 
-def lerobot(port: int, tasks: tuple[str, ...], episodes: int, workdir: Path) -> dict[str, float]:
+def lerobot(
+    port: int, tasks: tuple[str, ...], episodes: int, workdir: Path, robots: int
+) -> dict[str, float]:
+    """Each task's episodes by one client process, ``robots`` processes at a time."""
     success: dict[str, float] = {}
-    for task in tasks:
-        run = stock_client.run(
-            SIDE_PYTHON, f"127.0.0.1:{port}", workdir / task, task,
-            model=MODEL, episodes=episodes, fps=200, timeout_s=1800,
-        )  # fmt: skip
-        if run.returncode != 0 or len(run.episodes) != episodes:
-            raise RuntimeError(f"{task}: the stock client failed:\n{run.log[-3000:]}")
-        success[task] = sum(bool(e["success"]) for e in run.episodes) / episodes
+    for first in range(0, len(tasks), robots):
+        group = tasks[first : first + robots]
+        started = [
+            (task, stock_client.start(
+                SIDE_PYTHON, f"127.0.0.1:{port}", workdir / task, task,
+                model=MODEL, episodes=episodes, fps=200,
+            ))
+            for task in group
+        ]  # fmt: skip
+        for task, process in started:
+            run = stock_client.finish(process, workdir / task, timeout_s=1800)
+            if run.returncode != 0 or len(run.episodes) != episodes:
+                raise RuntimeError(f"{task}: the stock client failed:\n{run.log[-3000:]}")
+            success[task] = sum(bool(e["success"]) for e in run.episodes) / episodes
     return success
+
+
+def batch_rows(http_port: int) -> tuple[float, float]:
+    """``geco_batch_size`` of the model so far: scheduler steps, and those with > 1 row."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/metrics", timeout=10) as reply:
+        text = reply.read().decode()
+    steps = one = 0.0
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.labels.get("model") != MODEL:
+                continue
+            if sample.name == "geco_batch_size_count":
+                steps = sample.value
+            elif sample.name == "geco_batch_size_bucket" and sample.labels.get("le") == "1.0":
+                one = sample.value
+    return steps, steps - one
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="mt10")
     parser.add_argument("--episodes", type=int, default=3, help="per task and path")
+    parser.add_argument("--robots", type=int, default=1, help="LeRobot clients at once")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
     if not (ROOT / ".venv-lerobot" / ".async-installed").exists():
@@ -93,7 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             child.wait_ready()
             ours = geco_robot(grpc_port, tasks, args.episodes, work / "geco-robot.json")
-            theirs = lerobot(lerobot_port, tasks, args.episodes, work / "lerobot")
+            before = batch_rows(http_port)
+            theirs = lerobot(lerobot_port, tasks, args.episodes, work / "lerobot", args.robots)
+            after = batch_rows(http_port)
         finally:
             child.stop()
     rows: list[dict[str, Any]] = []
@@ -111,8 +145,20 @@ def main(argv: list[str] | None = None) -> int:
         f"({gap:+.1f} points; target within 5), {len(tasks) * args.episodes} episodes each, "
         f"{time.perf_counter() - started:.0f} s"
     )
+    steps, batched = after[0] - before[0], after[1] - before[1]
+    print(
+        f"LeRobot clients {args.robots} at once: {steps:.0f} scheduler steps, {batched:.0f} of "
+        "them with more than one row (geco_batch_size)"
+    )
     if args.json:
-        payload = {"episodes": args.episodes, "tasks": rows, "gap_points": gap}
+        payload = {
+            "episodes": args.episodes,
+            "robots": args.robots,
+            "tasks": rows,
+            "gap_points": gap,
+            "lerobot_steps": steps,
+            "lerobot_steps_batched": batched,
+        }
         args.json.write_text(json.dumps(payload, indent=2) + "\n")
     return 0
 
