@@ -26,7 +26,7 @@ pytestmark = pytest.mark.timeout(30)
 
 SERVER = Path(__file__).resolve().parents[3] / "server" / "geco_server"
 #: Calls that make a mutable cache when assigned at module level.
-CACHES = {"WeakKeyDictionary", "WeakValueDictionary", "dict", "defaultdict", "OrderedDict"}
+CACHES = {"WeakKeyDictionary", "WeakValueDictionary", "dict", "defaultdict", "OrderedDict", "set"}
 #: A camera over ``OFFLOAD_BYTES``: it decodes in the pool.
 BIG = FeatureSpec("big", "image", "uint8", (144, 160, 3))
 CAMS = ModelMetadata(
@@ -48,6 +48,9 @@ def _module_state(path: Path) -> list[str]:
             name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
             if name in CACHES:
                 found.append(f"{node.lineno}: {name}()")
+        empty = isinstance(value, ast.Dict) and not value.keys
+        if empty or (isinstance(value, ast.List | ast.Set) and not value.elts):
+            found.append(f"{node.lineno}: an empty {type(value).__name__.lower()}")
     for inner in ast.walk(tree):
         if isinstance(inner, ast.Global):
             found.append(f"{inner.lineno}: global {', '.join(inner.names)}")
@@ -65,10 +68,11 @@ def test_the_scan_finds_every_form(tmp_path: Path) -> None:
         "from typing import Any\n"
         "_A = weakref.WeakKeyDictionary()\n"
         "_B: dict[str, int] = dict()\n"
+        "_C: list[int] = []\n"
         "def f(service: Any) -> None:\n"
         "    global _A\n"
     )
-    assert len(_module_state(probe)) == 4
+    assert len(_module_state(probe)) == 5
 
 
 def test_no_module_level_state_in_the_server() -> None:
