@@ -113,3 +113,17 @@ def test_the_table_is_bounded() -> None:
     for peer in ("a", "b", "c"):
         table.ready(peer)
     assert len(table) == 2 and table.get("a") is None
+
+
+def test_a_robot_that_ran_out_is_planned_whatever_its_must_go_flag() -> None:
+    """The stock client can clear must_go after the reply that set it (its threads race when
+    the answer is fast); its next observations, all of an empty queue, must not be dropped."""
+    s = session(atol=1.0)
+    offer(s, 0, must_go=True)
+    first = take(s)
+    assert first is not None
+    plan_chunk(s, first)  # labels 0..7 sent
+    assert not offer(s, 4, 0.0), "actions left: LeRobot's filter applies"
+    assert offer(s, 7, 0.0), "the last action sent was executed: planned although similar"
+    assert take(s) is not None
+    assert not offer(s, 7, 0.0), "once per timestep"

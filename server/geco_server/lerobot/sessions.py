@@ -12,6 +12,11 @@ LeRobot's scheduling kept, per session (its server keeps them globally):
 - ``must_go`` observations always go in. Others are dropped when their timestep was already
   planned from, or when their state is within ``atol`` (L2, robot units; LeRobot's 1.0) of
   the last planned-from state. ``atol`` 0 keeps only the timestep check.
+- An observation whose timestep reaches the last action sent (the robot has run out: its
+  queue is empty, LeRobot's own condition for ``must_go``) goes in as if it were ``must_go``,
+  once per timestep. The stock client can clear its ``must_go`` flag just after the reply
+  that set it arrives (two of its threads race when the answer is fast), and without this it
+  would then wait forever on observations the filter drops.
 
 Timesteps: an observation's timestep T is the last action the robot executed (0 before any).
 Chunk row i is the action for step T + 1 + i, the first one the robot executes after the
@@ -75,20 +80,27 @@ class Session:
     _plan: np.ndarray | None = None  # the last chunk, [horizon, D], robot units
     _plan_start: int = 0  # the label of its row 0
     _delivered: bool = False
+    _last_sent: int | None = None  # the label of the last row sent
     last_used: float = field(default_factory=time.monotonic)
 
     def offer(
         self, obs: RobotObservation, state: np.ndarray, observation: dict[str, object]
     ) -> bool:
         """Put ``obs`` in the slot unless LeRobot's filter drops it; whether it went in."""
-        if not (obs.must_go or self._last_state is None):
-            if obs.timestep in self._predicted:
-                return False
-            if self.atol > 0 and float(np.linalg.norm(state - self._last_state)) < self.atol:
-                return False
+        if not self._admits(obs, state):
+            return False
         self._slot = (obs, state, observation)
         self._arrived.set()
         return True
+
+    def _admits(self, obs: RobotObservation, state: np.ndarray) -> bool:
+        if obs.must_go or self._last_state is None:
+            return True
+        if obs.timestep in self._predicted:
+            return False
+        if self._last_sent is not None and obs.timestep >= self._last_sent:
+            return True  # the robot ran out of actions: must go, whatever its flag says
+        return not (self.atol > 0 and float(np.linalg.norm(state - self._last_state)) < self.atol)
 
     async def take(self, timeout_s: float) -> Planned | None:
         """The slot's observation once there is one (None after ``timeout_s``), with its
@@ -129,6 +141,7 @@ class Session:
         self._plan, self._plan_start, self._delivered = actions, plan.first_label, True
         rows = actions[: self.setup.actions_per_chunk]
         labels = [plan.first_label + i for i in range(len(rows))]
+        self._last_sent = labels[-1] if labels else self._last_sent
         t, stamp = plan.obs.timestep, plan.obs.timestamp
         return rows, labels, [stamp + (label - t) / FPS for label in labels]
 
