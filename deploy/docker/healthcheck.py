@@ -7,6 +7,7 @@ container turns unhealthy as soon as SIGTERM starts the drain. The port is
 Standard library only: the image runs it with the server's Python, no curl needed.
 
     python healthcheck.py            # exit 0 ready, 1 not ready or no answer
+    python healthcheck.py /healthz   # another path: liveness (podman kube play's probe)
 """
 
 from __future__ import annotations
@@ -18,10 +19,15 @@ import urllib.error
 import urllib.request
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    path = args[0] if args else "/readyz"
+    if not path.startswith("/"):
+        print(f"healthcheck.py: the path must start with '/', got {path!r}", file=sys.stderr)
+        return 2
     port = int(os.environ.get("GECO_HTTP_PORT", "8000"))
     tls = bool(os.environ.get("GECO_TLS_CERT_FILE"))
-    url = f"{'https' if tls else 'http'}://127.0.0.1:{port}/readyz"
+    url = f"{'https' if tls else 'http'}://127.0.0.1:{port}{path}"
     handlers: list[urllib.request.BaseHandler] = [urllib.request.ProxyHandler({})]
     if tls:
         context = ssl.create_default_context()

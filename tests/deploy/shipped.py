@@ -14,6 +14,7 @@ DOCKERIGNORE = ROOT / ".dockerignore"
 PROMETHEUS_DIR = DEPLOY / "prometheus"
 PROMETHEUS_CONFIG = PROMETHEUS_DIR / "prometheus.yml"
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "geco-serve.json"
+HEALTHCHECK_SCRIPT = DEPLOY / "docker" / "healthcheck.py"
 K8S = DEPLOY / "k8s"
 K8S_BASE = K8S / "base"
 K8S_OVERLAYS = {name: K8S / "overlays" / name for name in ("cpu", "gpu", "podman")}

@@ -13,6 +13,7 @@ machines) and always with the small renderer in ``kustomize.py``; both must agre
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import shutil
 import socket
@@ -37,6 +38,7 @@ from .processes import Server, grpc_health
 from .promql import metric_families, metric_names, series_names
 from .shipped import (
     GRPC_PORT,
+    HEALTHCHECK_SCRIPT,
     HTTP_PORT,
     K8S_BASE,
     K8S_OVERLAYS,
@@ -337,12 +339,16 @@ def test_every_probe_answers_on_the_server(server: Server) -> None:
                 elif "tcpSocket" in probe:
                     port = server.port_for(_resolve_port(container, probe["tcpSocket"]["port"]))
                     socket.create_connection(("127.0.0.1", port), timeout=5).close()
-                elif "exec" in probe:  # the image's Python, here on the test server's port
+                elif "exec" in probe:  # the image's script, here on the test server's port
+                    image_script = "/usr/local/lib/geco/healthcheck.py"
                     argv = [
-                        sys.executable if a == "python" else a for a in probe["exec"]["command"]
-                    ]
-                    argv = [a.replace(f":{HTTP_PORT}/", f":{server.http_port}/") for a in argv]
-                    done = subprocess.run(argv, capture_output=True, text=True, timeout=30)
+                        sys.executable if a == "python" else str(HEALTHCHECK_SCRIPT)
+                        if a == image_script else a
+                        for a in probe["exec"]["command"]
+                    ]  # fmt: skip
+                    env = {**os.environ, "GECO_HTTP_PORT": str(server.port_for(HTTP_PORT))}
+                    done = subprocess.run(argv, capture_output=True, text=True, timeout=30,
+                                          env=env)  # fmt: skip
                     assert done.returncode == 0, (where, kind, argv, done.stderr)
                 else:
                     raise AssertionError(f"{where} {kind}: unknown probe {probe}")

@@ -20,14 +20,12 @@ spec:
               hostIP: 127.0.0.1
               hostPort: 8001
           # podman runs an httpGet probe with curl inside the container, which the image has
-          # not: the same GET /healthz from the image's Python.
+          # not: the same GET /healthz by the image's health check script. (podman 4.3 joins
+          # the command's words with spaces into a shell line: no quoting survives.)
           livenessProbe:
             httpGet: null
             exec:
-              command:
-                - python
-                - -c
-                - "import urllib.request as u; u.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"
+              command: ["python", "/usr/local/lib/geco/healthcheck.py", "/healthz"]
       volumes:
         - name: api-keys
           secret:

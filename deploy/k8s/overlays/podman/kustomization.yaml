@@ -6,7 +6,9 @@
 #                                                          # data.keys (podman >= 4.4 also
 #                                                          # takes it as `podman kube play`)
 #   podman kube play geco-serve.yaml      # HTTP + WebSocket on 127.0.0.1:8000, gRPC on :8001
-#   podman kube down geco-serve.yaml      # SIGTERM: lame duck, drain, exit 0
+#   podman pod stop -t 40 geco-serve-pod-0   # SIGTERM: lame duck, drain, exit 0 (the grace
+#                                            # period; podman 4.3's kube down alone SIGKILLs)
+#   podman kube down geco-serve.yaml      # removes the pod
 #
 # kube play runs the Deployment (one pod), the ConfigMap its envFrom names and the Secret its
 # volume names. It has no Service, HorizontalPodAutoscaler, PodDisruptionBudget,
