@@ -1,4 +1,4 @@
-"""RESULTS.md (tables + the issue's targets, met or missed by how much) and the PNG."""
+"""RESULTS.md (tables + the serving targets, met or missed by how much) and the PNG."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
 TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model
 TARGET_PEER_SPEEDUP = 4.0  # our throughput / openpi-server's at 16 clients
 TARGET_CLIENTS = 16
-# One robot (section 6): ours over WebSocket vs openpi-server, added p50 per transport.
+# One robot: ours over WebSocket vs openpi-server, added p50 per transport.
 TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, stock client
 #: The issue's added-p50 targets. HTTP's is measured through our own client (the robot's);
 #: the httpx row beside it shows what a generic client adds on its side.
@@ -71,7 +71,7 @@ def one_robot_targets(section: dict[str, Any]) -> list[tuple[str, bool, str]]:
 
 
 def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
-    """(target, met, the measured figures) for each of the issue's targets."""
+    """(target, met, the measured figures) for each serving target (the TARGET_* above)."""
     out = []
     if "one_robot" in results:
         out += one_robot_targets(results["one_robot"])

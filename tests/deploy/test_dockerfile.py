@@ -1,6 +1,6 @@
 """The Dockerfile and .dockerignore, without a Docker engine.
 
-hadolint lints the file; static checks pin what the issue asks of the image (multi-stage,
+hadolint lints the file; static checks pin what the image promises (multi-stage,
 CPU by default and CUDA by build argument, non-root, models inside, ports, health check, an
 exec-form ``geco-serve``). Then the Dockerfile's own install and start steps run outside a
 container (``DockerBuildEmulator`` in docker_build.py): ``python -m venv``, then exactly its
