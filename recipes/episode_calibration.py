@@ -147,10 +147,11 @@ def write_episode_test(model: Path, test: EpisodeTest) -> None:
     path = model / "config.json"
     before = path.read_text()
     cfg = load_config(model)
-    new = cfg.model_copy(
-        update={"ood": cfg.ood.model_copy(update={"episode": episode_config(test)})}
-    )
-    text = new.model_dump_json(indent=2) + "\n"
+    episode = episode_config(test)
+    episode = type(episode).model_validate(episode.model_dump())  # every field set, so written
+    new = cfg.model_copy(update={"ood": cfg.ood.model_copy(update={"episode": episode})})
+    # Fields the file leaves out (defaults of fields newer than it) stay out.
+    text = new.model_dump_json(indent=2, exclude_unset=True) + "\n"
     if _rest(text) != _rest(before):
         raise RuntimeError(f"{path}: more than ood.episode would change: not rewritten")
     path.write_text(text)
@@ -234,8 +235,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             )
         ]
         test = fit(cal, str(model))
-        write_episode_test(model, test)
         _save(out, "calibration.json", {"test": test.wire(), "episodes": _episodes_json(cal)})
+        write_episode_test(model, test)
         say(f"calibrated on {len(cal)} episodes in {time.perf_counter() - started:.0f} s: "
             f"h = {test.threshold:.3f}, {dict(test.calibration)}")  # fmt: skip
         local = LocalPolicy(model)  # the metadata as now served
