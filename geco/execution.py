@@ -115,8 +115,8 @@ class DescentExecutor:
         self._next_id += len(ids)
         if not probes:
             rows_cond = cond
-        elif len(probes) == len(flights):  # every call probes (all warm): one copy
-            rows_cond = cond.repeat(2, 1, 1)
+        elif len(probes) == len(flights):  # every call probes (all warm): no gather
+            rows_cond = torch.cat([cond, cond])
         else:
             rows_cond = torch.cat([cond, cond[probes]])
         self.optimization.join(

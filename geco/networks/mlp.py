@@ -49,11 +49,15 @@ class MLPField(FieldNetwork):
     def forward(self, x: Tensor, cond: Tensor, t: Tensor | None = None) -> Tensor:
         self._check_time(x, t)
         b = x.shape[0]
-        h = self.input(torch.cat([x.reshape(b, -1), cond.reshape(b, -1)], dim=-1))  # [B, H]
+        flat = torch.cat([x.reshape(b, -1), cond.reshape(b, -1)], dim=-1)
+        if self.training:
+            h = self.input(flat)  # [B, H]
+        else:  # the kernel itself, as the blocks do: no module call per layer per step
+            h = F.linear(flat, self.input.weight, self.input.bias)
         if self.time_embedding is not None:
             h = h + self.time_embedding(t)
         for block in self.blocks:  # not Sequential.__call__: one module call fewer per step
-            h = block(h)
+            h = block(h) if self.training else block.forward(h)
         norm, linear = self._output_kernels
         h = F.layer_norm(h, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
         return F.linear(h, linear.weight, linear.bias).reshape(b, self.horizon, self.action_dim)
