@@ -23,13 +23,14 @@ if str(ROOT) not in sys.path:  # ``recipes`` lives at the repository root, not i
     sys.path.insert(0, str(ROOT))
 
 
-def test_writing_the_episode_test_changes_only_ood_episode(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["geco-metaworld-mt10", "geco-metaworld-mt10-camera"])
+def test_writing_the_episode_test_changes_only_ood_episode(tmp_path: Path, name: str) -> None:
     from geco.checkpoint import load_config
     from recipes.episode_calibration import write_episode_test
 
-    model = tmp_path / "geco-metaworld-mt10"
+    model = tmp_path / name
     model.mkdir()
-    shutil.copy(ROOT / "models" / "geco-metaworld-mt10" / "config.json", model)
+    shutil.copy(ROOT / "models" / name / "config.json", model)
     before = json.loads((model / "config.json").read_text())
     kinds = {k: (0.1 * i, 1.0 + i) for i, k in enumerate(CALL_KINDS)}
     test = EpisodeTest(3.5, 0.5, kinds=kinds, prompts={"open the door": {"cold": (0.2, 0.9)}})
@@ -40,6 +41,12 @@ def test_writing_the_episode_test_changes_only_ood_episode(tmp_path: Path) -> No
     assert after == before  # floats parsed back equal: bit-identical values
     assert EpisodeTest.from_wire(episode) == EpisodeTest.from_wire(test.wire())
     assert load_config(model).ood.episode is not None
+    # Outside the episode block, the file's lines are the same lines.
+    lines = (model / "config.json").read_text().splitlines()
+    original = (ROOT / "models" / name / "config.json").read_text().splitlines()
+    start = original.index('    "episode": {')
+    assert lines[:start] == original[:start]
+    assert lines[-20:] == original[-20:]
 
 
 class Echo(BasePolicy):
