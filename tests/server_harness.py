@@ -1,7 +1,8 @@
 """The one way the tests run the REAL server: ``python -m geco_server.main`` as a subprocess on
 free loopback ports (HTTP + WebSocket, and gRPC), ready once ``GET /readyz`` answers 200,
-stopped with SIGTERM (then SIGKILL) at teardown. Every wait here is bounded in time and waits
-on something observable (``waiting.wait_for``): readiness, a metric, a log line.
+stopped with SIGTERM (then SIGKILL) at teardown; the process is started, waited on and stopped
+by ``geco_server.launcher``, the launcher the benchmarks use too. Every wait here is bounded in
+time and waits on something observable (``waiting.wait_for``): readiness, a metric, a log line.
 
     factory = ServerFactory(repository, tmp_path)
     server = factory("--batching", "none", tls=(cert, key), api_key="k")
@@ -18,15 +19,11 @@ share a process with ``tritonclient.grpc`` (both declare ``inference.ServerLiveR
 
 from __future__ import annotations
 
-import contextlib
 import difflib
-import os
 import shutil
 import signal
-import socket
 import ssl
 import subprocess
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +32,11 @@ from typing import Any
 import httpx
 from prometheus_client.parser import text_string_to_metric_families
 from waiting import Unmet, wait_for
+
+from geco_server import launcher
+from geco_server.launcher import LaunchError, free_port, free_ports
+
+__all__ = ["free_port", "free_ports"]  # re-exported: the tests' one free-port helper
 
 ROOT = Path(__file__).resolve().parents[1]
 READY_TIMEOUT_S = 30.0
@@ -53,32 +55,10 @@ BASE_FLAGS = {"--log-format": "text", "--threads": "1", "--log-level": "info"}
 LONG_STEPS = 8000
 
 
-def free_ports(count: int) -> list[int]:
-    """``count`` distinct free loopback ports (all held open until all are chosen)."""
-    with contextlib.ExitStack() as stack:
-        ports = []
-        for _ in range(count):
-            sock = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_STREAM))
-            sock.bind(("127.0.0.1", 0))
-            ports.append(sock.getsockname()[1])
-        return ports
-
-
-def free_port() -> int:
-    return free_ports(1)[0]
-
-
 def server_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
     """The caller's environment less any ``GECO_*`` (only the test's flags configure a server),
     with the source tree importable."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
-    paths = [str(ROOT), str(ROOT / "server"), str(ROOT / "client")]
-    if env.get("PYTHONPATH"):
-        paths.append(env["PYTHONPATH"])
-    env["PYTHONPATH"] = os.pathsep.join(paths)
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra or {})
-    return env
+    return launcher.source_env(ROOT, extra)
 
 
 def merge_flags(flags: Sequence[str], base: Mapping[str, str] = BASE_FLAGS) -> list[str]:
@@ -183,22 +163,14 @@ class ServerProcess:
             return ""
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> ServerProcess:
-        with self.client(timeout=2.0) as client:
-
-            def ready() -> bool | Unmet:
-                if self.process.poll() is not None:
-                    raise ServerStartError(self, f"exited with {self.process.returncode}")
-                response = client.get("/readyz")
-                return response.status_code == 200 or Unmet(
-                    f"/readyz {response.status_code}: {response.text[:200]}"
-                )
-
-            try:
-                wait_for(
-                    ready, timeout_s, "GET /readyz 200", interval_s=0.05, ignore=(httpx.HTTPError,)
-                )
-            except AssertionError as exc:
-                raise ServerStartError(self, f"not ready: {exc}") from None
+        child = launcher.Child(
+            self.process, self.args, self.log_path, self.http_port, self.grpc_port,
+            cafile=self.tls_cert,
+        )  # fmt: skip
+        try:
+            child.wait_ready(timeout_s)
+        except LaunchError as exc:
+            raise ServerStartError(self, exc.why) from None
         return self
 
     def metrics_text(self) -> str:
@@ -284,14 +256,7 @@ class ServerProcess:
         for channel in self.channels:
             channel.close()
         self.channels.clear()
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=10)
-        self.returncode = self.process.returncode
+        self.returncode = launcher.stop(self.process, timeout_s)
         return self.returncode
 
 
@@ -360,26 +325,15 @@ class ServerFactory:
             key_file = self.workdir / f"keys-{len(self.servers)}.txt"
             key_file.write_text(f"# test keys\n{api_key}\n")
             extra += ["--api-key-file", str(key_file)]
-        args = [
-            sys.executable, "-m", "geco_server.main",
-            "--model-repository", str(repository),
-            "--host", "127.0.0.1",
-            "--http-port", str(http_port),
-            "--grpc-port", str(grpc_port),
-            *merge_flags(flags + extra, self.base_flags),
-        ]  # fmt: skip
+        args = launcher.server_command(
+            repository, http_port, grpc_port, merge_flags(flags + extra, self.base_flags)
+        )
         log_path = self.workdir / f"server-{len(self.servers)}-{http_port}.log"
-        with open(log_path, "wb") as log:
-            process = subprocess.Popen(
-                args,
-                cwd=ROOT,
-                env=server_env(env),
-                stdin=subprocess.DEVNULL,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-            )
+        child = launcher.launch(
+            args, log_path, http_port=http_port, grpc_port=grpc_port, env=server_env(env), cwd=ROOT
+        )
         server = self.process_type(
-            process, http_port, grpc_port, args, log_path, tls[0] if tls else None, api_key
+            child.process, http_port, grpc_port, args, log_path, tls[0] if tls else None, api_key
         )
         self.servers.append(server)
         return server

@@ -7,7 +7,7 @@ full profile's data, backbone and budget (``lanes.train_all``), and evaluates it
 ``--k-max`` for each τ in ``--taus`` on the Table 1 layouts (50 episodes per task), for
 comparison with the bundled α = 0.8 model's cells in ``INVESTIGATION.md``.
 
-Usage: ``python benchmarks/metaworld/alpha_check.py [--alpha 1.0] [--taus 2,16] [--out DIR]``
+Usage: ``python -m benchmarks.metaworld.alpha_check [--alpha 1.0] [--taus 2,16] [--out DIR]``
 (about 15 minutes on 2 cores: one training lane, then two evaluation processes).
 """
 
@@ -20,15 +20,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import torch
-from lanes import train_all
-from profiles import FULL, QUICK
-from run import Runner
 
+from benchmarks.metaworld.run import Runner
 from geco.sim.collect import collect
 from geco.sim.evaluate import EvalPool
+from recipes.lanes import train_all
+from recipes.metaworld_profiles import FULL, QUICK
 
 
 def main() -> None:
@@ -49,7 +47,7 @@ def main() -> None:
                     episodes=2, episode_steps=40)  # fmt: skip
     name = f"geco-alpha{args.alpha:g}"
     out = Path(args.out)
-    command = "python benchmarks/metaworld/alpha_check.py " + shlex.join(sys.argv[1:])
+    command = "python -m benchmarks.metaworld.alpha_check " + shlex.join(sys.argv[1:])
     started = time.perf_counter()
     data = out / "data" / "train"
     if not (args.resume and (data / "dataset.json").is_file()):

@@ -8,7 +8,7 @@ nothing) → calibrate the OOD threshold → evaluate on the Table 1 layouts (fr
 planning calls only), each policy raw and through JPEG, beside the bundled state policy on the
 same layouts → ``CAMERA.md`` and ``results.json``. The fine-tuned policy is the one bundled.
 
-Usage: ``python benchmarks/metaworld/camera.py [--quick] [--out DIR] [--resume] [--md PATH]
+Usage: ``python -m benchmarks.metaworld.camera [--quick] [--out DIR] [--resume] [--md PATH]
 [--steps N] [--trained DIR]``. ``--quick`` runs every stage at a tiny scale (CI, well under a
 minute); ``--trained`` takes a trained camera checkpoint (e.g. an earlier bundle) as the
 train stage's result.
@@ -57,92 +57,13 @@ from geco.sim.shift_bench import (  # noqa: E402
 )
 from geco.sim.shift_bench import markdown as ood_markdown  # noqa: E402
 from geco.training import TrainConfig, Trainer  # noqa: E402
+from recipes.camera_profiles import DEFAULT_QUALITY, FULL, QUICK, Profile  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 STATE_MODEL = ROOT / "models" / "geco-metaworld-mt10"
-#: geco_client's default JPEG quality (``connect(url, image_encoding="jpeg")``, geco-robot).
-DEFAULT_QUALITY = 90
 #: ``--md``: what follows this line in an existing page (hand-written findings) is kept.
 NOTES = "<!-- notes: kept when the page is rewritten -->"
-BUNDLE_SUCCESS = 0.7  # the mean success a camera policy needs to be bundled (issue 16)
-BUNDLE = ROOT / "models" / "geco-metaworld-mt10-camera"
 CALIBRATION_SEED = 500_000  # demonstration layouts disjoint from training's (seeds 0, 1, …)
-
-
-@dataclass(frozen=True)
-class Profile:
-    tasks: tuple[str, ...]
-    demos: int  # successful demonstrations per task
-    camera: str = "corner3"
-    image_size: int = 64
-    render_every: int = 4  # a frame before every 4th action: chunk starts (8 per call)
-    image_shift: int = 3  # random-shift augmentation, pixels (geco.sim.frames)
-    #: Six stride-2 layers take 64 × 64 to 1 × 1, so the encoder's global average pool keeps
-    #: where things are (with three, the pool over an 8 × 8 map lost the goal's position).
-    channels: tuple[int, ...] = (32, 64, 128, 128, 128, 128)
-    hidden_dim: int = 512
-    depth: int = 3
-    embed_dim: int = 128
-    steps: int = 8_000  # ~56 min on two busy cores (419 ms/step)
-    #: Then this many steps with JPEG artefacts (geco.sim.frames.jpeg_artefacts): half the
-    #: frames through a round trip at a quality drawn from ``jpeg_augment``.
-    finetune_steps: int = 2_000
-    finetune_lr: float = 1e-4
-    jpeg_augment: tuple[int, int] = (50, 95)
-    batch_size: int = 256
-    lr: float = 3e-4
-    warmup_steps: int = 200
-    ranks: int = 2  # training processes (DDP), one torch thread each: both cores
-    episodes: int = 50  # evaluation episodes per task (the Table 1 layouts: seed 0)
-    episode_steps: int = 200
-    max_steps: int = 10  # K_max, as the state policy is served
-    tolerance: float = 2.0  # τ, as the state policy is served
-    #: JPEG qualities each policy is evaluated at (besides raw frames).
-    qualities: tuple[int, ...] = (DEFAULT_QUALITY, 50)
-    #: Also through JPEG without chroma subsampling (4:4:4) at these qualities.
-    full_chroma: tuple[int, ...] = ()
-    calibration_demos: int = 10  # per task, held-out layouts: the served OOD threshold
-    #: The served OOD calibration (``geco ood --write``: contrast score, per-call thresholds,
-    #: episode test) of the bundled policy, and the shifts it is tested on.
-    ood_calibration: int = 30  # warm-started episodes per task
-    ood_episodes: int = 20  # ID test episodes per task
-    ood_task_episodes: int = 10  # per held-out task (task shift)
-    ood_shift_episodes: int = 10  # per MT10 task, for each other shift
-    ood_shifts: tuple[str, ...] = ("task", "lighting", "sensor")
-    workers: int = 2
-    #: Episodes stepped side by side per evaluation process: each env has its own renderer
-    #: (~160 MB), so 64 per process would take ~10 GB.
-    batch: int = 16
-
-
-FULL = Profile(tasks=tuple(MT10), demos=100)
-QUICK = Profile(
-    tasks=("reach-v3", "push-v3"),
-    demos=3,
-    image_size=32,
-    channels=(8, 16, 16, 16, 16),
-    hidden_dim=64,
-    depth=1,
-    embed_dim=32,
-    steps=60,
-    finetune_steps=20,
-    batch_size=64,
-    lr=1e-3,
-    warmup_steps=10,
-    ranks=1,
-    episodes=2,
-    episode_steps=40,
-    qualities=(DEFAULT_QUALITY,),
-    full_chroma=(),
-    calibration_demos=1,
-    ood_calibration=3,
-    ood_episodes=2,
-    ood_task_episodes=2,
-    ood_shift_episodes=2,
-    ood_shifts=("task", "lighting"),
-    workers=1,
-    batch=8,
-)
 
 
 def collect_stage(
@@ -310,7 +231,7 @@ POLICIES = {"camera": "camera", "tuned": "tuned"}  # evaluation prefix → check
 
 def unknown_prompt_stage(out: Path) -> str:
     """The fine-tuned policy's unknown instructions get their own untrained embedding row, as
-    the state policy's do (issue 15, ``convert_unknown_prompt.py``); known prompts act
+    the state policy's do (``recipes/unknown_prompt.py``); known prompts act
     bit-identically, so no evaluation changes."""
     folder = out / "checkpoints" / "tuned"
     cfg = load_config(folder)
@@ -408,144 +329,6 @@ def eval_stage(p: Profile, out: Path, resume: bool) -> dict[str, dict[str, Any]]
     return summaries
 
 
-def bundle(p: Profile, out: Path, report: dict[str, Any], target: Path) -> str:
-    """Copy the checkpoint to ``target`` with its model card, if it reaches
-    :data:`BUNDLE_SUCCESS` on raw frames; returns what it did."""
-    success = report["evals"]["tuned-raw"]["mean"]["success"]
-    if success < BUNDLE_SUCCESS:
-        return f"not bundled: mean success {success:.3f} < {BUNDLE_SUCCESS}"
-    source = out / "checkpoints" / "tuned"
-    provenance = dict(load_config(source).provenance)
-    data = Path(str(provenance.get("data", "")))
-    if data.is_absolute() and data.is_relative_to(ROOT):
-        provenance["data"] = str(data.relative_to(ROOT))
-    provenance["command"] = report["command"]
-    cfg = replace_config(load_config(source), provenance=provenance)
-    save_checkpoint(target, cfg, load_state_dict(source), model_card_text(p, cfg, report))
-    return f"bundled as {target} (mean success {success:.3f})"
-
-
-def model_card_text(p: Profile, cfg: GeCOConfig, report: dict[str, Any]) -> str:
-    evals = report["evals"]
-    raw, jpeg = evals["tuned-raw"], evals.get(f"tuned-jpeg{DEFAULT_QUALITY}")
-    trained = evals.get("camera-raw")
-    rows = [f"| {t} | {raw['per_task'][t]['success']:.2f} | "
-            f"{raw['per_task'][t]['mean_nfe']:.2f} | "
-            f"{evals['state']['per_task'][t]['success']:.2f} |" for t in p.tasks]  # fmt: skip
-    image = f"observation/images/{p.camera}"
-    lines = [
-        f"# {cfg.name} (version {cfg.version})",
-        "",
-        "A GeCO policy for the ten Meta-World MT10 tasks that sees the scene through **one "
-        f"camera** (`{p.camera}`, {p.image_size} × {p.image_size}) and the robot's "
-        "**proprioception** only — no object or goal positions. Built by "
-        "`benchmarks/metaworld/camera.py` (see `benchmarks/metaworld/CAMERA.md`).",
-        "",
-        "## Inputs",
-        "",
-        "- `observation/state`: float32 [4] — hand xyz and gripper opening (the first four "
-        "entries of Meta-World's 39-D observation)",
-        f"- `{image}`: uint8 [{p.image_size}, {p.image_size}, 3] — Meta-World's "
-        f"`{p.camera}` camera rendered offscreen **without shadows or reflections** "
-        "(`geco_client.sim.camera.render`; the frames it was trained on), raw or as JPEG/PNG bytes",
-        "- `prompt`: one of the ten MT10 instructions",
-        "",
-        "## Outputs",
-        "",
-        f"- `actions`: float32 [{cfg.action.horizon}, {cfg.action.dim}] in robot units; "
-        f"execute {cfg.action.steps_per_call} before replanning",
-        "",
-        "## Sampler defaults and OOD",
-        "",
-        f"- K_max {cfg.sampler.max_steps}, τ {cfg.sampler.tolerance}",
-        *_ood_card_lines(p, report),
-        "",
-        "## Evaluation",
-        "",
-        f"{p.episodes} episodes per task on the Table 1 layouts (seed 0), at most "
-        f"{p.episode_steps} steps, a frame rendered at each planning call:",
-        "",
-        "| task | success | mean NFE | state policy (same layouts) |",
-        "|---|---:|---:|---:|",
-        *rows,
-        f"| **mean** | **{raw['mean']['success']:.3f}** | {raw['mean']['mean_nfe']:.2f} | "
-        f"{evals['state']['mean']['success']:.3f} |",
-        "",
-    ]
-    full = evals.get(f"tuned-jpeg{DEFAULT_QUALITY}-444")
-    if jpeg is not None:
-        lines += [f"Through JPEG at quality {DEFAULT_QUALITY} (geco_client's default, 4:2:0 "
-                  f"chroma): success {jpeg['mean']['success']:.3f}"
-                  + (f"; without chroma subsampling (4:4:4): {full['mean']['success']:.3f}"
-                     if full is not None else "")
-                  + f" ({_flips(report, f'tuned-jpeg{DEFAULT_QUALITY}')} against raw "
-                  "frames); PNG is lossless, so it keeps the raw rate. "
-                  "`benchmarks/metaworld/CAMERA.md` has the other qualities and the OOD score "
-                  "under a lighting shift.", ""]  # fmt: skip
-    if trained is not None:
-        lines += [f"Training: {p.steps} steps, then {p.finetune_steps} steps with half the "
-                  f"frames through JPEG at a quality drawn from {list(p.jpeg_augment)} "
-                  f"(`geco train/finetune --image-jpeg`); before that fine-tune it reached "
-                  f"{trained['mean']['success']:.3f} on raw frames "
-                  f"({_flips(report, 'tuned-raw')} for the fine-tuned one).", ""]  # fmt: skip
-    lines += [
-        "## The robot side",
-        "",
-        "A robot sends the 4-D proprioceptive state and the frame it renders at each planning "
-        "call. In MuJoCo, `geco-robot URL --model " + cfg.name + " [--image-encoding jpeg]` "
-        "and `geco eval --server URL` build exactly that from the served metadata "
-        "(`geco_client.sim.views`), rendering only at planning calls.",
-        *_warm_card_lines(p, report),
-        "",
-        "## Rebuild",
-        "",
-        "```bash",
-        "python benchmarks/metaworld/camera.py --md benchmarks/metaworld/CAMERA.md --bundle",
-        "```",
-        "",
-        "## Provenance",
-        "",
-        *[f"- {k}: {v}" for k, v in sorted(cfg.provenance.items())],
-    ]
-    return "\n".join(lines) + "\n"
-
-
-def _warm_card_lines(p: Profile, report: dict[str, Any]) -> list[str]:
-    """How warm-started replanning (what the OOD calibration ran) compares with the cold
-    evaluation on the same layouts."""
-    ood = report.get("ood")
-    cold = report.get("cold_on_ood_layouts")
-    if ood is None or cold is None:
-        return []
-    warm = ood["success"]["none"]
-    line = (f"Warm-started replanning (`--warm-start`), which the OOD calibration ran, reached "
-            f"{warm:.3f} on the first {p.ood_episodes} layouts per task, against {cold:.3f} "
-            "replanning cold on the same layouts")  # fmt: skip
-    if warm < cold:
-        line += ("; this field was not fine-tuned for warm starts (issue 14's "
-                 "`--warm-fraction`), so replan cold for the success above, knowing the "
-                 "episode test's false-alarm rate was calibrated warm")  # fmt: skip
-    return ["", line + "."]
-
-
-def _ood_card_lines(p: Profile, report: dict[str, Any]) -> list[str]:
-    """What the served OOD score and episode test catch (``ood_stage``), for the card."""
-    ood = report.get("ood")
-    if ood is None:
-        return []
-    test, auroc = ood["per_episode"]["episode test (contrast)"], ood["per_call_auroc"]["contrast"]
-    shifts = [s for s in p.ood_shifts if s in test]
-    caught = ", ".join(f"{s} {100 * test[s]['stopped']:.0f} %" for s in shifts)
-    return [
-        f"- OOD: the contrast score and the episode test (`geco ood --write`, calibrated on "
-        f"{p.ood_calibration} warm-started episodes per task, unknown instructions on their own "
-        f"untrained embedding row); in testing it stopped {100 * test['none']['stopped']:.1f} % "
-        f"of ID episodes and, by shift, {caught}; per-call AUROC "
-        + ", ".join(f"{s} {auroc[s]:.3f}" for s in shifts)
-        + " (`benchmarks/metaworld/CAMERA.md`).",
-    ]
-
-
 def cold_success(folder: Path, episodes: int) -> float:
     """The success of an evaluation's first ``episodes`` layouts per task (the OOD test's)."""
     rows = json.loads((folder / "eval.json").read_text())["episodes"]
@@ -580,13 +363,6 @@ def comparisons(names: list[str]) -> dict[str, str]:
     if "tuned-raw" in names and "camera-raw" in names:
         pairs["tuned-raw"] = "camera-raw"
     return pairs
-
-
-def _flips(report: dict[str, Any], name: str) -> str:
-    f = report["paired"].get(name)
-    if f is None:
-        return "no paired comparison"
-    return f"{f['lost']} episodes lost, {f['gained']} gained, McNemar p = {f['p']}"
 
 
 def markdown(p: Profile, report: dict[str, Any]) -> str:
@@ -672,10 +448,6 @@ def main(argv: list[str] | None = None) -> int:
         "--trained", type=Path, default=None,
         help="a trained camera checkpoint to use as the train stage's result (skips training)",
     )  # fmt: skip
-    parser.add_argument(
-        "--bundle", action="store_true",
-        help=f"write {BUNDLE.relative_to(ROOT)} if the policy reaches {BUNDLE_SUCCESS}",
-    )  # fmt: skip
     args = parser.parse_args(argv)
     p = QUICK if args.quick else FULL
     if args.steps is not None:
@@ -711,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
     evals = eval_stage(p, out, args.resume)
     walls = [s["mean"]["wall_seconds"] for s in evals.values()]
     timings["evaluate"] = f"{sum(walls):.0f} s in {len(evals)} evaluations (reused or not)"
-    command = "python benchmarks/metaworld/camera.py " + shlex.join(sys.argv[1:])
+    command = "python -m benchmarks.metaworld.camera " + shlex.join(sys.argv[1:])
     report = {
         "command": command.strip(),
         "profile": asdict(p),
@@ -732,8 +504,6 @@ def main(argv: list[str] | None = None) -> int:
         kept = args.md.read_text().partition(NOTES)[2] if args.md.is_file() else ""
         args.md.write_text(page + (f"\n{NOTES}{kept}" if kept else ""))
     print(page, end="")
-    if args.bundle:
-        print(bundle(p, out, report, BUNDLE))
     return 0
 
 

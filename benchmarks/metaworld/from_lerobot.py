@@ -1,6 +1,6 @@
 """The Meta-World benchmark from a LeRobot-format copy of its demonstrations.
 
-    python benchmarks/metaworld/from_lerobot.py [--quick] [--out DIR] [--data DIR] [--no-eval]
+    python -m benchmarks.metaworld.from_lerobot [--quick] [--out DIR] [--data DIR] [--no-eval]
 
 1. collect the benchmark's demonstrations (``run.py``'s: the profile's tasks and demos, layout
    seed 0) in our format, or reuse ``--data``;
@@ -26,16 +26,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import numpy as np
-from profiles import FULL, QUICK, Profile
 
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
@@ -46,6 +44,7 @@ from geco.sim.evaluate import evaluate, write_eval
 from geco.sim.planner import PlannerSpec
 from geco.sim.rollout import EvalSettings
 from geco.training import TrainConfig, Trainer
+from recipes.metaworld_profiles import FULL, QUICK, Profile
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
@@ -138,7 +137,10 @@ def main() -> int:
     p = QUICK if args.quick else FULL
     out = args.out or ROOT / "runs" / f"metaworld-lerobot-{p.name}"
     out.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {"profile": p.name, "command": " ".join(sys.argv)}
+    report: dict[str, Any] = {
+        "profile": p.name,
+        "command": " ".join(["python", "-m", "benchmarks.metaworld.from_lerobot", *sys.argv[1:]]),
+    }
 
     data = args.data or out / "data" / "train"
     if not (data / "dataset.json").is_file():
@@ -160,8 +162,9 @@ def main() -> int:
     report["same_frames_as_original"] = same_frames(original, dataset)
     if SIDE_PYTHON.is_file():
         check = subprocess.run(
-            [str(SIDE_PYTHON), str(Path(__file__).parent / "lerobot_check.py"), str(copy)],
-            capture_output=True, text=True, timeout=600,
+            [str(SIDE_PYTHON), "-m", "benchmarks.metaworld.lerobot_check", str(copy)],
+            capture_output=True, text=True, timeout=600, cwd=ROOT,
+            env={**os.environ, "PYTHONPATH": str(ROOT / "client")},
         )  # fmt: skip
         lines = check.stdout.strip().splitlines()
         report["lerobot_reader"] = (

@@ -14,7 +14,7 @@ answered side by side:
 experiment), writes the thresholds calibrated at TAU into its ``config.json`` and its evaluation
 into its model card.
 
-Usage: ``python benchmarks/metaworld/investigate.py [--checkpoint DIR] [--out DIR]
+Usage: ``python -m benchmarks.metaworld.investigate [--checkpoint DIR] [--out DIR]
 [--md PATH] [--apply TAU] [--quick]``. The default arguments reproduce
 ``benchmarks/metaworld/INVESTIGATION.md`` (about 25 minutes on 2 cores).
 """
@@ -30,17 +30,15 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import torch
-from profiles import FULL, QUICK, Profile
-from report import write_model_card
-from run import Runner, _set_defaults, ood_settings_for
 
+from benchmarks.metaworld.report import write_model_card
+from benchmarks.metaworld.run import Runner, _set_defaults, ood_settings_for
 from geco.checkpoint import load_config
 from geco.sim.evaluate import EvalPool
 from geco.sim.ood import run_ood, write_ood
 from geco.sim.planner import PlannerSpec
+from recipes.metaworld_profiles import FULL, QUICK, Profile
 
 REFERENCE_RF20 = 0.980  # RF at 20 Euler steps, RESULTS.md Table 1 (same layouts)
 REFERENCE_BASELINE_AUROC = 0.831  # the flow-matching-loss baseline, RESULTS.md (τ-independent)
@@ -131,7 +129,7 @@ def main() -> None:
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/metaworld/investigate.py " + shlex.join(sys.argv[1:])
+    command = "python -m benchmarks.metaworld.investigate " + shlex.join(sys.argv[1:])
     started = time.perf_counter()
 
     pool = EvalPool(p.workers) if p.workers > 1 else None

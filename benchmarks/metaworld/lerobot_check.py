@@ -1,12 +1,13 @@
 """LeRobot's own reader on a dataset folder: run in the side environment ``.venv-lerobot``
 (``make lerobot-venv``; ``tests/fixtures/lerobot/requirements.txt``), not the project's.
 
-    .venv-lerobot/bin/python benchmarks/metaworld/lerobot_check.py DATASET [--frames N]
+    PYTHONPATH=client .venv-lerobot/bin/python -m benchmarks.metaworld.lerobot_check DATASET \
+        [--frames N]
 
 Opens DATASET with ``LeRobotDataset(repo_id, root=DATASET)`` (LeRobot 0.4.4), checks its
 episode and frame counts and tasks against ``meta/info.json``, reads N frames spread over the
 dataset through LeRobot (its video decoding included), and compares each with what
-``geco_client.lerobot`` (imported from this checkout's client/) reads for the same row: vectors
+``geco_client.lerobot`` (this checkout's client/, on ``PYTHONPATH``) reads for the same row: vectors
 exactly, camera frames within one grey level. Prints one JSON line; exit status 1 on a mismatch.
 """
 
@@ -20,11 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parents[1]
-# Not this folder first on the path (a module here must never shadow the lerobot package).
-sys.path[:] = [str(ROOT / "client"), *(p for p in sys.path if Path(p or ".").resolve() != HERE)]
 
 
 def _torchvision_without_c_ops() -> None:

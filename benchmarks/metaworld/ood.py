@@ -2,19 +2,19 @@
 bundled model (with the rectified-flow baseline), the prompt-handling comparison and the
 sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
 
-    python benchmarks/metaworld/ood.py --md benchmarks/metaworld/OOD.md [--apply] [--resume]
+    python -m benchmarks.metaworld.ood --md benchmarks/metaworld/OOD.md [--apply] [--resume]
 
 - **main**: ``geco.sim.shift_bench.run_shift_benchmark`` on the bundled checkpoint's weights
   against RF (``runs/warm-rf/checkpoints/rf``, the same demonstrations and backbone);
 - **prompt handling** (task shift and ID success): the untrained, separately marked
   unknown-prompt row the bundled model ships (its weights plus one N(0, 1) row,
-  ``convert_unknown_prompt.py``), the trained null token it had before (``--null``: the same
+  ``recipes/unknown_prompt.py``), the trained null token it had before (``--null``: the same
   weights without that row), a hashed word/character n-gram prompt encoder trained on the same
   data and budget (``--hashed``);
 - **sharper field**: the same network trained twice as long (``--long``).
 
 The trained variants come from ``ood_variants.py hashed`` and ``ood_variants.py long``; the
-null-token copy is the bundled model before ``convert_unknown_prompt.py`` (``git show`` of its
+null-token copy is the bundled model before ``recipes/unknown_prompt.py`` (``git show`` of its
 files at the commit before the conversion). Variants missing on disk are reported as not
 run. ``--apply`` writes the main run's calibration (contrast score, per-call thresholds,
 episode test) into ``models/geco-metaworld-mt10``.
@@ -26,16 +26,12 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-
-from geco.sim.envs import HELD_OUT, MT10  # noqa: E402
-from geco.sim.shift_bench import (  # noqa: E402
+from geco.sim.envs import HELD_OUT, MT10
+from geco.sim.shift_bench import (
     SHIFT_NAMES,
     ShiftSettings,
     markdown,
@@ -45,9 +41,10 @@ from geco.sim.shift_bench import (  # noqa: E402
     write_served,
 )
 
+ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
 RF = ROOT / "runs" / "warm-rf" / "checkpoints" / "rf"
-COMMAND = "python benchmarks/metaworld/ood.py --md benchmarks/metaworld/OOD.md --apply"
+COMMAND = "python -m benchmarks.metaworld.ood --md benchmarks/metaworld/OOD.md --apply"
 
 
 def _settings(quick: bool, shifts: tuple[str, ...], workers: int) -> ShiftSettings:
@@ -193,7 +190,7 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         _variant_row("hashed word/character n-grams, trained", variants.get("hashed")),
         "",
         "Chosen: the separate unknown-prompt row (`encoder.unknown_prompt: separate`, "
-        "`convert_unknown_prompt.py`). Known instructions embed exactly as before, so ID "
+        "`recipes/unknown_prompt.py`). Known instructions embed exactly as before, so ID "
         "success and every column that uses known instructions are unchanged; an instruction "
         "outside the checkpoint's list is flagged at its first calls. What it costs: the "
         "policy no longer falls back on the prompt-marginal behaviour the null token learnt "

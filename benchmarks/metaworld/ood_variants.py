@@ -1,8 +1,8 @@
 """Train the comparison models of the OOD benchmark (``ood.py``) on the bundled model's
 demonstrations and recipe (``lanes.py``'s "geco" lane, profile FULL), one change each:
 
-    python benchmarks/metaworld/ood_variants.py hashed   # prompt_encoder="hashed", 20,000 steps
-    python benchmarks/metaworld/ood_variants.py long     # the same field, 40,000 steps
+    python -m benchmarks.metaworld.ood_variants hashed   # prompt_encoder="hashed", 20,000 steps
+    python -m benchmarks.metaworld.ood_variants long     # the same field, 40,000 steps
 
 ``--data``: the demonstrations (default ``runs/warm-rf/data/train``, ``warm.py --train-rf``'s
 recollection of the bundled model's, normalisation identical); the checkpoints go where
@@ -13,11 +13,9 @@ thread each: run both side by side on two cores (about 40 and 65 minutes on a lo
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 OUTPUT = {
     "hashed": ROOT / "runs" / "prompt" / "hashed" / "checkpoints" / "geco",
@@ -34,13 +32,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from lanes import MAIN_ALPHA, _train_job
-    from profiles import FULL
-
     from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig, replace
     from geco.data import EpisodeDataset
     from geco.recipe import config_for_dataset
     from geco.training import TrainConfig
+    from recipes.lanes import MAIN_ALPHA, _train_job
+    from recipes.metaworld_profiles import FULL
 
     p = FULL
     hashed = args.variant == "hashed"
@@ -53,7 +50,7 @@ def main() -> None:
         encoder=encoder,
         name=f"{p.model_name}-{args.variant}",
     )
-    command = f"python benchmarks/metaworld/ood_variants.py {args.variant}"
+    command = f"python -m benchmarks.metaworld.ood_variants {args.variant}"
     cfg = replace(cfg, provenance={"command": command, "model": "geco", "variant": args.variant})
     train = TrainConfig(
         steps=steps,

@@ -1,6 +1,6 @@
 """In-process compute of a warm call with and without the contrast score's cold probe row.
 
-    python benchmarks/metaworld/probe_cost.py [--rounds 6]
+    python -m benchmarks.metaworld.probe_cost [--rounds 6]
 
 The bundled model, one torch thread, batch 1: 64 consecutive drawer-open observations (the
 robot holding still), each warm-started from the tail of its own cold plan, answered by the
@@ -12,18 +12,16 @@ row's NFE. The served cost is larger (``benchmarks/serving/warm_latency.py --mod
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+from geco.config import replace
+from geco.policy import GeCOPolicy, InferenceRequest
+from geco.sim.envs import TaskEnv, observation
 
-from geco.config import replace  # noqa: E402
-from geco.policy import GeCOPolicy, InferenceRequest  # noqa: E402
-from geco.sim.envs import TaskEnv, observation  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def main() -> None:

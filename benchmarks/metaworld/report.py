@@ -9,11 +9,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from profiles import Profile
-from tables import per_task_table, tau_table, timings_table
 
+from benchmarks.metaworld.tables import per_task_table, tau_table, timings_table
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
 from geco.sim.ood import markdown_table as ood_table
+from recipes.metaworld_profiles import Profile
 
 Summary = Mapping[str, Any]
 
@@ -99,6 +99,9 @@ def write_results(
     text = "\n".join(
         [
             f"# Meta-World benchmark ({p.name})",
+            "",
+            "> A reproduction of the paper's tables: the models this run trained, at the τ* it "
+            "chose. What the bundled models do as served: `benchmarks/RESULTS.md`.",
             "",
             f"Command: `{command}` — {machine}.",
             f"{len(p.tasks)} tasks, {p.demos} demos each; MLP {p.network}, {p.train_steps} "

@@ -4,7 +4,7 @@ collect (expert demos, fresh layouts) → train (GeCO α=0.8 — whose K_max var
 checkpoint —, rectified flow, the α-ablation fields) → τ table (picks τ*) → Table 1 (RF at
 5/10/20 steps vs GeCO at K_max 5/10/20/30) → α table → OOD (§4.3) → plots → RESULTS.md.
 
-Usage: ``python benchmarks/metaworld/run.py [--quick] [--out DIR] [--resume]
+Usage: ``python -m benchmarks.metaworld.run [--quick] [--out DIR] [--resume]
 [--results-md PATH]``. ``--quick`` is a smoke test of every stage (about 1–2 minutes on 2
 cores); the full run is sized for about 90 minutes on 2 cores (see README.md).
 """
@@ -20,13 +20,9 @@ from dataclasses import asdict, fields, replace
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import torch
-from lanes import MAIN_ALPHA, train_all
-from profiles import FULL, QUICK, Profile
-from report import write_model_card, write_results
 
+from benchmarks.metaworld.report import write_model_card, write_results
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
 from geco.config import replace as replace_config
 from geco.sim.collect import collect
@@ -35,6 +31,8 @@ from geco.sim.ood import OODSettings, run_ood, write_ood
 from geco.sim.planner import PlannerSpec
 from geco.sim.plots import nfe_along_rollouts, nfe_histogram, roc_curves
 from geco.sim.rollout import EpisodeResult, EvalSettings
+from recipes.lanes import MAIN_ALPHA, train_all
+from recipes.metaworld_profiles import FULL, QUICK, Profile
 
 TAU_SEED = 500_000  # the τ table picks τ* on layouts disjoint from the reported tables'
 
@@ -151,7 +149,7 @@ def main() -> None:
     torch.set_num_threads(1)
     out = Path(args.out or f"runs/metaworld-{p.name}")
     out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/metaworld/run.py " + shlex.join(sys.argv[1:])
+    command = "python -m benchmarks.metaworld.run " + shlex.join(sys.argv[1:])
     started = time.perf_counter()
     timings: dict[str, dict[str, Any]] = {}
 

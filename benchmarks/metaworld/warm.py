@@ -20,13 +20,13 @@ retrained on the same demonstrations, backbone and budget:
 
 Usage::
 
-    python benchmarks/metaworld/warm.py --md benchmarks/metaworld/WARM.md [--apply]
+    python -m benchmarks.metaworld.warm --md benchmarks/metaworld/WARM.md
 
 (about 25 minutes on 2 cores with the RF checkpoint in place; ``--rf DIR`` names it, default
 ``runs/warm-rf/checkpoints/rf``; without one, ``--train-rf`` recollects the full run's
 demonstrations with the same seeds and trains it as ``run.py`` does, ~20–30 more minutes on one
-core). ``--apply`` writes the chosen warm-start defaults and the probe's calibrated thresholds
-into ``models/geco-metaworld-mt10/config.json`` (the weights are not touched). ``--quick``: a
+core). The chosen design is ``results.json``'s ``design`` in ``--out``;
+``python -m recipes.warm_defaults`` writes it into a checkpoint. ``--quick``: a
 smoke test of every stage on a tiny RF model (~1 minute). ``--resume`` reuses evaluations
 already in ``--out``.
 """
@@ -44,11 +44,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import numpy as np
 import torch
-from profiles import FULL, QUICK
 
 from geco.checkpoint import load_config
 from geco.config import OODConfig
@@ -57,6 +54,8 @@ from geco.sim.envs import EVAL_SEED_BASE, HELD_OUT, MT10, TaskEnv, observation
 from geco.sim.evaluate import EvalPool, run_episodes
 from geco.sim.planner import PlannerSpec
 from geco.sim.rollout import Chunking, EpisodeResult, EvalSettings, episode_specs
+from recipes.metaworld_profiles import FULL, QUICK
+from recipes.warm_defaults import NEUTRAL, served_warm_start
 
 ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
@@ -131,26 +130,8 @@ PROBE_BUDGETS = (1, 2, 3, 4, 5, 10)
 SLACK = 0.01  # a design may give up at most this much success on the tuning layouts
 
 
-#: Every design row spells out the whole warm-start sub-config, so a row does not depend on
-#: the checkpoint's own (``--apply`` writes the chosen one there) or the library's defaults.
-NEUTRAL: dict[str, Any] = {
-    "extension": "repeat",
-    "offset": 0,
-    "step_sizes": None,
-    "secant": None,
-    "overlap": "free",
-    "soft_weight": 10.0,
-    "hold": "frozen",
-    "rf_start_time": 0.6,
-    "ood_score": "first_residual",
-    "ood": None,
-    "probe": {"max_steps": 5, "tolerance": 0.0},
-    "max_steps": None,
-    "tolerance": None,
-}
-
-
-def _json(changes: dict[str, Any]) -> str:
+def warm_start_json(changes: dict[str, Any]) -> str:
+    """A ``sampler`` override: the whole warm-start sub-config, ``changes`` over NEUTRAL."""
     return json.dumps({"warm_start": {**NEUTRAL, **changes}}, sort_keys=True)
 
 
@@ -279,14 +260,20 @@ def design(b: Bench) -> dict[str, Any]:
     cold = b.row("design/cold", b.geco, Chunking(), **tune)
     warm = Chunking(mode="warm")
     iterate = {
-        name: b.row(f"design/iterate {name}", b.geco, warm, _json({**c, **NO_PROBE}), **tune)
+        name: b.row(
+            f"design/iterate {name}", b.geco, warm, warm_start_json({**c, **NO_PROBE}), **tune
+        )
         for name, c in ITERATE_DESIGNS.items()
     }
     chosen_iterate = pick(iterate, cold["success"], "mean_nfe")
     base = ITERATE_DESIGNS[chosen_iterate]
     overlap = {
         name: b.row(
-            f"design/overlap {name}", b.geco, warm, _json({**base, **c, **NO_PROBE}), **tune
+            f"design/overlap {name}",
+            b.geco,
+            warm,
+            warm_start_json({**base, **c, **NO_PROBE}),
+            **tune,
         )
         for name, c in OVERLAP_DESIGNS.items()
     }
@@ -308,7 +295,7 @@ def design(b: Bench) -> dict[str, Any]:
             f"design/hold {name} d={dd}",
             b.geco,
             Chunking(mode="warm", delay=dd),
-            _json({**c, **NO_PROBE}),
+            warm_start_json({**c, **NO_PROBE}),
             **tune,
         )
     chosen_hold = max(hold_designs, key=lambda k: (hold_rows[k]["success"], -hold_rows[k]["jump"]))
@@ -327,7 +314,7 @@ def design(b: Bench) -> dict[str, Any]:
             f"design/budget {name}",
             b.geco,
             Chunking(mode="warm", warm_max_steps=k, warm_tolerance=tol),
-            _json({**warm_start, **NO_PROBE}),
+            warm_start_json({**warm_start, **NO_PROBE}),
             **tune,
         )
     chosen_budget = pick(budget_rows, cold["success"], "mean_nfe")
@@ -338,7 +325,7 @@ def design(b: Bench) -> dict[str, Any]:
             f"design/rf-5 t0={t:g}",
             b.rf,
             warm,
-            _json({"rf_start_time": t}),
+            warm_start_json({"rf_start_time": t}),
             max_steps=5,
             **tune,
         )
@@ -384,7 +371,7 @@ def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
     }
     cold_ids, cold_oods = b.episodes("design/ood cold", b.geco, Chunking(), **kw)
     probe = {"ood_score": "probe", "probe": {"max_steps": 10, "tolerance": 0.0}}
-    sampler = _json({**warm_start, **probe})
+    sampler = warm_start_json({**warm_start, **probe})
     ids, oods = b.episodes("design/ood warm", b.geco, Chunking(mode="warm"), sampler, **kw)
 
     def warm_calls(eps: Sequence[EpisodeResult]) -> list[tuple[list[float], list[float]]]:
@@ -475,8 +462,8 @@ def _early(trace: Sequence[float], tau: float) -> float:
 
 def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
     s = b.sizes
-    served = _json(served_warm_start(d))
-    rf_warm = _json({"rf_start_time": d["rf_start_time"]})
+    served = warm_start_json(served_warm_start(d))
+    rf_warm = warm_start_json({"rf_start_time": d["rf_start_time"]})
     kw = {"ood_episodes": s.ood_episodes}
     main = {
         "GeCO cold": b.row("table/geco cold", b.geco, Chunking(), **kw),
@@ -485,7 +472,7 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
         ),
     }
     if d["ood_score"] not in ("probe", "contrast"):  # the probe design, end to end
-        probe = _json(served_warm_start(d, probe=True))
+        probe = warm_start_json(served_warm_start(d, probe=True))
         main[f"GeCO warm, OOD from a {d['probe_budget']}-step probe row"] = b.row(
             "table/geco warm probe", b.geco, Chunking(mode="warm"), probe, **kw
         )
@@ -503,7 +490,7 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             f"table/geco warm soft10 ood={d['ood_score']}",
             b.geco,
             Chunking(mode="warm"),
-            _json(soft),
+            warm_start_json(soft),
             **kw,
         )
     for n in (5, 10, 20):
@@ -533,23 +520,6 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             else b.row(f"delay/rf-5 naive d={dd}", b.rf, Chunking(delay=dd), max_steps=5),
         }
     return {"main": main, "delay": delay}
-
-
-def served_warm_start(d: dict[str, Any], probe: bool = False) -> dict[str, Any]:
-    """The warm-start sub-config the design chose, with its OOD score and thresholds
-    (``probe``: the probe-row design instead, uncalibrated unless it is the chosen one)."""
-    kind = "probe" if probe else d["ood_score"]
-    k, tol = d["warm_budget"]  # the chosen warm-call budget becomes the served default
-    return {
-        **NEUTRAL,
-        **d["warm_start"],
-        "rf_start_time": d["rf_start_time"],
-        "ood_score": kind,
-        "ood": d["warm_ood"] if kind == d["ood_score"] else None,
-        "probe": {"max_steps": d["probe_budget"], "tolerance": 0.0},
-        "max_steps": k,
-        "tolerance": tol,
-    }
 
 
 # --- stage 4: compute per call ------------------------------------------------------------------
@@ -645,9 +615,10 @@ def page(d: dict[str, Any], t: dict[str, Any], c: dict[str, Any], meta: dict[str
         "# Warm-started, real-time chunked inference (Meta-World MT10)",
         "",
         f"Command: `{meta['command']}` — {meta['seconds']:.0f} s, {meta['machine']}. "
-        "From scratch: `python benchmarks/metaworld/warm.py --md benchmarks/metaworld/WARM.md "
-        "--apply` (add `--train-rf` without an RF checkpoint; `--resume` reuses the "
-        "evaluations in `--out`).",
+        "From scratch: `python -m benchmarks.metaworld.warm --md benchmarks/metaworld/WARM.md` "
+        "(add `--train-rf` without an RF checkpoint; `--resume` reuses the evaluations in "
+        "`--out`), then `python -m recipes.warm_defaults runs/metaworld-warm/results.json "
+        "models/geco-metaworld-mt10` writes the chosen defaults.",
         f"GeCO: `{meta['geco']}`{meta.get('geco_note', '')}; RF: `{meta['rf']}` "
         "(retrained on the same demonstrations, backbone and budget; normalisation statistics "
         f"{'identical to' if meta['same_stats'] else 'DIFFERENT from'} the bundled model's).",
@@ -890,9 +861,8 @@ def ensure_rf(path: Path, quick: bool, train: bool, command: str) -> Path:
         return path
     if not train:
         raise SystemExit(f"{path}: no RF checkpoint; pass --train-rf (or --rf DIR)")
-    from lanes import train_all
-
     from geco.sim.collect import collect
+    from recipes.lanes import train_all
 
     out = path.parent.parent  # <out>/checkpoints/rf
     profile = FULL
@@ -910,24 +880,13 @@ def ensure_quick_geco(out: Path, command: str) -> Path:
     path = out / "checkpoints" / "geco"
     if (path / "config.json").is_file():
         return path
-    from lanes import train_all
+    from recipes.lanes import train_all
 
     profile = replace(
         QUICK, tasks=QUICK_SIZES.tasks, demos=4, train_steps=200, workers=1, alphas=(0.8,)
     )
     train_all(profile, out / "data" / "train", out, command, only={"geco"})
     return path
-
-
-def apply(d: dict[str, Any], checkpoint: Path) -> None:
-    """The chosen warm-start defaults and probe thresholds into ``config.json`` (only)."""
-    from geco.config import GeCOConfig
-    from geco.config import replace as replace_config
-
-    cfg = load_config(checkpoint)
-    cfg = replace_config(cfg, sampler={"warm_start": served_warm_start(d)})
-    GeCOConfig.model_validate_json(cfg.model_dump_json())
-    (checkpoint / "config.json").write_text(cfg.model_dump_json(indent=2) + "\n")
 
 
 def main() -> None:
@@ -937,12 +896,9 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smoke test (~1 min)")
     parser.add_argument("--out", default=None, help="default runs/metaworld-warm[-quick]")
     parser.add_argument("--rf", default=None, help="RF checkpoint (default: see the docstring)")
-    parser.add_argument(
-        "--geco", default=None, help="GeCO checkpoint (default: the bundled one; --apply writes it)"
-    )
+    parser.add_argument("--geco", default=None, help="GeCO checkpoint (default: the bundled one)")
     parser.add_argument("--train-rf", action="store_true", help="train the RF model if missing")
     parser.add_argument("--md", default=None, help="also write the results page here")
-    parser.add_argument("--apply", action="store_true", help="write the chosen defaults")
     parser.add_argument(
         "--base",
         default=None,
@@ -961,7 +917,7 @@ def main() -> None:
         sizes = replace(sizes, workers=args.workers)
     out = Path(args.out or ("runs/metaworld-warm-quick" if args.quick else "runs/metaworld-warm"))
     out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/metaworld/warm.py " + shlex.join(sys.argv[1:])
+    command = "python -m benchmarks.metaworld.warm " + shlex.join(sys.argv[1:])
     started = time.perf_counter()
     if args.quick:
         rf = ensure_rf(Path(args.rf or out / "checkpoints" / "rf"), True, True, command)
@@ -1001,8 +957,6 @@ def main() -> None:
     )
     if args.md:
         Path(args.md).write_text(text)
-    if args.apply:
-        apply(d, geco)
     print(text)
 
 

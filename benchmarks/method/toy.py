@@ -3,7 +3,7 @@
 Trains GeCO fields for several truncation onsets α (the paper's appendix value 0.1, its
 ablation's best 0.8, and 1.0 = no truncation) and the rectified-flow baseline on the same MLP
 backbone, then plans on in-distribution labels and on shifted conditions. Writes JSON and a
-markdown table. Usage: ``python benchmarks/method/toy.py [--out DIR] [--steps N]``.
+markdown table. Usage: ``python -m benchmarks.method.toy [--out DIR] [--steps N]``.
 """
 
 from __future__ import annotations

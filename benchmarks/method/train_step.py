@@ -1,7 +1,7 @@
 """Time one training step (forward, backward, AdamW, EMA) per field network on this machine.
 
 A Meta-World-shaped problem: 39-D state + prompt, chunks of 16 × 4, global batch 256.
-Writes JSON and a markdown table. Usage: ``python benchmarks/method/train_step.py [--out DIR]``.
+Writes JSON and a markdown table. Usage: ``python -m benchmarks.method.train_step [--out DIR]``.
 """
 
 from __future__ import annotations

@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from common import Profile, summarize
 
+from benchmarks.serving.common import Profile, summarize
+from benchmarks.serving.models import rf_model
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco.sampler import rf_euler_sample
 from geco.sim.envs import MT10, TaskEnv, observation
-from models import rf_model
 
 #: RF success by Euler steps: benchmarks/metaworld/RESULTS.md, Table 1 (MT10, 50 episodes/task).
 RF_SUCCESS = {5: 0.974, 10: 0.974, 20: 0.980}

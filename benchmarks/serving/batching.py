@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import clients
-from common import Profile, load, merge_rounds
-from servers import Started
+from benchmarks.serving import clients
+from benchmarks.serving.common import Profile, load, merge_rounds
+from benchmarks.serving.servers import Started
 
 MODES = ("none", "batch", "iteration")
 

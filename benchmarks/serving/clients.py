@@ -17,10 +17,10 @@ from typing import Any
 import grpc
 import httpx
 import numpy as np
-from common import Call
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 import geco_client
+from benchmarks.serving.common import Call
 from geco.policy import GeCOPolicy, InferenceRequest
 from geco_client import msgpack_numpy
 from geco_client.proto.geco.v1 import policy_pb2 as pb

@@ -16,7 +16,7 @@ Two measurements, each with its variants taking turns in one run:
   (with and without the fast path, one process), the base's server and openpi-server; the
   fast path must not cost throughput or p99.
 
-``python benchmarks/serving/fast_path.py [--requests N] [--robots 16 --base /tmp/base]``
+``python -m benchmarks.serving.fast_path [--requests N] [--robots 16 --base /tmp/base]``
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-HERE = Path(__file__).resolve().parent
 #: Argument that makes this file the server (patched as described above) instead of the bench.
 SERVE = "--serve-with-loop-path-variants"
 TRANSPORTS = ("websocket", "http")
@@ -69,34 +68,40 @@ def serve(argv: list[str]) -> None:
 @contextlib.contextmanager
 def patched_server(repo: Path, work: Path) -> Iterator[tuple[int, int]]:
     """This file's server (see ``serve``) on free loopback ports: (its pid, its HTTP port)."""
-    import servers
+    from benchmarks.serving.common import ROOT
+    from geco_server.launcher import free_ports, launch, source_env
 
-    http_port, grpc_port = servers.free_ports(2)
+    http_port, grpc_port = free_ports(2)
     cmd = [
-        sys.executable, __file__, SERVE, "--model-repository", str(repo),
+        sys.executable, "-m", "benchmarks.serving.fast_path", SERVE,
+        "--model-repository", str(repo),
         "--host", "127.0.0.1", "--http-port", str(http_port), "--grpc-port", str(grpc_port),
         "--threads", "1", "--log-level", "warning", "--log-format", "text",
     ]  # fmt: skip
     log = work / "fast-path-server.log"
-    proc, started = servers.launch(cmd, log)
+    child = launch(cmd, log, http_port=http_port, grpc_port=grpc_port, env=source_env(ROOT))
     try:
-        servers.wait_ready(proc, started, f"http://127.0.0.1:{http_port}/readyz", log)
-        yield proc.pid, http_port
+        child.wait_ready()
+        yield child.pid, http_port
     finally:
-        servers.stop(proc)
+        child.stop()
 
 
 def one_robot(requests: int, work: Path) -> dict[str, Any]:
-    import clients
-    from common import FULL, interleaved, paired_median, process_cpu_clock, summarize
-    from common import this_process_cpu as client_cpu
-    from run import _observation, _policy
-
-    from models import state_repository
+    from benchmarks.serving import clients
+    from benchmarks.serving.common import (
+        FULL,
+        interleaved,
+        paired_median,
+        process_cpu_clock,
+        summarize,
+    )
+    from benchmarks.serving.common import this_process_cpu as client_cpu
+    from benchmarks.serving.models import observation, served_policy, state_repository
 
     repo = state_repository(work)
-    name, policy = _policy(repo, "cpu")
-    obs = _observation(policy)
+    name, policy = served_policy(repo, "cpu")
+    obs = observation(policy)
     with patched_server(repo, work) as (pid, http_port):
         made = {
             "websocket/worker": clients.websocket(http_port, obs),  # "/": the worker's send
@@ -124,17 +129,16 @@ def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, A
     """``robots`` concurrent stock clients, rounds rotating between: this file's server with
     the fast path and without it (its two session kinds, one process), a base checkout's
     server, and openpi-server."""
-    import clients
     import numpy as np
-    from common import FULL, load, merge_rounds
-    from run import _observation, _policy
-    from servers import Launcher
 
-    from models import state_repository
+    from benchmarks.serving import clients
+    from benchmarks.serving.common import FULL, load, merge_rounds
+    from benchmarks.serving.models import observation, served_policy, state_repository
+    from benchmarks.serving.servers import Launcher
 
     repo = state_repository(work)
-    name, policy = _policy(repo, "cpu")
-    obs = _observation(policy)
+    name, policy = served_policy(repo, "cpu")
+    obs = observation(policy)
     with patched_server(repo, work) as (_, port), Launcher(work, 1, "cpu") as launch:
         launch.geco("state-base", repo, "iteration", tree=base)
         launch.openpi("openpi-peer", repo / name)
@@ -165,7 +169,6 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == SERVE:
         serve(sys.argv[2:])
         return
-    sys.path.insert(0, str(HERE))
     import torch
 
     from geco_server.runtime.allocator import keep_large_buffers

@@ -6,7 +6,7 @@ PNG, then decoded ``--repeats`` times by each library installed; prints the medi
 decode in milliseconds and the encoded sizes. The server decodes with the fastest kept one
 (``server/geco_server/codec/images.py``).
 
-Usage: ``python benchmarks/serving/image_decode.py [--repeats N]``.
+Usage: ``python -m benchmarks.serving.image_decode [--repeats N]``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """The cost of the layers a request crosses, alone: HTTP parsers, WebSocket routes.
 
 Not part of ``run.py``: a microbenchmark behind the request paths' choices, run on its own
-(``python benchmarks/serving/layers.py [--requests N]``). Each figure is the median CPU time
+(``python -m benchmarks.serving.layers [--requests N]``). Each figure is the median CPU time
 per request, in one thread and one event loop, of the layer under test around a trivial
 application, so the model, the scheduler and the network are out of the picture and the
 figures hold on a loaded machine (they are warm-cache costs: a server that has just run its
@@ -251,12 +251,11 @@ def _with_service(requests: int) -> dict[str, float]:
     from pathlib import Path
 
     import torch
-    from run import _observation
 
+    from benchmarks.serving.models import observation, state_repository
     from geco_client import msgpack_numpy
     from geco_server.main import build_service
     from geco_server.runtime.settings import ServerSettings
-    from models import state_repository
 
     torch.set_num_threads(1)  # as the servers run (--threads 1)
     with tempfile.TemporaryDirectory(prefix="geco-layers-") as work:
@@ -265,7 +264,7 @@ def _with_service(requests: int) -> dict[str, float]:
         service.start()
         try:
             model = service.repository.default
-            body = msgpack_numpy.packb({**_observation(service.repository.policies[model]),
+            body = msgpack_numpy.packb({**observation(service.repository.policies[model]),
                                         "seed": 3})  # fmt: skip
             return asyncio.run(measure(requests, infer_routes(service, model, body)))
         finally:

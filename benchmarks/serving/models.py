@@ -12,13 +12,18 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
-from common import ROOT
 
+from benchmarks.serving.common import ROOT
 from geco.checkpoint import load_config, save_checkpoint
 from geco.config import GeCOConfig, ObservationFeature, ObservationSpec, replace
 from geco.model import GeCOModel
+from geco.policy import GeCOPolicy
+from geco_server.runtime.repository import load_repository
+from geco_server.runtime.warmup import neutral_observation
 
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
 IMAGE_KEYS = ("observation/image", "observation/wrist_image", "observation/side_image")
@@ -69,3 +74,19 @@ def rf_model(seed: int = 0) -> tuple[GeCOConfig, GeCOModel]:
     )
     torch.manual_seed(seed)
     return cfg, GeCOModel(cfg).eval()
+
+
+def observation(policy: GeCOPolicy) -> dict[str, Any]:
+    """The neutral observation, with seeded random pixels in the camera views."""
+    obs = neutral_observation(policy.cfg)
+    rng = np.random.default_rng(0)
+    for key in IMAGE_KEYS:
+        if key in obs:
+            obs[key] = rng.integers(0, 256, size=np.shape(obs[key]), dtype=np.uint8)
+    return obs
+
+
+def served_policy(repo: Path, device: str) -> tuple[str, GeCOPolicy]:
+    """The default model of ``repo`` as the server loads it: its name and policy."""
+    loaded = load_repository(str(repo), device)
+    return loaded.default, loaded.policies[loaded.default]

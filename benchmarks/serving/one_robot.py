@@ -8,8 +8,8 @@ httpx, a generic one) and gRPC unary, and the same policy behind openpi-server (
 One client is lock-step, so its throughput is requests / Σ latency.
 
 Part of ``run.py``; on its own (two servers, about a minute):
-``python benchmarks/serving/one_robot.py [--requests N] [--out FILE.json]`` prints the table and
-the issue's target rows.
+``python -m benchmarks.serving.one_robot [--requests N] [--out FILE.json]`` prints the table and
+its target rows (``report.one_robot_targets``).
 """
 
 from __future__ import annotations
@@ -17,13 +17,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-import clients
-from common import (
+from benchmarks.serving import clients
+from benchmarks.serving.common import (
     Clock,
     Profile,
     interleaved,
@@ -33,8 +32,7 @@ from common import (
     summarize,
     this_process_cpu,
 )
-from servers import Started
-
+from benchmarks.serving.servers import Started
 from geco.policy import GeCOPolicy
 
 #: The variants, in the order they take turns; ``in_process`` is the floor.
@@ -119,15 +117,13 @@ def measure(
 
 
 def main() -> None:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    import report
     import torch
-    from common import FULL
-    from run import _observation, _policy
-    from servers import Launcher
 
+    from benchmarks.serving import report
+    from benchmarks.serving.common import FULL
+    from benchmarks.serving.models import observation, served_policy, state_repository
+    from benchmarks.serving.servers import Launcher
     from geco_server.runtime.allocator import keep_large_buffers
-    from models import state_repository
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=FULL.one_robot_requests)
@@ -144,14 +140,14 @@ def main() -> None:
     profile = dataclasses.replace(FULL, one_robot_requests=args.requests)
     with tempfile.TemporaryDirectory(prefix="geco-bench-one-robot-") as work:
         repo = state_repository(Path(work))
-        name, policy = _policy(repo, "cpu")
+        name, policy = served_policy(repo, "cpu")
         with Launcher(Path(work), 1, "cpu") as launch:
             launch.geco("state-iteration", repo, "iteration")
             launch.openpi("openpi-peer", repo / name)
             for tree, path in trees.items():
                 launch.geco(f"state-{tree}", repo, "iteration", tree=path)
             ours, theirs, *others = launch.wait()
-            section = measure(profile, ours, theirs, name, policy, _observation(policy),
+            section = measure(profile, ours, theirs, name, policy, observation(policy),
                               dict(zip(trees, others, strict=True)))  # fmt: skip
     if args.out:
         Path(args.out).write_text(json.dumps(section, indent=2) + "\n")

@@ -9,10 +9,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import clients
-from common import Profile, interleaved, ratio, summarize
-from servers import Started
-
+from benchmarks.serving import clients
+from benchmarks.serving.common import Profile, interleaved, ratio, summarize
+from benchmarks.serving.servers import Started
 from geco.policy import GeCOPolicy
 
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import clients
-from common import Profile, interleaved, load, merge_rounds, summarize
-from servers import Started
+from benchmarks.serving import clients
+from benchmarks.serving.common import Profile, interleaved, load, merge_rounds, summarize
+from benchmarks.serving.servers import Started
 
 VARIANTS = ("openpi_server", "geco_serve")
 

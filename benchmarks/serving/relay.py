@@ -7,9 +7,9 @@ Directions are independent (full duplex) and shared by every connection through 
 like one WiFi link. Bytes relayed are counted per direction in a small file the parent reads.
 
 Only loopback is ever listened on or connected to: the relay refuses any other address. It
-runs as a process of its own (:func:`start`; ``python relay.py TARGET_PORT MBIT DELAY_MS
-COUNTERS``), importing nothing but the standard library, so relaying never competes with the
-measuring client for the GIL and starts in well under a second.
+runs as a process of its own (:func:`start`; ``python -m benchmarks.serving.relay TARGET_PORT
+MBIT DELAY_MS COUNTERS``), importing nothing but the standard library, so relaying never
+competes with the measuring client for the GIL and starts in well under a second.
 """
 
 from __future__ import annotations
@@ -27,6 +27,9 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+
+#: The repository root: ``python -m benchmarks.serving.relay`` runs from there.
+ROOT = Path(__file__).resolve().parents[2]
 
 READ_BYTES = 16 * 1024
 LOOPBACK = "127.0.0.1"
@@ -155,8 +158,9 @@ def start(target_port: int, rate_mbit: float, delay_ms: float) -> Relay:
     fd, name = tempfile.mkstemp(prefix="geco-relay-")
     os.write(fd, bytes(COUNTERS.size))
     os.close(fd)
-    args = [sys.executable, __file__, str(target_port), str(rate_mbit), str(delay_ms), name]
-    process = subprocess.Popen(args, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL)
+    args = [sys.executable, "-m", "benchmarks.serving.relay", str(target_port), str(rate_mbit)]
+    args += [str(delay_ms), name]
+    process = subprocess.Popen(args, stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, cwd=ROOT)
     assert process.stdout is not None
     line = process.stdout.readline()  # the port, once it listens (or EOF if it failed)
     if not line.strip().isdigit():

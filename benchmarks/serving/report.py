@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import wire
-from batching import MODES
-from clients import LABELS, TRANSPORTS
+from benchmarks.serving import wire
+from benchmarks.serving.batching import MODES
+from benchmarks.serving.clients import LABELS, TRANSPORTS
 
 TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
 TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model

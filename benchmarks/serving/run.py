@@ -14,7 +14,7 @@ footprint — side by side in one run on one machine and the same observations.
    on loopback and through a 50 Mbit/s, 5 ms relay (``wire.py``).
 
 Writes ``results.json``, ``RESULTS.md`` and ``latency_vs_concurrency.png`` to ``--out``.
-Usage: ``python benchmarks/serving/run.py [--quick] [--device cpu|cuda] [--out DIR]``;
+Usage: ``python -m benchmarks.serving.run [--quick] [--device cpu|cuda] [--out DIR]``;
 ``--quick`` is the CI smoke test (tiny counts, asserts nothing about speed).
 """
 
@@ -30,49 +30,30 @@ import time
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import adaptive
-import batching
-import footprint
-import numpy as np
-import one_robot
-import overhead
-import peer
-import report
 import torch
-import wire
-from common import FULL, QUICK, ROOT, Profile
-from servers import Launcher, rss_mb
 
-from geco.policy import GeCOPolicy
+from benchmarks.serving import (
+    adaptive,
+    batching,
+    footprint,
+    one_robot,
+    overhead,
+    peer,
+    report,
+    wire,
+)
+from benchmarks.serving.common import FULL, QUICK, ROOT, Profile
+from benchmarks.serving.models import image_repository, observation, served_policy, state_repository
+from benchmarks.serving.servers import Launcher, rss_mb
 from geco_server.runtime.allocator import keep_large_buffers
-from geco_server.runtime.repository import load_repository
-from geco_server.runtime.warmup import neutral_observation
-from models import IMAGE_KEYS, image_repository, state_repository
-
-
-def _observation(policy: GeCOPolicy) -> dict[str, Any]:
-    """The neutral observation, with seeded random pixels in the camera views."""
-    obs = neutral_observation(policy.cfg)
-    rng = np.random.default_rng(0)
-    for key in IMAGE_KEYS:
-        if key in obs:
-            obs[key] = rng.integers(0, 256, size=np.shape(obs[key]), dtype=np.uint8)
-    return obs
-
-
-def _policy(repo: Path, device: str) -> tuple[str, GeCOPolicy]:
-    loaded = load_repository(str(repo), device)
-    return loaded.default, loaded.policies[loaded.default]
 
 
 def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, Any]:
     torch.set_num_threads(threads)  # the in-process floor runs as the servers do
     malloc_tuned = keep_large_buffers()  # the servers' malloc thresholds: a fair floor
     state_repo, image_repo = state_repository(work), image_repository(work)
-    state_name, state_policy = _policy(state_repo, device)
-    image_name, image_policy = _policy(image_repo, device)
+    state_name, state_policy = served_policy(state_repo, device)
+    image_name, image_policy = served_policy(image_repo, device)
     results: dict[str, Any] = {}
     timings: dict[str, float] = {}
 
@@ -94,7 +75,7 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
         image, theirs, none, batch = launch.wait()
 
         started = time.perf_counter()
-        state_obs, image_obs = _observation(state_policy), _observation(image_policy)
+        state_obs, image_obs = observation(state_policy), observation(image_policy)
         results["overhead"] = {
             "state": overhead.measure(
                 profile, state, state_name, state_policy, state_obs, profile.requests
@@ -164,7 +145,7 @@ def main() -> None:
         "torch": torch.__version__,
         "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
         "wall_s": round(time.perf_counter() - started, 1),
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "command": " ".join(["python", "-m", "benchmarks.serving.run", *sys.argv[1:]]),
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -35,9 +35,9 @@ count, outcomes and refusal latency p50 / p99. Targets: good p99 ≤ 3× baselin
 sending its body, and the 25 ms every limit refusal waits). Writes ``results/stalls.json``
 and ``results/stalls.md`` (``--append``: add to the runs there, by label).
 
-    python benchmarks/serving/stalls.py --pool                # this checkout
+    python -m benchmarks.serving.stalls --pool                # this checkout
     git worktree add /tmp/before20 1290f7f
-    python benchmarks/serving/stalls.py --tree /tmp/before20 --label before --calls 30 --append
+    python -m benchmarks.serving.stalls --tree /tmp/before20 --label before --calls 30 --append
 """
 
 from __future__ import annotations
@@ -53,12 +53,12 @@ import sys
 import tempfile
 import threading
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from trees import free_ports, tree_env
+
+from geco_server.launcher import free_ports, launch, server_command, source_env
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -297,24 +297,16 @@ def stats(values: list[float]) -> dict[str, float]:
 
 
 def start_server(tree: Path, http: int, grpc_port: int, log: Path) -> subprocess.Popen[bytes]:
-    args = [sys.executable, "-m", "geco_server.main", "--model-repository", str(ROOT / "models"),
-            "--default-model", MODEL, "--http-port", str(http), "--grpc-port", str(grpc_port),
-            "--log-format", "text", "--log-level", "warning"]  # fmt: skip
-    with open(log, "wb") as f:
-        process = subprocess.Popen(args, cwd=tree, env=tree_env(tree), stdout=f, stderr=f)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"server exited: {log.read_text()[-2000:]}")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{http}/readyz", timeout=2) as r:
-                if r.status == 200:
-                    return process
-        except OSError:
-            pass
-        time.sleep(0.2)
-    process.kill()
-    raise RuntimeError("server not ready in 120 s")
+    """``tree``'s server on the bundled models, ready (or stopped and raised)."""
+    flags = ["--default-model", MODEL, "--log-format", "text", "--log-level", "warning"]
+    args = server_command(ROOT / "models", http, grpc_port, flags)
+    child = launch(args, log, http_port=http, grpc_port=grpc_port, env=source_env(tree), cwd=tree)
+    try:
+        child.wait_ready(120)
+    except RuntimeError:
+        child.stop()
+        raise
+    return child.process
 
 
 def grpc_receive_limit(tree: Path) -> int:
@@ -330,7 +322,7 @@ def grpc_receive_limit(tree: Path) -> int:
         "except ImportError:\n"
         "    print(ServerSettings().max_request_bytes)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], env=tree_env(tree), cwd=tree,
+    out = subprocess.run([sys.executable, "-c", code], env=source_env(tree), cwd=tree,
                          capture_output=True, text=True, check=True, timeout=120)  # fmt: skip
     return int(out.stdout.strip().splitlines()[-1])
 

@@ -16,7 +16,7 @@ unmeasured warm-up each first, which also writes their bytecode caches), so drif
 machine hits them alike. Medians over ``--runs``:
 
     git worktree add /tmp/before eabd9f7
-    python benchmarks/serving/startup.py --tree before=/tmp/before --tree after=.
+    python -m benchmarks.serving.startup --tree before=/tmp/before --tree after=.
     git worktree remove --force /tmp/before
 """
 
@@ -26,18 +26,14 @@ import argparse
 import json
 import os
 import platform
-import signal
 import statistics
 import subprocess
 import sys
 import tempfile
-import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Any
 
-from trees import free_ports, tree_env
+from geco_server.launcher import free_ports, launch, source_env
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS = Path(__file__).resolve().parent / "results" / "startup.json"
@@ -74,14 +70,6 @@ def proc_status(pid: int) -> dict[str, float]:
     return out
 
 
-def _ready(url: str) -> bool:
-    try:
-        with urllib.request.urlopen(url, timeout=1.0) as reply:
-            return bool(reply.status == 200)
-    except (urllib.error.URLError, OSError):
-        return False
-
-
 def one_run(tree: Path, models: Path, timeout_s: float, workdir: Path) -> dict[str, Any]:
     http_port, grpc_port = free_ports(2)
     report = workdir / f"report-{http_port}.json"
@@ -89,31 +77,13 @@ def one_run(tree: Path, models: Path, timeout_s: float, workdir: Path) -> dict[s
     args = ["--model-repository", str(models), "--http-port", str(http_port)]
     args += ["--grpc-port", str(grpc_port), "--host", "127.0.0.1"]
     cmd = [sys.executable, "-c", WRAPPER, str(report), json.dumps(WATCHED), *args]
-    with log_path.open("wb") as log:
-        started = time.perf_counter()
-        proc = subprocess.Popen(
-            cmd, cwd=tree, env=tree_env(tree), stdout=log, stderr=subprocess.STDOUT
-        )
+    child = launch(cmd, log_path, http_port=http_port, env=source_env(tree), cwd=tree)
+    proc = child.process
     try:
-        url = f"http://127.0.0.1:{http_port}/readyz"
-        deadline = time.monotonic() + timeout_s
-        while not _ready(url):
-            if proc.poll() is not None:
-                tail = log_path.read_text(errors="replace")[-3000:]
-                raise RuntimeError(f"server exited with {proc.returncode}:\n{tail}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{url} did not answer 200 within {timeout_s:.0f} s")
-            time.sleep(0.02)
-        ready_s = time.perf_counter() - started
+        ready_s = child.wait_ready(timeout_s)
         memory = proc_status(proc.pid)
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        child.stop(60)
     if not report.is_file():
         raise RuntimeError(f"the server left no import report (exit {proc.returncode})")
     imported = json.loads(report.read_text())

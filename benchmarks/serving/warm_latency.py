@@ -7,7 +7,7 @@ replanning call sends the unexecuted rest of the chunk as ``prev_actions``). Mod
 episode by episode on the same layouts, so the machine's noise hits both alike. Reported per
 mode: the round trip of every planning call (p50/p99), mean NFE, success, warm share.
 
-    .venv/bin/python benchmarks/serving/warm_latency.py [--episodes 3] [--tasks mt10]
+    .venv/bin/python -m benchmarks.serving.warm_latency [--episodes 3] [--tasks mt10]
 
 Writes ``results/warm_latency.json`` and ``results/warm_latency.md``.
 """
@@ -23,10 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from common import ROOT, summarize
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from servers import Launcher
 
+from benchmarks.serving.common import ROOT, summarize
+from benchmarks.serving.servers import Launcher
 from geco_client import ActionChunkBroker, BasePolicy
 from geco_client.sim.envs import EVAL_SEED_BASE, MT10, TaskEnv, observation
 

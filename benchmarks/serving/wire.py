@@ -16,7 +16,7 @@ the relay carried each way (TCP payload: framing and headers included), averaged
 The issue's target: on the constrained link JPEG cuts the three-camera p50 by ≥ 5× against
 raw.
 
-Part of ``run.py``; on its own: ``python benchmarks/serving/wire.py [--quick] [--requests N]``
+Part of ``run.py``; on its own: ``python -m benchmarks.serving.wire [--quick] [--requests N]``
 prints the table and writes ``results/wire.json`` and ``results/wire.md``.
 """
 
@@ -31,15 +31,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import grpc
 import numpy as np
-import relay
-from common import ROOT, interleaved, ratio, summarize
-from image_decode import scene
 
 import geco_client
+from benchmarks.serving import relay
+from benchmarks.serving.common import ROOT, interleaved, ratio, summarize
+from benchmarks.serving.image_decode import scene
 from geco_client.images import encode_image
 from geco_client.proto.inference import grpc_inference_pb2 as oip_pb
 from geco_client.proto.inference import grpc_inference_pb2_grpc as oip_grpc
@@ -250,11 +248,10 @@ def markdown(section: dict[str, Any]) -> list[str]:
 
 
 def main() -> None:
-    from common import FULL, QUICK
-    from servers import Launcher
-
+    from benchmarks.serving.common import FULL, QUICK
+    from benchmarks.serving.models import image_repository
+    from benchmarks.serving.servers import Launcher
     from geco.checkpoint import load_config
-    from models import image_repository
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="smoke test: tiny counts")
@@ -275,7 +272,7 @@ def main() -> None:
             section = measure(requests, block, warmup, server.http_port, server.grpc_port,
                               folder.name, obs)  # fmt: skip
     section["wall_s"] = round(time.perf_counter() - started, 1)
-    section["command"] = " ".join(["python", *sys.argv])
+    section["command"] = " ".join(["python", "-m", "benchmarks.serving.wire", *sys.argv[1:]])
     lines = markdown(section)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,7 @@ sent back — so what differs is only the layers a message passes:
 One client (``websockets``' sync client, as openpi's) per server takes turns in blocks; per
 message: the round trip's p50/p99 and the server process's CPU.
 
-``python benchmarks/serving/ws_servers.py [--requests N]``
+``python -m benchmarks.serving.ws_servers [--requests N]``
 """
 
 from __future__ import annotations
@@ -27,7 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-HERE = Path(__file__).resolve().parent
+ROOT = Path(__file__).resolve().parents[2]
+MODULE = "benchmarks.serving.ws_servers"
 SERVE = "--serve"
 VARIANTS = ("uvicorn-raw", "uvicorn-starlette", "websockets")
 
@@ -106,20 +107,26 @@ def serve(variant: str, port: int) -> None:
 def measure(requests: int) -> dict[str, Any]:
     import subprocess
 
-    from common import FULL, interleaved, process_cpu_clock, summarize, this_process_cpu
-    from run import _observation, _policy
-    from servers import free_ports, stop
     from websockets.sync.client import connect
 
+    from benchmarks.serving.common import (
+        FULL,
+        interleaved,
+        process_cpu_clock,
+        summarize,
+        this_process_cpu,
+    )
+    from benchmarks.serving.models import observation, served_policy, state_repository
     from geco_client import msgpack_numpy
-    from models import state_repository
+    from geco_server.launcher import free_ports, stop
 
     with __import__("tempfile").TemporaryDirectory() as work:
-        _, policy = _policy(state_repository(Path(work)), "cpu")
-    frame = msgpack_numpy.packb(_observation(policy))
+        _, policy = served_policy(state_repository(Path(work)), "cpu")
+    frame = msgpack_numpy.packb(observation(policy))
     ports = dict(zip(VARIANTS, free_ports(len(VARIANTS)), strict=True))
     procs = {
-        v: subprocess.Popen([sys.executable, __file__, SERVE, v, str(p)]) for v, p in ports.items()
+        v: subprocess.Popen([sys.executable, "-m", MODULE, SERVE, v, str(p)], cwd=ROOT)
+        for v, p in ports.items()
     }
     try:
         opened = contextlib.ExitStack()
@@ -159,7 +166,6 @@ def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == SERVE:
         serve(sys.argv[2], int(sys.argv[3]))
         return
-    sys.path.insert(0, str(HERE))
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=2000, help="messages per server")
     args = parser.parse_args()

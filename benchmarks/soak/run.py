@@ -1,7 +1,7 @@
 """Soak and overload: many clients on every transport against the real server, bounded in time.
 
-    python benchmarks/soak/run.py                 # 32 clients x 120 s, then a 128-client burst
-    python benchmarks/soak/run.py --quick         # CI: 32 clients x 12 s, a 6 s burst
+    python -m benchmarks.soak.run                 # 32 clients x 120 s, then a 128-client burst
+    python -m benchmarks.soak.run --quick         # CI: 32 clients x 12 s, a 6 s burst
 
 Starts ``python -m geco_server.main`` on free loopback ports, then three phases:
 
@@ -24,11 +24,7 @@ import argparse
 import contextlib
 import itertools
 import json
-import os
 import re
-import signal
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -39,8 +35,8 @@ from typing import Any
 import httpx
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from transports import CLIENTS, TRANSPORTS, Target, describe
+from benchmarks.soak.transports import CLIENTS, TRANSPORTS, Target, describe
+from geco_server.launcher import Child, LaunchError, free_ports, launch, server_command, source_env
 
 ROOT = Path(__file__).resolve().parents[2]
 OUTCOMES = ("ok", "refused", "lost", "wrong_id", "error_5xx", "invalid")
@@ -49,40 +45,22 @@ OUTCOMES = ("ok", "refused", "lost", "wrong_id", "error_5xx", "invalid")
 # --- the server ---------------------------------------------------------------------------
 
 
-def free_ports(count: int) -> list[int]:
-    with contextlib.ExitStack() as stack:
-        socks = [stack.enter_context(socket.socket()) for _ in range(count)]
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-
-
-def start_server(
-    args: argparse.Namespace, log_path: Path
-) -> tuple[subprocess.Popen[bytes], int, int]:
+def start_server(args: argparse.Namespace, log_path: Path) -> Child:
+    """The server on ``--model-repository``, on free loopback ports, ready."""
     http_port, grpc_port = free_ports(2)
-    command = [
-        sys.executable, "-m", "geco_server.main",
-        "--model-repository", args.model_repository,
-        "--host", "127.0.0.1", "--http-port", str(http_port), "--grpc-port", str(grpc_port),
+    flags = [
         "--max-queue-size", str(args.max_queue_size), "--threads", "1",
         "--log-format", "text", "--log-level", "warning",
     ]  # fmt: skip
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GECO_")}
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), str(ROOT / "server"), str(ROOT / "client")])
-    log = open(log_path, "wb")  # noqa: SIM115 (kept open for the server's lifetime)
-    process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    deadline = time.monotonic() + 120
-    with httpx.Client(timeout=2.0, trust_env=False) as client:
-        while time.monotonic() < deadline:
-            if process.poll() is not None:
-                raise SystemExit(f"server exited with {process.returncode}; see {log_path}")
-            with contextlib.suppress(httpx.HTTPError):
-                if client.get(f"http://127.0.0.1:{http_port}/readyz").status_code == 200:
-                    return process, http_port, grpc_port
-            time.sleep(0.1)
-    process.kill()
-    raise SystemExit(f"server not ready after 120 s; see {log_path}")
+    command = server_command(args.model_repository, http_port, grpc_port, flags)
+    env = source_env(ROOT)
+    child = launch(command, log_path, http_port=http_port, grpc_port=grpc_port, env=env, cwd=ROOT)
+    try:
+        child.wait_ready(120)
+    except LaunchError as exc:
+        child.stop()
+        raise SystemExit(f"server {exc.why}; see {log_path}") from None
+    return child
 
 
 def rss_mib(pid: int) -> float:
@@ -251,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
         args.duration, args.burst_duration, args.recovery_duration = 12.0, 6.0, 3.0
         args.burst_clients = min(args.burst_clients, 96)
     args.out.mkdir(parents=True, exist_ok=True)
-    process, http_port, grpc_port = start_server(args, args.out / "server.log")
+    server = start_server(args, args.out / "server.log")
+    process, http_port, grpc_port = server.process, server.http_port, server.grpc_port
     try:
         target = describe("127.0.0.1", http_port, grpc_port, args.model)
         Phase("warm-up", target, len(TRANSPORTS), 2.0).run()  # connections, allocator pools
@@ -269,12 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             http_port, process.pid,
         )  # fmt: skip
     finally:
-        process.send_signal(signal.SIGTERM)
-        try:
-            exit_code = process.wait(60)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            exit_code = process.wait(10)
+        exit_code = server.stop(60)
     report: dict[str, Any] = {
         "mode": "quick" if args.quick else "full",
         "model": target.model,

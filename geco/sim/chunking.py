@@ -30,16 +30,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from geco.sim.envs import TaskEnv
-from geco.sim.planner import Planner, PlanParams
-from geco.sim.rollout import (
-    _ENVS,
+from geco.sim.episodes import (
     CALL_SEED_STRIDE,
     Chunking,
     EpisodeResult,
     EpisodeSpec,
     EvalSettings,
-    _env,
+    return_env,
+    take_env,
 )
+from geco.sim.planner import Planner, PlanParams
 from geco.sim.shifts import reset
 from geco.sim.views import Views
 
@@ -73,7 +73,7 @@ def rollout_chunked(
     while pending or active:
         while pending and len(active) < settings.batch:
             index, spec = pending.popleft()
-            env = _env(spec.task)
+            env = take_env(spec.task)
             trace: list[list[float]] | None = [] if settings.trace else None
             result = EpisodeResult(
                 spec.task,
@@ -152,7 +152,7 @@ def rollout_chunked(
             r.seconds += share + time.perf_counter() - began
             if finished:
                 done[e.index] = r
-                _ENVS[r.task].append(e.env)
+                return_env(r.task, e.env)
                 tick(r)
             else:
                 still.append(e)

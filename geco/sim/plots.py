@@ -21,7 +21,8 @@ def _pyplot() -> Any:
     return plt
 
 
-def _save(fig: Any, path: str | os.PathLike[str]) -> Path:
+def save_figure(fig: Any, path: str | os.PathLike[str]) -> Path:
+    """Write ``fig`` as a PNG at ``path`` (folders made) and close it."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
@@ -55,7 +56,7 @@ def nfe_along_rollouts(
         ax.set_title(task, fontsize=9)
         ax.legend(fontsize=7, loc="lower left")
     axes[-1, 0].set_xlabel("env step of the planning call")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def nfe_histogram(nfe: Mapping[str, Sequence[int]], path: str | os.PathLike[str]) -> Path:
@@ -69,7 +70,7 @@ def nfe_histogram(nfe: Mapping[str, Sequence[int]], path: str | os.PathLike[str]
     ax.set_xlabel("NFE per planning call")
     ax.set_ylabel("fraction of calls")
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def roc_points(negatives: Sequence[float], positives: Sequence[float]) -> tuple[Any, Any]:
@@ -89,7 +90,7 @@ def roc_curves(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike[str]) 
         fpr, tpr = roc_points(row["scores"]["id"], row["scores"]["ood"])
         ax.plot(fpr, tpr, lw=1.5, label=f"{row['method']} (AUROC {row['auroc']:.2f})")
     ax.plot([0, 1], [0, 1], color="grey", ls=":", lw=1)
-    ax.set_xlabel("ID calls flagged (1 − TPR)")
-    ax.set_ylabel("OOD calls flagged (TNR)")
+    ax.set_xlabel("false-positive rate (ID calls flagged)")
+    ax.set_ylabel("true-positive rate (OOD calls flagged)")
     ax.legend(fontsize=7, loc="lower right")
-    return _save(fig, path)
+    return save_figure(fig, path)

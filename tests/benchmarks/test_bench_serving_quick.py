@@ -1,4 +1,4 @@
-"""``benchmarks/serving/run.py --quick`` end to end: the smoke test of ``make bench``.
+"""``python -m benchmarks.serving.run --quick`` end to end: the smoke test of ``make bench``.
 
 Real servers (ours in three batching modes and openpi-server's) on loopback, the stock openpi
 client, recorded Meta-World rollouts. Asserts that every section ran and produced sane,
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "serving" / "run.py"
+PACKAGE = "benchmarks.serving"
 TIMEOUT_S = 240
 
 
@@ -24,7 +24,7 @@ TIMEOUT_S = 240
 @pytest.mark.bench_smoke
 def test_quick_run_writes_every_section(tmp_path: Path) -> None:
     done = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],
+        [sys.executable, "-m", f"{PACKAGE}.run", "--quick", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=TIMEOUT_S, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -98,9 +98,9 @@ def test_quick_run_writes_every_section(tmp_path: Path) -> None:
 
 
 def _script_output(name: str, *args: str, timeout_s: float) -> str:
-    """What ``benchmarks/serving/NAME`` prints, run with ``args``; it must exit 0."""
+    """What ``python -m benchmarks.serving.NAME`` prints, run with ``args``; it must exit 0."""
     done = subprocess.run(
-        [sys.executable, str(SCRIPT.with_name(name)), *args],
+        [sys.executable, "-m", f"{PACKAGE}.{name}", *args],
         capture_output=True, text=True, timeout=timeout_s, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -111,7 +111,7 @@ def _script_output(name: str, *args: str, timeout_s: float) -> str:
 @pytest.mark.timeout(180)
 @pytest.mark.bench_smoke
 def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
-    out = _script_output("fast_path.py", "--requests", "12", timeout_s=150)
+    out = _script_output("fast_path", "--requests", "12", timeout_s=150)
     for transport in ("websocket", "http"):
         assert f"| {transport}, reply from the worker |" in out
         assert f"| {transport}, reply from the loop |" in out
@@ -122,6 +122,6 @@ def test_fast_path_benchmark_pairs_the_two_reply_paths() -> None:
 @pytest.mark.timeout(120)
 @pytest.mark.bench_smoke
 def test_ws_servers_benchmark_measures_each_websocket_layer() -> None:
-    out = _script_output("ws_servers.py", "--requests", "20", timeout_s=90)
+    out = _script_output("ws_servers", "--requests", "20", timeout_s=90)
     for server in ("uvicorn-raw", "uvicorn-starlette", "websockets"):
         assert f"| {server} |" in out

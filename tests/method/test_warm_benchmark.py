@@ -1,5 +1,5 @@
-"""``benchmarks/metaworld/warm.py --quick`` end to end: every stage of the warm-start benchmark
-(design tables, the cold/warm table, the delay table, compute per call) on tiny models."""
+"""``python -m benchmarks.metaworld.warm --quick`` end to end: every stage of the warm-start
+benchmark (design tables, the cold/warm table, the delay table, compute per call) on tiny models."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("metaworld")
 
 ROOT = Path(__file__).resolve().parents[2]
-SCRIPT = ROOT / "benchmarks" / "metaworld" / "warm.py"
+MODULE = "benchmarks.metaworld.warm"
 TIMEOUT_S = 300
 
 
@@ -22,7 +22,7 @@ TIMEOUT_S = 300
 @pytest.mark.bench_smoke
 def test_quick_run_writes_every_table(tmp_path: Path) -> None:
     done = subprocess.run(
-        [sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path)],
+        [sys.executable, "-m", MODULE, "--quick", "--out", str(tmp_path)],
         capture_output=True, text=True, timeout=TIMEOUT_S, cwd=ROOT,
     )  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]

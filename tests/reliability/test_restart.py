@@ -1,6 +1,6 @@
 """SIGKILL and restart: clients reconnect and continue; a corrupted checkpoint in the
 repository stops the start naming it, or with ``--skip-bad-models`` is reported while the rest
-is served. Also the soak benchmark's bounded run (``benchmarks/soak/run.py``)."""
+is served. Also the soak benchmark's bounded run (``python -m benchmarks.soak.run``)."""
 
 from __future__ import annotations
 
@@ -126,7 +126,7 @@ def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> Non
     """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost."""
     out = tmp_path / "soak"
     command = [
-        sys.executable, "benchmarks/soak/run.py", "--model-repository", str(toy_repository),
+        sys.executable, "-m", "benchmarks.soak.run", "--model-repository", str(toy_repository),
         "--clients", "32", "--duration", "8", "--burst-clients", "64", "--burst-duration", "4",
         "--recovery-duration", "2", "--max-queue-size", "24", "--out", str(out),
     ]  # fmt: skip

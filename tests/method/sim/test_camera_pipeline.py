@@ -1,6 +1,6 @@
 """The camera pipeline: frames rendered every K steps, proprioception only, chunks starting at
 rendered frames, frames rendered at planning calls only, JPEG round trips, and the
-``benchmarks/metaworld/camera.py --quick`` run end to end."""
+``python -m benchmarks.metaworld.camera --quick`` run end to end."""
 
 from __future__ import annotations
 
@@ -165,7 +165,7 @@ def test_evaluation_renders_at_planning_calls_only(dataset: EpisodeDataset, tmp_
 @pytest.mark.bench_smoke
 def test_camera_benchmark_quick_runs_every_stage(tmp_path: Path) -> None:
     out, page = tmp_path / "run", tmp_path / "CAMERA.md"
-    command = [sys.executable, "benchmarks/metaworld/camera.py", "--quick", "--out", str(out),
+    command = [sys.executable, "-m", "benchmarks.metaworld.camera", "--quick", "--out", str(out),
                "--md", str(page)]  # fmt: skip
     run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert run.returncode == 0, run.stderr[-3000:]

@@ -38,7 +38,7 @@ SMOKE = [
 
 
 def _run(out: Path, *extra: str) -> subprocess.CompletedProcess[str]:
-    command = [sys.executable, "benchmarks/metaworld/run.py", *SMOKE, "--out", str(out), *extra]
+    command = [sys.executable, "-m", "benchmarks.metaworld.run", *SMOKE, "--out", str(out), *extra]
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
 
 
@@ -128,7 +128,7 @@ def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) ->
     for name in ("config.json", "model.safetensors", "README.md"):
         (checkpoint / name).write_bytes((bundled / name).read_bytes())
     command = [
-        sys.executable, "benchmarks/metaworld/investigate.py", "--quick",
+        sys.executable, "-m", "benchmarks.metaworld.investigate", "--quick",
         "--checkpoint", str(checkpoint), "--out", str(tmp_path / "inv"),
         "--k-max", "5", "--taus", "16", "--ood-taus", "16", "--apply", "4",
     ]  # fmt: skip
@@ -147,8 +147,8 @@ def test_investigation_applies_the_chosen_tau_to_a_checkpoint(tmp_path: Path) ->
 @pytest.mark.slow
 @pytest.mark.bench_smoke
 def test_alpha_check_trains_one_ablation_model_and_tabulates_it(tmp_path: Path) -> None:
-    command = [sys.executable, "benchmarks/metaworld/alpha_check.py", "--quick", "--alpha", "1.0",
-               "--taus", "2,16", "--out", str(tmp_path)]  # fmt: skip
+    command = [sys.executable, "-m", "benchmarks.metaworld.alpha_check", "--quick",
+               "--alpha", "1.0", "--taus", "2,16", "--out", str(tmp_path)]  # fmt: skip
     run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=180)
     assert run.returncode == 0, run.stderr[-3000:]
     assert load_config(tmp_path / "checkpoints" / "geco-alpha1").objective.alpha == 1.0

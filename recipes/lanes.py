@@ -15,13 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from profiles import Profile
 
 from geco.checkpoint import load_config
 from geco.config import EncoderConfig, GeCOConfig, MLPConfig, ObjectiveConfig, replace
 from geco.data import EpisodeDataset
 from geco.recipe import config_for_dataset
 from geco.training import STATE_DIR, TrainConfig, Trainer
+from recipes.metaworld_profiles import Profile
 
 MAIN_ALPHA = 0.8
 
