@@ -49,20 +49,10 @@ test: lint
 run: setup
 	$(VENV)/bin/geco-serve --model-repository models
 
-# Rebuild the bundled toy checkpoint models/toy-multimodal from scratch (about a minute).
+# Rebuild the bundled toy checkpoint models/toy-multimodal from scratch (about a minute):
+# recipes/toy.py (the pipelines that build models/ live in recipes/; see its __init__).
 toy-model: setup
-	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/data --prompt --seed 0
-	$(VENV)/bin/geco toy-data --output $(RUN_DIR)/heldout --prompt --episodes-per-label 16 --seed 1
-	$(VENV)/bin/geco train --data $(RUN_DIR)/data --output $(RUN_DIR)/toy-multimodal \
-		--name toy-multimodal --horizon 8 --steps-per-call 4 --steps 1500 --lr 1e-3 \
-		--ema-decay 0.99 --embed-dim 32 --network-config '{"hidden_dim": 128, "depth": 2}'
-	$(VENV)/bin/geco calibrate $(RUN_DIR)/toy-multimodal --data $(RUN_DIR)/heldout
-	$(VENV)/bin/geco infer $(RUN_DIR)/toy-multimodal --data $(RUN_DIR)/heldout --calls 8
-	rm -rf models/toy-multimodal && mkdir -p models/toy-multimodal
-	cp $(RUN_DIR)/toy-multimodal/config.json $(RUN_DIR)/toy-multimodal/model.safetensors \
-		$(RUN_DIR)/toy-multimodal/README.md models/toy-multimodal/
-	printf '\n## Rebuild\n\n`make toy-model` (toy data seeds 0 and 1, training seed 0).\n' \
-		>> models/toy-multimodal/README.md
+	$(PY) -m recipes.toy --run-dir $(RUN_DIR) --target models/toy-multimodal
 
 # The serving benchmark (overhead per transport, openpi-server, batching, adaptive compute,
 # footprint): about 3 minutes on 2 cores; writes benchmarks/serving/results/. The pip line
@@ -70,7 +60,7 @@ toy-model: setup
 BENCH_FLAGS ?=
 bench: setup
 	$(PY) -m pip install --quiet --no-deps openpi-server==0.1.0
-	$(PY) benchmarks/serving/run.py $(BENCH_FLAGS)
+	$(PY) -m benchmarks.serving.run $(BENCH_FLAGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .ruff_cache
@@ -114,8 +104,9 @@ lerobot-check: setup lerobot-venv
 	rm -rf $(RUN_DIR)/lerobot-collect
 	$(VENV)/bin/geco collect --output $(RUN_DIR)/lerobot-collect --tasks reach-v3,drawer-close-v3 \
 		--episodes 2 --format lerobot --cameras corner --image-size 32 --no-progress
-	$(LEROBOT_VENV)/bin/python benchmarks/metaworld/lerobot_check.py $(RUN_DIR)/lerobot-collect
-	$(PY) benchmarks/metaworld/from_lerobot.py $(LEROBOT_FLAGS)
+	PYTHONPATH=client $(LEROBOT_VENV)/bin/python -m benchmarks.metaworld.lerobot_check \
+		$(RUN_DIR)/lerobot-collect
+	$(PY) -m benchmarks.metaworld.from_lerobot $(LEROBOT_FLAGS)
 
 # LeRobot's async-inference RobotClient in the same side environment (tests/lerobot: the stock
 # client drives a Meta-World robot against a real geco-serve): requirements-async.txt on top
@@ -125,3 +116,23 @@ $(LEROBOT_VENV)/.async-installed: $(LEROBOT_VENV)/.installed tests/fixtures/lero
 	touch $@
 .PHONY: lerobot-async-venv
 lerobot-async-venv: $(LEROBOT_VENV)/.async-installed
+
+# One target per bundled Meta-World model, rebuilding it from scratch (recipes/, hours on 2
+# cores; MODEL_RUN_DIR holds the intermediate runs). The state model: demonstrations, the
+# 20,000-step field, its unknown-prompt row, the warm-start fine-tune and the served defaults
+# (recipes/metaworld_mt10.py), then its OOD calibration: the per-call contrast score and
+# thresholds (OOD.md's run) and the episode test (recipes/episode_calibration.py). The camera
+# model: the camera benchmark trains and evaluates it, recipes/camera_bundle.py bundles it.
+MODEL_RUN_DIR ?= runs/models
+.PHONY: model-geco-metaworld-mt10 model-geco-metaworld-mt10-camera model-toy-multimodal
+model-geco-metaworld-mt10: setup
+	$(PY) -m recipes.metaworld_mt10 --run-dir $(MODEL_RUN_DIR)/mt10 \
+		--target models/geco-metaworld-mt10
+	$(PY) -m benchmarks.metaworld.ood --out $(MODEL_RUN_DIR)/mt10-ood \
+		--md benchmarks/metaworld/OOD.md --apply --variants ''
+	$(PY) -m recipes.episode_calibration --model models/geco-metaworld-mt10 --write
+model-geco-metaworld-mt10-camera: setup
+	$(PY) -m benchmarks.metaworld.camera --out $(MODEL_RUN_DIR)/camera \
+		--md benchmarks/metaworld/CAMERA.md
+	$(PY) -m recipes.camera_bundle $(MODEL_RUN_DIR)/camera
+model-toy-multimodal: toy-model
