@@ -9,9 +9,12 @@ One server (``--lerobot-port``), one model, the two paths taking turns in blocks
   long-poll is already waiting, then ``pickle.loads`` of the ``list[TimedAction]`` reply
   (LeRobot's classes as ``tests/lerobot/peer_classes.py`` writes them; real torch tensors).
 
-Prints p50/p90/p99 of both and the p50 difference (the target: at most 2 ms). Noise seeds are
-the server's own on both paths. Run on a quiet machine, or read the difference, not the
-absolute figures::
+Prints p50/p90/p99 of both and the p50 difference (the target: at most 2 ms), and the server's
+own time per call of each path (``geco_request_duration_seconds`` sums of its transport: the
+LeRobot path's two calls, the long-poll's wait excluded), which tells the server's share from
+the client's (the stock client starts a thread per ``SendObservations`` to read its pieces and
+takes ``GetActions``' answer on another). Noise seeds are the server's own on both paths.
+Run on a quiet machine, or read the difference, not the absolute figures::
 
     python -m benchmarks.serving.lerobot_overhead [--requests 400] [--model geco-metaworld-mt10]
 """
@@ -23,11 +26,13 @@ import json
 import pickle
 import sys
 import tempfile
+import urllib.request
 from pathlib import Path
 from typing import Any
 
 import grpc
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 
 from benchmarks.serving.common import ROOT, interleaved, summarize
 from geco_client.proto.geco.v1 import policy_pb2 as pb
@@ -118,6 +123,21 @@ def lerobot(
     return call, channel.close
 
 
+def server_seconds(http_port: int, model: str) -> dict[str, float]:
+    """``geco_request_duration_seconds_sum`` of ``model`` by transport, so far."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/metrics", timeout=10) as reply:
+        text = reply.read().decode()
+    out: dict[str, float] = {}
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if (
+                sample.name == "geco_request_duration_seconds_sum"
+                and sample.labels.get("model") == model
+            ):
+                out[sample.labels["transport"]] = sample.value
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=400, help="per path")
@@ -145,9 +165,11 @@ def main(argv: list[str] | None = None) -> int:
                     "geco_v1": geco_v1(grpc_port, args.model, obs),
                     "lerobot": lerobot(lerobot_port, args.model, raw, features, modules[HELPERS]),
                 }
+                before = server_seconds(http_port, args.model)
                 ms = interleaved(
                     {k: c[0] for k, c in made.items()}, args.requests, args.block, args.warmup
                 )
+                after = server_seconds(http_port, args.model)
                 for _, close in made.values():
                     close()
         finally:
@@ -161,13 +183,30 @@ def main(argv: list[str] | None = None) -> int:
     for name, s in summary.items():
         figures = " ".join(f"{s[k]:8.3f}" for k in ("p50_ms", "p90_ms", "p99_ms", "mean_ms"))
         print(f"{name:10s} {figures}")
+    calls = args.requests + args.warmup
+    server_ms = {
+        name: round((after.get(t, 0.0) - before.get(t, 0.0)) / calls * 1e3, 3)
+        for name, t in (("geco_v1", "grpc"), ("lerobot", "lerobot"))
+    }
+    print(
+        f"server time per call: geco_v1 {server_ms['geco_v1']:.3f} ms, lerobot "
+        f"{server_ms['lerobot']:.3f} ms (SendObservations + GetActions)"
+    )
     verdict = "within" if added <= TARGET_MS else "OVER"
     print(
         f"added by LeRobot's protocol at p50: {added:.3f} ms ({verdict} the {TARGET_MS} ms target)"
     )
     if args.json:
         args.json.write_text(
-            json.dumps({"model": args.model, "paths": summary, "added_p50_ms": added}, indent=2)
+            json.dumps(
+                {
+                    "model": args.model,
+                    "paths": summary,
+                    "added_p50_ms": added,
+                    "server_ms_per_call": server_ms,
+                },
+                indent=2,
+            )
         )
     return 0
 
