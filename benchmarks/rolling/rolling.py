@@ -34,6 +34,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from geco_server.launcher import free_ports
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "deploy" / "image"))
 from engine import Engine  # noqa: E402
@@ -46,19 +48,6 @@ STOP_GRACE_S = 40
 READY_TIMEOUT_S = 120.0
 #: HAProxy's health checks: every 250 ms, one failure marks a replica down, one success up.
 CHECK_INTER_MS = 250
-
-
-def free_ports(count: int) -> list[int]:
-    socks = []
-    try:
-        for _ in range(count):
-            sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            sock.bind(("127.0.0.1", 0))
-            socks.append(sock)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for sock in socks:
-            sock.close()
 
 
 def wait_until(
