@@ -23,6 +23,7 @@ units holding heavy tests are handed out first, so the longest ones do not start
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -36,8 +37,10 @@ from geco.recipe import config_for_dataset
 from geco.toy import make_toy_dataset
 from geco.training import TrainConfig, Trainer
 
-# Small tensors: more threads only add scheduling overhead, and CI runners have few cores.
-torch.set_num_threads(2)
+# Small tensors: more threads only add scheduling overhead, and CI runners have few cores. A
+# pytest-xdist worker takes one, so the workers' threads do not outnumber the cores (oversubscribed,
+# torch's idle threads spin for a share of the CPU the servers and the other worker need).
+torch.set_num_threads(1 if os.environ.get("PYTEST_XDIST_WORKER") else 2)
 
 TESTS = Path(__file__).parent
 #: Fixtures that start a real server process, a real Prometheus or other Python processes
