@@ -5,12 +5,14 @@ at a time SIGTERMed (unready, drained, exit 0) and started again (rolling.py say
     .venv/bin/python benchmarks/rolling/run.py                  # containers of geco-serve:latest
     .venv/bin/python benchmarks/rolling/run.py --mode process   # server processes instead
     .venv/bin/python benchmarks/rolling/run.py --quick          # the short version
+    .venv/bin/python benchmarks/rolling/run.py --health-check-only --lame-duck-s 1 --runs 5
 
 Writes ``results/rolling-<mode>.json`` and ``.md`` (the table) beside this file and prints
 the table: requests sent / answered / lost / client-visible errors by transport, reconnects,
 p50/p99 in steady state and during the roll, and each replica's timings; HAProxy's 5xx,
-retries and redispatches. Exits 1 when a request was lost, a client saw an error, HAProxy
-answered a 5xx, or a replica did not exit 0.
+retries and redispatches. With ``--runs N`` the whole benchmark runs N times (fresh replicas
+and balancer each time): one table per run, then a table of the runs. Exits 1 when a request
+was lost, a client saw an error, HAProxy answered a 5xx, or a replica did not exit 0.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 import rolling  # noqa: E402
-from engine import find_engine  # noqa: E402  (deploy/image, put on sys.path by rolling)
+from engine import Engine, find_engine  # noqa: E402  (deploy/image, put on sys.path by rolling)
 
 CLIENTS = {"ws": 4, "http": 4, "grpc": 4, "openpi": 4}
 
@@ -122,6 +124,11 @@ def main(argv: list[str] | None = None) -> int:
         help="SIGTERM with the replica still in rotation: only its failing /readyz check "
         "takes it out (no Kubernetes-style out-of-rotation step before SIGTERM)",
     )
+    parser.add_argument(
+        "--lame-duck-s", type=float, default=0.0,
+        help="the replicas' --lame-duck-s: unready but serving this long after SIGTERM",
+    )  # fmt: skip
+    parser.add_argument("--runs", type=int, default=1, help="run the benchmark this many times")
     args = parser.parse_args(argv)
     if args.quick:
         args.steady_s, args.clients_per_transport = 4.0, 2
@@ -132,15 +139,88 @@ def main(argv: list[str] | None = None) -> int:
     if args.mode == "container" and engine is None:
         print("no container engine answers here", file=sys.stderr)
         return 2
-    if mode == "container" and (args.build or not engine.image_exists(args.image)):
+    if engine is not None and (args.build or not engine.image_exists(args.image)):
         build = HERE.parents[1] / "deploy" / "image" / "build.py"
         subprocess.run([sys.executable, str(build)], check=True)
+    results = []
+    texts = []
+    for run in range(args.runs):
+        result, text = one_run(args, engine, mode, command)
+        results.append(result)
+        texts.append(f"### Run {run + 1} of {args.runs}\n\n{text}" if args.runs > 1 else text)
+        print(texts[-1], flush=True)
+    text = "\n\n".join(texts)
+    if args.runs > 1:
+        text = runs_table(results, command) + "\n\n" + text
+        print(runs_table(results, command))
+    args.output.mkdir(parents=True, exist_ok=True)
+    stem = f"rolling-{mode}{'-health-check-only' if args.health_check_only else ''}"
+    stem += f"-lame-duck-{args.lame_duck_s:g}s" if args.lame_duck_s else ""
+    stem += "-quick" if args.quick else ""
+    (args.output / f"{stem}.md").write_text(text + "\n")
+    summary = [
+        {
+            "command": command,
+            "mode": mode,
+            "by_transport": result.by_transport(),
+            "steps": [asdict(s) for s in result.steps],
+            "haproxy": result.lb,
+            "fatal": result.fatal,
+            "failures": failures(result),
+        }
+        for result in results
+    ]
+    out = summary[0] if args.runs == 1 else {"command": command, "runs": summary}
+    (args.output / f"{stem}.json").write_text(json.dumps(out, indent=2, default=str) + "\n")
+    problems = [p for result in results for p in failures(result)]
+    if problems:
+        print("NOT lossless: " + "; ".join(problems), file=sys.stderr)
+        return 1
+    return 0
+
+
+def runs_table(results: list[rolling.RollResult], command: str) -> str:
+    """One line per run: lost / sent by transport, replicas' exits, HAProxy's 5xx."""
+    transports = list(results[0].by_transport())
+    lines = [
+        f"`{command}` — {len(results)} runs; lost / sent by transport",
+        "",
+        "| run | " + " | ".join(transports) + " | all lost | errors | exits | "
+        "SIGTERM → LB down s (max) | HAProxy 5xx |",
+        "|---" + "|---:" * (len(transports) + 5) + "|",
+    ]
+    for i, result in enumerate(results, 1):
+        rows = result.by_transport()
+        downs = [s.lb_down_s for s in result.steps if s.lb_down_s is not None]
+        lines.append(
+            f"| {i} | "
+            + " | ".join(f"{rows[t]['lost']} / {rows[t]['sent']}" for t in transports)
+            + f" | {sum(r['lost'] for r in rows.values())}"
+            + f" | {sum(r['errors'] for r in rows.values())}"
+            + f" | {' '.join(str(s.exit_code) for s in result.steps)}"
+            + (f" | {max(downs):.2f}" if downs else " | –")
+            + f" | {result.lb['frontend_5xx']} |"
+        )
+    return "\n".join(lines)
+
+
+def one_run(
+    args: argparse.Namespace, engine: Engine | None, mode: str, command: str
+) -> tuple[rolling.RollResult, str]:
     clients = {t: args.clients_per_transport for t in CLIENTS}
     period = 1.0 / args.rate_hz if args.rate_hz > 0 else 0.0
+    flags = ["--lame-duck-s", f"{args.lame_duck_s:g}"] if args.lame_duck_s else []
 
     with tempfile.TemporaryDirectory(prefix="geco-rolling-") as tmp:
         workdir = Path(tmp)
-        replicas = rolling.make_replicas(mode, args.replicas, workdir, engine, args.image, [])
+        replicas = rolling.make_replicas(
+            mode,
+            args.replicas,
+            workdir,
+            engine,
+            args.image,
+            flags,
+        )
         lb = None
         five_xx: list[str] = []
         try:
@@ -171,26 +251,7 @@ def main(argv: list[str] | None = None) -> int:
     text = table(result, command)
     if five_xx:
         text += "\n\nHAProxy's 5xx log lines:\n\n" + "\n".join(f"    {x}" for x in five_xx)
-    print(text)
-    args.output.mkdir(parents=True, exist_ok=True)
-    stem = f"rolling-{mode}{'-health-check-only' if args.health_check_only else ''}"
-    stem += "-quick" if args.quick else ""
-    (args.output / f"{stem}.md").write_text(text + "\n")
-    summary = {
-        "command": command,
-        "mode": mode,
-        "by_transport": result.by_transport(),
-        "steps": [asdict(s) for s in result.steps],
-        "haproxy": result.lb,
-        "fatal": result.fatal,
-        "failures": failures(result),
-    }
-    (args.output / f"{stem}.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    problems = failures(result)
-    if problems:
-        print("NOT lossless: " + "; ".join(problems), file=sys.stderr)
-        return 1
-    return 0
+    return result, text
 
 
 if __name__ == "__main__":
