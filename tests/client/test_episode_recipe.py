@@ -91,7 +91,7 @@ def test_loop_wrappers_send_a_prefix_and_another_prompt() -> None:
         FixedDelay(echo, 0)
 
 
-@pytest.mark.parametrize("model", ["geco-metaworld-mt10"])
+@pytest.mark.parametrize("model", ["geco-metaworld-mt10", "geco-metaworld-mt10-camera"])
 def test_the_bundled_episode_test_has_every_call_kind(model: str) -> None:
     from geco.checkpoint import load_config
 
