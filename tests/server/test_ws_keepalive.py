@@ -28,7 +28,8 @@ from geco_server.websocket.protocol import LockstepWebSocketProtocol
 
 pytestmark = pytest.mark.timeout(60)
 PING_INTERVAL_S = 0.2
-PING_TIMEOUT_S = 0.4
+#: Long beside the interval: a client on a loaded machine still answers in time.
+PING_TIMEOUT_S = 2.0
 #: Bound of every read: a missing ping, close or reply fails the test in this time, never hangs.
 WAIT_S = 10.0
 
@@ -108,12 +109,15 @@ async def session() -> AsyncIterator[RawClient]:
 
 def test_an_answered_ping_keeps_the_session_open() -> None:
     async def run() -> None:
+        loop = asyncio.get_running_loop()
         async with session() as client:
-            for _ in range(4):  # well past one ping timeout in all
+            until, pings = loop.time() + 1.5 * PING_TIMEOUT_S, 0
+            while loop.time() < until:  # past the first ping's timeout
                 frame = await client.next_frame()
                 assert frame is not None and frame.opcode == Opcode.PING, frame
                 await client.flush()  # the pong the client protocol queued
-            assert client.conn.close_rcvd is None
+                pings += 1
+            assert pings >= 3 and client.conn.close_rcvd is None
 
     asyncio.run(run())
 
