@@ -71,6 +71,22 @@ def test_an_episode_through_the_stock_control_loop(
     assert nfe > 0, "replans were warm-started from the unexecuted rest"
 
 
+def test_a_camera_robot_for_the_camera_model(
+    side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
+) -> None:
+    run = stock_client.run(
+        side_python,
+        lerobot_server.target,
+        tmp_path,
+        "drawer-close-v3",
+        model="geco-metaworld-mt10-camera",
+        state_dim=4,
+        camera="corner3",
+    )
+    assert run.returncode == 0, run.log[-4000:]
+    assert len(run.episodes) == 1 and run.episodes[0]["success"], run.episodes
+
+
 def test_four_robots_at_once_while_another_keeps_calling_ready(
     side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
 ) -> None:

@@ -24,7 +24,7 @@ import numpy as np
 
 from geco_server.lerobot.decode import PolicySetup, RobotObservation
 from geco_server.runtime.errors import InvalidRequest
-from geco_server.runtime.metadata import ModelMetadata
+from geco_server.runtime.metadata import FeatureSpec
 
 STATE = "observation.state"
 IMAGES = "observation.images."
@@ -110,52 +110,57 @@ def parse_action_order(text: str | None, dim: int) -> tuple[int, ...] | None:
 
 
 def feature_map(
-    setup: PolicySetup, meta: ModelMetadata, action_order: Sequence[int] | None = None
+    setup: PolicySetup,
+    model: str,
+    spec: Sequence[FeatureSpec],
+    action_order: Sequence[int] | None = None,
 ) -> FeatureMap:
-    """Map the robot's features onto ``meta``'s spec, or raise ``InvalidRequest`` saying how
-    they differ."""
+    """Map the robot's features onto model ``model``'s observation ``spec`` (its metadata's),
+    or raise ``InvalidRequest`` saying how they differ."""
     renamed = {setup.rename_map.get(k, k): (k, f) for k, f in setup.features.items()}
     state_key, prompt_key = None, None
     names: tuple[str, ...] = ()
     cameras: list[Camera] = []
-    for spec in meta.observation:
-        if spec.kind == "state":
-            state_key = spec.key
+    for feature_spec in spec:
+        if feature_spec.kind == "state":
+            state_key = feature_spec.key
             found = renamed.get(STATE)
-            width = spec.shape[0] if spec.shape else 0
+            width = feature_spec.shape[0] if feature_spec.shape else 0
             if found is None or found[1].names is None:
                 raise InvalidRequest(
-                    f"model {meta.model!r} takes a state of {width} values: the robot has no "
+                    f"model {model!r} takes a state of {width} values: the robot has no "
                     f"{STATE} feature with names",
                     key=STATE,
                 )
             names = found[1].names
             if len(names) != width:
                 raise InvalidRequest(
-                    f"model {meta.model!r} takes a state of {width} values; the robot's {STATE} "
+                    f"model {model!r} takes a state of {width} values; the robot's {STATE} "
                     f"has {len(names)} ({', '.join(names[:8])}{'…' if len(names) > 8 else ''})",
                     key=STATE,
                 )
-        elif spec.kind == "image":
-            camera = spec.key.removeprefix(IMAGE_PREFIX)
+        elif feature_spec.kind == "image":
+            camera = feature_spec.key.removeprefix(IMAGE_PREFIX)
             wanted = IMAGES + camera
             found = renamed.get(wanted)
             if found is None:
                 have = sorted(k for k in renamed if k.startswith(IMAGES))
                 raise InvalidRequest(
-                    f"model {meta.model!r} takes camera {camera!r} ({wanted}); the robot has "
+                    f"model {model!r} takes camera {camera!r} ({wanted}); the robot has "
                     f"{have or 'no cameras'} (rename one with rename_map)",
                     key=wanted,
                 )
             client_key, feature = found
-            if tuple(feature.shape) != tuple(spec.shape):
+            if tuple(feature.shape) != tuple(feature_spec.shape):
                 raise InvalidRequest(
-                    f"camera {camera!r} is {list(feature.shape)}, model {meta.model!r} takes "
-                    f"{list(spec.shape)} (set the camera's height and width to match)",
+                    f"camera {camera!r} is {list(feature.shape)}, model {model!r} takes "
+                    f"{list(feature_spec.shape)} (set the camera's height and width to match)",
                     key=wanted,
                 )
-            cameras.append(Camera(client_key.removeprefix(IMAGES), spec.key, tuple(spec.shape)))
-        elif spec.kind == "prompt":
-            prompt_key = spec.key
+            cameras.append(
+                Camera(client_key.removeprefix(IMAGES), feature_spec.key, tuple(feature_spec.shape))
+            )
+        elif feature_spec.kind == "prompt":
+            prompt_key = feature_spec.key
     order = tuple(action_order) if action_order is not None else None
     return FeatureMap(state_key, names, tuple(cameras), prompt_key, order)

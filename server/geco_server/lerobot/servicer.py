@@ -170,7 +170,7 @@ class AsyncInferenceServicer(services_pb2_grpc.AsyncInferenceServicer):
                     f"horizon of {meta.action.horizon} actions",
                     key="actions_per_chunk",
                 )
-            features = feature_map(policy, meta, self.action_order)
+            features = feature_map(policy, model, meta.observation, self.action_order)
             session = self.sessions.get(context.peer()) or self.sessions.ready(context.peer())
             session.setup = Setup(
                 policy, model, features, policy.actions_per_chunk, meta.action.horizon
