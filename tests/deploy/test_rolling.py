@@ -9,6 +9,10 @@ leaves the rotation (HAProxy ``drain``, as a terminating pod leaves a Service's 
 gets SIGTERM, drains, exits 0, is started again and rejoins once ready, the next only then.
 No request may be lost, no client may see an error and HAProxy may answer no 5xx; the
 WebSocket robots must have reconnected (their sessions were closed by the drain, 1012).
+
+The health-check-only variant sends no drain command: the replica gets SIGTERM in rotation,
+and only its lame duck (``--lame-duck-s``: unready, still serving) lets HAProxy's failing
+``/readyz`` check take it out before the drain refuses anything.
 """
 
 from __future__ import annotations
@@ -33,20 +37,36 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning"),
 ]
 CLIENTS = {"ws": 2, "http": 2, "grpc": 2, "openpi": 2}
+#: Above HAProxy's time to mark a replica down here (checks every 250 ms, one failure: 0.22 to
+#: 0.34 s measured, benchmarks/rolling), with room for a loaded machine.
+LAME_DUCK_S = 1.0
+#: (drain command before SIGTERM, the replicas' flags)
+VARIANTS = {
+    "drain-aware": (True, []),
+    "health-check-only": (False, ["--lame-duck-s", str(LAME_DUCK_S)]),
+}
+
+
+@pytest.fixture(params=list(VARIANTS))
+def variant(request: pytest.FixtureRequest) -> tuple[bool, list[str]]:
+    return VARIANTS[request.param]
 
 
 @pytest.fixture
-def replicas(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[list[rolling.Replica]]:
+def replicas(
+    request: pytest.FixtureRequest, tmp_path: Path, variant: tuple[bool, list[str]]
+) -> Iterator[list[rolling.Replica]]:
     if rolling.haproxy_binary() is None:
         pytest.skip("no haproxy (Debian's package; .ci/run installs it)")
     from engine import find_engine  # deploy/image, on sys.path through rolling
 
     engine = find_engine()
+    flags = variant[1]
     if engine is not None:
         image = request.getfixturevalue("image")
-        made = rolling.make_replicas("container", 3, tmp_path, engine, image.tag, [])
+        made = rolling.make_replicas("container", 3, tmp_path, engine, image.tag, flags)
     else:
-        made = rolling.make_replicas("process", 3, tmp_path, None, "", [])
+        made = rolling.make_replicas("process", 3, tmp_path, None, "", flags)
     try:
         for replica in made:
             replica.start()
@@ -60,7 +80,7 @@ def replicas(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[list[ro
 
 @pytest.mark.timeout(int(BUILD_TIMEOUT_S) + 400)
 def test_rolling_restart_behind_haproxy_loses_nothing(
-    replicas: list[rolling.Replica], tmp_path: Path
+    replicas: list[rolling.Replica], tmp_path: Path, variant: tuple[bool, list[str]]
 ) -> None:
     lb = rolling.start_load_balancer(replicas, tmp_path)
     try:
@@ -68,7 +88,7 @@ def test_rolling_restart_behind_haproxy_loses_nothing(
         mode = "container" if isinstance(replicas[0], rolling.ContainerReplica) else "process"
         result = rolling.roll(
             replicas, lb, CLIENTS, steady_s=None, period_s=0.0, mode=mode, steady_answers=10,
-            max_s=300,
+            max_s=300, out_of_rotation_first=variant[0],
         )  # fmt: skip
     finally:
         lb.stop()
