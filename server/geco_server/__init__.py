@@ -25,8 +25,8 @@ __version__ = "0.1.0"
 _ENTRY_POINTS = {
     "InferenceService": "geco_server.runtime.service",
     "InferRequest": "geco_server.runtime.dataplane",
-    "InferResult": "geco_server.runtime.dataplane",
-    "RequestParameters": "geco_server.runtime.dataplane",
+    "InferResponse": "geco_server.runtime.dataplane",
+    "InferParameters": "geco_server.runtime.dataplane",
     "ModelMetadata": "geco_server.runtime.metadata",
     "ServerSettings": "geco_server.runtime.settings",
     "load_repository": "geco_server.runtime.repository",
@@ -36,11 +36,11 @@ _ENTRY_POINTS = {
 }
 
 __all__ = [
+    "InferParameters",
     "InferRequest",
-    "InferResult",
+    "InferResponse",
     "InferenceService",
     "ModelMetadata",
-    "RequestParameters",
     "ServerSettings",
     "__version__",
     "create_app",
@@ -52,7 +52,7 @@ __all__ = [
 if TYPE_CHECKING:
     from geco_server.http.app import create_app
     from geco_server.main import main, serve
-    from geco_server.runtime.dataplane import InferRequest, InferResult, RequestParameters
+    from geco_server.runtime.dataplane import InferParameters, InferRequest, InferResponse
     from geco_server.runtime.metadata import ModelMetadata
     from geco_server.runtime.repository import load_repository
     from geco_server.runtime.service import InferenceService

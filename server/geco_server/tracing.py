@@ -18,7 +18,7 @@ Spans, all derived where every transport already counts its calls (``service.cou
   parents one span per frame. Attributes ``geco.transport``, ``geco.outcome``,
   ``geco.model``, ``geco.version``, ``geco.nfe``, ``geco.ood_score``, ``geco.ood``,
   ``geco.warm_started``, ``geco.converged``;
-- its children, placed from the scheduler's own timings (``InferResult.timings``):
+- its children, placed from the scheduler's own timings (``InferResponse.timings``):
   ``decode`` (from the call's start until the job was queued: body or frame, images,
   validation), ``queue wait``, ``compute`` (``geco.nfe`` steps; the batch it shared is
   described by ``geco.batching`` and ``geco.max_batch_size``) and ``encode`` (from the result

@@ -29,7 +29,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from geco_server.grpc.interceptors import WrappedHandlers
 from geco_server.runtime.accounting import RequestCount
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import ServerError
 from geco_server.runtime.service import InferenceService
 
@@ -112,7 +112,7 @@ class Tracing:
         def traced_count(transport: str) -> Any:
             return TracedCount(count(transport), self)
 
-        async def traced_infer(*args: Any, **kwargs: Any) -> InferResult:
+        async def traced_infer(*args: Any, **kwargs: Any) -> InferResponse:
             call = _call.get()
             if call is None:
                 return await infer(*args, **kwargs)
@@ -163,7 +163,7 @@ class Tracing:
         span.end(end_time=end_ns)
 
     def _children(
-        self, span: trace.Span, result: InferResult, started: int, done: int, end: int
+        self, span: trace.Span, result: InferResponse, started: int, done: int, end: int
     ) -> None:
         """decode, queue wait, compute and encode, placed back from when the result came."""
         inside = trace.set_span_in_context(span)
@@ -182,7 +182,7 @@ class Tracing:
             child.end(end_time=finish)
 
 
-def _result_attributes(result: InferResult) -> dict[str, Any]:
+def _result_attributes(result: InferResponse) -> dict[str, Any]:
     return {
         "geco.version": result.version,
         "geco.nfe": result.nfe,
@@ -216,7 +216,7 @@ class TracedCount:
         self.parent: Context | None = None
         self.infer_ns: int | None = None
         self.done_ns: int | None = None
-        self.results: list[InferResult] = []
+        self.results: list[InferResponse] = []
         self._in_band: str | None = None
         self._detached = False
         self._token: Any = None

@@ -18,7 +18,7 @@ from geco.toy import PROMPT_KEY, STATE_KEY
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_server.grpc.policy import response_message
 from geco_server.http.connections import http_protocol, slow_client_protocol
-from geco_server.runtime.dataplane import InferResult, Timings
+from geco_server.runtime.dataplane import InferResponse, Timings
 from geco_server.runtime.errors import InvalidRequest
 from geco_server.runtime.parameters import DEFAULTS, RequestSplitter, split_request
 from geco_server.websocket.openpi import route_model
@@ -64,7 +64,7 @@ def test_the_splitter_answers_as_split_request_does(spec: Any) -> None:
 
 def test_grpc_reply_built_in_place_keeps_every_field() -> None:
     actions = np.arange(12, dtype=np.float32).reshape(4, 3)
-    result = InferResult(
+    result = InferResponse(
         model="toy", version="1", actions=actions, nfe=3, converged=True, ood_score=0.5,
         ood=False, seed=9, timings=Timings(0.0, 0.0, 0.0), residual_norms=(2.0, 1.0),
     )  # fmt: skip

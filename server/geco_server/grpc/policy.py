@@ -29,7 +29,7 @@ from geco_server.grpc.common import remaining_s, unary_handler
 from geco_server.grpc.interceptors import Undecodable
 from geco_server.grpc.streams import StreamRegistry, ordered_stream
 from geco_server.runtime.accounting import RequestCount
-from geco_server.runtime.dataplane import InferRequest, InferResult
+from geco_server.runtime.dataplane import InferRequest, InferResponse
 from geco_server.runtime.errors import InvalidRequest, ServerError
 from geco_server.runtime.parameters import parse_parameters, split_request
 from geco_server.runtime.service import InferenceService
@@ -122,7 +122,7 @@ def infer_request(
 
 
 def response_message(
-    request_id: str, result: InferResult, prev_total_ms: float | None = None
+    request_id: str, result: InferResponse, prev_total_ms: float | None = None
 ) -> pb.InferResponse:
     """The reply, its sub-messages filled in place (no intermediate messages to copy in)."""
     response = pb.InferResponse(
@@ -220,7 +220,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
         remaining: float | None,
         count: RequestCount,
         connection: Any = None,
-    ) -> InferResult:
+    ) -> InferResponse:
         count.model = request.model or self.service.repository.default
         async with refusal_delay():
             typed = infer_request(self.service, request, remaining)
@@ -242,7 +242,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
     ) -> AsyncIterator[pb.StreamInferResponse]:
         previous: list[float | None] = [None]
 
-        async def handle(request: pb.InferRequest) -> tuple[str, InferResult | ServerError]:
+        async def handle(request: pb.InferRequest) -> tuple[str, InferResponse | ServerError]:
             with self.service.count("grpc_stream") as count:
                 if isinstance(request, Undecodable):
                     error = InvalidRequest(request.message)
@@ -274,7 +274,7 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 def _safe(handle: Any) -> Any:
     """``handle``, with an unexpected exception answered as an in-band INTERNAL error."""
 
-    async def wrapped(request: pb.InferRequest) -> tuple[str, InferResult | ServerError]:
+    async def wrapped(request: pb.InferRequest) -> tuple[str, InferResponse | ServerError]:
         try:
             return await handle(request)
         except Exception:

@@ -32,7 +32,7 @@ from geco_server.http.body import (
     timeout_of,
 )
 from geco_server.http.thread_writes import HTTP_WORKER_SEND
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import ServerError, Unavailable
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
@@ -108,7 +108,7 @@ class InferEndpoint:
             accept = headers.get("accept", "")
             sent: list[bool] = []
 
-            def reply(result: InferResult) -> None:  # the worker thread (Job.on_done)
+            def reply(result: InferResponse) -> None:  # the worker thread (Job.on_done)
                 assert from_worker is not None
                 sent.append(from_worker(*encode_reply(accept, result.fields(), msgpack)))
 

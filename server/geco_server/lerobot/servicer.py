@@ -38,7 +38,7 @@ from geco_server.lerobot.replies import timed_actions
 from geco_server.lerobot.sessions import Session, SessionTable, Setup
 from geco_server.lerobot.unpickler import REASONS, RefusedPickle
 from geco_server.runtime.accounting import RequestCount
-from geco_server.runtime.dataplane import InferRequest, RequestParameters
+from geco_server.runtime.dataplane import InferParameters, InferRequest
 from geco_server.runtime.errors import InvalidRequest, ModelNotFound, ServerError
 from geco_server.runtime.service import InferenceService
 
@@ -237,7 +237,7 @@ class AsyncInferenceServicer(services_pb2_grpc.AsyncInferenceServicer):
         setup = session.setup
         with self._count() as count:
             count.model = setup.model
-            parameters = RequestParameters(prev_actions=plan.prev_actions)
+            parameters = InferParameters(prev_actions=plan.prev_actions)
             result = await self.service.infer(
                 InferRequest(plan.observation, parameters),
                 model=setup.model,

@@ -41,7 +41,7 @@ import numpy as np
 
 from geco.config import ObservationFeature
 from geco_server.codec import tensors
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import InvalidRequest
 
 #: Fixed-size datatypes: numpy dtype (little-endian).
@@ -262,7 +262,7 @@ def parameter_payload(params: Mapping[str, Any]) -> tuple[dict[str, Any], float 
 # --- responses ----------------------------------------------------------------------------
 
 
-def output_arrays(results: Sequence[InferResult]) -> dict[str, np.ndarray]:
+def output_arrays(results: Sequence[InferResponse]) -> dict[str, np.ndarray]:
     """The outputs of a batch of answers, each with the batch dimension first."""
     arrays = {
         "actions": np.stack([np.asarray(r.actions, dtype="<f4") for r in results]),
@@ -303,7 +303,7 @@ def requested_outputs(requested: Sequence[str], return_trace: bool) -> list[str]
     return list(requested)
 
 
-def response_parameters(results: Sequence[InferResult]) -> dict[str, Any]:
+def response_parameters(results: Sequence[InferResponse]) -> dict[str, Any]:
     """Server timings (ms; the slowest row's) and, for one row, the seed used."""
     params: dict[str, Any] = {
         "queue_ms": max(r.timings.queue_ms for r in results),

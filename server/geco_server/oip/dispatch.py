@@ -16,7 +16,7 @@ import numpy as np
 
 from geco.policy import GeCOPolicy
 from geco_server.oip.codec import PREV_ACTIONS
-from geco_server.runtime.dataplane import InferRequest, InferResult
+from geco_server.runtime.dataplane import InferRequest, InferResponse
 from geco_server.runtime.errors import ModelNotFound
 from geco_server.runtime.parameters import parse_parameters
 from geco_server.runtime.service import InferenceService
@@ -45,7 +45,7 @@ async def infer_rows(
     model: str,
     requests: list[InferRequest],
     timeout_s: float | None,
-) -> list[InferResult]:
+) -> list[InferResponse]:
     """Every row through the data plane at once; the first error, if any row fails."""
     if len(requests) == 1:
         return [await service.infer(requests[0], model=model, timeout_s=timeout_s)]
@@ -53,7 +53,7 @@ async def infer_rows(
         *(service.infer(r, model=model, timeout_s=timeout_s) for r in requests),
         return_exceptions=True,
     )
-    answered: list[InferResult] = []
+    answered: list[InferResponse] = []
     for result in results:
         if isinstance(result, BaseException):
             raise result

@@ -30,7 +30,7 @@ from geco_server.oip import codec as oip
 from geco_server.oip import metadata as oip_metadata
 from geco_server.oip.dispatch import earliest, infer_rows, resolve_model, row_requests
 from geco_server.runtime.accounting import RequestCount
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import InvalidRequest, ServerError
 from geco_server.runtime.service import InferenceService
 
@@ -138,7 +138,7 @@ def response_message(
     model: str,
     version: str,
     request_id: str,
-    responses: list[InferResult],
+    responses: list[InferResponse],
     names: list[str],
 ) -> pb.ModelInferResponse:
     arrays = oip.output_arrays(responses)

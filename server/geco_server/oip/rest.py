@@ -19,7 +19,7 @@ from geco_server.codec.limits import (
     check_count,
 )
 from geco_server.oip import codec as oip
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import InvalidRequest, PayloadTooLarge
 from geco_server.runtime.service import InferenceService
 
@@ -205,7 +205,7 @@ def response_body(
     model: str,
     version: str,
     request_id: Any,
-    responses: list[InferResult],
+    responses: list[InferResponse],
     names: list[str],
     binary: Mapping[str, bool],
 ) -> Response:

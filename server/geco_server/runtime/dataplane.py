@@ -1,9 +1,9 @@
 """The typed data plane: what every transport hands ``InferenceService.infer`` and gets back.
 
 A transport decodes its wire format into an :class:`InferRequest` (the observation keys the
-model declares and its :class:`RequestParameters`) and
-renders the :class:`InferResult` into its own reply. Adding a request field is one field on
-``RequestParameters`` plus its parsing in ``runtime/parameters.py``; adding a reply field is
+model declares and its :class:`InferParameters`) and
+renders the :class:`InferResponse` into its own reply. Adding a request field is one field on
+``InferParameters`` plus its parsing in ``runtime/parameters.py``; adding a reply field is
 one field here plus one line in each transport's encoder (``fields`` below covers WebSocket
 and HTTP at once).
 """
@@ -18,7 +18,7 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class RequestParameters:
+class InferParameters:
     """The per-request parameters beside the observation; None means the model's default.
 
     Parsed and range-checked from any transport by ``geco_server.runtime.parameters``.
@@ -40,7 +40,7 @@ class InferRequest:
     """One planning call: the observation (keys as the model declares them) and parameters."""
 
     observation: Mapping[str, Any]
-    parameters: RequestParameters = field(default_factory=RequestParameters)
+    parameters: InferParameters = field(default_factory=InferParameters)
 
 
 @dataclass(frozen=True)
@@ -53,7 +53,7 @@ class Timings:
 
 
 @dataclass(frozen=True)
-class InferResult:
+class InferResponse:
     """One answered call: ``actions`` float32 ``[H, D]`` in robot units."""
 
     model: str

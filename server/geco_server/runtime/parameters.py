@@ -18,7 +18,7 @@ import numpy as np
 
 from geco.config import ObservationSpec
 from geco_client.wire import MAX_SEED, PARAMETER_KEYS
-from geco_server.runtime.dataplane import InferRequest, RequestParameters
+from geco_server.runtime.dataplane import InferParameters, InferRequest
 from geco_server.runtime.errors import InvalidRequest
 
 
@@ -58,13 +58,13 @@ class RequestSplitter:
 
 
 #: The parameters of a request that sets none (shared: the dataclass is frozen).
-DEFAULTS = RequestParameters()
+DEFAULTS = InferParameters()
 
 
-def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> RequestParameters:
+def parse_parameters(raw: Mapping[str, Any], max_steps_limit: int) -> InferParameters:
     if not raw:
         return DEFAULTS
-    return RequestParameters(
+    return InferParameters(
         max_steps=_integer(raw, "max_steps", 1, max_steps_limit),
         tolerance=_number(raw, "tolerance", minimum=0.0, strict=False),
         seed=_integer(raw, "seed", 0, MAX_SEED),

@@ -1,7 +1,7 @@
 """The one data plane every transport calls: validate, schedule, answer.
 
 ``InferenceService.infer(request, model=…)`` takes a typed ``InferRequest`` (``dataplane.py``)
-and returns a typed ``InferResult`` (``actions`` float32 in robot units) or raises a
+and returns a typed ``InferResponse`` (``actions`` float32 in robot units) or raises a
 ``ServerError``. Validation against the model happens here, before anything is queued, so a
 bad request never reaches the model or disturbs other clients. Every transport counts its
 requests through ``count(transport)`` (``accounting.py``), refusals before this point included.
@@ -20,7 +20,7 @@ from geco.policy import GeCOPolicy, InferenceRequest
 from geco_server.codec.served import ServedCodec
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
-from geco_server.runtime.dataplane import InferRequest, InferResult, Timings
+from geco_server.runtime.dataplane import InferRequest, InferResponse, Timings
 from geco_server.runtime.errors import (
     InvalidRequest,
     ModelNotFound,
@@ -164,8 +164,8 @@ class InferenceService:
         model: str | None = None,
         timeout_s: float | None = None,
         connection: Hashable | None = None,
-        reply: Callable[[InferResult], None] | None = None,
-    ) -> InferResult:
+        reply: Callable[[InferResponse], None] | None = None,
+    ) -> InferResponse:
         """Decode its encoded images, validate ``request`` against the model, queue it, and
         answer it (or raise).
 
@@ -178,7 +178,7 @@ class InferenceService:
         """
         started = time.perf_counter()
         self.in_flight += 1
-        early: list[InferResult] = []
+        early: list[InferResponse] = []
         try:
             if self.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
@@ -190,14 +190,14 @@ class InferenceService:
             if reply is not None:
 
                 def on_done(done: JobResult) -> None:  # the worker thread
-                    early.append(_infer_result(name, policy, request, done, started))
+                    early.append(_infer_response(name, policy, request, done, started))
                     reply(early[0])
 
                 job.on_done = on_done
             result = await self.schedulers[name].submit(job)
         finally:
             self.in_flight -= 1
-        return early[0] if early else _infer_result(name, policy, request, result, started)
+        return early[0] if early else _infer_response(name, policy, request, result, started)
 
     def _job(self, policy: GeCOPolicy, request: InferRequest, timeout_s: float | None) -> Job:
         """The request validated and planned (``GeCOPolicy.plan``), ready for the scheduler."""
@@ -227,12 +227,12 @@ class InferenceService:
         )
 
 
-def _infer_result(
+def _infer_response(
     name: str, policy: GeCOPolicy, request: InferRequest, result: JobResult, started: float
-) -> InferResult:
+) -> InferResponse:
     """What a transport answers: the job's output with the model, version and timings."""
     out = result.output
-    return InferResult(
+    return InferResponse(
         model=name,
         version=str(policy.cfg.version),
         actions=out.actions,

@@ -35,7 +35,7 @@ from geco.policy import GeCOPolicy
 from geco_client import msgpack_numpy
 from geco_server.codec.bodies import decode_frame
 from geco_server.codec.limits import REFUSAL_DELAY_S, LimitExceeded
-from geco_server.runtime.dataplane import InferResult
+from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
@@ -194,7 +194,7 @@ class EarlyReply:
         self._prev_ms = prev_ms
         self.sent_at = 0.0  # perf_counter when sent; 0: not sent, the session sends it
 
-    def send(self, result: InferResult) -> None:  # the worker thread
+    def send(self, result: InferResponse) -> None:  # the worker thread
         if self._send(msgpack_numpy.packb(result.fields(self._prev_ms))):
             self.sent_at = time.perf_counter()
 
