@@ -140,6 +140,7 @@ def module_server_factory(
 # tryfirst: pytest-xdist reads the xdist_group marks in its own hook of the same name.
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    xdist = config.pluginmanager.hasplugin("xdist")  # it registers the xdist_group mark
     for item in items:
         fixtures = set(getattr(item, "fixturenames", ()))
         if PROCESS_FIXTURES & fixtures:
@@ -156,7 +157,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
                 f"{item.nodeid} uses {sorted(fixtures & set(HEAVY_FIXTURES))}: mark it "
                 f"{' and '.join(f'@pytest.mark.{kind}' for kind in sorted(unmarked))}"
             )
-        if item.get_closest_marker("xdist_group") is None:
+        if xdist and item.get_closest_marker("xdist_group") is None:
             group = IMAGE_GROUP if item.get_closest_marker("image") else item.nodeid.split("::")[0]
             item.add_marker(pytest.mark.xdist_group(group))
     if hasattr(config, "workerinput"):  # an xdist worker: the units with heavy tests first
