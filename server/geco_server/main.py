@@ -108,8 +108,10 @@ def build_service(settings: ServerSettings) -> InferenceService:
 
 async def serve(settings: ServerSettings) -> None:
     started = time.perf_counter()
+    tracing = setup_tracing(settings)  # None unless OTEL_* ask; a bad one stops here, at once
     service = build_service(settings)
-    tracing = setup_tracing(service)  # None unless the OTEL_* variables ask for traces
+    if tracing is not None:
+        tracing.instrument(service)
     # checks the TLS files before the warm-up
     grpc_server = GrpcServer(service, settings, grpc_interceptors(tracing))
     service.start()

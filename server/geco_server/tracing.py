@@ -32,7 +32,7 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from geco_server.runtime.service import InferenceService
+    from geco_server.runtime.settings import ServerSettings
     from geco_server.tracing_sdk import Tracing
 
 EXPORTERS = "OTEL_TRACES_EXPORTER"
@@ -49,20 +49,17 @@ def wanted(environ: Mapping[str, str]) -> bool:
     return any(environ.get(name, "").strip() for name in ENDPOINTS)
 
 
-def setup(service: InferenceService, environ: Mapping[str, str] | None = None) -> Tracing | None:
-    """The server's tracing, installed on ``service``; None (and nothing done) when off.
-
-    A setting the SDK cannot serve (an unknown exporter or protocol, the extra missing)
-    raises ``ValueError`` naming the variable.
+def setup(settings: ServerSettings, environ: Mapping[str, str] | None = None) -> Tracing | None:
+    """The server's tracing (``instrument`` it on the service); None (and nothing done) when
+    off. Called before the models load: a setting the SDK cannot serve (an unknown exporter
+    or protocol, the extra missing) raises ``ValueError`` naming the variable, at once.
     """
     environ = os.environ if environ is None else environ
     if not wanted(environ):
         return None
     from geco_server import tracing_sdk
 
-    tracing = tracing_sdk.Tracing.from_environment(environ, service)
-    tracing.instrument(service)
-    return tracing
+    return tracing_sdk.Tracing.from_environment(environ, settings)
 
 
 def asgi(app: Any, tracing: Tracing | None) -> Any:

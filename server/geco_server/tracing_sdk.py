@@ -32,6 +32,7 @@ from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.dataplane import InferResponse
 from geco_server.runtime.errors import ServerError
 from geco_server.runtime.service import InferenceService
+from geco_server.runtime.settings import ServerSettings
 
 #: The caller's context for the calls of this task: an HTTP request's, a gRPC call's, or the
 #: span of the WebSocket session the frames arrive on.
@@ -82,15 +83,14 @@ def _version() -> str:
 class Tracing:
     """The server's tracer, its provider and the hooks that feed it."""
 
-    def __init__(self, provider: TracerProvider, service: InferenceService) -> None:
+    def __init__(self, provider: TracerProvider, settings: ServerSettings) -> None:
         self.provider = provider
         self.tracer = provider.get_tracer("geco_server", _version())
-        settings = service.settings
         self.batching = {"geco.batching": settings.batching,
                          "geco.max_batch_size": settings.max_batch_size}  # fmt: skip
 
     @classmethod
-    def from_environment(cls, environ: Mapping[str, str], service: InferenceService) -> Tracing:
+    def from_environment(cls, environ: Mapping[str, str], settings: ServerSettings) -> Tracing:
         names = [n.strip().lower() for n in environ.get("OTEL_TRACES_EXPORTER", "otlp").split(",")]
         exporters = [_exporter(n, environ) for n in names if n and n != "none"]
         resource = Resource.create(
@@ -101,7 +101,7 @@ class Tracing:
         for exporter in exporters:
             processor: SpanProcessor = BatchSpanProcessor(exporter)
             provider.add_span_processor(processor)
-        return cls(provider, service)
+        return cls(provider, settings)
 
     # --- hooks --------------------------------------------------------------------------
 
