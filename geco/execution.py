@@ -19,19 +19,87 @@ Each call is answered with its tag, so a caller finds its own (the scheduler tag
 from __future__ import annotations
 
 from collections.abc import Hashable, Mapping, Sequence
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Protocol
+from dataclasses import dataclass, field, replace
+from typing import Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from geco.plan import CallPlan
-from geco.sampler import GeCOOptimization, RowResult
-
-if TYPE_CHECKING:
-    from geco.policy import GeCOPolicy, PolicyOutput, WarmStart
+from geco.ood import OODSignals
+from geco.plan import CallKind, CallPlan, WarmPrior
+from geco.sampler import Field, GeCOOptimization, RowResult, WarmRow
 
 Batch = Mapping[str, Tensor]
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """A checked warm start, ready for the sampler: ``x0`` ``[T, D]`` normalised (GeCO's
+    initial iterate; rectified flow's clean prior), ``row`` (``WarmRow`` for GeCO, ``None``
+    for rectified flow), and what ``finish_rows`` needs."""
+
+    prev_actions: np.ndarray  # [n, D] float32, robot units (a private copy)
+    inference_delay: int
+    x0: Tensor  # prev_actions normalised and extended to the horizon
+    row: WarmRow | None
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    actions: np.ndarray  # [T_a, d_a] float32, robot units
+    nfe: int  # field evaluations this call's sampling used
+    converged: bool  # ‖f‖ fell below τ (always False for rectified flow: it has no such test)
+    ood_score: float  # GeCO: ‖f(â, s)‖₂; rectified flow: the flow-matching-loss proxy
+    ood: bool
+    seed: int
+    residual_norms: tuple[float, ...] = field(default=())
+    signals: OODSignals | None = None
+    warm_started: bool = False  # the descent started from prev_actions, not from noise
+    #: Field evaluations of the cold probe row of a warm call (0: none). Not in ``nfe``: the
+    #: probe runs beside the warm row in the same batch; ``ood_score`` and ``signals`` are its.
+    probe_nfe: int = 0
+    probe_residual_norms: tuple[float, ...] = field(default=())  # the probe row's r_k
+    kind: CallKind = CallKind.COLD  # the call's kind (its plan's)
+
+
+class Policy(Protocol):
+    """What an executor asks of the policy it executes plans for (``GeCOPolicy``)."""
+
+    rows_evaluated: int  # Σ NFE; executors add what they evaluate
+
+    @property
+    def field(self) -> Field:
+        """The stationary field ``f(x, cond)`` the descent evaluates."""
+        ...
+
+    @property
+    def step_sizes(self) -> list[float]:
+        """η_k as float32 values."""
+        ...
+
+    def encode_prepared(self, batch: Batch) -> Tensor: ...
+
+    def initial_noise(self, seed: int) -> Tensor: ...
+
+    def warm_start(self, prior: WarmPrior, seed: int, noise: Tensor | None = None) -> WarmStart: ...
+
+    def outputs(
+        self,
+        plans: Sequence[CallPlan],
+        rows: Sequence[RowResult],
+        warm: Sequence[WarmStart | None],
+        probes: Sequence[RowResult | None],
+    ) -> list[PolicyOutput]: ...
+
+    def sample_rf(
+        self,
+        x0: Tensor,
+        cond: Tensor,
+        steps: Sequence[int],
+        seeds: Sequence[int],
+        warm: Sequence[WarmStart | None] | None = None,
+    ) -> list[PolicyOutput]: ...
 
 
 class CallExecutor(Protocol):
@@ -75,7 +143,7 @@ class _Flight:
 class DescentExecutor:
     joins_mid_run = True
 
-    def __init__(self, policy: GeCOPolicy) -> None:
+    def __init__(self, policy: Policy) -> None:
         self.policy = policy
         self.optimization = GeCOOptimization(policy.field, policy.step_sizes)
         self._rows: dict[int, tuple[_Flight, bool]] = {}  # row id → (its call, is the probe)
@@ -163,7 +231,7 @@ class DescentExecutor:
 class EulerExecutor:
     joins_mid_run = False
 
-    def __init__(self, policy: GeCOPolicy) -> None:
+    def __init__(self, policy: Policy) -> None:
         self.policy = policy
         self._calls: list[tuple[Hashable, CallPlan]] = []
         self._batches: list[Batch] = []

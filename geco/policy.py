@@ -24,8 +24,8 @@ from __future__ import annotations
 import os
 import secrets
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -34,11 +34,12 @@ from torch import Tensor
 from geco.checkpoint import load_model
 from geco.config import GeCOConfig, OODConfig
 from geco.errors import ObservationError
+from geco.execution import CallExecutor, PolicyOutput, WarmStart
 from geco.model import GeCOModel
 from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
-from geco.ood import OODSignals, is_ood
+from geco.ood import is_ood
 from geco.plan import CallKind, CallPlan, RowPlan, WarmPrior
 from geco.sampler import (
     GeCOOptimization,
@@ -52,9 +53,6 @@ from geco.sampler import (
 from geco.scores import ProbeTrace
 from geco.variants import variant_of
 from geco_client.wire import MAX_SEED
-
-if TYPE_CHECKING:
-    from geco.execution import CallExecutor
 
 
 @dataclass(frozen=True)
@@ -73,36 +71,6 @@ class InferenceRequest:
     inference_delay: int = 0
     #: The call is an episode's first (a cold call; its kind is ``first``, not ``cold``).
     episode_start: bool = False
-
-
-@dataclass(frozen=True)
-class WarmStart:
-    """A checked warm start, ready for the sampler: ``x0`` ``[T, D]`` normalised (GeCO's
-    initial iterate; rectified flow's clean prior), ``row`` (``WarmRow`` for GeCO, ``None``
-    for rectified flow), and what ``finish_rows`` needs."""
-
-    prev_actions: np.ndarray  # [n, D] float32, robot units (a private copy)
-    inference_delay: int
-    x0: Tensor  # prev_actions normalised and extended to the horizon
-    row: WarmRow | None
-
-
-@dataclass(frozen=True)
-class PolicyOutput:
-    actions: np.ndarray  # [T_a, d_a] float32, robot units
-    nfe: int  # field evaluations this call's sampling used
-    converged: bool  # ‖f‖ fell below τ (always False for rectified flow: it has no such test)
-    ood_score: float  # GeCO: ‖f(â, s)‖₂; rectified flow: the flow-matching-loss proxy
-    ood: bool
-    seed: int
-    residual_norms: tuple[float, ...] = field(default=())
-    signals: OODSignals | None = None
-    warm_started: bool = False  # the descent started from prev_actions, not from noise
-    #: Field evaluations of the cold probe row of a warm call (0: none). Not in ``nfe``: the
-    #: probe runs beside the warm row in the same batch; ``ood_score`` and ``signals`` are its.
-    probe_nfe: int = 0
-    probe_residual_norms: tuple[float, ...] = field(default=())  # the probe row's r_k
-    kind: CallKind = CallKind.COLD  # the call's kind (its plan's)
 
 
 class GeCOPolicy:

@@ -8,15 +8,12 @@ so no caller branches on the kind.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Protocol
+from typing import Protocol
 
 from geco.config import GeCOConfig
+from geco.execution import CallExecutor, DescentExecutor, EulerExecutor, Policy
 from geco.plan import RowPlan
 from geco.scores import WARM_RULES, FlowMatchingProxy, OwnTrace, ScoreRule
-
-if TYPE_CHECKING:
-    from geco.execution import CallExecutor
-    from geco.policy import GeCOPolicy
 
 
 class Variant(Protocol):
@@ -36,7 +33,7 @@ class Variant(Protocol):
 
     def score_rule(self, cfg: GeCOConfig, warm: bool) -> ScoreRule: ...
 
-    def executor(self, policy: GeCOPolicy) -> CallExecutor: ...
+    def executor(self, policy: Policy) -> CallExecutor: ...
 
 
 class GeCODescent:
@@ -76,9 +73,7 @@ class GeCODescent:
     def score_rule(self, cfg: GeCOConfig, warm: bool) -> ScoreRule:
         return WARM_RULES[cfg.sampler.warm_start.ood_score] if warm else OwnTrace()
 
-    def executor(self, policy: GeCOPolicy) -> CallExecutor:
-        from geco.execution import DescentExecutor
-
+    def executor(self, policy: Policy) -> CallExecutor:
         return DescentExecutor(policy)
 
 
@@ -106,9 +101,7 @@ class RectifiedFlowEuler:
     def score_rule(self, cfg: GeCOConfig, warm: bool) -> ScoreRule:
         return FlowMatchingProxy()
 
-    def executor(self, policy: GeCOPolicy) -> CallExecutor:
-        from geco.execution import EulerExecutor
-
+    def executor(self, policy: Policy) -> CallExecutor:
         return EulerExecutor(policy)
 
 

@@ -31,7 +31,7 @@ GENERATED = ("geco_client.proto",)
 #: Circles still to be broken, each closed only by imports under ``if TYPE_CHECKING:`` (one
 #: module's annotations naming another's types). The test fails when a circle appears that
 #: is not listed here, and when a listed one is gone (then delete its line).
-KNOWN_CIRCLES = {("geco.execution", "geco.policy", "geco.variants")}
+KNOWN_CIRCLES: set[tuple[str, ...]] = set()
 
 
 def modules() -> dict[str, Path]:
