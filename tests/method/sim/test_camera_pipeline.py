@@ -206,7 +206,10 @@ def test_the_lighting_shift_changes_only_the_lights_and_is_undone() -> None:
 
 
 def test_geco_train_starts_chunks_at_rendered_frames(
-    dataset: EpisodeDataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    dataset: EpisodeDataset,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     from geco import training
     from geco.checkpoint import load_config
@@ -239,5 +242,6 @@ def test_geco_train_starts_chunks_at_rendered_frames(
     assert [(d.jpeg, d.shift) for d in seen[-2:] if isinstance(d, RenderedSteps)] == [
         ((50, 95), 2), ((60, 90), 2)
     ]  # fmt: skip
-    with pytest.raises(SystemExit):  # argparse: "expected two qualities LO,HI"
-        main([*args, "--image-jpeg", "95"])
+    # One quality is refused by name, with the usage error's exit status.
+    assert main([*args, "--image-jpeg", "95"]) == 2
+    assert "--image-jpeg must be two numbers LO,HI" in capsys.readouterr().err
