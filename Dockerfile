@@ -59,7 +59,9 @@ COPY pyproject.toml README.md ./
 COPY client/ client/
 COPY geco/ geco/
 COPY server/ server/
-RUN pip install --no-cache-dir ./client .
+# The tracing extra: OpenTelemetry's SDK and OTLP exporters, used only when OTEL_* ask.
+# hadolint ignore=DL3013
+RUN pip install --no-cache-dir ./client ".[tracing]"
 
 # --- runtime: the virtual environment, the model repository, a non-root user --------------
 FROM ${PYTHON_IMAGE} AS runtime

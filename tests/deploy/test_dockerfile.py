@@ -181,7 +181,7 @@ def test_dockerfile_install_and_start_steps_in_a_fresh_venv(
         "python -m venv /opt/venv",
         "PIP_EXTRA_INDEX_URL= pip install --no-cache-dir --index-url "
         "https://download.pytorch.org/whl/cpu torch==2.13.0",
-        "pip install --no-cache-dir ./client .",
+        "pip install --no-cache-dir ./client .[tracing]",
     ], ran
     assert {step[0] for step in emulator.log.skipped} == {"groupadd", "useradd"}
     venv = root / "opt" / "venv"
