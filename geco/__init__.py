@@ -19,7 +19,7 @@ if TYPE_CHECKING:
     from geco.data import DatasetWriter, EpisodeDataset
     from geco.errors import CheckpointError, DatasetError, GeCOError, ObservationError
     from geco.model import GeCOModel
-    from geco.policy import GeCOPolicy, InferenceRequest, PolicyOutput
+    from geco.policy import GeCOPolicy, PolicyOutput, PolicyRequest
     from geco.sampler import GeCOOptimization, RowResult, geco_optimize, rf_euler_sample
     from geco.training import TrainConfig, Trainer
 
@@ -36,7 +36,7 @@ _EXPORTS = {
     "GeCOModel": "geco.model",
     "GeCOOptimization": "geco.sampler",
     "GeCOPolicy": "geco.policy",
-    "InferenceRequest": "geco.policy",
+    "PolicyRequest": "geco.policy",
     "ObservationError": "geco.errors",
     "PolicyOutput": "geco.policy",
     "RowResult": "geco.sampler",
@@ -59,9 +59,9 @@ __all__ = [
     "GeCOModel",
     "GeCOOptimization",
     "GeCOPolicy",
-    "InferenceRequest",
     "ObservationError",
     "PolicyOutput",
+    "PolicyRequest",
     "RowResult",
     "TrainConfig",
     "Trainer",

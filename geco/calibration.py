@@ -11,10 +11,10 @@ from geco.checkpoint import load_state_dict, model_card, save_checkpoint
 from geco.config import replace
 from geco.data import EpisodeDataset
 from geco.ood import calibrate
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 
 
-def dataset_requests(dataset: EpisodeDataset, max_calls: int, seed: int) -> list[InferenceRequest]:
+def dataset_requests(dataset: EpisodeDataset, max_calls: int, seed: int) -> list[PolicyRequest]:
     """Up to ``max_calls`` planning calls drawn uniformly from the dataset's steps."""
     rng = np.random.default_rng(seed)
     count = min(max_calls, len(dataset))
@@ -27,7 +27,7 @@ def dataset_requests(dataset: EpisodeDataset, max_calls: int, seed: int) -> list
         for feature in dataset.meta.features:
             value = raw[feature.key][row]
             obs[feature.key] = prompts[int(value)] if feature.kind == "prompt" else value.numpy()
-        requests.append(InferenceRequest(obs, seed=seed + row))
+        requests.append(PolicyRequest(obs, seed=seed + row))
     return requests
 
 

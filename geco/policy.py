@@ -1,6 +1,6 @@
 """The policy: a checkpoint behind ``infer(requests)``, in robot units.
 
-This module holds ``InferenceRequest`` (one planning call: an observation and optional K_max,
+This module holds ``PolicyRequest`` (one planning call: an observation and optional K_max,
 τ, seed and warm start), ``PolicyOutput`` (actions, NFE, convergence, OOD score and flag, the
 seed used, the residual trace and OOD signals) and ``GeCOPolicy``, built from a config and model
 or ``from_checkpoint``.
@@ -56,7 +56,7 @@ from geco_client.wire import MAX_SEED
 
 
 @dataclass(frozen=True)
-class InferenceRequest:
+class PolicyRequest:
     """One planning call. ``None`` parameters take the checkpoint's sampler defaults."""
 
     observation: Mapping[str, Any]
@@ -120,7 +120,7 @@ class GeCOPolicy:
 
     # --- planning -------------------------------------------------------------------------
 
-    def plan(self, request: InferenceRequest) -> CallPlan:
+    def plan(self, request: PolicyRequest) -> CallPlan:
         """The call's plan: its kind, rows and budgets, seed, score rule and calibration.
         ``ObservationError`` names a bad ``prev_actions`` or ``inference_delay``; the
         observation itself is checked by ``prepare``."""
@@ -340,7 +340,7 @@ class GeCOPolicy:
     # --- the simple path -----------------------------------------------------------------
 
     @torch.inference_mode()
-    def infer(self, requests: Sequence[InferenceRequest]) -> list[PolicyOutput]:
+    def infer(self, requests: Sequence[PolicyRequest]) -> list[PolicyOutput]:
         """Plan and execute a batch of requests; rows keep their own K_max, τ, seed and warm
         start, and a warm call's probe row shares every field evaluation with the others."""
         plans = [self.plan(r) for r in requests]

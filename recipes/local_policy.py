@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco_client.episode import Call
 from geco_client.policy import BasePolicy
 
@@ -41,7 +41,7 @@ class LocalPolicy(BasePolicy):
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         prev = obs.get("prev_actions")
-        request = InferenceRequest(
+        request = PolicyRequest(
             {k: obs[k] for k in self.keys},
             max_steps=obs.get("max_steps"),
             tolerance=obs.get("tolerance"),

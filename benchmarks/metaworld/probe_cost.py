@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from geco.config import replace
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.sim.envs import TaskEnv, observation
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -44,7 +44,7 @@ def main() -> None:
         observations.append(observation(state, "drawer-open-v3"))
         state, _ = env.step(np.zeros(4))
     tails = [out.actions[8:] for out in shipped.infer(
-        [InferenceRequest(o, seed=i) for i, o in enumerate(observations)]
+        [PolicyRequest(o, seed=i) for i, o in enumerate(observations)]
     )]  # fmt: skip
     seconds: dict[str, list[float]] = {name: [] for name in policies}
     nfe: dict[str, list[int]] = {name: [] for name in policies}
@@ -52,7 +52,7 @@ def main() -> None:
         for name, policy in policies.items():
             for i, obs in enumerate(observations):
                 started = time.perf_counter()
-                (out,) = policy.infer([InferenceRequest(obs, seed=i, prev_actions=tails[i])])
+                (out,) = policy.infer([PolicyRequest(obs, seed=i, prev_actions=tails[i])])
                 seconds[name].append(time.perf_counter() - started)
                 nfe[name].append(out.nfe)
     for name, values in seconds.items():

@@ -45,7 +45,7 @@ class Cell:
 
 def run_episode(policy, task: str, seed: int, mode: str, interval: int, steps: int):
     """(success, NFE per call, ood flags per call) of one episode."""
-    from geco.policy import InferenceRequest
+    from geco.policy import PolicyRequest
     from geco.sim.envs import TaskEnv, observation
 
     spc = policy.cfg.action.steps_per_call
@@ -62,7 +62,7 @@ def run_episode(policy, task: str, seed: int, mode: str, interval: int, steps: i
             prev = last[spc:]
         elif last is not None and mode == "client":
             prev = last[interval:] if interval < len(last) else None
-        request = InferenceRequest(
+        request = PolicyRequest(
             observation(state, task), seed=seed * 1000 + call, prev_actions=prev
         )
         (out,) = policy.infer([request])

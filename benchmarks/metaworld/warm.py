@@ -529,7 +529,7 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
     """In-process ms per call at batch 1 on one thread: cold, warm, warm + probe row, on the
     (observation, prev_actions) pairs of a short warm rollout per task."""
     from geco.config import replace as replace_config
-    from geco.policy import GeCOPolicy, InferenceRequest
+    from geco.policy import GeCOPolicy, PolicyRequest
 
     torch.set_num_threads(1)
     policy = GeCOPolicy.from_checkpoint(b.geco)
@@ -546,19 +546,19 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
         prev = None
         for j in range(per_task):
             obs = observation(state, task)
-            (out,) = policy.infer([InferenceRequest(obs, seed=j, prev_actions=prev)])
+            (out,) = policy.infer([PolicyRequest(obs, seed=j, prev_actions=prev)])
             if prev is not None:
                 pairs.append((obs, prev, j))
             for action in out.actions[:8]:
                 state, _ = env.step(action)
             prev = out.actions[8:].copy()
     modes: dict[str, Callable[[dict[str, Any], np.ndarray, int], Any]] = {
-        "cold": lambda o, p, j: policy.infer([InferenceRequest(o, seed=j)])[0],
+        "cold": lambda o, p, j: policy.infer([PolicyRequest(o, seed=j)])[0],
         f"warm (served: OOD {d['ood_score']})": lambda o, p, j: policy.infer(
-            [InferenceRequest(o, seed=j, prev_actions=p)]
+            [PolicyRequest(o, seed=j, prev_actions=p)]
         )[0],
         f"warm + {d['probe_budget']}-step probe row": lambda o, p, j: probed.infer(
-            [InferenceRequest(o, seed=j, prev_actions=p)]
+            [PolicyRequest(o, seed=j, prev_actions=p)]
         )[0],
     }
     result: dict[str, Any] = {}

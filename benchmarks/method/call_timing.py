@@ -49,7 +49,7 @@ def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
     import numpy as np
     import torch
 
-    from geco.policy import GeCOPolicy, InferenceRequest
+    from geco.policy import GeCOPolicy, PolicyRequest
     from geco.sim.envs import MT10, TaskEnv, observation
 
     torch.set_num_threads(1)
@@ -59,12 +59,12 @@ def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
     for i in range(layouts):
         task = list(MT10)[i % len(MT10)]
         obs = observation(TaskEnv(task).reset(seed * 1000 + i), task)
-        (cold,) = policy.infer([InferenceRequest(obs, seed=i)])
+        (cold,) = policy.infer([PolicyRequest(obs, seed=i)])
         calls.append(
             {
-                "cold": InferenceRequest(obs, seed=i),
-                "forced": InferenceRequest(obs, seed=i, tolerance=0.0),
-                "warm": InferenceRequest(obs, seed=i, prev_actions=cold.actions[spc:]),
+                "cold": PolicyRequest(obs, seed=i),
+                "forced": PolicyRequest(obs, seed=i, tolerance=0.0),
+                "warm": PolicyRequest(obs, seed=i, prev_actions=cold.actions[spc:]),
             }
         )
     times: dict[str, list[float]] = {v: [] for v in VARIANTS}

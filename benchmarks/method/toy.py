@@ -19,7 +19,7 @@ import torch
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.ood import auroc
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.recipe import config_for_dataset
 from geco.toy import STATE_KEY, label_modes, label_state, make_toy_dataset
 from geco.training import TrainConfig, Trainer
@@ -31,7 +31,7 @@ def _evaluate(policy: GeCOPolicy) -> dict[str, float]:
     labels = [i % LABELS for i in range(CALLS)]
     in_dist = policy.infer(
         [
-            InferenceRequest({STATE_KEY: label_state(lab, LABELS)}, seed=i)
+            PolicyRequest({STATE_KEY: label_state(lab, LABELS)}, seed=i)
             for i, lab in enumerate(labels)
         ]
     )
@@ -43,7 +43,7 @@ def _evaluate(policy: GeCOPolicy) -> dict[str, float]:
     rng = np.random.default_rng(0)
     shifted = 3.0 * rng.normal(size=(CALLS, 2)).astype(np.float32) + 3.0
     out_dist = policy.infer(
-        [InferenceRequest({STATE_KEY: s}, seed=10_000 + i) for i, s in enumerate(shifted)]
+        [PolicyRequest({STATE_KEY: s}, seed=10_000 + i) for i, s in enumerate(shifted)]
     )
     return {
         "mode_accuracy": float(np.mean(hits)),

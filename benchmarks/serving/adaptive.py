@@ -25,7 +25,7 @@ import torch
 
 from benchmarks.serving.common import Profile, summarize
 from benchmarks.serving.models import rf_model
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.sampler import rf_euler_sample
 from geco.sim.envs import MT10, TaskEnv, observation
 
@@ -56,7 +56,7 @@ def record(policy: GeCOPolicy, tasks: int, calls: int, seed: int = 0) -> list[di
         for c in range(calls):
             obs = observation(state, task)
             recorded.append(obs)
-            out = policy.infer([InferenceRequest(obs, seed=seed * 1000 + t * 100 + c)])[0]
+            out = policy.infer([PolicyRequest(obs, seed=seed * 1000 + t * 100 + c)])[0]
             success = False
             for action in out.actions[:steps_per_call]:
                 state, success = env.step(action)
@@ -72,13 +72,13 @@ def _variants(policy: GeCOPolicy, rf: GeCOPolicy) -> dict[str, Callable[[dict, i
 
     def geco(tolerance: float | None) -> Callable[[dict, int], int]:
         def run(obs: dict, seed: int) -> int:
-            return policy.infer([InferenceRequest(obs, seed=seed, tolerance=tolerance)])[0].nfe
+            return policy.infer([PolicyRequest(obs, seed=seed, tolerance=tolerance)])[0].nfe
 
         return run
 
     def rf_served(n: int) -> Callable[[dict, int], int]:
         def run(obs: dict, seed: int) -> int:
-            rf.infer([InferenceRequest(obs, max_steps=n, seed=seed)])
+            rf.infer([PolicyRequest(obs, max_steps=n, seed=seed)])
             return n + 1  # + the OOD proxy's evaluation
 
         return run
@@ -110,7 +110,7 @@ def _batched(policy: GeCOPolicy, rf: GeCOPolicy, obs: list[dict]) -> dict[str, A
     ):
         before = who.rows_evaluated
         started = time.perf_counter()
-        outputs = who.infer([InferenceRequest(o, seed=i, **kwargs) for i, o in enumerate(obs)])
+        outputs = who.infer([PolicyRequest(o, seed=i, **kwargs) for i, o in enumerate(obs)])
         ms = (time.perf_counter() - started) * 1e3
         out[name] = {
             "batch": len(obs),

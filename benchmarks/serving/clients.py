@@ -21,7 +21,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
 import geco_client
 from benchmarks.serving.common import Call
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco_client import msgpack_numpy
 from geco_client.proto.geco.v1 import policy_pb2 as pb
 from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
@@ -43,7 +43,7 @@ LABELS = {
 
 def in_process(policy: GeCOPolicy, obs: dict[str, Any]) -> Client:
     def call(seed: int) -> object:
-        return policy.infer([InferenceRequest(obs, seed=seed)])
+        return policy.infer([PolicyRequest(obs, seed=seed)])
 
     return call, lambda: None
 

@@ -16,7 +16,7 @@ import torch
 from openpi_client.base_policy import BasePolicy
 from openpi_server.websocket_policy_server import WebsocketPolicyServer
 
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco_server.runtime.metadata import ModelMetadata
 from geco_server.runtime.warmup import warm_up
 
@@ -29,7 +29,7 @@ class OpenpiGeCOPolicy(BasePolicy):
 
     def infer(self, obs: dict) -> dict:
         seed = obs.get("seed")
-        request = InferenceRequest(obs, seed=None if seed is None else int(seed))
+        request = PolicyRequest(obs, seed=None if seed is None else int(seed))
         out = self.policy.infer([request])[0]
         response: dict[str, Any] = {"actions": out.actions, "nfe": out.nfe}
         response["ood_score"], response["converged"] = out.ood_score, out.converged

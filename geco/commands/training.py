@@ -217,10 +217,10 @@ def calibrate_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _request_flags() -> Flags:
     """A planning call's per-request overrides (``None``: the checkpoint's sampler's)."""
-    from geco.policy import InferenceRequest
+    from geco.policy import PolicyRequest
 
     return Flags(
-        InferenceRequest,
+        PolicyRequest,
         "max_steps tolerance",
         help={"max_steps": "K_max override", "tolerance": "τ override"},
     )

@@ -95,10 +95,10 @@ class LocalPlanner:
     def plan(
         self, observations: Sequence[Mapping[str, Any]], params: Sequence[PlanParams]
     ) -> Sequence[PlanOutput]:
-        from geco.policy import InferenceRequest
+        from geco.policy import PolicyRequest
 
         requests = [
-            InferenceRequest(
+            PolicyRequest(
                 obs,
                 max_steps=p.max_steps,
                 tolerance=p.tolerance,

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = json.loads((Path(__file__).parent / "golden" / "golden.json").read_text())
@@ -57,7 +57,7 @@ def test_every_bundled_model_has_golden_cases() -> None:
 def test_golden_output(case: dict[str, Any]) -> None:
     p = policy(case["model"])
     prev = case.get("prev_actions")
-    request = InferenceRequest(
+    request = PolicyRequest(
         _input(p, case["observation"]),
         seed=case["seed"],
         prev_actions=None if prev is None else np.asarray(prev, dtype=np.float32),

@@ -6,7 +6,7 @@ import pytest
 from geco.config import DiT1dConfig, EncoderConfig, MLPConfig, UNet1dConfig
 from geco.data import EpisodeDataset
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.recipe import config_for_dataset
 from geco.toy import IMAGE_KEY, PROMPT_KEY, STATE_KEY, label_image, label_state, make_toy_dataset
 from geco.training import TrainConfig, Trainer
@@ -53,7 +53,7 @@ def policy(multimodal, tmp_path_factory):
 )
 def test_state_image_and_prompt_through_each_backbone(multimodal, tmp_path, network):
     policy = _policy(multimodal, network, tmp_path)
-    outs = policy.infer([InferenceRequest(_obs(i), seed=i, max_steps=3) for i in range(3)])
+    outs = policy.infer([PolicyRequest(_obs(i), seed=i, max_steps=3) for i in range(3)])
     assert all(o.actions.shape == (4, 2) and 1 <= o.nfe <= 3 for o in outs)
     assert policy.model.encoder.num_tokens == 3
 
@@ -103,7 +103,7 @@ def test_bad_observations_are_refused_naming_the_key(policy, damage, key, words)
     obs = _obs()
     damage(obs)
     with pytest.raises(ObservationError, match=words) as info:
-        policy.infer([InferenceRequest(obs, seed=0)])
+        policy.infer([PolicyRequest(obs, seed=0)])
     assert info.value.key == key
     assert repr(key) in str(info.value)
 
@@ -114,5 +114,5 @@ def test_lenient_where_it_is_harmless(policy):
     obs[IMAGE_KEY] = label_image(0, 3).astype(np.int64)  # integer pixels in range → cast
     obs[PROMPT_KEY] = b"go to target 0"  # bytes that are UTF-8
     obs["observation/wrist_image"] = np.zeros((4, 4, 3), np.uint8)  # extra keys are ignored
-    (out,) = policy.infer([InferenceRequest(obs, seed=0, max_steps=2)])
+    (out,) = policy.infer([PolicyRequest(obs, seed=0, max_steps=2)])
     assert out.actions.dtype == np.float32 and out.actions.shape == (4, 2)

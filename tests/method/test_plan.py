@@ -9,7 +9,7 @@ import torch
 from geco.config import OODConfig, replace
 from geco.model import GeCOModel
 from geco.plan import CALL_KINDS, CallKind
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.scores import FirstResidual, FlowMatchingProxy, OwnTrace, ProbeTrace, WarmContrast
 from geco.toy import STATE_KEY, label_state
 from geco_client.episode import CALL_KINDS as CLIENT_CALL_KINDS
@@ -24,12 +24,12 @@ def _with_warm_start(policy: GeCOPolicy, **warm_start) -> GeCOPolicy:
     return GeCOPolicy(replace(policy.cfg, sampler={"warm_start": warm_start}), policy.model)
 
 
-def _request(policy: GeCOPolicy, kind: str, **kwargs) -> InferenceRequest:
+def _request(policy: GeCOPolicy, kind: str, **kwargs) -> PolicyRequest:
     obs = {STATE_KEY: label_state(1, 3), "prompt": "go to target 1"}
     prev = np.full((3, policy.cfg.action.dim), 0.1, dtype=np.float32)
     warm = {"prev_actions": prev} if kind.startswith("warm") else {}
     delay = {"inference_delay": 1} if kind == "warm_prefix" else {}
-    return InferenceRequest(obs, episode_start=kind == "first", **warm, **delay, **kwargs)
+    return PolicyRequest(obs, episode_start=kind == "first", **warm, **delay, **kwargs)
 
 
 def test_the_kinds_are_spelled_as_the_client_spells_them():
@@ -110,11 +110,11 @@ def test_the_bundled_model_plans_a_warm_call_with_its_contrast_probe():
         "prompt": model.cfg.observation.prompts[0],
     }
     prev = np.zeros((8, 4), np.float32)
-    warm = model.plan(InferenceRequest(obs, prev_actions=prev))
+    warm = model.plan(PolicyRequest(obs, prev_actions=prev))
     assert warm.kind is CallKind.WARM and warm.row_count == 2
     assert isinstance(warm.score, WarmContrast)
     assert (warm.max_steps, warm.probe.max_steps) == (2, 3)
-    cold = model.plan(InferenceRequest(obs))
+    cold = model.plan(PolicyRequest(obs))
     assert cold.kind is CallKind.COLD and cold.row_count == 1 and cold.max_steps == 10
 
 

@@ -17,7 +17,7 @@ from geco.data import EpisodeDataset
 from geco.encoders import NULL_PROMPT, UNKNOWN_ROW_KEY, to_separate_unknown
 from geco.model import GeCOModel
 from geco.observation import ObservationPreparer
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.prompts import normalize_prompt, prompt_ngram_ids, prompt_ngrams
 from geco.recipe import config_for_dataset
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state, make_toy_dataset
@@ -137,7 +137,7 @@ def test_hashed_encoder_embeds_an_unknown_prompt_apart_from_null(dataset, tmp_pa
     known = preparer.prompt_id("go to target 1")
     by_index = {STATE_KEY: batch[STATE_KEY][:1], PROMPT_KEY: torch.tensor([known])}
     assert torch.allclose(policy.encode_prepared(by_index)[0, -1], tokens[0], atol=1e-6)
-    requests = [InferenceRequest(_obs("do a backflip"), seed=0, max_steps=2)]
+    requests = [PolicyRequest(_obs("do a backflip"), seed=0, max_steps=2)]
     policy.preparer = preparer
     assert policy.infer(requests)[0].actions.shape == (2, 2)
 
@@ -197,7 +197,7 @@ def test_converted_bundled_checkpoint_acts_identically_on_known_prompts():
     observations = [
         {state_key: rng.normal(size=39).astype(np.float32), "prompt": p} for p in prompts
     ]
-    requests = [InferenceRequest(o, seed=i, max_steps=3) for i, o in enumerate(observations)]
+    requests = [PolicyRequest(o, seed=i, max_steps=3) for i, o in enumerate(observations)]
     before = [out.actions for out in original.infer(requests)]
     after = [out.actions for out in converted.infer(requests)]
     for a, b in zip(before[:-1], after[:-1], strict=True):

@@ -8,7 +8,7 @@ import torch
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.ood import auroc
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.recipe import config_for_dataset
 from geco.toy import MODE_RADIUS, STATE_KEY, label_modes, label_state, make_toy_dataset
 from geco.training import TrainConfig, Trainer
@@ -46,8 +46,7 @@ def _train(root, alpha: float):
 
 def _plan(policy, states):
     requests = [
-        InferenceRequest({STATE_KEY: np.asarray(s, np.float32)}, seed=i)
-        for i, s in enumerate(states)
+        PolicyRequest({STATE_KEY: np.asarray(s, np.float32)}, seed=i) for i, s in enumerate(states)
     ]
     return policy.infer(requests)
 
@@ -116,10 +115,10 @@ def test_rows_evaluated_equals_sum_of_nfe_through_the_policy(geco_policy):
         before = geco_policy.rows_evaluated
         outs = geco_policy.infer(
             [
-                InferenceRequest({STATE_KEY: label_state(0, LABELS)}, seed=1),
-                InferenceRequest({STATE_KEY: label_state(1, LABELS)}, seed=2, max_steps=2),
-                InferenceRequest({STATE_KEY: label_state(2, LABELS)}, seed=3, tolerance=1e6),
-                InferenceRequest({STATE_KEY: np.array([4.0, 4.0], np.float32)}, seed=4),
+                PolicyRequest({STATE_KEY: label_state(0, LABELS)}, seed=1),
+                PolicyRequest({STATE_KEY: label_state(1, LABELS)}, seed=2, max_steps=2),
+                PolicyRequest({STATE_KEY: label_state(2, LABELS)}, seed=3, tolerance=1e6),
+                PolicyRequest({STATE_KEY: np.array([4.0, 4.0], np.float32)}, seed=4),
             ]
         )
     finally:
@@ -133,20 +132,20 @@ def test_rows_evaluated_equals_sum_of_nfe_through_the_policy(geco_policy):
 
 def test_same_observation_and_seed_give_identical_actions(geco_policy):
     obs = {STATE_KEY: label_state(1, LABELS)}
-    a = geco_policy.infer([InferenceRequest(obs, seed=7)])[0]
-    b = geco_policy.infer([InferenceRequest(obs, seed=7)])[0]
+    a = geco_policy.infer([PolicyRequest(obs, seed=7)])[0]
+    b = geco_policy.infer([PolicyRequest(obs, seed=7)])[0]
     assert np.array_equal(a.actions, b.actions) and a.nfe == b.nfe
-    c = geco_policy.infer([InferenceRequest(obs, seed=8)])[0]
+    c = geco_policy.infer([PolicyRequest(obs, seed=8)])[0]
     assert not np.array_equal(a.actions, c.actions)
     # The same seed inside a larger batch of other requests gives the same plan.
-    others = [InferenceRequest({STATE_KEY: label_state(2, LABELS)}, seed=s) for s in range(5)]
-    d = geco_policy.infer([*others, InferenceRequest(obs, seed=7)])[-1]
+    others = [PolicyRequest({STATE_KEY: label_state(2, LABELS)}, seed=s) for s in range(5)]
+    d = geco_policy.infer([*others, PolicyRequest(obs, seed=7)])[-1]
     assert d.nfe == a.nfe
     assert np.allclose(d.actions, a.actions, atol=1e-5)
 
 
 def test_residual_norms_and_score_are_consistent(geco_policy):
-    (out,) = geco_policy.infer([InferenceRequest({STATE_KEY: label_state(0, LABELS)}, seed=3)])
+    (out,) = geco_policy.infer([PolicyRequest({STATE_KEY: label_state(0, LABELS)}, seed=3)])
     assert len(out.residual_norms) == out.nfe
     assert out.ood_score == out.residual_norms[-1]
     if out.converged:

@@ -15,7 +15,7 @@ from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.finetune import finetune
 from geco.objectives import warm_pair
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.recipe import config_for_dataset
 from geco.toy import STATE_KEY, label_state, make_toy_dataset
 from geco.training import STATE_DIR, TrainConfig, Trainer, learning_rate
@@ -116,7 +116,7 @@ def test_rectified_flow_and_geco_share_the_backbone_and_plug_and_play(dataset, t
     Trainer(_config(dataset, "rf"), _train_config(steps=6), dataset, rf_dir).run()
     rf = GeCOPolicy.from_checkpoint(rf_dir)
     obs = {STATE_KEY: label_state(0, 3), "prompt": "go to target 0"}
-    outs = rf.infer([InferenceRequest(obs, seed=1), InferenceRequest(obs, seed=2, max_steps=3)])
+    outs = rf.infer([PolicyRequest(obs, seed=1), PolicyRequest(obs, seed=2, max_steps=3)])
     assert [o.nfe for o in outs] == [rf.cfg.sampler.rf_steps, 3]
     assert rf.rows_evaluated == rf.cfg.sampler.rf_steps + 3
     assert all(np.isfinite(o.ood_score) and o.ood_score >= 0 for o in outs)
@@ -135,7 +135,7 @@ def test_rectified_flow_and_geco_share_the_backbone_and_plug_and_play(dataset, t
         assert torch.allclose(
             geco.model.geco_field(x, cond), rf.model.rf_field(x, cond, torch.zeros(2)), atol=1e-5
         )
-    (out,) = geco.infer([InferenceRequest(obs, seed=1, max_steps=5)])
+    (out,) = geco.infer([PolicyRequest(obs, seed=1, max_steps=5)])
     assert 1 <= out.nfe <= 5 and out.actions.shape == (4, 2)
 
 
@@ -188,7 +188,7 @@ def test_unknown_prompt_maps_to_the_null_token(dataset, tmp_path):
     policy = GeCOPolicy.from_checkpoint(tmp_path)
     assert policy.preparer.prompt_id("go to target 1") == 2
     assert policy.preparer.prompt_id("do a backflip") == 0
-    (out,) = policy.infer([InferenceRequest({STATE_KEY: label_state(0, 3), "prompt": "?"}, seed=0)])
+    (out,) = policy.infer([PolicyRequest({STATE_KEY: label_state(0, 3), "prompt": "?"}, seed=0)])
     assert out.actions.shape == (4, 2)
 
 

@@ -11,7 +11,7 @@ import torch
 
 from geco.config import PAPER_STEP_SIZES, replace
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, InferenceRequest, soft_mask
+from geco.policy import GeCOPolicy, PolicyRequest, soft_mask
 from geco.sampler import GeCOOptimization, WarmRow, geco_optimize
 from geco.toy import STATE_KEY, label_state
 
@@ -191,9 +191,7 @@ def test_check_warm_start_returns_a_float32_copy(policy):
 def test_the_first_d_actions_are_prev_actions_exactly(policy, delay):
     horizon = policy.cfg.action.horizon
     prev = _prev(policy, horizon - 1) + np.float32(1e-7)  # values a round trip would move
-    (out,) = policy.infer(
-        [InferenceRequest(_obs(), seed=3, prev_actions=prev, inference_delay=delay)]
-    )
+    (out,) = policy.infer([PolicyRequest(_obs(), seed=3, prev_actions=prev, inference_delay=delay)])
     assert out.warm_started
     assert out.actions.dtype == np.float32 and out.actions.shape == (horizon, prev.shape[1])
     assert np.array_equal(out.actions[:delay], prev[:delay])
@@ -202,7 +200,7 @@ def test_the_first_d_actions_are_prev_actions_exactly(policy, delay):
 
 
 def test_without_prev_actions_the_call_is_the_cold_call(policy):
-    request = InferenceRequest(_obs(1), seed=11, max_steps=7)
+    request = PolicyRequest(_obs(1), seed=11, max_steps=7)
     (a,) = policy.infer([request])
     with torch.inference_mode():
         b = _cold_by_hand(policy)
@@ -220,14 +218,14 @@ def _cold_by_hand(policy):
     rows = []
     while opt.active:
         rows += opt.step()
-    plan = policy.plan(InferenceRequest(_obs(1), seed=11, max_steps=7))
+    plan = policy.plan(PolicyRequest(_obs(1), seed=11, max_steps=7))
     (b,) = policy.outputs([plan], rows, [None], [None])
     return b
 
 
 def test_inference_delay_without_prev_actions_is_refused(policy):
     with pytest.raises(ObservationError) as info:
-        policy.infer([InferenceRequest(_obs(), seed=0, inference_delay=1)])
+        policy.infer([PolicyRequest(_obs(), seed=0, inference_delay=1)])
     assert info.value.key == "inference_delay"
 
 
@@ -237,15 +235,15 @@ def test_the_probe_row_gives_the_cold_calls_score(policy):
     changes = {"ood_score": "probe", "probe": {"max_steps": None}}
     cfg = replace(policy.cfg, sampler={"warm_start": changes})
     full = GeCOPolicy(cfg, policy.model)
-    (cold,) = full.infer([InferenceRequest(_obs(2), seed=5)])
-    (warm,) = full.infer([InferenceRequest(_obs(2), seed=5, prev_actions=_prev(full, 3))])
+    (cold,) = full.infer([PolicyRequest(_obs(2), seed=5)])
+    (warm,) = full.infer([PolicyRequest(_obs(2), seed=5, prev_actions=_prev(full, 3))])
     assert warm.warm_started and warm.probe_nfe == cold.nfe
     assert warm.ood_score == pytest.approx(cold.ood_score, rel=1e-5)
     assert warm.ood == cold.ood
 
 
 def test_a_warm_calls_ood_score_follows_the_configured_design(policy):
-    request = InferenceRequest(_obs(), seed=5, prev_actions=_prev(policy, 2), max_steps=6)
+    request = PolicyRequest(_obs(), seed=5, prev_actions=_prev(policy, 2), max_steps=6)
 
     def run(**warm_start):
         cfg = replace(policy.cfg, sampler={"warm_start": warm_start})
@@ -267,10 +265,10 @@ def test_a_warm_calls_ood_score_follows_the_configured_design(policy):
 
 def test_warm_and_cold_requests_batched_match_each_alone(policy):
     requests = [
-        InferenceRequest(_obs(0), seed=1),
-        InferenceRequest(_obs(1), seed=2, prev_actions=_prev(policy, 3), inference_delay=1),
-        InferenceRequest(_obs(2), seed=3, max_steps=4),
-        InferenceRequest(_obs(0), seed=4, prev_actions=_prev(policy, 1, seed=9)),
+        PolicyRequest(_obs(0), seed=1),
+        PolicyRequest(_obs(1), seed=2, prev_actions=_prev(policy, 3), inference_delay=1),
+        PolicyRequest(_obs(2), seed=3, max_steps=4),
+        PolicyRequest(_obs(0), seed=4, prev_actions=_prev(policy, 1, seed=9)),
     ]
     probed = GeCOPolicy(
         replace(policy.cfg, sampler={"warm_start": {"ood_score": "probe"}}), policy.model
@@ -291,13 +289,13 @@ def test_a_warm_start_from_the_converged_chunk_of_the_same_observation_is_quick(
     target = torch.linspace(-0.5, 0.5, horizon * dim).reshape(horizon, dim)
     analytic = GeCOPolicy(policy.cfg, policy.model)
     analytic.field = lambda x, cond: 20.0 * (x - target)
-    request = InferenceRequest(_obs(1), seed=8, max_steps=30, tolerance=0.4)
+    request = PolicyRequest(_obs(1), seed=8, max_steps=30, tolerance=0.4)
     (cold,) = analytic.infer([request])
     assert cold.converged and cold.nfe > 2
     for delay in (0, 1):
         (warm,) = analytic.infer(
             [
-                InferenceRequest(
+                PolicyRequest(
                     _obs(1),
                     seed=8,
                     max_steps=30,
@@ -337,11 +335,11 @@ def test_the_contrast_score_reads_early_and_late_residuals(policy):
     def expected(early: float, late: float) -> float:
         return (math.log(late) + 1.0) / 2.0 - (math.log(early) - 1.0) / 0.5
 
-    (cold,) = served.infer([InferenceRequest(_obs(1), seed=3)])
+    (cold,) = served.infer([PolicyRequest(_obs(1), seed=3)])
     r = cold.residual_norms
     assert cold.ood_score == pytest.approx(expected(r[2], r[-1]), rel=1e-6)
     assert cold.ood == (cold.ood_score > 0.25)
-    (warm,) = served.infer([InferenceRequest(_obs(1), seed=3, prev_actions=_prev(served, 4))])
+    (warm,) = served.infer([PolicyRequest(_obs(1), seed=3, prev_actions=_prev(served, 4))])
     assert warm.warm_started and warm.probe_nfe == 3 and len(warm.probe_residual_norms) == 3
     probe, own = warm.probe_residual_norms, warm.residual_norms
     assert warm.ood_score == pytest.approx(expected(probe[2], own[0]), rel=1e-6)
@@ -349,7 +347,7 @@ def test_the_contrast_score_reads_early_and_late_residuals(policy):
     # The probe starts from the request's noise, as the cold call does: the same first steps.
     assert probe == pytest.approx(r[:3], rel=1e-5)
     # A cold call that stops before r₂ reads its last residual as the early one.
-    (short,) = served.infer([InferenceRequest(_obs(1), seed=3, max_steps=1)])
+    (short,) = served.infer([PolicyRequest(_obs(1), seed=3, max_steps=1)])
     s = short.residual_norms
     assert short.ood_score == pytest.approx(expected(s[-1], s[-1]), rel=1e-6)
 
@@ -362,7 +360,7 @@ def test_a_warm_calls_default_budget_is_the_warm_starts_own(policy):
     prev = _prev(policy, policy.cfg.action.horizon - policy.cfg.action.steps_per_call)
 
     def budget(p, prev_actions=None, max_steps=None, tolerance=None):
-        request = InferenceRequest(
+        request = PolicyRequest(
             _obs(0), prev_actions=prev_actions, max_steps=max_steps, tolerance=tolerance
         )
         plan = p.plan(request)
@@ -374,9 +372,9 @@ def test_a_warm_calls_default_budget_is_the_warm_starts_own(policy):
     assert budget(policy, prev) == (policy.cfg.sampler.max_steps, policy.cfg.sampler.tolerance)
     warm, asked, cold = budgeted.infer(
         [
-            InferenceRequest(_obs(0), seed=3, prev_actions=prev),
-            InferenceRequest(_obs(0), seed=3, prev_actions=prev, max_steps=4),
-            InferenceRequest(_obs(0), seed=3, tolerance=0.0),
+            PolicyRequest(_obs(0), seed=3, prev_actions=prev),
+            PolicyRequest(_obs(0), seed=3, prev_actions=prev, max_steps=4),
+            PolicyRequest(_obs(0), seed=3, tolerance=0.0),
         ]
     )
     assert warm.warm_started and warm.nfe == 2  # τ 0: the whole budget

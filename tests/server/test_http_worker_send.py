@@ -19,7 +19,7 @@ import uvicorn
 from integration.support import observation as toy_observation
 from waiting import async_wait_for
 
-from geco.policy import InferenceRequest
+from geco.policy import PolicyRequest
 from geco_client import msgpack_numpy
 from geco_server.http.app import create_app
 from geco_server.http.connections import slow_client_protocol
@@ -89,7 +89,7 @@ def test_a_lone_robot_is_answered_from_the_worker_thread_as_the_loop_would(
         assert int(headers["content-length"]) == len(body)
         reply = msgpack_numpy.unpackb(body)
         seeded = {k: v for k, v in obs.items() if k != "seed"}
-        (direct,) = policy.infer([InferenceRequest(seeded, seed=obs["seed"])])
+        (direct,) = policy.infer([PolicyRequest(seeded, seed=obs["seed"])])
         assert reply["nfe"] == direct.nfe
         np.testing.assert_allclose(reply["actions"], direct.actions, atol=1e-5)
     # The same headers as uvicorn writes from the loop, but for the connection's closing.

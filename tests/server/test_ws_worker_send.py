@@ -29,7 +29,7 @@ from websockets.frames import Frame, Opcode
 from websockets.http11 import Response
 from websockets.uri import parse_uri
 
-from geco.policy import InferenceRequest
+from geco.policy import PolicyRequest
 from geco_server.http.app import create_app
 from geco_server.websocket.draining import DrainingWebSockets
 from geco_server.websocket.openpi import OpenpiWebSockets
@@ -232,7 +232,7 @@ def test_a_lone_robot_is_answered_from_the_worker_thread(
     assert sent == [(f"scheduler-{name}", True)] * len(observations)
     for obs, reply in zip(observations, replies, strict=True):
         seeded = {k: v for k, v in obs.items() if k != "seed"}
-        (direct,) = policy.infer([InferenceRequest(seeded, seed=obs["seed"])])
+        (direct,) = policy.infer([PolicyRequest(seeded, seed=obs["seed"])])
         assert reply["nfe"] == direct.nfe
         np.testing.assert_allclose(reply["actions"], direct.actions, atol=1e-5)
         assert reply["server_timing"]["infer_ms"] > 0

@@ -16,7 +16,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import replace
 
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco_server.codec.served import ServedCodec
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
@@ -205,7 +205,7 @@ class InferenceService:
         try:
             batch = policy.prepare([dict(request.observation)])
             plan = policy.plan(
-                InferenceRequest(
+                PolicyRequest(
                     request.observation,
                     max_steps=params.max_steps,
                     tolerance=params.tolerance,

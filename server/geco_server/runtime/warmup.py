@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from geco.config import GeCOConfig
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 
 
 def warm_up(policy: GeCOPolicy) -> None:
     """One full planning call on a neutral observation, so the first client pays no start-up."""
-    policy.infer([InferenceRequest(neutral_observation(policy.cfg), seed=0)])
+    policy.infer([PolicyRequest(neutral_observation(policy.cfg), seed=0)])
 
 
 def neutral_observation(cfg: GeCOConfig) -> dict[str, object]:

@@ -113,7 +113,7 @@ def case(model: str, name: str, obs: dict[str, Any], seed: int, out: Any) -> dic
 
 def main() -> None:
     sys.path.insert(0, str(ROOT))
-    from geco.policy import GeCOPolicy, InferenceRequest
+    from geco.policy import GeCOPolicy, PolicyRequest
 
     only = set(sys.argv[1:])
     kept = json.loads(GOLDEN.read_text())["cases"] if only and GOLDEN.is_file() else []
@@ -126,7 +126,7 @@ def main() -> None:
         policy = GeCOPolicy.from_checkpoint(ROOT / "models" / model)
         cfg = policy.cfg
         obs = observation(cfg, obs_seed, prompt)
-        (out,) = policy.infer([InferenceRequest(as_input(cfg, obs), seed=seed)])
+        (out,) = policy.infer([PolicyRequest(as_input(cfg, obs), seed=seed)])
         check_margins(f"{model}/{name}", out, cfg.sampler.tolerance, cfg.ood.score_threshold)
         cases.append(case(model, name, obs, seed, out))
         print(f"{model}/{name}: nfe {out.nfe}, converged {out.converged}, ood {out.ood}")
@@ -144,7 +144,7 @@ def main() -> None:
             base = cold[source]
             prev = np.asarray(base["expected"]["actions"], dtype=np.float32)
             prev = prev[cfg.action.steps_per_call :]
-            request = InferenceRequest(
+            request = PolicyRequest(
                 as_input(cfg, base["observation"]),
                 seed=base["seed"],
                 prev_actions=prev,

@@ -175,7 +175,7 @@ def test_ood_command_writes_tables_and_thresholds(
 def test_ood_benchmark_quick_runs_every_shift_kind_and_serves_its_calibration(
     checkpoints: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from geco.policy import GeCOPolicy, InferenceRequest
+    from geco.policy import GeCOPolicy, PolicyRequest
     from geco.sim.envs import MT10, observation
 
     geco = tmp_path / "geco"
@@ -200,5 +200,5 @@ def test_ood_benchmark_quick_runs_every_shift_kind_and_serves_its_calibration(
     assert cfg.sampler.warm_start.probe.max_steps == 3
     policy = GeCOPolicy.from_checkpoint(geco)
     state = np.zeros(39, dtype=np.float32)
-    (out,) = policy.infer([InferenceRequest(observation(state, next(iter(MT10))), seed=1)])
+    (out,) = policy.infer([PolicyRequest(observation(state, next(iter(MT10))), seed=1)])
     assert out.ood == (out.ood_score > cfg.ood.score_threshold)

@@ -9,7 +9,7 @@ import pytest
 import torch
 from waiting import async_wait_for
 
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco.toy import STATE_KEY, label_state
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, Unavailable
 from geco_server.runtime.scheduler import Job, Scheduler, SchedulerObserver
@@ -38,7 +38,7 @@ def _job(
     policy, loop, label=0, max_steps=30, tolerance=0.4, seed=0, timeout=None, prev=None, delay=0
 ):
     obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
-    request = InferenceRequest(
+    request = PolicyRequest(
         obs,
         max_steps=max_steps,
         tolerance=tolerance,
@@ -73,7 +73,7 @@ def test_results_match_the_policy_called_directly(policy):
     results = _run(main())
     for i, result in enumerate(results):
         obs = {STATE_KEY: label_state(i % 3, 3), "prompt": f"go to target {i % 3}"}
-        (direct,) = policy.infer([InferenceRequest(obs, max_steps=5 + i, seed=i)])
+        (direct,) = policy.infer([PolicyRequest(obs, max_steps=5 + i, seed=i)])
         assert result.output.nfe == direct.nfe
         assert np.allclose(result.output.actions, direct.actions, atol=1e-5)
 
@@ -264,7 +264,7 @@ def test_warm_and_cold_jobs_share_steps_and_match_the_policy_alone(policy):
     for s, result in zip(specs, results, strict=True):
         label = s["label"]
         obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
-        request = InferenceRequest(
+        request = PolicyRequest(
             obs,
             max_steps=s.get("max_steps", 30),
             tolerance=0.4,
@@ -307,7 +307,7 @@ def test_a_warm_job_takes_two_rows_with_its_probe(policy):
     assert batches[0] == 2  # the warm row and its probe row in one step
     (direct,) = probed.infer(
         [
-            InferenceRequest(
+            PolicyRequest(
                 {STATE_KEY: label_state(0, 3), "prompt": "go to target 0"},
                 max_steps=3,
                 tolerance=0.0,
@@ -415,7 +415,7 @@ def test_the_scheduler_executes_a_plan_exactly_as_infer_does(policy, variant, ki
     horizon = model.cfg.action.horizon
     obs = {STATE_KEY: label_state(2, 3), "prompt": "go to target 2"}
     warm = kind.startswith("warm")
-    request = InferenceRequest(
+    request = PolicyRequest(
         obs,
         seed=11,
         prev_actions=_prev(model, horizon - 1, 4) if warm else None,

@@ -17,7 +17,7 @@ import torch
 from geco.config import EncoderConfig, ObservationFeature, ObservationSpec
 from geco.encoders import ImageEncoder, ObservationEncoder
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, InferenceRequest
+from geco.policy import GeCOPolicy, PolicyRequest
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.warmup import neutral_observation
 
@@ -85,7 +85,7 @@ def test_outputs_of_several_calls_equal_them_one_by_one(policy: GeCOPolicy) -> N
         for _ in range(3):  # the budget: every row is done after its 3 steps
             rows += opt.step()
         assert not opt.active
-        plans = [policy.plan(InferenceRequest(o, seed=s)) for o, s in zip(obs, seeds, strict=True)]
+        plans = [policy.plan(PolicyRequest(o, seed=s)) for o, s in zip(obs, seeds, strict=True)]
         together = policy.outputs(plans, rows, [None] * 3, [None] * 3)
         alone_outputs = [
             policy.outputs([plan], [row], [None], [None])[0]
