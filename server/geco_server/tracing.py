@@ -21,7 +21,8 @@ Spans, all derived where every transport already counts its calls (``service.cou
 - its children, placed from the scheduler's own timings (``InferResponse.timings``):
   ``decode`` (from the call's start until the job was queued: body or frame, images,
   validation), ``queue wait``, ``compute`` (``geco.nfe`` steps; the batch it shared is
-  described by ``geco.batching`` and ``geco.max_batch_size``) and ``encode`` (from the result
+  described by ``geco.step_rows``, the rows of the step that finished it, beside
+  ``geco.batching`` and ``geco.max_batch_size``) and ``encode`` (from the result
   to the call's end: the reply, or where the worker thread already sent it, the loop's part).
 """
 

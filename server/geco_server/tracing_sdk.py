@@ -169,7 +169,8 @@ class Tracing:
         inside = trace.set_span_in_context(span)
         compute_at = max(started, done - int(result.timings.compute_ms * 1e6))
         queued_at = max(started, compute_at - int(result.timings.queue_ms * 1e6))
-        compute = {"geco.nfe": result.nfe, **self.batching}
+        compute: dict[str, Any] = {"geco.nfe": result.nfe, **self.batching}
+        compute["geco.step_rows"] = result.timings.step_rows
         for name, begin, finish, attributes in (
             ("decode", started, queued_at, {}),
             ("queue wait", queued_at, compute_at, {}),

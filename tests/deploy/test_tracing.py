@@ -93,6 +93,7 @@ def _check_call(spans: list[ReceivedSpan], parent_id: str, transport: str) -> Re
     assert set(children) == CHILDREN, (transport, children)
     assert children["compute"].attributes["geco.nfe"] == attributes["geco.nfe"]
     assert "geco.batching" in children["compute"].attributes
+    assert children["compute"].attributes["geco.step_rows"] >= 1  # the rows it shared a step with
     for child in children.values():  # inside the call, in order
         assert call.start_ns <= child.start_ns <= child.end_ns <= call.end_ns, child
     order = [children[n] for n in ("decode", "queue wait", "compute", "encode")]

@@ -50,6 +50,7 @@ class Timings:
     queue_ms: float
     compute_ms: float
     total_ms: float
+    step_rows: int = 1  # rows of the compute step that finished it (batching)
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,9 @@ class JobResult:
     output: PolicyOutput
     queue_s: float
     compute_s: float
+    #: Rows of the compute step that finished the call (its own and other calls' rows that
+    #: shared the step): how batched it ran.
+    step_rows: int = 1
 
 
 class SchedulerObserver:

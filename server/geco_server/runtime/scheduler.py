@@ -191,9 +191,10 @@ class Scheduler:
                 if jobs:
                     executor.join([(job, job.plan) for job in jobs], _batch(jobs))
                 if executor.active_rows:
-                    self.observer.batch(executor.active_rows)
+                    rows = executor.active_rows
+                    self.observer.batch(rows)
                     finished = [(cast(Job, tag), out) for tag, out in executor.step()]
-                    self._resolve_all(finished, still_running=executor.active_rows > 0)
+                    self._resolve_all(finished, still_running=executor.active_rows > 0, rows=rows)
             except Exception as exc:  # a model failure must not kill the worker
                 log.exception("model %s failed; failing its in-flight requests", self.name)
                 in_flight = [*jobs, *(job for job, _ in finished), *_jobs(executor.running())]
@@ -245,11 +246,12 @@ class Scheduler:
         return alive
 
     def _resolve_all(
-        self, done: list[tuple[Job, PolicyOutput]], still_running: bool = False
+        self, done: list[tuple[Job, PolicyOutput]], still_running: bool = False, rows: int = 1
     ) -> None:
         """Hand finished jobs to their event loops: one wake-up per loop, not one per job —
         each ``call_soon_threadsafe`` is a self-pipe write and a GIL hand-off to the loop.
-        ``still_running``: rows stay in the optimisation after these answers.
+        ``still_running``: rows stay in the optimisation after these answers; ``rows``: the
+        rows of the step that finished them.
 
         The one-request fast path: when one job finishes and nothing else waits for the worker
         (no row left in the optimisation, nothing queued), the worker answers it from here
@@ -261,7 +263,7 @@ class Scheduler:
             return
         finished = time.perf_counter()
         results = [
-            (job, JobResult(output, job.started - job.enqueued, finished - job.started))
+            (job, JobResult(output, job.started - job.enqueued, finished - job.started, rows))
             for job, output in done
         ]
         if len(results) == 1 and not self._pending and not still_running:

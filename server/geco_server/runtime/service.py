@@ -245,6 +245,7 @@ def _infer_response(
             queue_ms=result.queue_s * 1e3,
             compute_ms=result.compute_s * 1e3,
             total_ms=(time.perf_counter() - started) * 1e3,
+            step_rows=result.step_rows,
         ),
         warm_started=bool(out.warm_started),
         residual_norms=(

@@ -261,6 +261,9 @@ def test_warm_and_cold_jobs_share_steps_and_match_the_policy_alone(policy):
 
     results, batches = _run(main())
     assert max(batches) > 1
+    # Each result says how batched the step that finished it was (the tracing span's rows).
+    assert max(r.step_rows for r in results) > 1
+    assert all(1 <= r.step_rows <= max(batches) for r in results)
     for s, result in zip(specs, results, strict=True):
         label = s["label"]
         obs = {STATE_KEY: label_state(label, 3), "prompt": f"go to target {label}"}
