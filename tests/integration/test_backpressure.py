@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, field
 
 import httpx
-from server_harness import metric_value
+from server_harness import metric_value, wait_for
 
 from .support import (
     LONG_STEPS_LIMIT,
@@ -87,11 +87,17 @@ def test_overload_answers_503_fast_with_retry_after_then_recovers(
         for label in range(5):
             response = client.post(INFER, json=json_observation(label))
             assert response.status_code == 200, response.text
-        text = client.get("/metrics").text
+    # A request is counted once its answer is sent, which an idle worker does from its own
+    # thread: the last count may land a moment after the client has read the answer.
+    wait_for(
+        lambda: server.metric("geco_requests_total", model=MODEL, transport="http", outcome="ok")
+        == len(served) + 5,
+        10,
+        "every answered request counted ok",
+    )
+    text = server.metrics_text()
     assert metric_value(text, "geco_requests_total", model=MODEL, transport="http",
                    outcome="overloaded") == len(refused)  # fmt: skip
-    assert metric_value(text, "geco_requests_total", model=MODEL, transport="http",
-                   outcome="ok") == len(served) + 5  # fmt: skip
     assert metric_value(text, "geco_queue_depth", model=MODEL) == 0
 
 
