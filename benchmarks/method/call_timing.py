@@ -37,11 +37,14 @@ VARIANTS = ("cold", "forced", "warm")
 
 @dataclass(frozen=True)
 class Timing:
-    """One variant in one round: median wall time and thread CPU time per call, mean NFE."""
+    """One variant in one round: median and mean wall time, median thread CPU time per call,
+    mean NFE. Time follows NFE in the means (a median call is a typical call, not the mean
+    NFE's)."""
 
     p50_ms: float
     cpu_p50_ms: float
     mean_nfe: float
+    mean_ms: float = 0.0
 
 
 def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Timing]:
@@ -49,7 +52,12 @@ def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
     import numpy as np
     import torch
 
-    from geco.policy import GeCOPolicy, PolicyRequest
+    from geco.policy import GeCOPolicy
+
+    try:
+        from geco.policy import PolicyRequest
+    except ImportError:  # a tree from before the rename
+        from geco.policy import InferenceRequest as PolicyRequest  # type: ignore[attr-defined]
     from geco.sim.envs import MT10, TaskEnv, observation
 
     torch.set_num_threads(1)
@@ -83,6 +91,7 @@ def measure(model: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
             float(np.median(times[v]) * 1e3),
             float(np.median(cpu[v]) * 1e3),
             float(np.mean(nfe[v])),
+            float(np.mean(times[v]) * 1e3),
         )
         for v in VARIANTS
     }
@@ -108,17 +117,21 @@ def run_tree(path: Path, layouts: int, repeats: int, seed: int) -> dict[str, Tim
 def report(results: dict[str, list[dict[str, Timing]]]) -> str:
     names = list(results)
     lines = [
-        "| tree | variant | wall p50 ms | CPU p50 ms | NFE | CPU ms per NFE |",
-        "|---|---|---:|---:|---:|---:|",
+        "| tree | variant | wall p50 ms | wall mean ms | CPU p50 ms | NFE | mean ms per NFE |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for name in names:
         for v in VARIANTS:
             ms = statistics.median(r[v].p50_ms for r in results[name])
+            mean = statistics.median(r[v].mean_ms for r in results[name])
             cpu = statistics.median(r[v].cpu_p50_ms for r in results[name])
             nfe = statistics.mean(r[v].mean_nfe for r in results[name])
-            lines.append(f"| {name} | {v} | {ms:.3f} | {cpu:.3f} | {nfe:.2f} | {cpu / nfe:.3f} |")
+            lines.append(
+                f"| {name} | {v} | {ms:.3f} | {mean:.3f} | {cpu:.3f} | {nfe:.2f} | "
+                f"{mean / nfe:.3f} |"
+            )
     lines.append("")
-    for clock in ("p50_ms", "cpu_p50_ms"):
+    for clock in ("mean_ms", "p50_ms", "cpu_p50_ms"):
         for name in names:
             rounds = results[name]
             ratio_t = [getattr(r["cold"], clock) / getattr(r["forced"], clock) for r in rounds]
