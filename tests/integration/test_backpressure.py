@@ -90,8 +90,10 @@ def test_overload_answers_503_fast_with_retry_after_then_recovers(
     # A request is counted once its answer is sent, which an idle worker does from its own
     # thread: the last count may land a moment after the client has read the answer.
     wait_for(
-        lambda: server.metric("geco_requests_total", model=MODEL, transport="http", outcome="ok")
-        == len(served) + 5,
+        lambda: (
+            server.metric("geco_requests_total", model=MODEL, transport="http", outcome="ok")
+            == len(served) + 5
+        ),
         10,
         "every answered request counted ok",
     )
