@@ -77,11 +77,42 @@ def test_the_scan_sees_every_package() -> None:
     assert len(files) > 30
 
 
+#: The one reviewed exception: LeRobot's stock client speaks pickle, so the LeRobot port
+#: reads it through an allow-list unpickler (``find_class`` admits named inert classes only,
+#: the opcodes are scanned before anything runs; tests/lerobot fuzzes it). That module may
+#: import ``pickle`` to subclass ``pickle.Unpickler``, and nothing else: no ``pickle.load`` or
+#: ``pickle.loads`` call, no other unpickler (``test_the_allow_list_module_only_subclasses``).
+ALLOW_LIST_UNPICKLER = "server/geco_server/lerobot/unpickler.py"
+
+
 def test_no_unsafe_deserialisation_or_dynamic_code() -> None:
     problems = []
     for path in _python_files():
-        problems += findings(path.read_text(encoding="utf-8"), str(path.relative_to(ROOT)))
+        where = str(path.relative_to(ROOT))
+        found = findings(path.read_text(encoding="utf-8"), where)
+        if where == ALLOW_LIST_UNPICKLER:
+            found = [f for f in found if not f.endswith(": imports pickle")]
+        problems += found
     assert problems == []
+
+
+def test_the_allow_list_module_only_subclasses_the_unpickler() -> None:
+    tree = ast.parse((ROOT / ALLOW_LIST_UNPICKLER).read_text(encoding="utf-8"))
+    uses = [
+        _dotted(node) for node in ast.walk(tree) if isinstance(node, ast.Attribute)
+        and isinstance(node.value, ast.Name) and node.value.id == "pickle"
+    ]  # fmt: skip
+    assert uses == ["pickle.Unpickler"], uses
+    subclasses = [
+        node.name for node in ast.walk(tree) if isinstance(node, ast.ClassDef)
+        and any(_dotted(b) == "pickle.Unpickler" for b in node.bases)
+    ]  # fmt: skip
+    assert len(subclasses) == 1
+    methods = {
+        n.name for node in ast.walk(tree) if isinstance(node, ast.ClassDef)
+        and node.name == subclasses[0] for n in node.body if isinstance(n, ast.FunctionDef)
+    }  # fmt: skip
+    assert {"find_class", "persistent_load"} <= methods, methods
 
 
 @pytest.mark.parametrize(
