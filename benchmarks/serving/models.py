@@ -30,13 +30,16 @@ IMAGE_KEYS = ("observation/image", "observation/wrist_image", "observation/side_
 IMAGE_SIZE = 224
 
 
-def state_repository(root: Path) -> Path:
-    """A repository holding only the bundled model (a symlink, nothing copied)."""
-    repo = root / "state"
+def state_repository(root: Path, tree: Path | None = None) -> Path:
+    """A repository holding only the bundled model (a symlink, nothing copied): this
+    checkout's, or the copy in another checkout's ``tree`` (whose code may not read this
+    checkout's config)."""
+    bundled = BUNDLED if tree is None else tree / "models" / BUNDLED.name
+    repo = root / ("state" if tree is None else f"state-{tree.name}")
     repo.mkdir(parents=True, exist_ok=True)
     link = repo / BUNDLED.name
     if not link.exists():
-        link.symlink_to(BUNDLED, target_is_directory=True)
+        link.symlink_to(bundled, target_is_directory=True)
     return repo
 
 

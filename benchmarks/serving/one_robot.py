@@ -145,7 +145,8 @@ def main() -> None:
             launch.geco("state-iteration", repo, "iteration")
             launch.openpi("openpi-peer", repo / name)
             for tree, path in trees.items():
-                launch.geco(f"state-{tree}", repo, "iteration", tree=path)
+                tree_repo = state_repository(Path(work), path)
+                launch.geco(f"state-{tree}", tree_repo, "iteration", tree=path)
             ours, theirs, *others = launch.wait()
             section = measure(profile, ours, theirs, name, policy, observation(policy),
                               dict(zip(trees, others, strict=True)))  # fmt: skip
