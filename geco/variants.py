@@ -55,10 +55,7 @@ class GeCODescent:
             ws = cfg.sampler.warm_start
             max_steps = ws.max_steps if max_steps is None else max_steps
             tolerance = ws.tolerance if tolerance is None else tolerance
-        return (
-            self.default_max_steps(cfg) if max_steps is None else max_steps,
-            cfg.sampler.tolerance if tolerance is None else tolerance,
-        )
+        return _filled(self, cfg, max_steps, tolerance)
 
     def probe(self, cfg: GeCOConfig, max_steps: int, tolerance: float) -> RowPlan | None:
         """A warm call's cold probe row, where its score rule reads one: the probe's own
@@ -90,10 +87,7 @@ class RectifiedFlowEuler:
     def budget(
         self, cfg: GeCOConfig, max_steps: int | None, tolerance: float | None, warm: bool
     ) -> tuple[int, float]:
-        return (
-            self.default_max_steps(cfg) if max_steps is None else max_steps,
-            cfg.sampler.tolerance if tolerance is None else tolerance,
-        )
+        return _filled(self, cfg, max_steps, tolerance)
 
     def probe(self, cfg: GeCOConfig, max_steps: int, tolerance: float) -> RowPlan | None:
         return None
@@ -103,6 +97,16 @@ class RectifiedFlowEuler:
 
     def executor(self, policy: Policy) -> CallExecutor:
         return EulerExecutor(policy)
+
+
+def _filled(
+    variant: Variant, cfg: GeCOConfig, max_steps: int | None, tolerance: float | None
+) -> tuple[int, float]:
+    """(K_max, τ) with what is still unset taken from the variant's and sampler's defaults."""
+    return (
+        variant.default_max_steps(cfg) if max_steps is None else max_steps,
+        cfg.sampler.tolerance if tolerance is None else tolerance,
+    )
 
 
 VARIANTS: dict[str, Variant] = {"geco": GeCODescent(), "rf": RectifiedFlowEuler()}
