@@ -51,14 +51,18 @@ async def abort(context: grpc.aio.ServicerContext, exc: ServerError) -> None:
 
 def unary_handler(
     method: Callable[[Any, Req, grpc.aio.ServicerContext], Awaitable[Resp]],
+    on_error: Callable[[Any, ServerError, grpc.aio.ServicerContext], None] | None = None,
 ) -> Callable[[Any, Req, grpc.aio.ServicerContext], Awaitable[Resp]]:
-    """Wrap a unary servicer method: ``ServerError`` to its status, anything else INTERNAL."""
+    """Wrap a unary servicer method: ``ServerError`` to its status, anything else INTERNAL.
+    ``on_error(servicer, error, context)`` sees each ``ServerError`` first (to count it)."""
 
     @functools.wraps(method)
     async def wrapper(self: Any, request: Req, context: grpc.aio.ServicerContext) -> Resp:
         try:
             return await method(self, request, context)
         except ServerError as exc:
+            if on_error is not None:
+                on_error(self, exc, context)
             await abort(context, exc)
         except (asyncio.CancelledError, grpc.aio.AbortError):
             raise

@@ -20,8 +20,6 @@ refused pickle also in ``geco_lerobot_refused_pickles_total{reason}``.
 
 from __future__ import annotations
 
-import asyncio
-import functools
 import logging
 import math
 from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
@@ -31,7 +29,7 @@ import grpc
 from prometheus_client import Counter
 
 from geco_client.proto.lerobot import services_pb2, services_pb2_grpc
-from geco_server.grpc.common import abort
+from geco_server.grpc.common import unary_handler
 from geco_server.lerobot.decode import read_observation, read_policy_setup
 from geco_server.lerobot.features import feature_map
 from geco_server.lerobot.replies import timed_actions
@@ -65,29 +63,18 @@ class SessionMissing(ServerError):
         super().__init__("no policy set up for this robot: call Ready, then SendPolicyInstructions")
 
 
+def _count_refusal(servicer: Any, exc: ServerError, context: grpc.aio.ServicerContext) -> None:
+    if isinstance(exc, RefusedPickle):
+        servicer.refused.labels(exc.reason).inc()
+        log.warning("refused a LeRobot pickle from %s: %s", context.peer(), exc.message)
+
+
 def handled(
     method: Callable[[Any, Req, grpc.aio.ServicerContext], Awaitable[Resp]],
 ) -> Callable[[Any, Req, grpc.aio.ServicerContext], Awaitable[Resp]]:
     """A ``ServerError`` becomes its status (a refused pickle counted), anything else INTERNAL
     "internal error": never UNKNOWN, never a traceback."""
-
-    @functools.wraps(method)
-    async def wrapper(self: Any, request: Req, context: grpc.aio.ServicerContext) -> Resp:
-        try:
-            return await method(self, request, context)
-        except ServerError as exc:
-            if isinstance(exc, RefusedPickle):
-                self.refused.labels(exc.reason).inc()
-                log.warning("refused a LeRobot pickle from %s: %s", context.peer(), exc.message)
-            await abort(context, exc)
-        except (asyncio.CancelledError, grpc.aio.AbortError):
-            raise
-        except Exception:
-            log.exception("unexpected error in %s", method.__qualname__)
-            await context.abort(grpc.StatusCode.INTERNAL, "internal error")
-        raise AssertionError("unreachable: abort raises")
-
-    return wrapper
+    return unary_handler(method, on_error=_count_refusal)
 
 
 def observation_cap(setup: Setup, limit: int) -> int:
