@@ -3,7 +3,8 @@
 A load balancer that only health-checks (no drain command before the signal) keeps sending
 calls until its next failed check. So for ``--lame-duck-s`` seconds after SIGTERM the server
 answers every readiness probe "not ready" — ``/readyz``, the Open Inference Protocol's
-``/v2/health/ready`` and ``/v2/models/…/ready`` answer 503, gRPC health NOT_SERVING — while it
+``/v2/health/ready`` and ``/v2/models/…/ready`` answer 503, gRPC health NOT_SERVING, the
+Open Inference Protocol's gRPC ``ServerReady`` and ``ModelReady`` false — while it
 still takes and answers every call; then the drain begins (``main.py``). Set it above the
 balancer's time to notice: its check interval times the failures it needs, plus a timeout.
 
@@ -54,6 +55,7 @@ class LameDuck:
     async def begin(self, grpc_server: GrpcServer) -> None:
         """Readiness false on every probe; calls are still taken."""
         self.active = True
+        self.service.lame_duck = True  # the Open Inference Protocol's gRPC readiness
         for name in ("", *SERVICES):
             await grpc_server.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
 

@@ -8,6 +8,7 @@ import signal
 import time
 from pathlib import Path
 
+import grpc
 import httpx
 import numpy as np
 import pytest
@@ -15,6 +16,8 @@ from waiting import Unmet, wait_for
 
 import geco_client
 from geco.toy import PROMPT_KEY, STATE_KEY, label_state
+from geco_client.proto.inference import grpc_inference_pb2 as oip_pb
+from geco_client.proto.inference import grpc_inference_pb2_grpc as oip_grpc
 
 from .processes import grpc_health, start_server
 from .shipped import MODEL
@@ -22,6 +25,15 @@ from .shipped import MODEL
 pytestmark = [pytest.mark.slow]
 #: Long enough for the calls below on a loaded machine; the test checks they all came in it.
 LAME_DUCK_S = 6.0
+
+
+def _oip_ready(port: int) -> tuple[bool, bool]:
+    """The Open Inference Protocol's gRPC ServerReady and ModelReady."""
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+        stub = oip_grpc.GRPCInferenceServiceStub(channel)
+        server = stub.ServerReady(oip_pb.ServerReadyRequest(), timeout=10).ready
+        model = stub.ModelReady(oip_pb.ModelReadyRequest(name=MODEL), timeout=10).ready
+    return server, model
 
 
 def _obs(label: int) -> dict[str, object]:
@@ -46,9 +58,13 @@ def test_lame_duck_is_unready_but_serving_then_drains(
                     for path in ("/readyz", "/v2/health/ready", f"/v2/models/{MODEL}/ready")
                 }
                 health = grpc_health(server.grpc_port)
-                return (set(probes.values()) == {503} and health == "NOT_SERVING") or Unmet(
-                    f"{probes} {health}"
+                oip = _oip_ready(server.grpc_port)
+                ok = (
+                    set(probes.values()) == {503}
+                    and health == "NOT_SERVING"
+                    and oip == (False,) * 2
                 )
+                return ok or Unmet(f"{probes} {health} OIP ServerReady/ModelReady {oip}")
 
             wait_for(unready, 5, "every readiness probe to say not ready")
             assert client.get("/healthz").status_code == 200  # alive all the same

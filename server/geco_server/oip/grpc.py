@@ -215,14 +215,15 @@ class InferenceServicer(pb_grpc.GRPCInferenceServiceServicer):
     async def ServerReady(
         self, request: pb.ServerReadyRequest, context: grpc.aio.ServicerContext
     ) -> pb.ServerReadyResponse:
-        return pb.ServerReadyResponse(ready=self.service.ready)
+        return pb.ServerReadyResponse(ready=self.service.ready and not self.service.lame_duck)
 
     @unary_handler
     async def ModelReady(
         self, request: pb.ModelReadyRequest, context: grpc.aio.ServicerContext
     ) -> pb.ModelReadyResponse:
         name, _ = resolve_model(self.service, request.name, request.version)
-        return pb.ModelReadyResponse(ready=self.service.ready and name in self.service.schedulers)
+        ready = self.service.ready and not self.service.lame_duck
+        return pb.ModelReadyResponse(ready=ready and name in self.service.schedulers)
 
     @unary_handler
     async def ServerMetadata(

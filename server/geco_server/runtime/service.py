@@ -81,6 +81,9 @@ class InferenceService:
         self.codec = codec or ServedCodec.build(repository.metadata, settings, repository.default)
         self.schedulers: dict[str, Scheduler] = {}
         self.ready = False
+        #: The lame-duck phase after SIGTERM: every readiness probe says not ready while calls
+        #: are still served (``lame_duck.py``).
+        self.lame_duck = False
         self.draining = False
         self.in_flight = 0
 
