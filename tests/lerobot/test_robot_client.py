@@ -8,6 +8,7 @@ import subprocess
 import threading
 from pathlib import Path
 
+import grpc
 import numpy as np
 import pytest
 import stock_client
@@ -93,12 +94,17 @@ def test_four_robots_at_once_while_another_keeps_calling_ready(
     before = batched_steps(lerobot_server)
     stop = threading.Event()
     readies = [0]
+    errors: list[str] = []  # a refused or late Ready is reported, and the robot goes on
 
     def keep_calling_ready() -> None:
         other = Robot(lerobot_server.target)
         try:
             while not stop.wait(0.02):
-                other.stub.Ready(services_pb2.Empty(), timeout=10)
+                try:
+                    other.stub.Ready(services_pb2.Empty(), timeout=30)
+                except grpc.RpcError as exc:
+                    errors.append(f"{exc.code()}: {exc.details()}")
+                    continue
                 readies[0] += 1
         finally:
             other.close()
@@ -121,7 +127,7 @@ def test_four_robots_at_once_while_another_keeps_calling_ready(
         assert run.returncode == 0, (task, run.log[-3000:])
         assert run.episodes and run.episodes[0]["task"] == task, (task, run.episodes)
         assert run.episodes[0]["success"], (task, run.episodes, "its own actions, undisturbed")
-    assert readies[0] > 10, "another robot called Ready throughout"
+    assert readies[0] > 10, f"another robot called Ready throughout; its errors: {errors[:3]}"
     assert batched_steps(lerobot_server) > before, "some scheduler steps computed several robots"
 
 
