@@ -50,7 +50,7 @@ def test_a_child_that_exits_is_reported_with_its_log(tmp_path: Path) -> None:
 def test_a_child_that_never_listens_times_out(tmp_path: Path) -> None:
     (port,) = free_ports(1)
     child = launch(
-        [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "l", http_port=port
+        [sys.executable, "-c", "import signal; signal.pause()"], tmp_path / "l", http_port=port
     )
     try:
         with pytest.raises(LaunchError, match="not ready"):
