@@ -6,13 +6,14 @@ polls an observable state through ``waiting.wait_for``, bounded in time.
 
 from __future__ import annotations
 
-import signal
 import subprocess
 from pathlib import Path
 
 import httpx
 from server_harness import ServerFactory, ServerProcess, free_port
 from waiting import Unmet, wait_for
+
+from geco_server.launcher import stop
 
 from .shipped import GRPC_PORT, HTTP_PORT
 
@@ -49,15 +50,11 @@ def wait_http_ok(
 
 
 def stop_process(process: subprocess.Popen[bytes], timeout_s: float = STOP_TIMEOUT_S) -> int:
-    """SIGTERM, wait, then SIGKILL: the exit code (negative when killed)."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
-    return process.returncode
+    """SIGTERM, wait, then SIGKILL (``geco_server.launcher.stop``): the exit code (negative
+    when killed)."""
+    code = stop(process, timeout_s)
+    assert code is not None  # stop waits for the process to end
+    return code
 
 
 # --- the server ----------------------------------------------------------------------------
