@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import httpx
 import numpy as np
@@ -37,8 +37,6 @@ import numpy as np
 from geco_server.launcher import free_ports
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "deploy" / "image"))
-from engine import Engine  # noqa: E402
 
 MODEL = "toy-multimodal"
 STATE_KEY, PROMPT_KEY = "observation/state", "prompt"
@@ -158,6 +156,19 @@ class ProcessReplica(Replica):
 
     def log(self) -> str:
         return (self.log_dir / f"{self.name}-{self.starts}.log").read_text(errors="replace")
+
+
+class Engine(Protocol):
+    """What a replica needs of a container engine (``deploy/image/engine.py``'s ``Engine``)."""
+
+    run_flags: list[str]
+
+    @property
+    def is_podman(self) -> bool: ...
+
+    def run(
+        self, *args: str, timeout: float = 120.0, check: bool = True, input: str | None = None
+    ) -> subprocess.CompletedProcess[str]: ...
 
 
 @dataclass

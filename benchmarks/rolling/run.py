@@ -2,10 +2,10 @@
 """A rolling restart that loses nothing: three replicas behind HAProxy, 16 robots, one replica
 at a time SIGTERMed (unready, drained, exit 0) and started again (rolling.py says how).
 
-    .venv/bin/python benchmarks/rolling/run.py                  # containers of geco-serve:latest
-    .venv/bin/python benchmarks/rolling/run.py --mode process   # server processes instead
-    .venv/bin/python benchmarks/rolling/run.py --quick          # the short version
-    .venv/bin/python benchmarks/rolling/run.py --health-check-only --lame-duck-s 1 --runs 5
+    .venv/bin/python -m benchmarks.rolling.run                 # containers of geco-serve:latest
+    .venv/bin/python -m benchmarks.rolling.run --mode process  # server processes instead
+    .venv/bin/python -m benchmarks.rolling.run --quick         # the short version
+    .venv/bin/python -m benchmarks.rolling.run --health-check-only --lame-duck-s 1 --runs 5
 
 Writes ``results/rolling-<mode>.json`` and ``.md`` (the table) beside this file and prints
 the table: requests sent / answered / lost / client-visible errors by transport, reconnects,
@@ -28,10 +28,10 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from benchmarks.rolling import rolling
+from deploy.image.engine import Engine, find_engine
+
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-import rolling  # noqa: E402
-from engine import Engine, find_engine  # noqa: E402  (deploy/image, put on sys.path by rolling)
 
 CLIENTS = {"ws": 4, "http": 4, "grpc": 4, "openpi": 4}
 
@@ -132,7 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.quick:
         args.steady_s, args.clients_per_transport = 4.0, 2
-    command = "benchmarks/rolling/run.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m benchmarks.rolling.run " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
 
     engine = find_engine() if args.mode in ("auto", "container") else None
     mode = "container" if engine is not None else "process"

@@ -2,7 +2,7 @@
 """What OpenTelemetry tracing costs one robot: p50 latency with tracing off, on at 100 %
 sampling, and (``--base``) on a checkout without tracing, side by side in one run.
 
-    .venv/bin/python benchmarks/serving/tracing_overhead.py --base /path/to/base-checkout
+    .venv/bin/python -m benchmarks.serving.tracing_overhead --base /path/to/base-checkout
 
 Servers of the bundled ``toy-multimodal`` model (``--threads 1``): ``off`` (this checkout, no
 ``OTEL_*`` variable), ``on`` (this checkout, ``OTEL_TRACES_EXPORTER=otlp``, every call
@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,23 +32,13 @@ from typing import Any
 import httpx
 import numpy as np
 
+import geco_client
+from geco_server.launcher import free_ports
+
 ROOT = Path(__file__).resolve().parents[2]
-sys.path[:0] = [str(ROOT / "client")]
-import geco_client  # noqa: E402
 
 MODEL = "toy-multimodal"
 TRANSPORTS = ("http", "grpc", "ws")
-
-
-def free_ports(count: int) -> list[int]:
-    socks = [socket.socket() for _ in range(count)]
-    try:
-        for sock in socks:
-            sock.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for sock in socks:
-            sock.close()
 
 
 class SpanSink:
@@ -173,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=int, default=20)
     parser.add_argument("--output", type=Path, default=Path(__file__).resolve().parent / "results")
     args = parser.parse_args(argv)
-    command = "benchmarks/serving/tracing_overhead.py " + " ".join(
+    command = "python -m benchmarks.serving.tracing_overhead " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
     sink = SpanSink()

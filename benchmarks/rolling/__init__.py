@@ -1,0 +1,1 @@
+"""A rolling restart behind HAProxy, counted request by request."""
