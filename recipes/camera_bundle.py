@@ -142,8 +142,8 @@ def _warm_card_lines(p: Profile, report: dict[str, Any]) -> list[str]:
             f"{warm:.3f} on the first {p.ood_episodes} layouts per task, against {cold:.3f} "
             "replanning cold on the same layouts")  # fmt: skip
     if warm < cold:
-        line += ("; this field was not fine-tuned for warm starts (issue 14's "
-                 "`--warm-fraction`), so replan cold for the success above, knowing the "
+        line += ("; this field was not fine-tuned for warm starts (`geco "
+                 "finetune --warm-fraction`), so replan cold for the success above, knowing the "
                  "episode test's false-alarm rate was calibrated warm")  # fmt: skip
     return ["", line + "."]
 

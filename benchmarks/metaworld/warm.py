@@ -783,7 +783,7 @@ def _design_page(d: dict[str, Any]) -> list[str]:
     ]
     if d.get("contrast_served"):
         out += [
-            "Served instead, and in every table below: the contrast score of issue 15 "
+            "Served instead, and in every table below: the contrast score "
             f"(`ood_score: contrast`, a {d['probe_budget']}-step probe row), which "
             "`benchmarks/metaworld/ood.py --apply` calibrated into the checkpoint "
             "(`benchmarks/metaworld/OOD.md`); this table does not measure it.",

@@ -348,7 +348,7 @@ def markdown(report: dict[str, Any]) -> str:
     ]
     names = {
         "contrast": "**GeCO contrast (served)**",
-        "norm": "GeCO norm (issue 14's served score)",
+        "norm": "GeCO norm (served before the contrast)",
         "nfe": "NFE used",
         "early": "−r₂ (early residual alone)",
     }
