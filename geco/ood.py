@@ -1,4 +1,5 @@
-"""OOD signals from the optimisation dynamics (paper §3.4, §4.3) and their calibration.
+"""OOD signals from the optimisation dynamics (paper §3.4, §4.3), their calibration and the
+metrics that judge a detector (AUROC, Time Saved).
 
 Within one planning call the loop yields residual norms ``r_k = ‖f(a_k, s)‖₂``. The raw score is
 the final one. Two online filters over ``r_k`` resist single noisy steps:
@@ -157,3 +158,9 @@ def auroc(negatives: Sequence[float], positives: Sequence[float]) -> float:
     ranks[order] = np.repeat(average, counts)
     u = ranks[neg.size :].sum() - pos.size * (pos.size + 1) / 2.0
     return float(u / (neg.size * pos.size))
+
+
+def time_saved(first_call: int | None, steps_per_call: int, episode_steps: int) -> float:
+    """The paper's Time Saved of one OOD episode stopped at planning call ``first_call``
+    (0-based): ``1 − t_report / T_total``, 0 when it was never stopped."""
+    return 0.0 if first_call is None else 1.0 - first_call * steps_per_call / episode_steps

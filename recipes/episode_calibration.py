@@ -142,7 +142,7 @@ def fit(episodes: Sequence[Episode], model: str) -> EpisodeTest:
 def write_episode_test(model: Path, test: EpisodeTest) -> None:
     """Replace ``ood.episode`` of ``config.json``; every other byte of the file stays."""
     from geco.checkpoint import load_config
-    from geco.sim.ood_signals import episode_config
+    from geco.sim.served_calibration import episode_config
 
     path = model / "config.json"
     before = path.read_text()

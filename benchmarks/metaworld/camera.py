@@ -37,6 +37,7 @@ import torch  # noqa: E402
 
 from geco.calibration import calibrate_checkpoint  # noqa: E402
 from geco.checkpoint import load_config, load_state_dict, save_checkpoint  # noqa: E402
+from geco.commands.reports import shift_markdown, write_eval, write_shift_detection  # noqa: E402
 from geco.config import EncoderConfig, GeCOConfig, MLPConfig, SamplerConfig  # noqa: E402
 from geco.config import replace as replace_config  # noqa: E402
 from geco.data import EpisodeDataset  # noqa: E402
@@ -45,17 +46,12 @@ from geco.finetune import finetune  # noqa: E402
 from geco.recipe import config_for_dataset  # noqa: E402
 from geco.sim.collect import collect  # noqa: E402
 from geco.sim.envs import HELD_OUT, MT10  # noqa: E402
-from geco.sim.evaluate import EvalPool, evaluate, write_eval  # noqa: E402
+from geco.sim.evaluate import EvalPool, evaluate  # noqa: E402
 from geco.sim.frames import RenderedSteps  # noqa: E402
 from geco.sim.planner import PlannerSpec  # noqa: E402
 from geco.sim.rollout import EvalSettings  # noqa: E402
-from geco.sim.shift_bench import (  # noqa: E402
-    ShiftSettings,
-    run_shift_benchmark,
-    write_report,
-    write_served,
-)
-from geco.sim.shift_bench import markdown as ood_markdown  # noqa: E402
+from geco.sim.served_calibration import write_served  # noqa: E402
+from geco.sim.shift_detection import ShiftSettings, run_shift_detection  # noqa: E402
 from geco.training import TrainConfig, Trainer  # noqa: E402
 from recipes.camera_profiles import DEFAULT_QUALITY, FULL, QUICK, Profile  # noqa: E402
 
@@ -282,10 +278,11 @@ def ood_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
     )
     folder = out / "checkpoints" / "tuned"
     started = time.perf_counter()
-    report = run_shift_benchmark(str(folder), None, settings)
+    shifts = run_shift_detection(PlannerSpec(str(folder)), None, settings)
+    report = shifts.to_json()
     report["wall_seconds"] = round(time.perf_counter() - started, 1)
-    write_served(folder, report)
-    write_report(out / "ood", report)
+    write_served(folder, shifts.served, shifts.settings)
+    write_shift_detection(out / "ood", report)
     return report
 
 
@@ -492,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
         "finetune": tuned,
         "calibration": calibrated,
         "ood": {k: ood[k] for k in ("per_call_auroc", "per_episode", "success")},
-        "ood_page": ood_markdown(ood),
+        "ood_page": shift_markdown(ood),
         "timings": timings,
         "evals": {n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
         "paired": paired(out, comparisons(list(evals))),

@@ -35,12 +35,13 @@ from typing import Any
 
 import numpy as np
 
+from geco.commands.reports import write_eval
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.lerobot.writer import LeRobotWriter
 from geco.recipe import config_for_dataset
 from geco.sim.collect import CONTROL_FPS, collect
-from geco.sim.evaluate import evaluate, write_eval
+from geco.sim.evaluate import evaluate
 from geco.sim.planner import PlannerSpec
 from geco.sim.rollout import EvalSettings
 from geco.training import TrainConfig, Trainer

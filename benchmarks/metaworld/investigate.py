@@ -8,7 +8,7 @@ answered side by side:
 1. budget × τ: success and mean NFE at K_max ∈ ``--k-max`` for each τ ∈ ``--taus``, on the
    Table 1 layouts (50 episodes per task by default);
 2. OOD at each τ (and τ = 0, no early exit): AUROC, TNR / TPR, Time Saved of every detector of
-   ``geco.sim.ood`` (raw score, moving average, leaky bucket, NFE used).
+   ``geco.sim.call_detection`` (raw score, moving average, leaky bucket, NFE used).
 
 ``--apply TAU`` then makes TAU the checkpoint's served default (K_max 10, as the OOD
 experiment), writes the thresholds calibrated at TAU into its ``config.json`` and its evaluation
@@ -35,8 +35,9 @@ import torch
 from benchmarks.metaworld.report import write_model_card
 from benchmarks.metaworld.run import Runner, _set_defaults, ood_settings_for
 from geco.checkpoint import load_config
+from geco.commands.reports import write_call_detection
+from geco.sim.call_detection import run_call_detection
 from geco.sim.evaluate import EvalPool
-from geco.sim.ood import run_ood, write_ood
 from geco.sim.planner import PlannerSpec
 from recipes.metaworld_profiles import FULL, QUICK, Profile
 
@@ -67,8 +68,10 @@ def _ood(
     if resume and not write and (folder / "ood.json").is_file():
         return json.loads((folder / "ood.json").read_text())
     settings = ood_settings_for(p, tau, progress=False)
-    report = run_ood(PlannerSpec(checkpoint), None, settings, pool, write_thresholds=write)
-    write_ood(folder, report)
+    report = run_call_detection(
+        PlannerSpec(checkpoint), None, settings, pool, write_thresholds=write
+    ).to_json()
+    write_call_detection(folder, report)
     best = max(report["rows"], key=lambda r: r["auroc"])
     print(f"ood τ={tau:g}: best {best['method']} AUROC {best['auroc']:.3f}", flush=True)
     return report

@@ -4,7 +4,7 @@ sharper-field trial, written to ``benchmarks/metaworld/OOD.md``.
 
     python -m benchmarks.metaworld.ood --md benchmarks/metaworld/OOD.md [--apply] [--resume]
 
-- **main**: ``geco.sim.shift_bench.run_shift_benchmark`` on the bundled checkpoint's weights
+- **main**: ``geco.sim.shift_detection.run_shift_detection`` on the bundled checkpoint's weights
   against RF (``runs/warm-rf/checkpoints/rf``, the same demonstrations and backbone);
 - **prompt handling** (task shift and ID success): the untrained, separately marked
   unknown-prompt row the bundled model ships (its weights plus one N(0, 1) row,
@@ -30,15 +30,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from geco.commands.reports import SHIFT_NAMES, shift_markdown, write_shift_detection
 from geco.sim.envs import HELD_OUT, MT10
-from geco.sim.shift_bench import (
-    SHIFT_NAMES,
+from geco.sim.planner import PlannerSpec
+from geco.sim.served_calibration import write_served
+from geco.sim.shift_detection import (
+    ServedCalibration,
     ShiftSettings,
-    markdown,
     quick_settings,
-    run_shift_benchmark,
-    write_report,
-    write_served,
+    run_shift_detection,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -73,11 +73,10 @@ def _run(
     if checkpoint != BUNDLED and "bundled" not in name:
         checkpoint = _sampled_like_bundled(checkpoint, out / name / "checkpoint")
     started = time.perf_counter()
-    report = run_shift_benchmark(
-        str(checkpoint), str(baseline) if baseline and baseline.is_dir() else None, settings
-    )
+    rf = PlannerSpec(str(baseline)) if baseline and baseline.is_dir() else None
+    report = run_shift_detection(PlannerSpec(str(checkpoint)), rf, settings).to_json()
     report["wall_s"] = round(time.perf_counter() - started, 1)
-    write_report(out / name, report)
+    write_shift_detection(out / name, report)
     print(f"{name}: {report['wall_s']} s", flush=True)
     return report
 
@@ -178,7 +177,7 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         f"{100 * s['confidence']:.0f} % confidence; per-call flag at the ID quantile "
         f"{s['quantile']}. Wall time {main.get('wall_s', 0)} s.",
         "",
-        markdown(main),
+        shift_markdown(main),
         *_reading(main, variants),
         "## Prompt handling (task shift; ID success of warm rollouts on the test layouts)",
         "",
@@ -290,7 +289,8 @@ def main() -> None:
     if args.md:
         args.md.write_text(text)
     if args.apply:
-        write_served(target, report)
+        served = ServedCalibration.from_json(report["served"])
+        write_served(target, served, ShiftSettings.from_json(report["settings"]))
         print(f"calibration written to {target}/config.json")
 
 

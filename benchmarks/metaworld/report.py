@@ -12,7 +12,7 @@ import torch
 
 from benchmarks.metaworld.tables import per_task_table, tau_table, timings_table
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
-from geco.sim.ood import markdown_table as ood_table
+from geco.commands.reports import call_detection_markdown as ood_table
 from recipes.metaworld_profiles import Profile
 
 Summary = Mapping[str, Any]

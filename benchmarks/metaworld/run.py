@@ -24,12 +24,13 @@ import torch
 
 from benchmarks.metaworld.report import write_model_card, write_results
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
+from geco.commands.plots import nfe_along_rollouts, nfe_histogram, roc_curves
+from geco.commands.reports import write_call_detection, write_eval
 from geco.config import replace as replace_config
+from geco.sim.call_detection import CallDetectionSettings, run_call_detection
 from geco.sim.collect import collect
-from geco.sim.evaluate import EvalPool, evaluate, write_eval
-from geco.sim.ood import OODSettings, run_ood, write_ood
+from geco.sim.evaluate import EvalPool, evaluate
 from geco.sim.planner import PlannerSpec
-from geco.sim.plots import nfe_along_rollouts, nfe_histogram, roc_curves
 from geco.sim.rollout import EpisodeResult, EvalSettings
 from recipes.lanes import MAIN_ALPHA, train_all
 from recipes.metaworld_profiles import FULL, QUICK, Profile
@@ -102,9 +103,9 @@ def choose_tau(p: Profile, runner: Runner) -> tuple[float, list[tuple[float, dic
     return chosen, rows
 
 
-def ood_settings_for(p: Profile, tau: float, progress: bool = True) -> OODSettings:
+def ood_settings_for(p: Profile, tau: float, progress: bool = True) -> CallDetectionSettings:
     """The §4.3 experiment of profile ``p`` at K_max ``p.ood_k`` and tolerance ``tau``."""
-    return OODSettings(
+    return CallDetectionSettings(
         id_tasks=p.tasks,
         ood_tasks=p.ood_tasks,
         episodes=p.ood_episodes,
@@ -196,12 +197,13 @@ def main() -> None:
         ood_settings = ood_settings_for(p, tau)
         # As served (K_max 10, τ*): these thresholds go into the checkpoints. Then without
         # early exit (τ = 0, every call runs all K_max steps), the setting of the paper's table.
-        ood = run_ood(
+        ood = run_call_detection(
             runner.ckpt("geco"), runner.ckpt("rf"), ood_settings, pool, write_thresholds=True
-        )
-        write_ood(out / "ood", ood)
-        full = run_ood(runner.ckpt("geco"), None, replace(ood_settings, tolerance=0.0), pool)
-        write_ood(out / "ood-no-early-exit", full)
+        ).to_json()
+        write_call_detection(out / "ood", ood)
+        no_exit = replace(ood_settings, tolerance=0.0)
+        full = run_call_detection(runner.ckpt("geco"), None, no_exit, pool).to_json()
+        write_call_detection(out / "ood-no-early-exit", full)
         timings["ood"] = {"seconds": time.perf_counter() - t}
     finally:
         if pool is not None:

@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from benchmarks.metaworld.warm import BUNDLED, FULL_SIZES, Bench, summarize, warm_start_json
+from geco.commands.plots import roc_points, save_figure
 from geco.sim.evaluate import EvalPool
-from geco.sim.plots import roc_points, save_figure
 from geco.sim.rollout import Chunking, EpisodeResult
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -81,13 +81,13 @@ def eval_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _ood_flags() -> tuple[Flags, Flags]:
-    """The settings both OOD experiments take (``geco.sim.ood.OODSettings``, whose defaults
+    """The settings both OOD experiments take (``geco.sim.call_detection``'s, whose defaults
     the shift benchmark runs with too), and the shift benchmark's own."""
-    from geco.sim.ood import OODSettings
-    from geco.sim.shift_bench import ShiftSettings
+    from geco.sim.call_detection import CallDetectionSettings
+    from geco.sim.shift_detection import ShiftSettings
 
     shared = Flags(
-        OODSettings,
+        CallDetectionSettings,
         "tolerance seed episode_steps batch workers progress episodes calibration_episodes "
         "ood_episodes max_steps calls_per_episode quantile",
         help={
@@ -95,7 +95,7 @@ def _ood_flags() -> tuple[Flags, Flags]:
             "episodes": "ID test episodes per task",
             "calibration_episodes": "ID calibration episodes per task (default "
             f"{ShiftSettings.calibration_episodes}; --per-call: "
-            f"{OODSettings.calibration_episodes})",
+            f"{CallDetectionSettings.calibration_episodes})",
             "ood_episodes": "per held-out task",
             "max_steps": "--per-call: K_max",
             "calls_per_episode": "--per-call: J",
@@ -153,8 +153,9 @@ def run_collect(args: argparse.Namespace) -> None:
 
 
 def run_eval(args: argparse.Namespace) -> None:
+    from geco.commands.reports import eval_markdown, write_eval
     from geco.sim.envs import resolve_tasks
-    from geco.sim.evaluate import evaluate, markdown_table, write_eval
+    from geco.sim.evaluate import evaluate
     from geco.sim.planner import PlannerSpec
     from geco.sim.rollout import EvalSettings
 
@@ -164,7 +165,7 @@ def run_eval(args: argparse.Namespace) -> None:
         raise ValueError(f"--server must be a URL such as ws://127.0.0.1:8000, got {args.server!r}")
     settings = EvalSettings(tasks=resolve_tasks(args.tasks), **_eval_flags().values(args))
     summary, results = evaluate(PlannerSpec(args.server or args.checkpoint), settings)
-    print(markdown_table(summary), end="")
+    print(eval_markdown(summary), end="")
     if args.out:
         print(f"written to {write_eval(args.out, summary, results)}")
 
@@ -177,15 +178,11 @@ def run_ood(args: argparse.Namespace) -> None:
     if args.per_call:
         _run_ood_per_call(args)
         return
+    from geco.commands.reports import shift_markdown, write_shift_detection
     from geco.sim.envs import resolve_tasks
-    from geco.sim.shift_bench import (
-        ShiftSettings,
-        markdown,
-        quick_settings,
-        run_shift_benchmark,
-        write_report,
-        write_served,
-    )
+    from geco.sim.planner import PlannerSpec
+    from geco.sim.served_calibration import write_served
+    from geco.sim.shift_detection import ShiftSettings, quick_settings, run_shift_detection
 
     shared, shifts = _ood_flags()
     values = {k: v for k, v in shared.values(args).items() if k not in _PER_CALL_ONLY}
@@ -201,27 +198,32 @@ def run_ood(args: argparse.Namespace) -> None:
             ood_tasks=resolve_tasks(args.ood_tasks),
             **values,
         )
-    report = run_shift_benchmark(args.checkpoint, args.baseline, settings)
-    print(markdown(report), end="")
+    baseline = PlannerSpec(args.baseline) if args.baseline else None
+    report = run_shift_detection(PlannerSpec(args.checkpoint), baseline, settings)
+    data = report.to_json()
+    print(shift_markdown(data), end="")
     if args.out:
-        print(f"written to {write_report(args.out, report)}")
+        print(f"written to {write_shift_detection(args.out, data)}")
     if args.write:
-        write_served(args.checkpoint, report)
+        write_served(args.checkpoint, report.served, report.settings)
         print(f"calibration written to {args.checkpoint}/config.json")
 
 
 def _run_ood_per_call(args: argparse.Namespace) -> None:
+    from geco.commands.reports import call_detection_markdown, write_call_detection
+    from geco.sim.call_detection import CallDetectionSettings, run_call_detection
     from geco.sim.envs import resolve_tasks
-    from geco.sim.ood import OODSettings, markdown_table, run_ood, write_ood
     from geco.sim.planner import PlannerSpec
 
-    settings = OODSettings(
+    settings = CallDetectionSettings(
         id_tasks=resolve_tasks(args.id_tasks),
         ood_tasks=resolve_tasks(args.ood_tasks),
         **_ood_flags()[0].values(args),
     )
     baseline = PlannerSpec(args.baseline) if args.baseline else None
-    report = run_ood(PlannerSpec(args.checkpoint), baseline, settings, None, args.write_thresholds)
-    print(markdown_table(report), end="")
+    report = run_call_detection(
+        PlannerSpec(args.checkpoint), baseline, settings, None, args.write_thresholds
+    ).to_json()
+    print(call_detection_markdown(report), end="")
     if args.out:
-        print(f"written to {write_ood(args.out, report)}")
+        print(f"written to {write_call_detection(args.out, report)}")

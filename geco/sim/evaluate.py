@@ -1,4 +1,4 @@
-"""Evaluation of a planner on a task list: processes, summary tables, JSON and markdown.
+"""Evaluation of a planner on a task list: processes and the summary of its episodes.
 
 ``EvalPool`` keeps evaluation processes (one torch thread each) alive between evaluations, with
 their planners and envs, so a benchmark pays process start-up and env construction once.
@@ -7,9 +7,7 @@ Episodes are dealt round-robin to the processes.
 
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
-import os
 import queue
 import time
 import traceback
@@ -190,41 +188,3 @@ def evaluate(
         settings.tolerance if settings.tolerance is not None else planner.info.tolerance
     )
     return summary, results
-
-
-def markdown_table(summary: dict[str, Any]) -> str:
-    rows = [
-        "| task | success | mean NFE | calls | mean steps | seconds |",
-        "|---|---:|---:|---:|---:|---:|",
-    ]
-    for task, t in summary["per_task"].items():
-        rows.append(
-            f"| {task} | {t['success']:.2f} | {t['mean_nfe']:.2f} | {t['calls']} | "
-            f"{t['mean_steps']:.0f} | {t['seconds']:.1f} |"
-        )
-    m = summary["mean"]
-    rows.append(
-        f"| **mean** | **{m['success']:.2f}** | **{m['mean_nfe']:.2f}** | {m['calls']} | | "
-        f"{m['wall_seconds']:.1f} (wall) |"
-    )
-    return "\n".join(rows) + "\n"
-
-
-def write_eval(
-    out: str | os.PathLike[str], summary: dict[str, Any], results: Sequence[EpisodeResult]
-) -> Path:
-    """``eval.json`` (summary + per-episode NFE and scores) and ``eval.md`` in folder ``out``."""
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    payload = {**summary, "episodes": [asdict(r) for r in results]}
-    (folder / "eval.json").write_text(json.dumps(payload, indent=1) + "\n")
-    m = summary["mean"]
-    head = (
-        f"# Evaluation of `{summary['planner']['target']}`\n\n"
-        f"{summary['planner']['objective']}, K_max/steps {m['max_steps']}, τ {m['tolerance']}, "
-        f"{summary['settings']['episodes']} episodes per task of at most "
-        f"{summary['settings']['episode_steps']} steps, seed {summary['settings']['seed']}; "
-        f"{m['env_steps_per_second']:.0f} env steps/s.\n\n"
-    )
-    (folder / "eval.md").write_text(head + markdown_table(summary))
-    return folder

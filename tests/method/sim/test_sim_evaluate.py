@@ -16,12 +16,13 @@ pytest.importorskip("metaworld")
 
 from geco.checkpoint import load_config
 from geco.cli import main
+from geco.commands.reports import eval_markdown, write_eval
 from geco.config import EncoderConfig, MLPConfig, ObjectiveConfig
 from geco.data import EpisodeDataset
 from geco.recipe import config_for_dataset
 from geco.sim.collect import collect
 from geco.sim.envs import EVAL_SEED_BASE, STATE_KEY, expert, quiet_experts
-from geco.sim.evaluate import EvalPool, evaluate, markdown_table, write_eval
+from geco.sim.evaluate import EvalPool, evaluate
 from geco.sim.planner import PlannerInfo, PlannerSpec, PlanParams
 from geco.sim.rollout import EvalSettings, episode_specs, rollout
 from geco.training import TrainConfig, Trainer
@@ -127,7 +128,7 @@ def test_reports_and_eval_command(
     checkpoints: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     summary, results = evaluate(PlannerSpec(str(checkpoints["geco"])), SMALL)
-    table = markdown_table(summary)
+    table = eval_markdown(summary)
     assert all(t in table for t in TASKS) and "**mean**" in table
     folder = write_eval(tmp_path / "report", summary, results)
     payload = json.loads((folder / "eval.json").read_text())

@@ -13,8 +13,8 @@ import pytest
 pytest.importorskip("metaworld")
 
 from geco.checkpoint import load_config
-from geco.sim.ood import OODSettings, _detector
-from geco.sim.plots import nfe_histogram, roc_points
+from geco.commands.plots import nfe_histogram, roc_points
+from geco.sim.call_detection import CallDetectionSettings, _detector
 from geco.sim.rollout import EpisodeResult
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -100,15 +100,17 @@ def _episode(residuals: list[list[float]]) -> EpisodeResult:
 
 
 def test_ood_rates_and_time_saved_on_known_traces() -> None:
-    s = OODSettings(id_tasks=("a",), ood_tasks=("b",), episode_steps=80, calls_per_episode=2)
+    s = CallDetectionSettings(
+        id_tasks=("a",), ood_tasks=("b",), episode_steps=80, calls_per_episode=2
+    )
     quiet, loud = [[5.0, 0.5]] * 4, [[5.0, 0.5], [5.0, 0.5], [5.0, 3.0], [5.0, 3.0]]
     runs = {"test": [_episode(quiet), _episode(quiet)], "ood": [_episode(loud), _episode(quiet)]}
     picks = {"test": [[0, 1], [2, 3]], "ood": [[2, 3], [0, 1]]}
     row = _detector("raw", lambda e: [r[-1] for r in e.residuals or []], 1.0, runs, picks, s, 8)
-    assert row["tpr"] == 1.0 and row["tnr"] == 0.5 and row["id_aborted"] == 0.0
-    assert row["auroc"] == 0.75  # half the OOD calls score above every ID call, half tie
+    assert row.tpr == 1.0 and row.tnr == 0.5 and row.id_aborted == 0.0
+    assert row.auroc == 0.75  # half the OOD calls score above every ID call, half tie
     # The loud episode is flagged at its third call, made at env step 16 of 80.
-    assert row["time_saved"] == pytest.approx((1 - 16 / 80) / 2)
+    assert row.time_saved == pytest.approx((1 - 16 / 80) / 2)
 
 
 def test_roc_points_and_histogram(tmp_path: Path) -> None:

@@ -1,4 +1,5 @@
-"""The paper's §4.3 experiment on Meta-World: is a planning call in or out of distribution?
+"""Per-call OOD detection on Meta-World, the paper's §4.3 experiment: is a planning call in or
+out of distribution? (``geco ood --per-call``; the shift benchmark is ``shift_detection``.)
 
 Split (documented in ``benchmarks/metaworld/README.md``): the policy is the MT10 policy, so the
 in-distribution (ID) tasks are MT10 with fresh, never-demonstrated layouts; the out-of-
@@ -23,25 +24,22 @@ proxy at t = 1 (one scalar per call, so it has no within-call filter).
 
 from __future__ import annotations
 
-import json
-import os
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
 from geco.config import OODConfig, replace
-from geco.ood import auroc, calibrate, leaky_bucket_peak, moving_average_final
+from geco.ood import auroc, calibrate, leaky_bucket_peak, moving_average_final, time_saved
 from geco.sim.evaluate import EvalPool, run_episodes
 from geco.sim.planner import PlannerSpec, make_planner
 from geco.sim.rollout import EpisodeResult, EvalSettings, episode_specs
 
 
 @dataclass(frozen=True)
-class OODSettings:
+class CallDetectionSettings:
     id_tasks: tuple[str, ...]
     ood_tasks: tuple[str, ...]
     episodes: int = 20  # ID test episodes per task
@@ -59,7 +57,7 @@ class OODSettings:
 
 
 def _rollouts(
-    spec: PlannerSpec, s: OODSettings, pool: EvalPool | None, desc: str
+    spec: PlannerSpec, s: CallDetectionSettings, pool: EvalPool | None, desc: str
 ) -> dict[str, list[EpisodeResult]]:
     cal = episode_specs(s.id_tasks, s.calibration_episodes, s.seed)
     test = episode_specs(s.id_tasks, s.episodes, s.seed, first=s.calibration_episodes)
@@ -80,10 +78,39 @@ def _rollouts(
     return {"calibration": results[:a], "test": results[a:b], "ood": results[b:]}
 
 
-def time_saved(first_call: int | None, steps_per_call: int, episode_steps: int) -> float:
-    """The paper's Time Saved of one OOD episode stopped at planning call ``first_call``
-    (0-based): ``1 − t_report / T_total``, 0 when it was never stopped."""
-    return 0.0 if first_call is None else 1.0 - first_call * steps_per_call / episode_steps
+@dataclass(frozen=True)
+class DetectorRow:
+    """One detector's figures: AUROC, TPR/TNR at its threshold, Time Saved, ID episodes it
+    would have aborted, and the per-call values they come from (OOD calls are positives)."""
+
+    method: str
+    auroc: float
+    tnr: float  # OOD calls flagged
+    tpr: float  # ID test calls left unflagged
+    time_saved: float
+    id_aborted: float
+    threshold: float
+    auroc_per_task: dict[str, float]
+    scores: dict[str, list[float]]  # "id" and "ood": the sampled calls' values
+
+
+@dataclass(frozen=True)
+class CallDetectionReport:
+    """What ``run_call_detection`` measured; ``to_json`` is its ``ood.json``."""
+
+    settings: CallDetectionSettings
+    calibrated: OODConfig  # the GeCO checkpoint's thresholds, as calibrated
+    success: dict[str, Any]  # per policy: rates per part, and per held-out task
+    rows: list[DetectorRow]
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.settings
+        return {
+            "settings": {**asdict(s), "id_tasks": list(s.id_tasks), "ood_tasks": list(s.ood_tasks)},
+            "calibrated": self.calibrated.model_dump(),
+            "success": self.success,
+            "rows": [asdict(r) for r in self.rows],
+        }
 
 
 def _sample(episodes: Sequence[EpisodeResult], j: int, rng: np.random.Generator) -> list[list[int]]:
@@ -97,10 +124,10 @@ def _detector(
     threshold: float,
     runs: dict[str, list[EpisodeResult]],
     picks: dict[str, list[list[int]]],
-    s: OODSettings,
+    s: CallDetectionSettings,
     steps_per_call: int,
     strict: bool = True,
-) -> dict[str, Any]:
+) -> DetectorRow:
     """AUROC, TPR/TNR at ``threshold`` and Time Saved for one per-call statistic."""
 
     def flagged(v: float) -> bool:
@@ -117,17 +144,17 @@ def _detector(
     by_task: dict[str, list[float]] = {}
     for e, values, idx in zip(runs["ood"], per_call["ood"], picks["ood"], strict=True):
         by_task.setdefault(e.task, []).extend(values[i] for i in idx)
-    return {
-        "method": name,
-        "auroc": round(auroc(id_vals, ood_vals), 4),
-        "tnr": round(float(np.mean([flagged(v) for v in ood_vals])), 4),
-        "tpr": round(1.0 - float(np.mean([flagged(v) for v in id_vals])), 4),
-        "time_saved": round(float(np.mean(saved)), 4),
-        "id_aborted": round(float(np.mean(aborted)), 4),
-        "threshold": threshold,
-        "auroc_per_task": {t: round(auroc(id_vals, v), 4) for t, v in by_task.items()},
-        "scores": {"id": id_vals, "ood": ood_vals},
-    }
+    return DetectorRow(
+        method=name,
+        auroc=round(auroc(id_vals, ood_vals), 4),
+        tnr=round(float(np.mean([flagged(v) for v in ood_vals])), 4),
+        tpr=round(1.0 - float(np.mean([flagged(v) for v in id_vals])), 4),
+        time_saved=round(float(np.mean(saved)), 4),
+        id_aborted=round(float(np.mean(aborted)), 4),
+        threshold=threshold,
+        auroc_per_task={t: round(auroc(id_vals, v), 4) for t, v in by_task.items()},
+        scores={"id": id_vals, "ood": ood_vals},
+    )
 
 
 def _success(runs: dict[str, list[EpisodeResult]]) -> dict[str, Any]:
@@ -142,13 +169,13 @@ def _success(runs: dict[str, list[EpisodeResult]]) -> dict[str, Any]:
     return rates
 
 
-def run_ood(
+def run_call_detection(
     geco: PlannerSpec,
     baseline: PlannerSpec | None,
-    s: OODSettings,
+    s: CallDetectionSettings,
     pool: EvalPool | None = None,
     write_thresholds: bool = False,
-) -> dict[str, Any]:
+) -> CallDetectionReport:
     """The experiment; with ``write_thresholds`` the calibrated thresholds go into the
     checkpoints' ``config.json`` (and their model cards)."""
     info = make_planner(geco).info
@@ -218,15 +245,10 @@ def run_ood(
             _write(baseline.target, {"score_threshold": threshold}, s)
     if write_thresholds:
         _write(geco.target, cal_cfg.model_dump(exclude={"calibration"}), s)
-    return {
-        "settings": {**asdict(s), "id_tasks": list(s.id_tasks), "ood_tasks": list(s.ood_tasks)},
-        "calibrated": cal_cfg.model_dump(),
-        "success": success,
-        "rows": rows,
-    }
+    return CallDetectionReport(settings=s, calibrated=cal_cfg, success=success, rows=rows)
 
 
-def _write(path: str, update: dict[str, Any], s: OODSettings) -> None:
+def _write(path: str, update: dict[str, Any], s: CallDetectionSettings) -> None:
     cfg = load_config(path)
     provenance = {
         "quantile": s.quantile,
@@ -238,34 +260,3 @@ def _write(path: str, update: dict[str, Any], s: OODSettings) -> None:
     ood = replace(cfg.ood, **{**update, "calibration": provenance})
     new = replace(cfg, ood=ood)
     save_checkpoint(path, new, load_state_dict(path), model_card(new))
-
-
-def markdown_table(report: dict[str, Any]) -> str:
-    rows = [
-        "| method | AUROC | TNR (%) | TPR (%) | Time Saved (%) | ID aborted (%) |",
-        "|---|---:|---:|---:|---:|---:|",
-    ]
-    for r in report["rows"]:
-        rows.append(
-            f"| {r['method']} | {r['auroc']:.3f} | {100 * r['tnr']:.1f} | {100 * r['tpr']:.1f} "
-            f"| {100 * r['time_saved']:.1f} | {100 * r['id_aborted']:.1f} |"
-        )
-    return "\n".join(rows) + "\n"
-
-
-def write_ood(out: str | os.PathLike[str], report: dict[str, Any]) -> Path:
-    """``ood.json``, ``ood.md`` and ``roc.png`` in folder ``out``."""
-    from geco.sim.plots import roc_curves
-
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "ood.json").write_text(json.dumps(report, indent=1) + "\n")
-    s = report["settings"]
-    head = (
-        f"# OOD detection: {', '.join(s['id_tasks'])} (ID) vs {', '.join(s['ood_tasks'])} (OOD)"
-        f"\n\nK_max {s['max_steps']}, J = {s['calls_per_episode']} calls per episode, "
-        f"thresholds at the ID calibration quantile {s['quantile']}.\n\n"
-    )
-    (folder / "ood.md").write_text(head + markdown_table(report))
-    roc_curves(report["rows"], folder / "roc.png")
-    return folder

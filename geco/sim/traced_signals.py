@@ -1,4 +1,4 @@
-"""Per-call OOD signals read from traced rollouts, and the calibrations built on them.
+"""Per-call OOD signals read from traced rollouts, and the fits built on them.
 
 A traced warm rollout (``Chunking(mode="warm")``, ``trace=True``, a cold probe row of P ≥ 3
 steps at τ = 0 beside every warm call) records, per call, the residual norms of the row that
@@ -17,11 +17,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
 
-from geco.config import CallKind, ContrastScore, EpisodeTestConfig, OODConfig, Standardisation
+from geco.config import ContrastScore
 from geco.ood import contrast_score, early_residual, fit_contrast
 from geco.sim.envs import PROMPTS
 from geco.sim.rollout import EpisodeResult
@@ -118,46 +117,3 @@ def call_thresholds(
         values = [signal(name, c, contrasts) for c in calls if c.warm is warm]
         out.append(float(np.quantile(values, quantile)))
     return out[0], out[1]
-
-
-def episode_config(test: episodic.EpisodeTest) -> EpisodeTestConfig:
-    def std(s: tuple[float, float]) -> Standardisation:
-        return Standardisation(mean=s[0], std=s[1])
-
-    return EpisodeTestConfig(
-        threshold=test.threshold,
-        drift=test.drift,
-        transform="log" if test.transform == "log" else "identity",
-        kinds={_kind(k): std(s) for k, s in test.kinds.items()},
-        prompts={
-            p: {_kind(k): std(s) for k, s in kinds.items()} for p, kinds in test.prompts.items()
-        },
-        budget=test.budget,
-        calibration={str(k): v for k, v in test.calibration.items()},
-    )
-
-
-def _kind(name: str) -> CallKind:
-    if name not in episodic.CALL_KINDS:
-        raise ValueError(f"unknown call kind {name!r}")
-    return cast(CallKind, name)
-
-
-def served_ood(
-    base: OODConfig,
-    contrast: ContrastScore,
-    threshold: float,
-    episode: EpisodeTestConfig | None,
-    provenance: dict[str, float | int | str],
-) -> OODConfig:
-    """An ``OODConfig`` serving the contrast with its per-call threshold (and the episode
-    test, carried by the cold config, which the metadata serves)."""
-    return base.model_copy(
-        update={
-            "detector": "score",
-            "score_threshold": threshold,
-            "contrast": contrast,
-            "episode": episode,
-            "calibration": provenance,
-        }
-    )

@@ -1,4 +1,4 @@
-"""The OOD benchmark over several kinds of shift, per call and per episode (``geco ood``).
+"""OOD detection over several kinds of shift, per call and per episode (``geco ood``).
 
 Splits (documented in ``benchmarks/metaworld/OOD.md``):
 
@@ -12,31 +12,27 @@ Splits (documented in ``benchmarks/metaworld/OOD.md``):
 
 Every episode runs as a robot runs the served model by default: warm-started replanning
 (``Chunking(mode="warm")``), with a cold probe row traced beside each warm call, so the served
-score and every alternative are computed from the same calls (``geco.sim.ood_signals``).
+score and every alternative are computed from the same calls (``geco.sim.traced_signals``).
 Per call: AUROC of each signal, ID test calls against each shift's calls. Per episode: the
 fraction of ID test episodes each detector stops, of each shift's episodes, the Time Saved
 (``1 − t_stop / T_total`` averaged over the shift's episodes, 0 when never stopped) and the
 calls to detection. The rectified-flow baseline's flow-matching-loss score comes from its own
-cold rollouts of the same episodes.
+cold rollouts of the same episodes. ``geco.sim.served_calibration`` serves what it calibrated.
 """
 
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
-from geco.config import GeCOConfig, OODConfig, replace
-from geco.ood import auroc
-from geco.sim import ood_signals as sig
+from geco.config import ContrastScore
+from geco.ood import auroc, time_saved
+from geco.sim import traced_signals as sig
 from geco.sim.evaluate import EvalPool, run_episodes
-from geco.sim.ood import time_saved
 from geco.sim.planner import PlannerSpec, make_planner
 from geco.sim.rollout import Chunking, EpisodeResult, EvalSettings, episode_specs
 from geco.sim.shifts import HELD_OUT_SHIFTS, SHIFTS
@@ -73,6 +69,14 @@ class ShiftSettings:
         if self.probe_steps < sig.EARLY_STEP + 1:
             raise ValueError(f"probe_steps must be ≥ {sig.EARLY_STEP + 1}")
 
+    @classmethod
+    def from_json(cls, settings: dict[str, Any]) -> ShiftSettings:
+        """The settings a report's ``to_json`` wrote (lists read back as tuples)."""
+        values: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in settings.items()
+        }
+        return cls(**values)
+
 
 def quick_settings(**changes: Any) -> ShiftSettings:
     """The smoke run (``--quick``): every shift kind on 2 MT10 and 2 held-out tasks, 2–3
@@ -87,6 +91,91 @@ def quick_settings(**changes: Any) -> ShiftSettings:
         "episode_steps": 40,
     }
     return ShiftSettings(**{**sizes, **changes})
+
+
+@dataclass(frozen=True)
+class EpisodeStops:
+    """One detector on one group of episodes."""
+
+    stopped: float  # fraction of the episodes it stopped
+    time_saved: float  # mean over the episodes (0 for one never stopped)
+    calls_to_detection: float | None  # mean over the stopped ones (1 = the first call)
+    episodes: int
+
+
+@dataclass(frozen=True)
+class ServedCalibration:
+    """What the calibration episodes fitted, as served: the contrast's standardisations and
+    per-call thresholds, cold and warm, and the episode test (its wire form)."""
+
+    contrast_cold: ContrastScore
+    contrast_warm: ContrastScore
+    cold_threshold: float
+    warm_threshold: float
+    episode: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "contrast_cold": self.contrast_cold.model_dump(),
+            "contrast_warm": self.contrast_warm.model_dump(),
+            "thresholds": {"cold": self.cold_threshold, "warm": self.warm_threshold},
+            "episode": self.episode,
+        }
+
+    @classmethod
+    def from_json(cls, served: dict[str, Any]) -> ServedCalibration:
+        return cls(
+            contrast_cold=ContrastScore(**served["contrast_cold"]),
+            contrast_warm=ContrastScore(**served["contrast_warm"]),
+            cold_threshold=served["thresholds"]["cold"],
+            warm_threshold=served["thresholds"]["warm"],
+            episode=served["episode"],
+        )
+
+
+@dataclass(frozen=True)
+class BaselineReport:
+    """The rectified-flow policy's flow-matching-loss score on the same episodes."""
+
+    per_call_auroc: dict[str, float]  # per shift
+    success: dict[str, float]  # per group
+
+
+@dataclass(frozen=True)
+class ShiftReport:
+    """What ``run_shift_detection`` measured; ``to_json`` is its ``ood-shifts.json``."""
+
+    settings: ShiftSettings
+    success: dict[str, float]  # per group, warm as served
+    nfe: dict[str, float]  # mean per call, per group
+    per_call_auroc: dict[str, dict[str, float]]  # signal -> shift -> AUROC
+    per_episode: dict[str, dict[str, EpisodeStops]]  # detector -> group -> stops
+    call_false_alarm_rate: dict[str, float]  # the per-call flag on ID test calls, cold / warm
+    served: ServedCalibration
+    baseline: BaselineReport | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        s = self.settings
+        out: dict[str, Any] = {
+            "settings": {
+                **asdict(s),
+                "id_tasks": list(s.id_tasks),
+                "ood_tasks": list(s.ood_tasks),
+                "shifts": list(s.shifts),
+            },
+            "success": self.success,
+            "nfe": self.nfe,
+            "per_call_auroc": self.per_call_auroc,
+            "per_episode": {
+                name: {g: asdict(stops) for g, stops in groups.items()}
+                for name, groups in self.per_episode.items()
+            },
+            "call_false_alarm_rate": self.call_false_alarm_rate,
+            "served": self.served.to_json(),
+        }
+        if self.baseline is not None:
+            out["baseline"] = asdict(self.baseline)
+        return out
 
 
 def _specs(s: ShiftSettings) -> dict[str, list[Any]]:
@@ -136,37 +225,37 @@ def _per_episode(
     stop: Callable[[EpisodeResult], int | None],
     steps_per_call: int,
     s: ShiftSettings,
-) -> dict[str, Any]:
+) -> dict[str, EpisodeStops]:
     """Stopped fraction, Time Saved and calls to detection of one detector, per group."""
-    out: dict[str, Any] = {}
+    out: dict[str, EpisodeStops] = {}
     for name, group in runs.items():
         if name == "calibration":
             continue
         stops = [stop(e) for e in group]
         hit = [j for j in stops if j is not None]
         saved = [time_saved(j, steps_per_call, s.episode_steps) for j in stops]
-        out[name] = {
-            "stopped": round(float(np.mean([j is not None for j in stops])), 4),
-            "time_saved": round(float(np.mean(saved)), 4),
-            "calls_to_detection": round(float(np.mean(hit)) + 1.0, 2) if hit else None,
-            "episodes": len(group),
-        }
+        out[name] = EpisodeStops(
+            stopped=round(float(np.mean([j is not None for j in stops])), 4),
+            time_saved=round(float(np.mean(saved)), 4),
+            calls_to_detection=round(float(np.mean(hit)) + 1.0, 2) if hit else None,
+            episodes=len(group),
+        )
     return out
 
 
-def run_shift_benchmark(
-    geco: str,
-    baseline: str | None,
+def run_shift_detection(
+    geco: PlannerSpec,
+    baseline: PlannerSpec | None,
     s: ShiftSettings,
     pool: EvalPool | None = None,
-) -> dict[str, Any]:
-    """The whole benchmark; ``report["served"]`` holds the calibrated configs to write."""
-    info = make_planner(PlannerSpec(geco)).info
+) -> ShiftReport:
+    """The whole benchmark; ``report.served`` is the calibration to serve."""
+    info = make_planner(geco).info
     if info.objective != "geco":
-        raise ValueError(f"{geco}: the OOD policy must be a GeCO checkpoint")
+        raise ValueError(f"{geco.target}: the OOD policy must be a GeCO checkpoint")
     groups = _specs(s)
     probe = {"ood_score": "probe", "probe": {"max_steps": s.probe_steps, "tolerance": 0.0}}
-    spec = PlannerSpec(geco, sampler=json.dumps({"warm_start": probe}))
+    spec = PlannerSpec(geco.target, sampler=json.dumps({"warm_start": probe}))
     runs = _run(spec, groups, s, Chunking(mode="warm"), pool, "ood shifts")
     cal = runs["calibration"]
     contrasts = sig.fit_contrasts(cal)
@@ -190,7 +279,7 @@ def run_shift_benchmark(
     nfe = {g: round(float(np.mean([n for e in runs[g] for n in e.nfe])), 3) for g in runs}
 
     # Detectors, calibrated on the calibration episodes only.
-    detectors: dict[str, dict[str, Any]] = {}
+    detectors: dict[str, dict[str, EpisodeStops]] = {}
     tests: dict[str, episodic.EpisodeTest] = {}
     thresholds: dict[str, tuple[float, float]] = {}  # per signal: per-call (cold, warm)
     for name, transform in (("contrast", "identity"), ("norm", "log")):
@@ -235,173 +324,35 @@ def run_shift_benchmark(
         )
         for kind in ("cold", "warm")
     }
-    report: dict[str, Any] = {
-        "settings": {
-            **asdict(s),
-            "id_tasks": list(s.id_tasks),
-            "ood_tasks": list(s.ood_tasks),
-            "shifts": list(s.shifts),
-        },
-        "success": success,
-        "nfe": nfe,
-        "per_call_auroc": per_call,
-        "per_episode": detectors,
-        "call_false_alarm_rate": call_rate,
-        "served": {
-            "contrast_cold": contrasts.cold.model_dump(),
-            "contrast_warm": contrasts.warm.model_dump(),
-            "thresholds": dict(zip(("cold", "warm"), thresholds["contrast"], strict=True)),
-            "episode": tests["contrast"].wire(),
-        },
-    }
-    if baseline is not None:
-        report["baseline"] = _baseline(baseline, groups, s, pool)
-    return report
+    cold, warm = thresholds["contrast"]
+    served = ServedCalibration(contrasts.cold, contrasts.warm, cold, warm, tests["contrast"].wire())
+    return ShiftReport(
+        settings=s,
+        success=success,
+        nfe=nfe,
+        per_call_auroc=per_call,
+        per_episode=detectors,
+        call_false_alarm_rate=call_rate,
+        served=served,
+        baseline=None if baseline is None else _baseline(baseline, groups, s, pool),
+    )
 
 
 def _baseline(
-    target: str, groups: dict[str, list[Any]], s: ShiftSettings, pool: EvalPool | None
-) -> dict[str, Any]:
+    spec: PlannerSpec, groups: dict[str, list[Any]], s: ShiftSettings, pool: EvalPool | None
+) -> BaselineReport:
     """Per-call AUROC of the rectified-flow policy's flow-matching-loss score (its own cold
     rollouts of the same episodes)."""
-    if make_planner(PlannerSpec(target)).info.objective != "rf":
-        raise ValueError(f"{target}: the baseline must be a rectified-flow checkpoint")
+    if make_planner(spec).info.objective != "rf":
+        raise ValueError(f"{spec.target}: the baseline must be a rectified-flow checkpoint")
     mine = {k: v for k, v in groups.items() if k != "calibration"}
-    runs = _run(PlannerSpec(target), mine, s, Chunking(), pool, "ood baseline")
+    runs = _run(spec, mine, s, Chunking(), pool, "ood baseline")
     ids = [v for e in runs["none"] for v in e.scores]
-    return {
-        "per_call_auroc": {
+    return BaselineReport(
+        per_call_auroc={
             k: round(auroc(ids, [v for e in runs[k] for v in e.scores]), 4)
             for k in runs
             if k != "none"
         },
-        "success": {k: round(float(np.mean([e.success for e in v])), 4) for k, v in runs.items()},
-    }
-
-
-def served_config(cfg: GeCOConfig, report: dict[str, Any]) -> GeCOConfig:
-    """The checkpoint's config serving the calibrated contrast, flags and episode test."""
-    from geco.config import ContrastScore
-
-    served, s = report["served"], report["settings"]
-    provenance: dict[str, float | int | str] = {
-        "quantile": s["quantile"],
-        "data": "meta-world warm rollouts (contrast): " + ",".join(s["id_tasks"]),
-        "episodes_per_task": s["calibration_episodes"],
-        "seed": CALIBRATION_SEED,
-    }
-    test = episodic.EpisodeTest.from_wire(served["episode"])
-    ood = sig.served_ood(
-        cfg.ood,
-        ContrastScore(**served["contrast_cold"]),
-        served["thresholds"]["cold"],
-        sig.episode_config(test),
-        provenance,
+        success={k: round(float(np.mean([e.success for e in v])), 4) for k, v in runs.items()},
     )
-    ws = cfg.sampler.warm_start
-    warm_ood = sig.served_ood(
-        ws.ood or OODConfig(),
-        ContrastScore(**served["contrast_warm"]),
-        served["thresholds"]["warm"],
-        None,
-        provenance,
-    )
-    warm_start = ws.model_copy(
-        update={
-            "ood_score": "contrast",
-            "ood": warm_ood,
-            "probe": ws.probe.model_copy(
-                update={"max_steps": sig.EARLY_STEP + 1, "tolerance": 0.0}
-            ),
-        }
-    )
-    return replace(cfg, ood=ood, sampler=cfg.sampler.model_copy(update={"warm_start": warm_start}))
-
-
-def write_served(path: str | os.PathLike[str], report: dict[str, Any]) -> None:
-    cfg = served_config(load_config(path), report)
-    folder = Path(path)
-    card = folder / "README.md"
-    text = card.read_text() if card.is_file() else model_card(cfg)
-    save_checkpoint(path, cfg, load_state_dict(path), text)
-
-
-SHIFT_NAMES = {
-    "none": "ID test",
-    "task": "task shift",
-    "scene": "scene shift",
-    "layout": "layout shift",
-    "sensor": "sensor shift",
-    "instruction": "instruction mismatch",
-    "lighting": "lighting shift",
-}
-
-
-def markdown(report: dict[str, Any]) -> str:
-    shifts = list(report["per_call_auroc"]["contrast"])
-    head = " | ".join(SHIFT_NAMES[k] for k in shifts)
-    lines = [
-        "### Per call: AUROC, ID test calls vs each shift's calls",
-        "",
-        f"| signal | {head} |",
-        "|---|" + "---:|" * len(shifts),
-    ]
-    names = {
-        "contrast": "**GeCO contrast (served)**",
-        "norm": "GeCO norm (served before the contrast)",
-        "nfe": "NFE used",
-        "early": "−r₂ (early residual alone)",
-    }
-    for name, row in report["per_call_auroc"].items():
-        lines.append(f"| {names[name]} | " + " | ".join(f"{row[k]:.3f}" for k in shifts) + " |")
-    if "baseline" in report:
-        row = report["baseline"]["per_call_auroc"]
-        lines.append(
-            "| baseline: flow-matching loss (RF, cold) | "
-            + " | ".join(f"{row[k]:.3f}" for k in shifts)
-            + " |"
-        )
-    lines += [
-        "",
-        "### Per episode: stopped (%), Time Saved (%), calls to detection",
-        "",
-        "| detector | ID test stopped | " + " | ".join(SHIFT_NAMES[k] for k in shifts) + " |",
-        "|---|---:|" + "---:|" * len(shifts),
-    ]
-    for name, row in report["per_episode"].items():
-        cells = [f"{100 * row['none']['stopped']:.1f}"]
-        for k in shifts:
-            r = row[k]
-            calls = "–" if r["calls_to_detection"] is None else f"{r['calls_to_detection']:.1f}"
-            cells.append(f"{100 * r['stopped']:.0f} / {100 * r['time_saved']:.0f} / {calls}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    success = report["success"]
-    lines += [
-        "",
-        "Success (warm, as served): "
-        + ", ".join(f"{SHIFT_NAMES.get(k, k)} {v:.3f}" for k, v in success.items())
-        + ".",
-        "Per-call flag false-alarm rate on ID test calls: "
-        + ", ".join(f"{k} {100 * v:.1f} %" for k, v in report["call_false_alarm_rate"].items())
-        + ".",
-    ]
-    return "\n".join(lines) + "\n"
-
-
-def write_report(out: str | os.PathLike[str], report: dict[str, Any]) -> Path:
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "ood-shifts.json").write_text(json.dumps(report, indent=1) + "\n")
-    (folder / "ood-shifts.md").write_text(markdown(report))
-    return folder
-
-
-__all__ = [
-    "ShiftSettings",
-    "markdown",
-    "quick_settings",
-    "run_shift_benchmark",
-    "served_config",
-    "write_report",
-    "write_served",
-]

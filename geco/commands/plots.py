@@ -1,4 +1,5 @@
-"""PNG figures (matplotlib, headless): NFE along rollouts, NFE histograms, ROC curves."""
+"""PNG figures (matplotlib, headless) of the commands' reports and the benchmarks: NFE along
+rollouts, NFE histograms, ROC curves."""
 
 from __future__ import annotations
 
@@ -83,7 +84,8 @@ def roc_points(negatives: Sequence[float], positives: Sequence[float]) -> tuple[
 
 
 def roc_curves(rows: Sequence[Mapping[str, Any]], path: str | os.PathLike[str]) -> Path:
-    """ROC curves of the OOD detectors (``geco.sim.ood`` rows: OOD calls are positives)."""
+    """ROC curves of the OOD detectors (a ``geco.sim.call_detection`` report's JSON rows: OOD
+    calls are positives)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(4.8, 4.4))
     for row in rows:
