@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from benchmarks.serving import clients
-from benchmarks.serving.common import Profile, load, merge_rounds
+from benchmarks.serving.common import LoadRound, Profile, load, merge_rounds
 from benchmarks.serving.servers import Started
 
 MODES = ("none", "batch", "iteration")
@@ -20,7 +20,7 @@ MODES = ("none", "batch", "iteration")
 def measure(profile: Profile, servers: dict[str, Started], obs: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for n in profile.batching_clients:
-        rounds: dict[str, list[dict[str, Any]]] = {m: [] for m in MODES}
+        rounds: dict[str, list[LoadRound]] = {m: [] for m in MODES}
         for r in range(profile.rounds):
             order = MODES[r % len(MODES) :] + MODES[: r % len(MODES)]
             for mode in order:

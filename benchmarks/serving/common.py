@@ -144,13 +144,24 @@ def paired_median(a: Sequence[float], b: Sequence[float]) -> dict[str, float]:
     }
 
 
+@dataclass(frozen=True)
+class LoadRound:
+    """One round of :func:`load`: the requests answered in ``seconds``, each one's latency, and
+    the clients' errors (a client stops at its first)."""
+
+    requests: int
+    seconds: float
+    latencies_ms: list[float]
+    errors: list[str]
+
+
 def load(
     make_client: Callable[[], tuple[Call, Callable[[], None]]],
     clients: int,
     per_client: int,
     timeout_s: float,
     seed0: int = 0,
-) -> dict[str, Any]:
+) -> LoadRound:
     """``clients`` threads, each with its own connection, each sending ``per_client`` requests
     lock-step (or until ``timeout_s``); throughput over the whole round and latency quantiles.
 
@@ -188,15 +199,15 @@ def load(
     for _, close in made:
         close()
     flat = [x for per in latencies for x in per]
-    return {"requests": len(flat), "seconds": seconds, "latencies_ms": flat, "errors": errors}
+    return LoadRound(requests=len(flat), seconds=seconds, latencies_ms=flat, errors=errors)
 
 
-def merge_rounds(rounds: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def merge_rounds(rounds: Sequence[LoadRound]) -> dict[str, Any]:
     """Throughput = all requests / all seconds of the rounds; quantiles over all latencies."""
-    requests = sum(r["requests"] for r in rounds)
-    seconds = sum(r["seconds"] for r in rounds)
-    flat = [x for r in rounds for x in r["latencies_ms"]]
-    errors = [e for r in rounds for e in r["errors"]]
+    requests = sum(r.requests for r in rounds)
+    seconds = sum(r.seconds for r in rounds)
+    flat = [x for r in rounds for x in r.latencies_ms]
+    errors = [e for r in rounds for e in r.errors]
     out: dict[str, Any] = {
         "throughput_rps": round(requests / seconds, 1) if seconds else 0.0,
         **summarize(flat),

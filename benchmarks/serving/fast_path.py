@@ -132,7 +132,7 @@ def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, A
     import numpy as np
 
     from benchmarks.serving import clients
-    from benchmarks.serving.common import FULL, load, merge_rounds
+    from benchmarks.serving.common import FULL, LoadRound, load, merge_rounds
     from benchmarks.serving.models import observation, served_policy, state_repository
     from benchmarks.serving.servers import Launcher
 
@@ -150,13 +150,13 @@ def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, A
             "openpi": lambda: clients.websocket(peer.http_port, obs),
         }
         names = list(make)
-        done: dict[str, list[dict[str, Any]]] = {v: [] for v in names}
+        done: dict[str, list[LoadRound]] = {v: [] for v in names}
         for r in range(rounds):
             for v in names[r % len(names) :] + names[: r % len(names)]:
                 done[v].append(load(make[v], robots, FULL.per_client, FULL.load_timeout_s))
     out: dict[str, Any] = {v: merge_rounds(done[v]) for v in names}
     # Round by round, taken side by side: the machine's drift between rounds cancels.
-    rate = {v: np.array([d["requests"] / d["seconds"] for d in done[v]]) for v in names}
+    rate = {v: np.array([d.requests / d.seconds for d in done[v]]) for v in names}
     out["per_round_ratio"] = {
         f"{a} / {b}": round(float(np.median(rate[a] / rate[b])), 3)
         for a, b in (("ours, fast path", "ours, loop path"), ("ours, fast path", "base"),

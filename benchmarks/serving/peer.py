@@ -9,7 +9,14 @@ from __future__ import annotations
 from typing import Any
 
 from benchmarks.serving import clients
-from benchmarks.serving.common import Profile, interleaved, load, merge_rounds, summarize
+from benchmarks.serving.common import (
+    LoadRound,
+    Profile,
+    interleaved,
+    load,
+    merge_rounds,
+    summarize,
+)
 from benchmarks.serving.servers import Started
 
 VARIANTS = ("openpi_server", "geco_serve")
@@ -33,7 +40,7 @@ def measure(
     out: dict[str, Any] = {"one_client": {v: summarize(ms[v]) for v in VARIANTS}}
     concurrent: dict[str, dict[str, Any]] = {}
     for n in profile.peer_clients:
-        rounds: dict[str, list[dict[str, Any]]] = {v: [] for v in VARIANTS}
+        rounds: dict[str, list[LoadRound]] = {v: [] for v in VARIANTS}
         for r in range(profile.rounds):
             order = VARIANTS if r % 2 == 0 else VARIANTS[::-1]
             for v in order:
