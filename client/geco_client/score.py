@@ -1,60 +1,75 @@
-"""``geco-score``: batch offline scoring of a recorded file on a server's ``/score`` route.
+"""``geco-score``: batch offline scoring of a recorded file on servers' ``/score`` route.
 
     geco-score episodes.npz --server http://127.0.0.1:8000 --output results.csv
     geco-score my_lerobot_dataset/ --output scores.parquet
+    geco-score big.jsonl --server http://a:8000,http://b:8000 --output out.jsonl [--resume]
 
-The file is sent as it is (``.jsonl``/``.ndjson``: one observation per line; ``.msgpack``: a
-list of observations or a map of arrays with leading dimension N; ``.npz``: arrays with
-leading dimension N; ``.parquet``: one observation per row, such as a LeRobot data file, sent
-with its dataset's task texts). The server's JSON-lines answer is read as it streams, one line
-per item (``index``, ``nfe``, ``ood_score``, ``ood``, ``converged``, or ``error``), with a
-progress bar on stderr; the items go to ``--output`` (``.csv``, ``.jsonl`` or ``.parquet``) and
-the server's summary is printed as JSON. A LeRobot dataset folder is read here instead (the
-model's state, cameras and prompt, ``geco_client.lerobot``), sent ``--batch`` frames per
-request, and its summary computed over all of them. Results of LeRobot data carry
-``episode_index`` and ``frame_index``, and their summary an ``episodes`` table. Exit status 0,
-1 when some item failed, 2 on a usage or server error.
+The input (``.jsonl``/``.ndjson``: one observation per line; ``.msgpack``: a list of
+observations or a map of arrays with leading dimension N; ``.npz``: arrays with leading
+dimension N; ``.parquet``: one observation per row, such as a LeRobot data file, sent with its
+dataset's task texts; a LeRobot dataset folder, read here: the model's state, cameras and
+prompt, ``geco_client.lerobot``) is cut into pieces of ``--batch`` items, ``--concurrency``
+of them in flight at once, spread over the ``--server`` URLs (one may be a load balancer).
+The servers' JSON-lines answers are read as they stream, one line per item (``index``,
+``nfe``, ``ood_score``, ``ood``, ``converged``, or ``error``; ``episode_index`` and
+``frame_index`` where the items carry them, as LeRobot data does), with a progress bar on
+stderr; the items go to ``--output`` (``.csv``, ``.jsonl`` or ``.parquet``) in input order,
+and the summary over all of them (``geco_client.summary``, as the server computes its own;
+an ``episodes`` table where items carry an episode) is printed as JSON.
+
+A piece whose replica refuses it, goes away or restarts mid-answer is sent again, from its
+first item not yet answered, to another URL where there is one (``geco_client.score_pool``):
+every item is scored into the output exactly once. An interrupted job leaves the output a
+valid prefix; ``--resume`` continues it without scoring again what it holds. Exit status 0,
+1 when some item failed, 2 on a usage or server error, 130 when interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import csv
-import http.client
 import io
 import json
 import os
-import ssl
 import sys
 import zipfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
-from urllib.parse import quote, urlencode, urlsplit
 
 import numpy as np
 
 from geco_client import msgpack_numpy
-from geco_client._http import _http_error
-from geco_client.errors import ClientError, InvalidRequest, RequestTimeout, ServerUnavailable
-from geco_client.lerobot.format import LeRobotFormatError, is_lerobot_dataset
+from geco_client.errors import ClientError
 from geco_client.lerobot.mapping import KeyMapping
-from geco_client.remote import _http_model
+from geco_client.score_input import (
+    CONTENT_TYPES,
+    PARQUET,
+    DatasetInput,
+    ScoreInput,
+    dataset_tasks,
+    read_input,
+)
+from geco_client.score_output import CSV_FIELDS, OUTPUTS, open_output
+from geco_client.score_pool import Replicas, ScorePool
+from geco_client.score_session import ScoreSession
 from geco_client.summary import episode_stop_call, summarize
 
-CONTENT_TYPES = {
-    ".jsonl": "application/x-ndjson",
-    ".ndjson": "application/x-ndjson",
-    ".msgpack": "application/msgpack",
-    ".npz": "application/x-npz",
-    ".parquet": "application/vnd.apache.parquet",
-}
-PARQUET = CONTENT_TYPES[".parquet"]
-CSV_FIELDS = (
-    "index", "episode_index", "frame_index", "nfe", "ood_score", "ood", "converged", "error",
-)  # fmt: skip
-OUTPUTS = (".csv", ".jsonl", ".parquet")
+__all__ = [
+    "CONTENT_TYPES", "CSV_FIELDS", "DEFAULT_BATCH", "DEFAULT_CONCURRENCY", "OUTPUTS", "PARQUET",
+    "ScoreJob", "ScoreOptions", "ScoreSession", "count_items", "dataset_tasks", "main",
+    "score_dataset", "score_file", "server_urls",
+]  # fmt: skip
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+#: Pieces in flight. Four measured best against two one-thread replicas behind HAProxy
+#: (benchmarks/serving/score_scaleout.py): two per replica, so each has its next piece's
+#: body read and decoded while it computes the current one.
+DEFAULT_CONCURRENCY = 4
+#: Items per request: enough to fill the server's batches, few enough to spread a job.
+DEFAULT_BATCH = 256
+#: How long a piece keeps trying (no item answered) before the job fails.
+DEFAULT_RETRY_FOR_S = 60.0
 
 
 def count_items(path: Path, data: bytes) -> int | None:
@@ -79,196 +94,107 @@ def count_items(path: Path, data: bytes) -> int | None:
         return None  # the server says what is wrong with it
 
 
-class ScoreSession:
-    """One HTTP(S) connection to a server's scoring route (kept open across requests)."""
+def server_urls(values: str | Sequence[str]) -> list[str]:
+    """``--server`` values (each one URL or a comma list) as a list of URLs."""
+    values = [values] if isinstance(values, str) else values
+    urls = [url.strip() for value in values for url in value.split(",") if url.strip()]
+    if not urls:
+        raise ValueError("--server needs at least one http(s):// URL")
+    return urls
+
+
+@dataclass(frozen=True)
+class ScoreOptions:
+    """How a job is scored: the model (None: the server's default), the key, each line's
+    wait, the parameters every item gets (item i gets ``seed + i``), and how it is sent."""
+
+    model: str | None = None
+    api_key: str | None = None
+    timeout: float = 60.0
+    seed: int | None = None
+    max_steps: int | None = None
+    tolerance: float | None = None
+    ca_file: str | None = None
+    concurrency: int = DEFAULT_CONCURRENCY
+    batch: int = DEFAULT_BATCH
+    retry_for: float = DEFAULT_RETRY_FOR_S
+
+    def __post_init__(self) -> None:
+        for name in ("concurrency", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be ≥ 1, got {getattr(self, name)}")
+
+
+class ScoreJob:
+    """One job: :meth:`lines` are its result lines from item ``len(done)`` on, in item order,
+    then ``{"summary": …}`` over ``done`` and them; :attr:`pool` says how often a request
+    was sent again."""
 
     def __init__(
         self,
-        server: str,
-        model: str | None = None,
-        api_key: str | None = None,
-        timeout: float = 60.0,
-        ca_file: str | None = None,
+        servers: str | Sequence[str],
+        source: ScoreInput,
+        options: ScoreOptions = ScoreOptions(),
+        done: Sequence[dict[str, Any]] = (),
     ) -> None:
-        parts = urlsplit(server)
-        if parts.scheme not in ("http", "https") or not parts.hostname:
-            raise ValueError(f"--server must be an http:// or https:// URL, got {server!r}")
-        self.server, self.timeout = server, timeout
-        self.model = model or _http_model(parts.path.strip("/"), server)
-        port = parts.port or 8000
-        if parts.scheme == "https":
-            context = ssl.create_default_context(cafile=ca_file)
-            self.conn: http.client.HTTPConnection = http.client.HTTPSConnection(
-                parts.hostname, port, timeout=timeout, context=context
-            )
-        else:
-            self.conn = http.client.HTTPConnection(parts.hostname, port, timeout=timeout)
-        self.headers = {"Authorization": f"Api-Key {api_key}"} if api_key else {}
+        urls = server_urls(servers)
+        o = self.options = options
+        models = {ScoreSession(url, o.model, o.api_key, o.timeout, o.ca_file).model for url in urls}
+        if len(models) > 1:
+            raise ValueError(f"the --server URLs name different models: {sorted(map(str, models))}")
+        self._model = models.pop()
+        self.source, self.done = source, list(done)
+        self.pool = ScorePool(Replicas(urls), self._session, o.concurrency, o.retry_for)
 
-    @contextlib.contextmanager
-    def _errors(self) -> Iterator[None]:
-        try:
-            yield
-        except TimeoutError:
-            raise RequestTimeout(f"{self.server}: no answer within {self.timeout:g} s") from None
-        except (ConnectionError, http.client.HTTPException, OSError) as exc:
-            if isinstance(exc, ClientError):
-                raise
-            raise ServerUnavailable(f"{self.server}: {exc or type(exc).__name__}") from None
+    def _session(self, url: str) -> ScoreSession:
+        o = self.options
+        return ScoreSession(url, self._model, o.api_key, o.timeout, o.ca_file)
 
-    def _get(self, path: str) -> Any:
-        with self._errors():
-            self.conn.request("GET", path, headers=self.headers)
-            response = self.conn.getresponse()
-            body = response.read()
-            if response.status != 200:
-                raise _http_error(response.status, response.headers, body)
-            return json.loads(body)
-
-    def model_name(self) -> str:
-        """The model scored: the one asked for, else the server's default."""
-        if self.model is None:
-            self.model = str(self._get("/v1/models")["default"])
-        return self.model
-
-    def metadata(self) -> dict[str, Any]:
-        """``GET /v1/models/{model}``: its observation spec and the rest."""
-        return dict(self._get(f"/v1/models/{quote(self.model_name(), safe='')}"))
-
-    def score(
-        self, body: bytes, content_type: str, query: dict[str, Any]
-    ) -> Iterator[dict[str, Any]]:
-        """The answer's lines to one scoring request, as they stream."""
-        target = f"/v1/models/{quote(self.model_name(), safe='')}/score"
-        query = {k: v for k, v in query.items() if v is not None}
-        if query:
-            target += "?" + urlencode(query)
-        with self._errors():
-            self.conn.request(
-                "POST",
-                target,
-                body=body,
-                headers={
-                    **self.headers,
-                    "Content-Type": content_type,
-                    "Accept": "application/x-ndjson",
-                },
-            )
-            response = self.conn.getresponse()
-            if response.status != 200:
-                raise _http_error(response.status, response.headers, response.read())
-            while line := response.readline():
-                if line.strip():
-                    yield json.loads(line)
-
-    def close(self) -> None:
-        self.conn.close()
-
-
-def score_file(
-    server: str,
-    path: str | os.PathLike[str],
-    *,
-    model: str | None = None,
-    api_key: str | None = None,
-    timeout: float = 60.0,
-    seed: int | None = None,
-    max_steps: int | None = None,
-    tolerance: float | None = None,
-    ca_file: str | None = None,
-) -> Iterator[dict[str, Any]]:
-    """The server's result lines for the file at ``path``, as they stream: one per item, then
-    ``{"summary": …}``. ``timeout`` bounds the wait for each line. A ``.parquet`` file inside
-    a LeRobot dataset goes with the dataset's task texts (``tasks``), so ``task_index`` reads
-    as the prompt."""
-    path = Path(path)
-    content_type = CONTENT_TYPES.get(path.suffix.lower())
-    if content_type is None:
-        raise InvalidRequest(f"{path}: unknown format; use one of {', '.join(CONTENT_TYPES)}")
-    session = ScoreSession(server, model, api_key, timeout, ca_file)
-    query: dict[str, Any] = {"seed": seed, "max_steps": max_steps, "tolerance": tolerance}
-    if content_type == PARQUET:
-        tasks = dataset_tasks(path)
-        query["tasks"] = json.dumps(tasks) if tasks is not None else None
-    try:
-        yield from session.score(path.read_bytes(), content_type, query)
-    finally:
-        session.close()
-
-
-def score_dataset(
-    server: str,
-    root: str | os.PathLike[str],
-    *,
-    model: str | None = None,
-    api_key: str | None = None,
-    timeout: float = 60.0,
-    seed: int | None = None,
-    max_steps: int | None = None,
-    tolerance: float | None = None,
-    ca_file: str | None = None,
-    batch: int = 256,
-    mapping: KeyMapping | None = None,
-) -> Iterator[dict[str, Any]]:
-    """The result lines for every frame of the LeRobot dataset folder ``root``: read and
-    decoded ``batch`` frames at a time (``geco_client.lerobot.scoring``), each batch one msgpack
-    request, the items numbered across batches (item i gets ``seed + i``), then
-    ``{"summary": …}`` over all of them, computed here as the server computes its own."""
-    from geco_client.lerobot.reader import LeRobotReader
-    from geco_client.lerobot.scoring import dataset_batches
-
-    if batch < 1:
-        raise ValueError(f"--batch must be ≥ 1, got {batch}")
-    reader = LeRobotReader(root)
-    session = ScoreSession(server, model, api_key, timeout, ca_file)
-    results: list[dict[str, Any]] = []
-    prompts: dict[int, str] = {}
-    try:
-        metadata = session.metadata()
+    def lines(self) -> Iterator[dict[str, Any]]:
+        self._model, metadata = self.pool.call(lambda s: (s.model_name(), s.metadata()))
         spec = metadata["observation_spec"]
         prompt_key = next((f["key"] for f in spec if f["kind"] == "prompt"), None)
         stop_call = episode_stop_call((metadata.get("ood") or {}).get("episode"))
-        for items in dataset_batches(reader, spec, mapping, batch):
-            if prompt_key is not None:
-                for item in items:
-                    if isinstance(item.get(prompt_key), str):
-                        prompts.setdefault(item["episode_index"], item[prompt_key])
-            offset = len(results)
-            query = {
-                "seed": None if seed is None else seed + offset,
-                "max_steps": max_steps,
-                "tolerance": tolerance,
-            }
-            body = msgpack_numpy.packb(items)
-            for line in session.score(body, "application/msgpack", query):
-                if "summary" in line:
-                    continue
-                line["index"] = offset + int(line["index"])
-                results.append(line)
-                yield line
-    finally:
-        session.close()
-    yield {"summary": summarize(results, stop_call, prompts)}
+        if isinstance(self.source, DatasetInput):
+            self.source.bind(spec)
+        o, results = self.options, list(self.done)
+        query = {"max_steps": o.max_steps, "tolerance": o.tolerance}
+        for line in self.pool.score(self.source.pieces(len(results), o.batch), query, o.seed):
+            results.append(line)
+            yield line
+        yield {"summary": summarize(results, stop_call, self.source.prompts(prompt_key))}
 
 
-def dataset_tasks(path: Path) -> list[str] | None:
-    """The task texts of the LeRobot dataset holding the data file ``path`` (None: none)."""
-    for folder in path.resolve().parents:
-        if is_lerobot_dataset(folder):
-            from geco_client.lerobot.reader import LeRobotReader
+def score_file(
+    server: str | Sequence[str],
+    path: str | os.PathLike[str],
+    options: ScoreOptions = ScoreOptions(),
+) -> Iterator[dict[str, Any]]:
+    """The result lines for the recorded file at ``path``, then ``{"summary": …}``. A
+    ``.parquet`` file inside a LeRobot dataset goes with the dataset's task texts
+    (``tasks``), so ``task_index`` reads as the prompt."""
+    return ScoreJob(server, read_input(Path(path)), options).lines()
 
-            try:
-                return LeRobotReader(folder).tasks
-            except LeRobotFormatError:
-                return None
-    return None
+
+def score_dataset(
+    server: str | Sequence[str],
+    root: str | os.PathLike[str],
+    options: ScoreOptions = ScoreOptions(),
+    mapping: KeyMapping | None = None,
+) -> Iterator[dict[str, Any]]:
+    """The result lines for every frame of the LeRobot dataset folder ``root``: read and
+    decoded ``options.batch`` frames at a time (``geco_client.lerobot.scoring``), each batch
+    one msgpack request, then ``{"summary": …}`` over all of them."""
+    source = DatasetInput(Path(root), mapping, options.batch)
+    return ScoreJob(server, source, options).lines()
 
 
 class _Progress:
     """A one-line progress bar on a terminal stream (plain counts when ``total`` is None)."""
 
-    def __init__(self, total: int | None, stream: TextIO, enabled: bool) -> None:
-        self.total, self.stream, self.enabled, self.done, self.errors = total, stream, enabled, 0, 0
+    def __init__(self, total: int | None, stream: TextIO, enabled: bool, done: int = 0) -> None:
+        self.total, self.stream, self.enabled = total, stream, enabled
+        self.done, self.errors = done, 0
 
     def update(self, error: bool) -> None:
         self.done += 1
@@ -278,7 +204,7 @@ class _Progress:
 
     def _draw(self) -> None:
         if self.total:
-            filled = round(30 * self.done / self.total)
+            filled = round(30 * min(self.done, self.total) / self.total)
             bar = f"[{'#' * filled}{'.' * (30 - filled)}] {self.done}/{self.total}"
         else:
             bar = f"{self.done} items"
@@ -291,79 +217,48 @@ class _Progress:
             self.stream.write("\n")
 
 
-def _writer(output: Path | None) -> tuple[Callable[[dict[str, Any]], None], Callable[[], None]]:
-    if output is None:
-        return (lambda _: None), (lambda: None)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    if output.suffix.lower() == ".parquet":
-        return _parquet_writer(output)
-    handle = output.open("w", newline="")
-    if output.suffix.lower() == ".csv":
-        writer = csv.DictWriter(handle, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        writer.writeheader()
-
-        def write_csv(item: dict[str, Any]) -> None:
-            writer.writerow(_flat(item))
-
-        return write_csv, handle.close
-
-    def write_json(item: dict[str, Any]) -> None:
-        handle.write(json.dumps(item) + "\n")
-
-    return write_json, handle.close
-
-
-def _flat(item: dict[str, Any]) -> dict[str, Any]:
-    row = dict(item)
-    if "error" in row:
-        row["error"] = f"{row['error'].get('code')}: {row['error'].get('message')}"
-    return row
-
-
-def _parquet_writer(output: Path) -> tuple[Callable[[dict[str, Any]], None], Callable[[], None]]:
-    """The results as a parquet table of ``CSV_FIELDS`` (the one a user joins back to a
-    LeRobot dataset on ``episode_index`` and ``frame_index``), written when scoring ends."""
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ValueError(
-            "--output .parquet needs pyarrow: pip install 'geco-client[lerobot]'"
-        ) from exc
-    rows: list[dict[str, Any]] = []
-    types = {
-        "index": pa.int64(), "episode_index": pa.int64(), "frame_index": pa.int64(),
-        "nfe": pa.int64(), "ood_score": pa.float64(), "ood": pa.bool_(),
-        "converged": pa.bool_(), "error": pa.string(),
-    }  # fmt: skip
-
-    def close() -> None:
-        columns = {k: pa.array([r.get(k) for r in rows], type=t) for k, t in types.items()}
-        pq.write_table(pa.table(columns), output)
-
-    return (lambda item: rows.append(_flat(item))), close
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="geco-score", description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "file", type=Path,
         help="recorded observations: .jsonl, .msgpack, .npz, .parquet, or a LeRobot dataset folder",
     )  # fmt: skip
-    parser.add_argument("--server", default="http://127.0.0.1:8000", help="http(s):// URL")
+    parser.add_argument(
+        "--server", action="append", default=[], metavar="URL",
+        help="http(s):// URL of a server or a load balancer; repeat it or give a comma list "
+        f"for several replicas, over which the pieces are spread (default {DEFAULT_SERVER})",
+    )  # fmt: skip
     parser.add_argument("--model", default=None, help="model name (default: the server's)")
     parser.add_argument(
         "--output", type=Path, default=None, help="per-item .csv, .jsonl or .parquet"
     )
+    parser.add_argument(
+        "--resume", action="store_true",
+        help="continue the --output an interrupted run of the same job (same file and flags) "
+        "left, scoring only the items it does not hold",
+    )  # fmt: skip
     parser.add_argument("--seed", type=int, default=None, help="item i gets seed + i")
     parser.add_argument("--max-steps", type=int, default=None, help="K_max for every item")
     parser.add_argument("--tolerance", type=float, default=None, help="τ for every item")
+    parser.add_argument(
+        "--concurrency", type=int, default=DEFAULT_CONCURRENCY, metavar="N",
+        help=f"requests in flight at once (default {DEFAULT_CONCURRENCY}, measured best for "
+        "two one-thread replicas; about two per replica)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--batch", type=int, default=DEFAULT_BATCH, metavar="N",
+        help=f"items per request (default {DEFAULT_BATCH})",
+    )  # fmt: skip
+    parser.add_argument(
+        "--retry-for", type=float, default=DEFAULT_RETRY_FOR_S, metavar="S",
+        help="seconds a request keeps being retried (refused, replica gone) before the job "
+        f"fails (default {DEFAULT_RETRY_FOR_S:g})",
+    )  # fmt: skip
     parser.add_argument("--api-key", default=os.environ.get("GECO_API_KEY"), help="or GECO_API_KEY")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds to wait per line")
     parser.add_argument("--ca-file", default=None, help="PEM bundle to trust for https")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     folder = parser.add_argument_group("a LeRobot dataset folder")
-    folder.add_argument("--batch", type=int, default=256, help="frames per request (256)")
     folder.add_argument(
         "--rename", action="append", default=[], metavar="LEROBOT_KEY=KEY",
         help="the model's key for a LeRobot key (repeatable; default: '.' read as '/')",
@@ -371,59 +266,48 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _lines(args: argparse.Namespace) -> tuple[Iterator[dict[str, Any]], int | None]:
-    """The result lines to read and how many items they are (None: unknown)."""
-    common = {
-        "model": args.model,
-        "api_key": args.api_key,
-        "timeout": args.timeout,
-        "seed": args.seed,
-        "max_steps": args.max_steps,
-        "tolerance": args.tolerance,
-        "ca_file": args.ca_file,
-    }
-    if args.file.is_dir():
-        if not is_lerobot_dataset(args.file):
-            raise ValueError(f"{args.file}: a folder must be a LeRobot dataset (meta/info.json)")
-        from geco_client.lerobot.format import read_info
-
-        total = read_info(args.file).total_frames or None
-        mapping = KeyMapping.from_flags(rename=args.rename)
-        lines = score_dataset(args.server, args.file, batch=args.batch, mapping=mapping, **common)
-        return lines, total
-    data = args.file.read_bytes()
-    return score_file(args.server, args.file, **common), count_items(args.file, data)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.output is not None and args.output.suffix.lower() not in OUTPUTS:
-        print(f"geco-score: error: --output must end in {', '.join(OUTPUTS)}", file=sys.stderr)
-        return 2
     try:
-        lines, total = _lines(args)
-        write, close = _writer(args.output)
+        mapping = KeyMapping.from_flags(rename=args.rename)
+        source = read_input(args.file, mapping, args.batch)
+        options = ScoreOptions(
+            model=args.model, api_key=args.api_key, timeout=args.timeout, seed=args.seed,
+            max_steps=args.max_steps, tolerance=args.tolerance, ca_file=args.ca_file,
+            concurrency=args.concurrency, batch=args.batch, retry_for=args.retry_for,
+        )  # fmt: skip
+        output = open_output(args.output, args.resume)
+        job = ScoreJob(args.server or [DEFAULT_SERVER], source, options, output.done)
     except (OSError, ValueError) as exc:
         print(f"geco-score: error: {exc}", file=sys.stderr)
         return 2
-    progress = _Progress(total, sys.stderr, not args.no_progress)
+    progress = _Progress(source.total, sys.stderr, not args.no_progress, len(output.done))
+    progress.errors = sum("error" in r for r in output.done)
     summary: dict[str, Any] | None = None
+    where = f"; --resume continues {args.output}" if args.output else ""
     try:
-        for line in lines:
+        for line in job.lines():
             if "summary" in line:
                 summary = line["summary"]
                 continue
-            write(line)
+            output.write(line)
             progress.update("error" in line)
+            if progress.done % args.batch == 0:
+                output.flush()
     except (ClientError, ValueError, ImportError) as exc:
-        print(f"\ngeco-score: error: {exc}", file=sys.stderr)
+        print(f"\ngeco-score: error: {exc}{where}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\ngeco-score: interrupted{where}", file=sys.stderr)
+        return 130
     finally:
         progress.close()
-        close()
+        output.close(summary is not None)
     if summary is None:
-        print("geco-score: error: the server's answer ended before its summary", file=sys.stderr)
+        print("geco-score: error: the answer ended before its summary", file=sys.stderr)
         return 2
+    if job.pool.retries:
+        print(f"geco-score: {job.pool.retries} requests sent again", file=sys.stderr)
     print(json.dumps(summary, indent=2))
     return 1 if summary.get("errors") else 0
 

@@ -1,4 +1,10 @@
-"""``geco-score`` on a recorded file matches posting the same file to ``/score`` directly."""
+"""``geco-score`` on a recorded file matches posting the same file to ``/score`` directly.
+
+The server computes a job's items in batches, whose make-up depends on how the job was cut
+into requests and which were in flight together; an item's score is the same but for the
+float32 rounding of its batch, so :func:`same` compares floats to that precision and every
+other field (NFE, flags, counts, errors) exactly.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,7 @@ import csv
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -15,6 +22,17 @@ from integration.support import ServerProcess
 from .support import API_KEY, MT10_MODEL, run_script
 
 ITEMS = 300
+
+
+def same(a: Any, b: Any) -> bool:
+    """Equal, floats to float32 precision (the rounding of the batch an item was in)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == pytest.approx(b, rel=1e-5, abs=1e-6)
+    return bool(a == b)
 
 
 def recorded_episode(path: Path) -> Path:
@@ -63,7 +81,7 @@ def test_matches_the_score_route(shared_server: ServerProcess, tmp_path: Path, f
     )
     lines = [json.loads(line) for line in response.text.splitlines()]
     direct, direct_summary = lines[:-1], lines[-1]["summary"]
-    assert len(direct) == ITEMS and summary == direct_summary
+    assert len(direct) == ITEMS and same(summary, direct_summary)
     assert summary["errors"] == (1 if fmt == "jsonl" else 0)
 
     if fmt == "npz":
@@ -72,11 +90,11 @@ def test_matches_the_score_route(shared_server: ServerProcess, tmp_path: Path, f
         assert [int(r["index"]) for r in rows] == list(range(ITEMS))
         for row, item in zip(rows, direct, strict=True):
             assert int(row["nfe"]) == item["nfe"]
-            assert float(row["ood_score"]) == pytest.approx(item["ood_score"], rel=1e-12)
+            assert same(float(row["ood_score"]), item["ood_score"])
             assert row["ood"] == str(item["ood"]) and row["converged"] == str(item["converged"])
     else:
         items = [json.loads(line) for line in output.read_text().splitlines()]
-        assert items == direct
+        assert same(items, direct)
         assert items[7]["error"]["code"] == "INVALID_ARGUMENT"
 
 

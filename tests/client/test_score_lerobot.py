@@ -25,6 +25,7 @@ from geco_client.lerobot.scoring import dataset_batches
 from geco_client.summary import episode_stop_call, episode_table
 
 from .support import API_KEY, MT10_MODEL, run_script
+from .test_score import same
 
 FIXTURE = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot" / "v3"
 DATA = FIXTURE / "data" / "chunk-000" / "file-000.parquet"
@@ -106,12 +107,13 @@ def test_geco_score_streams_the_dataset_folder(
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert "45/45" in result.stderr
-    assert json.loads(result.stdout) == parquet_lines[-1]["summary"]
+    assert same(json.loads(result.stdout), parquet_lines[-1]["summary"])
     rows = pq.read_table(output).to_pylist()
     fields = ("index", "episode_index", "frame_index", "nfe", "ood_score", "ood", "converged")
-    assert [{k: r[k] for k in fields} for r in rows] == [
-        {k: r[k] for k in fields} for r in parquet_lines[:-1]
-    ]
+    assert same(
+        [{k: r[k] for k in fields} for r in rows],
+        [{k: r[k] for k in fields} for r in parquet_lines[:-1]],
+    )
 
 
 def test_geco_score_sends_a_data_file_with_its_tasks(
@@ -124,7 +126,7 @@ def test_geco_score_sends_a_data_file_with_its_tasks(
         env={**os.environ, "GECO_API_KEY": API_KEY},
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert [json.loads(line) for line in output.read_text().splitlines()] == parquet_lines[:-1]
+    assert same([json.loads(line) for line in output.read_text().splitlines()], parquet_lines[:-1])
 
 
 def test_parquet_refusals_are_named(shared_server: ServerProcess) -> None:
