@@ -40,9 +40,12 @@ HEAVY := image or deploy or fresh_venv or bench_smoke or rollout
 check: lint
 	$(PY) -m pytest -q $(PYTEST_WORKERS) -m "not ($(HEAVY))"
 
-# The whole suite, as CI runs it, naming its 25 slowest steps.
+# The whole suite, as CI runs it, naming its 25 slowest steps. Past SUITE_LIMIT_S it is
+# interrupted (SIGINT), so it still prints what failed and what was slow before it stopped.
+SUITE_LIMIT_S ?= 2700
 test: lint
-	$(PY) -m pytest -q $(PYTEST_WORKERS) --durations=25
+	timeout --signal=INT --kill-after=120 $(SUITE_LIMIT_S) \
+		$(PY) -m pytest -q $(PYTEST_WORKERS) --durations=25
 
 # The main job: serve every checkpoint under models/ (HTTP + WebSocket on 127.0.0.1:8000,
 # gRPC on 8001).

@@ -25,6 +25,7 @@
 from __future__ import annotations
 
 import argparse
+import fcntl
 import os
 import re
 import shlex
@@ -38,7 +39,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from engine import Engine, EngineError, find_engine
+from engine import Engine, EngineError, find_engine, run_bounded
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
@@ -49,6 +50,15 @@ BASE_TAG = "localhost/geco-serve-base:bookworm"
 #: it), its venv module, and the CA certificates; minbase brings passwd (groupadd, useradd).
 BASE_PACKAGES = ("python3", "python3-venv", "python-is-python3", "ca-certificates")
 DEBIAN_MIRROR = "http://deb.debian.org/debian"
+#: Time limits: debootstrap fetches ~100 packages from the mirror (2 to 11 minutes seen here);
+#: an import takes seconds, so one past its limit has hung and is tried again.
+DEBOOTSTRAP_TIMEOUT_S = 1200.0
+IMPORT_TIMEOUT_S = 180.0
+IMPORT_ATTEMPTS = 3
+BUILD_STEP_TIMEOUT_S = 1500.0
+#: One build at a time per machine: a second ``make image`` waits here, then finds the layers
+#: (and the base) cached, as the container tests' build does after CI's early one.
+LOCK_PATH = Path(tempfile.gettempdir()) / "geco-serve-image-build.lock"
 #: pip settings worth carrying into the build (not: target, prefix, user, cache-dir, …).
 PIP_KEYS = (
     "index-url",
@@ -197,7 +207,7 @@ def debootstrap_base(engine: Engine, tag: str = BASE_TAG) -> str:
     started = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="geco-base-", dir="/var/tmp") as tmp:
         rootfs = Path(tmp) / "rootfs"
-        done = subprocess.run(
+        done = run_bounded(
             [
                 "debootstrap",
                 "--variant=minbase",
@@ -206,10 +216,7 @@ def debootstrap_base(engine: Engine, tag: str = BASE_TAG) -> str:
                 str(rootfs),
                 mirror,
             ],
-            capture_output=True,
-            text=True,
-            timeout=1200,
-            check=False,
+            timeout=DEBOOTSTRAP_TIMEOUT_S,
         )
         if done.returncode != 0:
             raise SystemExit(f"debootstrap failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
@@ -221,25 +228,41 @@ def debootstrap_base(engine: Engine, tag: str = BASE_TAG) -> str:
         for name in ("etc/resolv.conf", "etc/hostname"):
             (rootfs / name).unlink(missing_ok=True)
         archive = Path(tmp) / "rootfs.tar"
-        subprocess.run(
-            ["tar", "-C", str(rootfs), "--numeric-owner", "-cf", str(archive), "."],
-            check=True,
-            timeout=600,
+        packed = run_bounded(
+            ["tar", "-C", str(rootfs), "--numeric-owner", "-cf", str(archive), "."], timeout=600
         )
-        engine.run(
-            "import",
-            "--change",
-            "ENV=LANG=C.UTF-8",
-            "--change",
-            "ENV=PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
-            "--change",
-            'CMD=["python3"]',
-            str(archive),
-            tag,
-            timeout=600,
-        )
+        if packed.returncode != 0:
+            raise SystemExit(f"tar of the base failed:\n{packed.stderr[-3000:]}")
+        import_base(engine, archive, tag)
     print(f"base image: {tag} in {time.monotonic() - started:.0f} s", flush=True)
     return tag
+
+
+def import_base(engine: Engine, archive: Path, tag: str) -> None:
+    """``import`` the base's archive (seconds), tried again where it hangs: podman 4.3's import
+    now and then spins without end (the engine kills it with its helpers at the time limit)."""
+    for attempt in range(1, IMPORT_ATTEMPTS + 1):
+        try:
+            engine.run(
+                "import",
+                "--change",
+                "ENV=LANG=C.UTF-8",
+                "--change",
+                "ENV=PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+                "--change",
+                'CMD=["python3"]',
+                str(archive),
+                tag,
+                timeout=IMPORT_TIMEOUT_S,
+            )
+            return
+        except subprocess.TimeoutExpired:
+            print(
+                f"base image: import hung past {IMPORT_TIMEOUT_S:.0f} s "
+                f"(attempt {attempt} of {IMPORT_ATTEMPTS}); killed",
+                flush=True,
+            )
+    raise EngineError(f"{engine.name} import of the base hung {IMPORT_ATTEMPTS} times")
 
 
 def qualified(image: str) -> str:
@@ -355,6 +378,24 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
+    with open(LOCK_PATH, "a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"make image: waiting for the build that holds {LOCK_PATH}", flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            return build(engine, args)
+        except subprocess.TimeoutExpired as exc:
+            print(
+                f"make image: {shlex.join(exc.cmd[:4])} … ran past {exc.timeout:.0f} s; killed",
+                file=sys.stderr,
+            )
+            return 1
+
+
+def build(engine: Engine, args: argparse.Namespace) -> int:
+    """Resolve the base, build the image's stages, print its size (the lock held)."""
     version = project_version()
     suffix = "" if args.variant == "cpu" else f"-{args.variant}"
     tags = [f"{args.name}:latest{suffix}", f"{args.name}:{version}{suffix}"]
@@ -392,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
             build_started = time.monotonic()
             for command in steps:
                 print("+ " + shlex.join(command), flush=True)
-                done = subprocess.run(command, stdin=subprocess.DEVNULL, check=False)
+                done = run_bounded(command, timeout=BUILD_STEP_TIMEOUT_S, output=sys.stdout)
                 if done.returncode != 0:
                     print(f"make image: the build failed ({done.returncode})", file=sys.stderr)
                     return done.returncode

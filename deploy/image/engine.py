@@ -12,16 +12,26 @@ podman, as these machines need it:
   open files and processes by default, and runc cannot raise a limit above what podman itself
   holds without CAP_SYS_RESOURCE (``error setting rlimit type 7: operation not permitted``).
   The limits given are this process's own hard ones (processes also capped by ``pid_max``).
+
+Every engine command runs in a session of its own and, past its time limit, the whole session
+is killed (``run_bounded``): podman runs helpers of its own (``storage-untar`` under
+``import``, ``conmon``), and podman 4.3's ``import`` has been seen to spin at full CPU without
+end, its helper with it. Killing only podman would leave the helper spinning and holding the
+output pipe open, so the caller would never return and the machine would lose a core.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import resource
 import shutil
+import signal
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
 
 ENGINES = ("docker", "podman")
 
@@ -41,15 +51,7 @@ class Engine:
     def run(
         self, *args: str, timeout: float = 120.0, check: bool = True, input: str | None = None
     ) -> subprocess.CompletedProcess[str]:
-        done = subprocess.run(
-            self.cmd(*args),
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            check=False,
-            input=input,
-            stdin=None if input is not None else subprocess.DEVNULL,
-        )
+        done = run_bounded(self.cmd(*args), timeout=timeout, input=input)
         if check and done.returncode != 0:
             raise EngineError(
                 f"{' '.join(self.cmd(*args))} exited {done.returncode}:\n"
@@ -77,11 +79,63 @@ class EngineError(RuntimeError):
     pass
 
 
+#: Seconds to wait for a killed session's pipes to close.
+REAP_S = 10.0
+
+
+def run_bounded(
+    argv: Sequence[str],
+    timeout: float,
+    input: str | None = None,
+    output: IO[str] | None = None,
+    cwd: Path | None = None,
+    env: Mapping[str, str] | None = None,
+) -> subprocess.CompletedProcess[str]:
+    """``argv`` in a session of its own, its output captured (or written to ``output``). Past
+    ``timeout`` seconds, or when the caller is interrupted, every process of the session is
+    killed; a timeout then raises ``subprocess.TimeoutExpired`` as ``subprocess.run`` does."""
+    captured = subprocess.PIPE if output is None else output
+    process = subprocess.Popen(
+        list(argv),
+        stdin=subprocess.PIPE if input is not None else subprocess.DEVNULL,
+        stdout=captured,
+        stderr=captured if output is None else subprocess.STDOUT,
+        text=True,
+        cwd=cwd,
+        env=None if env is None else dict(env),
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = process.communicate(input, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        kill_session(process)
+        stdout, stderr = _reap(process)
+        raise subprocess.TimeoutExpired(list(argv), timeout, stdout, stderr) from None
+    except BaseException:  # interrupted (a test's time limit, Ctrl-C): leave nothing running
+        kill_session(process)
+        _reap(process)
+        raise
+    return subprocess.CompletedProcess(list(argv), process.returncode, stdout or "", stderr or "")
+
+
+def kill_session(process: subprocess.Popen[str]) -> None:
+    """SIGKILL to every process of ``process``'s session (it leads one: ``run_bounded``)."""
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(process.pid, signal.SIGKILL)
+
+
+def _reap(process: subprocess.Popen[str]) -> tuple[str, str]:
+    try:
+        stdout, stderr = process.communicate(timeout=REAP_S)
+    except subprocess.TimeoutExpired:  # a process left the session and holds the pipe
+        process.kill()
+        return "", ""
+    return stdout or "", stderr or ""
+
+
 def _answers(argv: Sequence[str], timeout: float = 30.0) -> bool:
     try:
-        done = subprocess.run(
-            list(argv), capture_output=True, timeout=timeout, check=False, stdin=subprocess.DEVNULL
-        )
+        done = run_bounded(argv, timeout=timeout)
     except (OSError, subprocess.TimeoutExpired):
         return False
     return done.returncode == 0

@@ -12,7 +12,6 @@ from __future__ import annotations
 import itertools
 import os
 import re
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -27,7 +26,7 @@ from waiting import Unmet, wait_for
 from .shipped import ROOT
 
 sys.path.insert(0, str(ROOT / "deploy" / "image"))
-from engine import Engine, find_engine
+from engine import Engine, find_engine, run_bounded
 
 BUILD_SCRIPT = ROOT / "deploy" / "image" / "build.py"
 IMAGE = "geco-serve:latest"
@@ -57,13 +56,11 @@ def build_image(engine: Engine, log_path: Path) -> BuiltImage:
     """``make image``'s own command; its output goes to ``log_path``."""
     started = time.monotonic()
     with open(log_path, "w") as log:
-        done = subprocess.run(
+        # In a session of its own, killed whole at the limit or when the test is interrupted.
+        done = run_bounded(
             [sys.executable, str(BUILD_SCRIPT), "--engine", engine.name],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
             timeout=BUILD_TIMEOUT_S,
-            check=False,
+            output=log,
             cwd=ROOT,
         )
     text = log_path.read_text(errors="replace")
@@ -104,7 +101,7 @@ class Container:
         for key, value in (env or {}).items():
             argv += ["-e", f"{key}={value}"]
         argv += [*extra, image, *server_flags]
-        done = subprocess.run(argv, capture_output=True, text=True, timeout=120, check=False)
+        done = run_bounded(argv, timeout=120)
         container = cls(engine, name, http_port, grpc_port, argv)
         if done.returncode != 0:
             container.remove()
