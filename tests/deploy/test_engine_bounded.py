@@ -1,0 +1,54 @@
+"""The container engine's command runner (``deploy/image/engine.py``'s ``run_bounded``): past its
+limit it kills the command's whole session, helpers included, and returns.
+
+The case it exists for: podman's ``import`` hangs spinning, and its ``storage-untar`` helper
+spins with it, holding the output pipe. Here a shell stands in for podman (a child that keeps
+the pipe open and never ends); no engine is needed.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from waiting import wait_for
+
+from .containers import run_bounded
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+
+
+def test_a_hung_command_and_its_helper_are_killed_at_the_limit(tmp_path: Path) -> None:
+    pidfile = tmp_path / "helper.pid"
+    script = f"sleep 300 & echo $! > {pidfile}; echo started; wait"
+    started = time.monotonic()
+    with pytest.raises(subprocess.TimeoutExpired) as raised:
+        run_bounded(["sh", "-c", script], timeout=2.0)
+    assert time.monotonic() - started < 20, "the runner waited on the helper's open pipe"
+    assert "started" in (raised.value.output or "")
+    helper = int(pidfile.read_text())
+    wait_for(lambda: not _alive(helper), 10, f"helper {helper} killed with its session")
+
+
+def test_a_command_that_ends_gives_its_output_and_code() -> None:
+    done = run_bounded(["sh", "-c", "echo out; echo err >&2; exit 3"], timeout=30.0)
+    assert (done.returncode, done.stdout, done.stderr) == (3, "out\n", "err\n")
+
+
+def test_output_to_a_file_takes_both_streams(tmp_path: Path) -> None:
+    log = tmp_path / "log"
+    with open(log, "w") as out:
+        done = run_bounded(["sh", "-c", "echo one; echo two >&2"], timeout=30.0, output=out)
+    assert done.returncode == 0
+    assert sorted(log.read_text().split()) == ["one", "two"]
