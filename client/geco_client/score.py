@@ -62,9 +62,9 @@ __all__ = [
 ]  # fmt: skip
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
-#: Pieces in flight. Four measured best against two one-thread replicas behind HAProxy
-#: (benchmarks/serving/score_scaleout.py): two per replica, so each has its next piece's
-#: body read and decoded while it computes the current one.
+#: Pieces in flight: two per replica for two replicas, so each has its next piece's body read
+#: and decoded while it computes the current one. Against one compute-bound replica more in
+#: flight neither gains nor costs (benchmarks/serving/score_scaleout.py).
 DEFAULT_CONCURRENCY = 4
 #: Items per request: enough to fill the server's batches, few enough to spread a job.
 DEFAULT_BATCH = 256
@@ -242,8 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tolerance", type=float, default=None, help="τ for every item")
     parser.add_argument(
         "--concurrency", type=int, default=DEFAULT_CONCURRENCY, metavar="N",
-        help=f"requests in flight at once (default {DEFAULT_CONCURRENCY}, measured best for "
-        "two one-thread replicas; about two per replica)",
+        help=f"requests in flight at once (default {DEFAULT_CONCURRENCY}: about two per replica; "
+        "one replica alone is compute-bound, more in flight there gains nothing)",
     )  # fmt: skip
     parser.add_argument(
         "--batch", type=int, default=DEFAULT_BATCH, metavar="N",
