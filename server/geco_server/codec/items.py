@@ -29,7 +29,7 @@ import io
 import math
 import struct
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import msgpack
@@ -50,22 +50,33 @@ CHUNK_ITEMS = 256
 CHUNK_BYTES = 1 << 20
 #: Bytes of an npz archive's central directory per member (its name, zip64 extras).
 ZIP_ENTRY_BYTES = 2048
+_END = object()
 
 
 class ItemSource:
-    """Items decoded on demand: :meth:`take` the next chunk until it returns an empty list."""
+    """Items decoded on demand: :meth:`take` the next chunk until it returns an empty list.
+
+    ``pause``, when set, is called before each item is decoded: where the decode gives way to
+    other work (the scheduler's ``yield_to_live``)."""
 
     def __init__(self, items: Iterator[Any], body_bytes: int) -> None:
         self._items = items
         self.body_bytes = body_bytes
         self.position = 0  # bytes of the body decoded so far (the decoders advance it)
         self.count = 0
+        self.pause: Callable[[], None] | None = None
 
     def take(self) -> list[Any]:
         """The next items (none: all are decoded); any error refuses the whole body."""
         chunk: list[Any] = []
         start = self.position
-        for item in self._items:
+        pause = self.pause
+        while True:
+            if pause is not None:
+                pause()
+            item = next(self._items, _END)
+            if item is _END:
+                break
             chunk.append(item)
             if len(chunk) >= CHUNK_ITEMS or self.position - start >= CHUNK_BYTES:
                 break

@@ -19,73 +19,61 @@ one ``{"index", "nfe", "ood_score", "ood", "converged"}`` per item in order, wit
 ``{"index", "error"}`` for an item that fails validation, without stopping the rest), then one
 ``{"summary": {count, errors, nfe mean/p50/p90/p99/max, ood rate, score histogram}}``
 (``geco_client.summary``), with a per-episode table ``episodes`` when items carry an episode.
-Items go through the same scheduler as live traffic, at most ``max_batch_size`` at a time, so a
-big scoring job batches well without starving robots. The body is decoded item by item, each
-item within the model's limits (``codec/items.py``), a chunk at a time in the decode pool, so
-a 64 MiB upload never holds the event loop.
+
+How it runs (docs/architecture.md, "Live calls and batch work"):
+
+- The body is decoded a chunk at a time (``codec/items.py``, at most ``CHUNK_ITEMS`` items,
+  each within the model's limits) in the decode pool, yielding to the event loop between
+  chunks; an undecodable item refuses the whole body (400) before any line is sent.
+- Each chunk becomes one batch job (``runtime/jobs.BatchJob``): its items validated, their
+  images decoded, prepared as one batch and planned — in the decode pool, while the worker
+  computes the chunks before it (at most :data:`LOOKAHEAD_JOBS` chunks of one request are
+  prepared or queued at once, so a large body never holds more than that in tensors).
+- The scheduler computes batch items in the ``batch`` class: ``--score-batch-size`` rows a
+  step when no live call is recent, ``--score-live-rows`` while one is, and never while a live
+  row is computing; live calls come first (``runtime/scheduler.py``).
+- Each chunk's lines are encoded together and sent as one write.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
+from torch import Tensor
 
+from geco.errors import ObservationError
+from geco.execution import PolicyOutput
+from geco.plan import CallPlan
+from geco.policy import PolicyRequest
 from geco_client.summary import episode_stop_call, summarize
 from geco_server.codec.bodies import encode_json
+from geco_server.codec.images import decode_all, is_encoded
 from geco_server.codec.items import CHUNK_BYTES, NDJSON, item_source
 from geco_server.codec.limits import refusal_delay
 from geco_server.http.body import connection_of, read_body
 from geco_server.runtime.accounting import RequestCount
+from geco_server.runtime.dataplane import InferRequest
 from geco_server.runtime.errors import InvalidRequest, ServerError, Unavailable
-from geco_server.runtime.parameters import split_request
+from geco_server.runtime.jobs import BatchJob
+from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
 
 #: The share of time a scoring upload may spend decoding (the rest it waits).
 DECODE_DUTY = 0.5
 #: Item keys echoed in the item's result, not given to the model (a LeRobot frame's place).
 CARRIED_KEYS = ("episode_index", "frame_index")
-
-
-async def decode_items(
-    service: InferenceService,
-    name: str,
-    body: bytes,
-    content_type: str | None,
-    connection: Any,
-    tasks: list[str] | None = None,
-) -> list[Any]:
-    """Every item of a scoring body, decoded a chunk at a time (``codec/items.py``): in the
-    decode pool when the body is large, yielding to the event loop between chunks, each item
-    within the model's limits. Any undecodable item refuses the whole body (400)."""
-    metadata = service.metadata(name)
-    source = item_source(
-        body,
-        content_type,
-        service.codec.limits.of(name),
-        service.settings.max_request_bytes,
-        tasks,
-        metadata.prompt_key,
-        [f.key for f in metadata.observation],
-    )
-    decoder = service.codec.decoder
-    items: list[Any] = []
-    while True:
-        size = min(len(body), CHUNK_BYTES)
-        started = time.perf_counter()
-        chunk = await decoder.run(size, connection, source.take)
-        if not chunk:
-            return items
-        items.extend(chunk)
-        # A bounded rate: decoding at most half the time, so the pool's thread (which holds
-        # the GIL while it decodes) leaves the loop and the model's worker theirs.
-        await asyncio.sleep((time.perf_counter() - started) * (1 - DECODE_DUTY) / DECODE_DUTY)
+#: Chunks of one request prepared or queued for compute at once.
+LOOKAHEAD_JOBS = 3
 
 
 def scoring_router(service: InferenceService) -> APIRouter:
@@ -130,22 +118,19 @@ def scoring_router(service: InferenceService) -> APIRouter:
             count.model = name
             content_type = request.headers.get("content-type")
             task_texts = _task_list(tasks)
-            async with refusal_delay():
-                body = await read_body(request, service.settings.max_request_bytes)
-                connection = connection_of(request)
-                items = await decode_items(
-                    service, name, body, content_type, connection, task_texts
-                )
-            if not items:
-                raise InvalidRequest("no observations to score")
             extra = {
                 k: v
                 for k, v in (("max_steps", max_steps), ("tolerance", tolerance))
                 if v is not None
             }
+            job = ScoringJob(service, name, extra, seed, return_actions)
+            async with refusal_delay():
+                body = await read_body(request, service.settings.max_request_bytes)
+                await job.decode(body, content_type, connection_of(request), task_texts)
+            if not job.count:
+                raise InvalidRequest("no observations to score")
             # Counted when its stream ends; here only if it is refused before streaming.
-            stream = _stream(service, name, items, extra, seed, return_actions, count.detach())
-            return StreamingResponse(stream, media_type=NDJSON)
+            return StreamingResponse(job.stream(count.detach()), media_type=NDJSON)
 
     return router
 
@@ -166,66 +151,295 @@ def _task_list(tasks: str | None) -> list[str] | None:
     return value
 
 
-async def _stream(
-    service: InferenceService,
-    model: str,
-    items: list[dict[str, Any]],
-    extra: dict[str, Any],
-    seed: int | None,
-    return_actions: bool,
-    count: RequestCount,
-) -> AsyncIterator[bytes]:
-    window = max(1, service.settings.max_batch_size)
-    limiter = asyncio.Semaphore(window)
-    _, policy = service.model(model)
-    spec, limit = policy.cfg.observation, service.settings.max_steps_limit
-    metadata = service.metadata(model)
-    stop_call = episode_stop_call(getattr(metadata.ood, "episode", None))
-    prompts: dict[int, str] = {}  # an episode's prompt, for the episode-level test
+@dataclass
+class _Chunk:
+    """One decode chunk of a scoring body: items ``base …``, then, once prepared, what each
+    answers: an error line, or its place in the chunk's batch job."""
 
-    async def one(index: int, item: Any) -> dict[str, Any]:
-        async with limiter:
+    base: int
+    items: list[Any]
+    size: int
+    lines: dict[int, dict[str, Any]] = field(default_factory=dict)  # offset → error line
+    wheres: dict[int, dict[str, int]] = field(default_factory=dict)  # offset → carried keys
+    computed: list[int] = field(default_factory=list)  # offsets in the batch job, in order
+    task: asyncio.Future[list[PolicyOutput] | None] | None = None
+
+
+class ScoringJob:
+    """One ``/score`` request: its chunks decoded (:meth:`decode`), each prepared and computed
+    as a batch job as soon as it is decoded, its lines streamed in order (:meth:`stream`)."""
+
+    def __init__(
+        self,
+        service: InferenceService,
+        model: str,
+        extra: dict[str, Any],
+        seed: int | None,
+        return_actions: bool,
+    ) -> None:
+        self.service, self.model = service, model
+        self.extra, self.seed, self.return_actions = extra, seed, return_actions
+        _, self.policy = service.model(model)
+        self.scheduler = service.schedulers[model]
+        self.metadata = service.metadata(model)
+        self.splitter = RequestSplitter(
+            self.policy.cfg.observation, service.settings.max_steps_limit
+        )
+        self.images = service.codec.images.get(model, {})
+        self.chunks: list[_Chunk] = []
+        self.count = 0
+        self.prompts: dict[int, str] = {}  # an episode's prompt, for the episode-level test
+        self._window = asyncio.Semaphore(LOOKAHEAD_JOBS)
+
+    # --- decoding (before the reply starts) ---------------------------------------------------
+
+    async def decode(
+        self,
+        body: bytes,
+        content_type: str | None,
+        connection: Any,
+        tasks: list[str] | None = None,
+    ) -> None:
+        """Every item of the body, a chunk at a time in the decode pool, each chunk's compute
+        started as soon as it is decoded; an undecodable item cancels them and refuses the
+        body (400)."""
+        metadata = self.metadata
+        source = item_source(
+            body,
+            content_type,
+            self.service.codec.limits.of(self.model),
+            self.service.settings.max_request_bytes,
+            tasks,
+            metadata.prompt_key,
+            [f.key for f in metadata.observation],
+        )
+        source.pause = self.scheduler.yield_to_live
+        decoder = self.service.codec.decoder
+        try:
+            while True:
+                size = min(len(body), CHUNK_BYTES)
+                started = time.perf_counter()
+                items = await decoder.run(size, connection, source.take)
+                if not items:
+                    return
+                chunk = _Chunk(self.count, items, len(items))
+                self.count += len(items)
+                self.chunks.append(chunk)
+                chunk.task = asyncio.ensure_future(self._compute(chunk))
+                # A bounded rate: decoding at most half the time, so the pool's thread (which
+                # holds the GIL while it decodes) leaves the loop and the model's worker theirs.
+                pause = (time.perf_counter() - started) * (1 - DECODE_DUTY) / DECODE_DUTY
+                await asyncio.sleep(pause)
+        except BaseException:
+            self.cancel()
+            raise
+
+    def cancel(self) -> None:
+        for chunk in self.chunks:
+            if chunk.task is not None:
+                chunk.task.cancel()
+
+    # --- preparing and computing (a chunk at a time, in order) ----------------------------------
+
+    async def _compute(self, chunk: _Chunk) -> list[PolicyOutput] | None:
+        """Prepare the chunk in the decode pool and compute it as a batch job (None: no item
+        of it reached the model). A ``ServerError`` answers each of its items."""
+        async with self._window:
+            loop = asyncio.get_running_loop()
+            prepared = await loop.run_in_executor(_preparer(), self._prepare, chunk)
+            if prepared is None:
+                return None
+            if self.service.draining:
+                raise Unavailable("the server is shutting down; retry on another replica")
+            batch, plans = prepared
+            job = BatchJob(batch, plans, loop, loop.create_future())
+            self.service.in_flight += 1
+            try:
+                return await self.scheduler.submit_batch(job)
+            finally:
+                self.service.in_flight -= 1
+
+    def _prepare(self, chunk: _Chunk) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
+        """The chunk's items checked, split and planned, their observations prepared as one
+        batch (the decode pool's thread). Each item that fails gets its error line."""
+        requests: list[tuple[int, InferRequest]] = []
+        pause = self.scheduler.yield_to_live
+        for offset, item in enumerate(chunk.items):
+            pause()
+            index = chunk.base + offset
             if not isinstance(item, dict):
                 error = InvalidRequest(
                     f"item must be an observation map, got {type(item).__name__}"
                 )
-                return {"index": index, **error.body()}
+                chunk.lines[offset] = {"index": index, **error.body()}
+                continue
             where = {k: item.pop(k) for k in CARRIED_KEYS if k in item}
             if not all(_is_index(v) for v in where.values()):
                 error = InvalidRequest(f"{', '.join(where)} must be non-negative integers")
-                return {"index": index, **error.body()}
+                chunk.lines[offset] = {"index": index, **error.body()}
+                continue
             where = {k: int(v) for k, v in where.items()}
-            prompt = item.get(metadata.prompt_key) if metadata.prompt_key else None
+            if where:
+                chunk.wheres[offset] = where
+            key = self.metadata.prompt_key
+            prompt = item.get(key) if key else None
             if "episode_index" in where and isinstance(prompt, str):
-                prompts.setdefault(where["episode_index"], prompt)
-            payload = {**item, **extra}
-            if seed is not None:
-                payload["seed"] = seed + index
+                self.prompts.setdefault(where["episode_index"], prompt)
+            payload = {**item, **self.extra}
+            if self.seed is not None:
+                payload["seed"] = self.seed + index
             try:
-                response = await service.infer(split_request(payload, spec, limit), model=model)
+                request = self.splitter(payload)
+                request = self._decoded(request)
             except ServerError as exc:
-                return {"index": index, **where, **exc.body()}
-            result: dict[str, Any] = {
-                "index": index,
-                **where,
-                "nfe": response.nfe,
-                "ood_score": response.ood_score,
-                "ood": response.ood,
-                "converged": response.converged,
-            }
-            if return_actions:
-                result["actions"] = response.actions
-            return result
+                chunk.lines[offset] = {"index": index, **where, **exc.body()}
+                continue
+            requests.append((offset, request))
+        chunk.items = []  # what is left of them is in the requests
+        return self._plan(chunk, requests)
 
-    with count:
-        tasks = [asyncio.ensure_future(one(i, item)) for i, item in enumerate(items)]
-        results = []
+    def _decoded(self, request: InferRequest) -> InferRequest:
+        """The request with its encoded images decoded (``codec/images``)."""
+        if not self.images:
+            return request
+        observation = request.observation
+        keys = [k for k in self.images if k in observation and is_encoded(observation[k])]
+        if not keys:
+            return request
+        return replace(request, observation=decode_all(self.images, observation, keys))
+
+    def _plan(
+        self, chunk: _Chunk, requests: list[tuple[int, InferRequest]]
+    ) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
+        """Prepare the requests' observations as one batch and plan each; an item the policy
+        refuses gets its error line, as a live call's would (prepare first, then plan)."""
+        policy = self.policy
+        failed = False
+        batch: dict[str, Tensor] | None = None
+        if requests:
+            try:
+                batch = policy.prepare([dict(r.observation) for _, r in requests])
+            except ObservationError:  # find which: one at a time
+                failed = True
+                requests = [r for r in requests if self._prepares(chunk, *r)]
+        planned: list[tuple[int, CallPlan]] = []
+        for offset, request in requests:
+            params = request.parameters
+            try:
+                plan = policy.plan(
+                    PolicyRequest(
+                        request.observation,
+                        max_steps=params.max_steps,
+                        tolerance=params.tolerance,
+                        seed=params.seed,
+                        prev_actions=params.prev_actions,
+                        inference_delay=params.inference_delay,
+                    )
+                )
+            except ObservationError as exc:
+                failed = True
+                self._refuse(chunk, offset, exc)
+                continue
+            planned.append((offset, plan))
+        if not planned:
+            return None
+        if failed or batch is None:
+            kept = {offset for offset, _ in planned}
+            batch = policy.prepare([dict(r.observation) for o, r in requests if o in kept])
+        chunk.computed = [offset for offset, _ in planned]
+        return batch, [plan for _, plan in planned]
+
+    def _prepares(self, chunk: _Chunk, offset: int, request: InferRequest) -> bool:
         try:
-            for task in tasks:
-                result = await task
-                results.append(result)
-                yield encode_json(result) + b"\n"
-            yield encode_json({"summary": summarize(results, stop_call, prompts)}) + b"\n"
-        finally:
-            for task in tasks:
-                task.cancel()
+            self.policy.prepare([dict(request.observation)])
+        except ObservationError as exc:
+            self._refuse(chunk, offset, exc)
+            return False
+        return True
+
+    def _refuse(self, chunk: _Chunk, offset: int, exc: ObservationError) -> None:
+        error = InvalidRequest(str(exc), key=exc.key)
+        where = chunk.wheres.get(offset, {})
+        chunk.lines[offset] = {"index": chunk.base + offset, **where, **error.body()}
+
+    # --- answering ------------------------------------------------------------------------------
+
+    async def stream(self, count: RequestCount) -> AsyncIterator[bytes]:
+        """Each chunk's lines in order as its batch job is answered, then the summary."""
+        stop_call = episode_stop_call(getattr(self.metadata.ood, "episode", None))
+        results: list[dict[str, Any]] = []
+        with count:
+            try:
+                for chunk in self.chunks:
+                    lines = await self._lines(chunk)
+                    results += lines
+                    yield self._encode(lines)
+                summary = summarize(results, stop_call, self.prompts)
+                yield encode_json({"summary": summary}) + b"\n"
+            finally:
+                self.cancel()
+
+    async def _lines(self, chunk: _Chunk) -> list[dict[str, Any]]:
+        assert chunk.task is not None
+        outputs: list[PolicyOutput] | None = None
+        failure: dict[str, Any] | None = None
+        try:
+            outputs = await chunk.task
+        except ServerError as exc:
+            failure = exc.body()
+        done = dict(zip(chunk.computed, outputs or (), strict=False))
+        lines = []
+        for offset in range(chunk.size):
+            line = chunk.lines.get(offset)
+            if line is None:
+                index, where = chunk.base + offset, chunk.wheres.get(offset, {})
+                out = done.get(offset)
+                if out is None:
+                    line = {"index": index, **where, **(failure or {})}
+                else:
+                    line = {
+                        "index": index,
+                        **where,
+                        "nfe": out.nfe,
+                        "ood_score": out.ood_score,
+                        "ood": out.ood,
+                        "converged": out.converged,
+                    }
+                    if self.return_actions:
+                        line["actions"] = out.actions
+            lines.append(line)
+        return lines
+
+    def _encode(self, lines: list[dict[str, Any]]) -> bytes:
+        """The lines as JSON lines, one bytes object; a scored item's line is formatted
+        directly (the same text ``encode_json`` gives it), any other through ``encode_json``."""
+        if self.return_actions:
+            return b"".join(encode_json(line) + b"\n" for line in lines)
+        return "".join(_line(line) for line in lines).encode()
+
+
+_PREPARER: ThreadPoolExecutor | None = None
+
+
+def _preparer() -> ThreadPoolExecutor:
+    """The one thread that prepares scoring chunks (all requests', in turn): off the event
+    loop, and out of the decode pool that live calls' images use."""
+    global _PREPARER
+    if _PREPARER is None:
+        _PREPARER = ThreadPoolExecutor(1, thread_name_prefix="geco-score-prepare")
+    return _PREPARER
+
+
+def _line(line: dict[str, Any]) -> str:
+    """One result line as ``encode_json`` writes it; a scored item's formatted directly."""
+    if "nfe" not in line or "actions" in line:
+        return encode_json(line).decode() + "\n"
+    where = "".join(f',"{k}":{line[k]:d}' for k in CARRIED_KEYS if k in line)
+    score = float(line["ood_score"])
+    text = repr(score) if math.isfinite(score) else "null"
+    ood = "true" if line["ood"] else "false"
+    converged = "true" if line["converged"] else "false"
+    return (
+        f'{{"index":{line["index"]:d}{where},"nfe":{int(line["nfe"]):d},"ood_score":{text},'
+        f'"ood":{ood},"converged":{converged}}}\n'
+    )

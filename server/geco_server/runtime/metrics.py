@@ -16,12 +16,23 @@ metric                               type       labels
 ``geco_ood_flags_total``             counter    model              (responses with ``ood=True``)
 ``geco_budget_exhausted_total``      counter    model              (GeCO: K_max, unconverged)
 ``geco_batch_size``                  histogram  model              (rows per scheduler step)
-``geco_queue_depth``                 gauge      model
+``geco_batch_size_by_class``         histogram  model, class       (rows per step of one class)
+``geco_queue_depth``                 gauge      model              (live calls waiting)
+``geco_queue_depth_by_class``        gauge      model, class       (live calls / batch items
+                                                                    waiting)
+``geco_batch_items_total``           counter    model              (batch items answered)
 ``geco_queue_capacity``              gauge      model              (``--max-queue-size``)
 ``geco_model_info``                  gauge      model, version, objective   (always 1)
 ``geco_ood_false_alarm_rate``        gauge      model              (the ``ood`` flag's calibrated
                                                                     per-call rate on ID traffic)
 ===================================  =========  ===============================================
+
+``class`` is the scheduler's work class (:data:`WORK_CLASSES`): ``live`` for every transport's
+infer, ``batch`` for ``/score`` items. A step computes one class, so ``geco_batch_size`` counts
+every step and ``geco_batch_size_by_class`` splits the same steps. ``geco_queue_depth`` is the
+live queue, the one ``geco_queue_capacity`` bounds. A batch item's NFE, OOD score and flag
+count in ``geco_nfe``, ``geco_ood_score`` and ``geco_ood_flags_total`` like a live answer's;
+the queue and compute histograms are live calls' only.
 
 Label values are bounded: ``outcome`` is one of :data:`OUTCOMES`; ``model`` must be a model the
 server serves — for a request naming an unknown model pass a fixed placeholder, never the
@@ -31,6 +42,7 @@ client's string, or any client could grow the series without bound.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import Any
 
 from prometheus_client import (
@@ -47,6 +59,7 @@ __all__ = [
     "LATENCY_BUCKETS",
     "OOD_SCORE_BUCKETS",
     "OUTCOMES",
+    "WORK_CLASSES",
     "ServerMetrics",
     "nfe_buckets",
 ]
@@ -65,6 +78,9 @@ OUTCOMES = (
     "error",
 )
 
+#: The scheduler's classes of work (``runtime/jobs.WORK_CLASSES``), the ``class`` label.
+WORK_CLASSES = ("live", "batch")
+
 #: Seconds. Sub-millisecond at the bottom: a small MLP policy answers in well under 1 ms.
 LATENCY_BUCKETS = (
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025,
@@ -76,6 +92,12 @@ LATENCY_BUCKETS = (
 #: negative buckets has no ``_sum`` in the exposition format (and dashboards read the mean).
 OOD_SCORE_BUCKETS = (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0)
 BATCH_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+def _work(work: str) -> str:
+    if work not in WORK_CLASSES:
+        raise ValueError(f"work class must be one of {WORK_CLASSES}, got {work!r}")
+    return work
 
 
 def nfe_buckets(max_nfe: int) -> tuple[float, ...]:
@@ -155,8 +177,30 @@ class ServerMetrics:
             buckets=BATCH_SIZE_BUCKETS,
             registry=reg,
         )
+        self.batch_size_by_class = Histogram(
+            "geco_batch_size_by_class",
+            "Rows in each compute step, by work class (live: infer calls; batch: /score items).",
+            ("model", "class"),
+            buckets=BATCH_SIZE_BUCKETS,
+            registry=reg,
+        )
         self.queue_depth = Gauge(
-            "geco_queue_depth", "Requests waiting in the scheduler queue.", ("model",), registry=reg
+            "geco_queue_depth",
+            "Live requests waiting in the scheduler queue.",
+            ("model",),
+            registry=reg,
+        )
+        self.queue_depth_by_class = Gauge(
+            "geco_queue_depth_by_class",
+            "Work waiting in the scheduler, by class (live: requests; batch: /score items).",
+            ("model", "class"),
+            registry=reg,
+        )
+        self.batch_items = Counter(
+            "geco_batch_items_total",
+            "Batch (/score) items answered.",
+            ("model",),
+            registry=reg,
         )
         self.queue_capacity = Gauge(
             "geco_queue_capacity",
@@ -230,13 +274,46 @@ class ServerMetrics:
         """Record the number of rows in one batched compute step."""
         self._child(self.batch_size, model).observe(rows)
 
+    def observe_class_batch(self, model: str, work: str, rows: int) -> None:
+        """Record the rows of one compute step of class ``work``."""
+        self._child(self.batch_size_by_class, model, _work(work)).observe(rows)
+
+    def set_class_queue_depth(self, model: str, work: str, n: int) -> None:
+        """Set the work of class ``work`` waiting for ``model``."""
+        self._child(self.queue_depth_by_class, model, _work(work)).set(n)
+
+    def observe_batch_items(
+        self, model: str, items: Iterable[tuple[int, float, bool, bool, bool]]
+    ) -> None:
+        """Record answered batch items, each (nfe, ood_score, ood, budget_exhausted, warm):
+        their NFE, OOD score and flag, as live answers are, and their count."""
+        cold, warm = self._child(self.nfe, model, "cold"), self._child(self.nfe, model, "warm")
+        scores, flags = self._child(self.ood_score, model), self._child(self.ood_flags, model)
+        exhausted = self._child(self.budget_exhausted, model)
+        count = 0
+        for nfe, score, ood, out_of_budget, is_warm in items:
+            count += 1
+            (warm if is_warm else cold).observe(nfe)
+            if math.isfinite(score):
+                scores.observe(score)
+            if ood:
+                flags.inc()
+            if out_of_budget:
+                exhausted.inc()
+        self._child(self.batch_items, model).inc(count)
+
     def set_queue_depth(self, model: str, n: int) -> None:
         """Set the number of requests waiting for ``model``."""
         self._child(self.queue_depth, model).set(n)
 
     def set_queue_capacity(self, model: str, n: int) -> None:
-        """Publish the queue size at which ``model``'s scheduler refuses new requests."""
+        """Publish the queue size at which ``model``'s scheduler refuses new requests; its
+        per-class queue and step series and its batch-item count exist from then on, at 0."""
         self._child(self.queue_capacity, model).set(n)
+        for work in WORK_CLASSES:
+            self._child(self.queue_depth_by_class, model, work).set(0)
+            self._child(self.batch_size_by_class, model, work)
+        self._child(self.batch_items, model)
 
     def set_model_info(self, model: str, version: str, objective: str) -> None:
         """Publish ``model``'s version and objective; a reload replaces the previous series."""

@@ -21,6 +21,27 @@ single call is never split, so a call with more rows than the cap runs alone. An
 starts at once. The queue is bounded: a full queue refuses at once with ``Overloaded``; a
 request whose deadline passed while queued is dropped before compute with ``DeadlineExceeded``.
 Rectified-flow models (whose executor cannot take calls mid-run) always use ``batch``.
+
+Two classes of work (``jobs.WORK_CLASSES``), each with its own executor on the one worker
+thread: ``live`` calls (every transport's infer, :meth:`Scheduler.submit`) and ``batch`` items
+(``/score``, :meth:`Scheduler.submit_batch`). Live comes first:
+
+- a step computes one class only; while any live row is active or queued, live rows step and
+  batch rows wait, so a live call that arrives waits for at most the one step already
+  running, whichever class it is;
+- batch rows step only when no live row is active, up to ``BatchLimits.rows`` rows
+  (``--score-batch-size``, sized for throughput) when no live call came within
+  ``BatchLimits.live_window_s``, else up to ``BatchLimits.rows_under_live``
+  (``--score-live-rows``), which keeps that one step short. Batch rows join mid-run like live
+  ones, so the batch executor stays full as rows exit early. When live calls come back while
+  a full-size batch is mid-run, no batch item joins until it has shrunk below the small cap;
+- the worker's torch threads are ``--threads`` for live steps and small batch steps, and
+  ``BatchLimits.threads`` (``--score-threads``; 0: the same) for full-size batch steps;
+- batch preparation off the worker (the scoring route's decode threads) calls
+  :meth:`Scheduler.yield_to_live` between items: it waits while live rows compute, and
+  hands the GIL over at each item while live calls are recent.
+
+The batch queue is bounded by ``max_queue_size`` batch jobs; batch jobs have no deadline.
 """
 
 from __future__ import annotations
@@ -31,20 +52,25 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Hashable
+from dataclasses import dataclass
 from typing import cast
 
 import torch
 from torch import Tensor
 
 from geco.execution import CallExecutor
+from geco.plan import CallPlan
 from geco.policy import GeCOPolicy, PolicyOutput
 from geco_server.runtime.errors import DeadlineExceeded, Overloaded, ServerError, Unavailable
 from geco_server.runtime.jobs import (
+    BatchItem,
+    BatchJob,
     Job,
     JobResult,
     SchedulerObserver,
     fail,
     set_exception,
+    set_outputs,
     set_results,
 )
 from geco_server.runtime.settings import BatchingMode
@@ -53,6 +79,32 @@ log = logging.getLogger(__name__)
 
 #: Seconds ``stop`` waits for the worker to fail what is left once the grace period is over.
 ABANDON_JOIN_S = 5.0
+#: Seconds batch preparation waits at most, per item, for live rows to finish computing.
+YIELD_WAIT_S = 1.0
+
+
+@dataclass(frozen=True)
+class BatchLimits:
+    """How the ``batch`` class uses the worker (the ``--score-*`` settings)."""
+
+    #: Rows a batch step holds when no live call is recent: sized for throughput.
+    rows: int = 256
+    #: Rows a batch step holds while live calls are recent: a live call waits at most one.
+    rows_under_live: int = 16
+    #: Seconds since the last live call within which live traffic counts as recent.
+    live_window_s: float = 1.0
+    #: torch intra-op threads of full-size batch steps (0: the live steps' own).
+    threads: int = 0
+
+    def __post_init__(self) -> None:
+        if self.rows < 1 or self.rows_under_live < 1:
+            raise ValueError("batch rows per step must be >= 1")
+        if self.live_window_s < 0 or self.threads < 0:
+            raise ValueError("live_window_s and threads must be >= 0")
+
+
+# A batch job admitted in one go: the job, its items joined (tag, plan), the first's index.
+_Admitted = tuple[BatchJob, list[tuple[BatchItem, CallPlan]], int]
 
 
 class Scheduler:
@@ -65,6 +117,7 @@ class Scheduler:
         max_queue_size: int = 256,
         mode: BatchingMode = "iteration",
         observer: SchedulerObserver | None = None,
+        batch_limits: BatchLimits | None = None,
     ) -> None:
         if mode == "iteration" and not policy.executor().joins_mid_run:
             mode = "batch"  # e.g. a time-conditioned sampler cannot take rows mid-schedule
@@ -76,6 +129,18 @@ class Scheduler:
         self.max_queue_size = max_queue_size
         self.observer = observer or SchedulerObserver()
         self._pending: collections.deque[Job] = collections.deque()
+        self.batch_limits = batch_limits or BatchLimits()
+        self._batch_queue: collections.deque[BatchJob] = collections.deque()
+        self._batch_waiting = 0  # batch items queued, not yet computing
+        #: Set while no live call is queued or computing (batch preparation waits on it).
+        self._live_idle = threading.Event()
+        self._live_idle.set()
+        self._last_live = -float("inf")  # time.monotonic() of the last live call seen
+        self._threads_now = 0  # torch threads the worker last set (0: not yet known)
+        #: Steps by class, and the most batch steps any live call waited behind in the queue
+        #: (``Job.batch_steps_waited``; at most one): what tests and benchmarks observe.
+        self.steps = {"live": 0, "batch": 0}
+        self.max_batch_steps_waited = 0
         self._wake = threading.Condition()
         self._accepting = True
         self._stopping = False
@@ -100,7 +165,9 @@ class Scheduler:
                     retry_after_s=hint,
                 )
             self._pending.append(job)
-            self.observer.queue_depth(len(self._pending))
+            self._last_live = time.monotonic()
+            self._live_idle.clear()
+            self._report_live_queue()
             self._wake.notify()
         timer = None
         if job.deadline is not None:
@@ -117,6 +184,51 @@ class Scheduler:
             if timer is not None:
                 timer.cancel()
 
+    async def submit_batch(self, job: BatchJob) -> list[PolicyOutput]:
+        """Queue a batch job and wait for every item's output, in order. A full batch queue
+        refuses at once (``Overloaded``); cancelling drops the items not yet computing."""
+        with self._wake:
+            if not self._accepting:
+                raise Unavailable("the server is shutting down")
+            if len(self._batch_queue) >= self.max_queue_size:
+                raise Overloaded(
+                    f"model {self.name!r} has {len(self._batch_queue)} batch jobs queued "
+                    f"(limit {self.max_queue_size}); retry later",
+                    retry_after_s=self._mean_compute_s * len(self._batch_queue),
+                )
+            self._batch_queue.append(job)
+            self._batch_waiting += job.waiting
+            self.observer.class_queue_depth("batch", self._batch_waiting)
+            self._wake.notify()
+        try:
+            return await job.future
+        except asyncio.CancelledError:
+            with self._wake:  # its items not yet admitted are dropped now, the rest run out
+                if job in self._batch_queue:
+                    self._batch_queue.remove(job)
+                    self._batch_waiting -= job.waiting
+                    self.observer.class_queue_depth("batch", self._batch_waiting)
+            raise
+
+    def yield_to_live(self) -> None:
+        """Batch work's preparation off the worker calls this between items: it waits while
+        live calls are queued or computing, and while live calls are recent hands the GIL to
+        whichever thread wants it (the event loop reading a robot's request)."""
+        if not self._live_idle.is_set():
+            self._live_idle.wait(YIELD_WAIT_S)
+        else:
+            time.sleep(0)
+
+    @property
+    def live_recent(self) -> bool:
+        """A live call came within ``BatchLimits.live_window_s``."""
+        return time.monotonic() - self._last_live < self.batch_limits.live_window_s
+
+    def _report_live_queue(self) -> None:
+        depth = len(self._pending)
+        self.observer.queue_depth(depth)
+        self.observer.class_queue_depth("live", depth)
+
     def _withdraw(self, job: Job) -> bool:
         """Take a job out of the queue if the worker has not taken it yet."""
         with self._wake:
@@ -124,7 +236,7 @@ class Scheduler:
                 self._pending.remove(job)
             except ValueError:
                 return False
-            self.observer.queue_depth(len(self._pending))
+            self._report_live_queue()
             return True
 
     def _expire(self, job: Job) -> None:
@@ -152,7 +264,13 @@ class Scheduler:
 
     @property
     def queued(self) -> int:
+        """Live calls queued."""
         return len(self._pending)
+
+    @property
+    def batch_queued(self) -> int:
+        """Batch items queued, not yet computing."""
+        return self._batch_waiting
 
     # --- the worker thread ------------------------------------------------------------------
 
@@ -163,44 +281,166 @@ class Scheduler:
             self._loop()
 
     def _loop(self) -> None:
-        executor: CallExecutor = self.policy.executor()
+        live: CallExecutor = self.policy.executor()
+        batch: CallExecutor = self.policy.executor()
+        self._threads_now = torch.get_num_threads()
+        live_threads = self._threads_now
         while True:
             with self._wake:
-                running = executor.active_rows
+                running = live.active_rows
                 idle = not self._pending and not running
-                while not self._pending and not executor.active_rows and not self._stopping:
+                while (
+                    not self._pending
+                    and not live.active_rows
+                    and not self._has_batch(batch)
+                    and not self._stopping
+                ):
+                    self._live_idle.set()
                     self._wake.wait()
-                if self._stopping and not self._pending and not executor.active_rows:
+                if (
+                    self._stopping
+                    and not self._pending
+                    and not live.active_rows
+                    and not self._has_batch(batch)
+                ):
                     return
                 if self._abandon:
-                    left = [*self._pending, *_jobs(executor.running())]
-                    self._pending.clear()
-                    for job in left:
-                        fail(job, Unavailable("the server stopped before this was computed"))
+                    self._fail_all(live, batch)
                     return
-                if self.mode != "iteration" and not running and not idle:
+                if self.mode != "iteration" and not running and not idle and self._pending:
                     # Batch mode, worker just finished a batch: give concurrent requests a
                     # moment to fill the next one. An idle worker starts at once.
                     self._gather_stragglers()
-                taken = self._take(executor.active_rows)
+                taken = self._take(live.active_rows)
                 if taken:  # the gauge changes only when jobs leave the queue
-                    self.observer.queue_depth(len(self._pending))
-            jobs = self._drop_expired(taken)
-            finished: list[tuple[Job, PolicyOutput]] = []  # left the executor, not yet answered
-            try:
-                if jobs:
-                    executor.join([(job, job.plan) for job in jobs], _batch(jobs))
-                if executor.active_rows:
-                    rows = executor.active_rows
-                    self.observer.batch(rows)
-                    finished = [(cast(Job, tag), out) for tag, out in executor.step()]
-                    self._resolve_all(finished, still_running=executor.active_rows > 0, rows=rows)
-            except Exception as exc:  # a model failure must not kill the worker
-                log.exception("model %s failed; failing its in-flight requests", self.name)
-                in_flight = [*jobs, *(job for job, _ in finished), *_jobs(executor.running())]
-                for job in dict.fromkeys(in_flight):
-                    fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
-                executor = self.policy.executor()
+                    self._report_live_queue()
+                admitted: list[_Admitted] = []
+                full_size = False
+                if not taken and not live.active_rows:
+                    self._live_idle.set()
+                    full_size = not self.live_recent
+                    admitted = self._admit(batch, full_size)
+            if taken or live.active_rows:
+                live = self._step_live(live, self._drop_expired(taken), live_threads)
+            elif batch.active_rows or admitted:
+                threads = self.batch_limits.threads if full_size else 0
+                batch = self._step_batch(batch, admitted, threads or live_threads)
+
+    def _has_batch(self, batch: CallExecutor) -> bool:
+        return bool(batch.active_rows or self._batch_waiting)
+
+    def _use_threads(self, threads: int) -> None:
+        if threads != self._threads_now:
+            torch.set_num_threads(threads)
+            self._threads_now = threads
+
+    def _step_live(self, live: CallExecutor, jobs: list[Job], threads: int) -> CallExecutor:
+        """Join ``jobs`` and run one live step; a fresh executor if the model failed."""
+        finished: list[tuple[Job, PolicyOutput]] = []  # left the executor, not yet answered
+        try:
+            if jobs:
+                live.join([(job, job.plan) for job in jobs], _batch(jobs))
+            if live.active_rows:
+                self._use_threads(threads)
+                rows = live.active_rows
+                self.steps["live"] += 1
+                self.observer.batch(rows)
+                self.observer.class_batch("live", rows)
+                finished = [(cast(Job, tag), out) for tag, out in live.step()]
+                self._resolve_all(finished, still_running=live.active_rows > 0, rows=rows)
+        except Exception as exc:  # a model failure must not kill the worker
+            log.exception("model %s failed; failing its in-flight requests", self.name)
+            in_flight = [*jobs, *(job for job, _ in finished), *_jobs(live.running())]
+            for job in dict.fromkeys(in_flight):
+                fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
+            return self.policy.executor()
+        return live
+
+    def _admit(self, batch: CallExecutor, full_size: bool) -> list[_Admitted]:
+        """Batch items to join now (lock held): rows up to the batch cap in force beside the
+        ``batch.active_rows`` already running; an empty executor takes at least one item."""
+        limits = self.batch_limits
+        cap = limits.rows if full_size else limits.rows_under_live
+        if not batch.joins_mid_run and batch.active_rows:
+            return []
+        free = cap - batch.active_rows
+        admitted: list[_Admitted] = []
+        while self._batch_queue and (free > 0 or not (batch.active_rows or admitted)):
+            job = self._batch_queue[0]
+            if job.future.cancelled():  # its request went away: drop what is not computing
+                self._batch_queue.popleft()
+                self._batch_waiting -= job.waiting
+                continue
+            taken, first = job.admit(free, force=not (batch.active_rows or admitted))
+            if not taken:
+                break
+            admitted.append((job, taken, first))
+            self._batch_waiting -= len(taken)
+            free -= sum(plan.row_count for _, plan in taken)
+            if not job.waiting:
+                self._batch_queue.popleft()
+        if admitted or not self._batch_queue:
+            self.observer.class_queue_depth("batch", self._batch_waiting)
+        return admitted
+
+    def _step_batch(
+        self, batch: CallExecutor, admitted: list[_Admitted], threads: int
+    ) -> CallExecutor:
+        """Join the admitted batch items and run one batch step."""
+        try:
+            for job, taken, first in admitted:
+                if not job.future.cancelled():
+                    batch.join(taken, job.rows(first, len(taken)))
+            if batch.active_rows:
+                self._use_threads(threads)
+                rows = batch.active_rows
+                self.steps["batch"] += 1
+                self.observer.batch(rows)
+                self.observer.class_batch("batch", rows)
+                done = batch.step()
+                self._count_live_wait()
+                self._finish_batch(done)
+        except Exception as exc:  # a model failure must not kill the worker
+            log.exception("model %s failed; failing its batch jobs", self.name)
+            jobs = [job for job, _, _ in admitted]
+            jobs += [cast(BatchItem, tag).job for tag in batch.running()]
+            for job in dict.fromkeys(jobs):
+                fail(job, ServerError(f"model {self.name!r} failed: {type(exc).__name__}"))
+            return self.policy.executor()
+        return batch
+
+    def _count_live_wait(self) -> None:
+        """A batch step ended: every live call queued meanwhile waited behind it."""
+        with self._wake:
+            for job in self._pending:
+                job.batch_steps_waited += 1
+                if job.batch_steps_waited > self.max_batch_steps_waited:
+                    self.max_batch_steps_waited = job.batch_steps_waited
+
+    def _finish_batch(self, done: list[tuple[Hashable, PolicyOutput]]) -> None:
+        """Record finished batch items; answer each batch job whose items are all done (one
+        wake-up per event loop)."""
+        if not done:
+            return
+        complete: dict[asyncio.AbstractEventLoop, list[BatchJob]] = {}
+        for tag, output in done:
+            item = cast(BatchItem, tag)
+            if item.job.finish(item.index, output):
+                complete.setdefault(item.job.loop, []).append(item.job)
+        self.observer.batch_outputs([output for _, output in done])
+        for loop, jobs in complete.items():
+            loop.call_soon_threadsafe(set_outputs, jobs)
+
+    def _fail_all(self, live: CallExecutor, batch: CallExecutor) -> None:
+        """The grace period is over (lock held): answer everything left UNAVAILABLE."""
+        gone = Unavailable("the server stopped before this was computed")
+        left: list[Job | BatchJob] = [*self._pending, *_jobs(live.running())]
+        left += [*self._batch_queue, *(cast(BatchItem, t).job for t in batch.running())]
+        self._pending.clear()
+        self._batch_queue.clear()
+        self._batch_waiting = 0
+        for job in dict.fromkeys(left):
+            fail(job, gone)
 
     def _take(self, active_rows: int) -> list[Job]:
         """Jobs to start now (lock held): as many as fit in ``max_batch_size`` rows beside

@@ -16,7 +16,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import replace
 
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, PolicyRequest
+from geco.policy import GeCOPolicy, PolicyOutput, PolicyRequest
 from geco_server.codec.served import ServedCodec
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
@@ -27,10 +27,11 @@ from geco_server.runtime.errors import (
     Unauthenticated,
     Unavailable,
 )
+from geco_server.runtime.jobs import WorkClass
 from geco_server.runtime.metadata import ModelMetadata, OodSetup
 from geco_server.runtime.metrics import ServerMetrics
 from geco_server.runtime.repository import Repository
-from geco_server.runtime.scheduler import Job, JobResult, Scheduler, SchedulerObserver
+from geco_server.runtime.scheduler import BatchLimits, Job, JobResult, Scheduler, SchedulerObserver
 from geco_server.runtime.settings import ServerSettings
 from geco_server.runtime.warmup import warm_up
 
@@ -48,6 +49,22 @@ class _MetricsObserver(SchedulerObserver):
 
     def batch(self, rows: int) -> None:
         self.metrics.observe_batch(self.model, rows)
+
+    def class_queue_depth(self, work: WorkClass, depth: int) -> None:
+        self.metrics.set_class_queue_depth(self.model, work, depth)
+
+    def class_batch(self, work: WorkClass, rows: int) -> None:
+        self.metrics.observe_class_batch(self.model, work, rows)
+
+    def batch_outputs(self, outputs: list[PolicyOutput]) -> None:
+        stops = self.stops_early
+        self.metrics.observe_batch_items(
+            self.model,
+            (
+                (o.nfe, o.ood_score, o.ood, stops and not o.converged, o.warm_started)
+                for o in outputs
+            ),
+        )
 
     def result(self, result: JobResult) -> None:
         out = result.output
@@ -102,6 +119,12 @@ class InferenceService:
                 max_queue_delay_us=self.settings.max_queue_delay_us,
                 max_queue_size=self.settings.max_queue_size,
                 mode=self.settings.batching,
+                batch_limits=BatchLimits(
+                    rows=self.settings.score_batch_size,
+                    rows_under_live=self.settings.score_live_rows,
+                    live_window_s=self.settings.score_live_window_s,
+                    threads=self.settings.score_threads,
+                ),
                 observer=_MetricsObserver(
                     self.metrics, name, stops_early=policy.variant.stops_early
                 ),

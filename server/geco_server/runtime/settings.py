@@ -51,6 +51,23 @@ class ServerSettings(BaseModel):
     batching: BatchingMode = Field(
         "iteration", description="iteration (join mid-optimisation), batch, or none"
     )
+    # /score: its rows' own batch size, and how it gives way to live calls
+    # (runtime/scheduler.BatchLimits; docs/architecture.md, "Live calls and batch work").
+    score_batch_size: int = Field(
+        256, gt=0, description="rows a /score step computes when no live call is recent"
+    )
+    score_live_rows: int = Field(
+        16,
+        gt=0,
+        description="rows a /score step computes while live calls are recent (a live call "
+        "waits for at most one such step)",
+    )
+    score_live_window_s: float = Field(
+        1.0, ge=0, description="seconds after a live call during which /score steps stay small"
+    )
+    score_threads: int = Field(
+        0, ge=0, description="torch intra-op threads of full-size /score steps (0: --threads)"
+    )
     max_request_bytes: int = Field(
         64 * 2**20, gt=0, description="largest request body / message accepted"
     )

@@ -1,0 +1,269 @@
+"""A live robot's latency alone and while a ``/score`` job runs on the same server, side by side.
+
+One ``geco-serve`` subprocess (``--threads 1``, every other setting its default) serves the
+bundled model. The robot is the stock openpi client (``WebsocketClientPolicy``), lock-step,
+one call every ``--period-ms`` (0: back to back), all through the run. Rounds alternate two
+phases of ``--phase-s`` seconds: the robot alone, then the robot while a scorer thread posts
+JSON-lines bodies to
+``/score`` one after another (``score_floor.Items``, the same items as ``score_floor.py``); the
+scoring phase starts once the server's metrics show batch work queued or computing, and ends
+by closing the scorer's connection mid-stream (the server drops the job's items not yet
+computing). Reported: the robot's p50/p99 in each phase (calls wholly inside it) and their
+ratios, the batch items the server answered per second while the robot ran
+(``geco_batch_items_total``), and its rows per step by class (``geco_batch_size_by_class``).
+
+    python -m benchmarks.serving.live_under_scoring [--phase-s 8] [--rounds 3]
+        [--period-ms 20] [--quick] [--out benchmarks/serving/results/live_under_scoring.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import re
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from benchmarks.serving.common import ratio, summarize
+from benchmarks.serving.models import observation, served_policy, state_repository
+from benchmarks.serving.score_floor import RESULTS, Items
+from benchmarks.serving.servers import Launcher, Started
+
+#: Bounds of the waits on the server's metrics (seconds) and their poll interval.
+WAIT_S = 60.0
+POLL_S = 0.02
+SAMPLE = re.compile(r"^(geco_[a-z_]+)\{([^}]*)\} ([0-9.e+-]+|NaN)$")
+
+
+def metrics(port: int) -> dict[tuple[str, frozenset[tuple[str, str]]], float]:
+    """The server's ``geco_*`` samples, by (name, labels)."""
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as response:
+        text = response.read().decode()
+    out = {}
+    for line in text.splitlines():
+        match = SAMPLE.match(line)
+        if match:
+            labels = frozenset(
+                tuple(part.split("=", 1)) for part in re.findall(r'[a-z_]+="[^"]*"', match[2])
+            )
+            labels = frozenset((k, v.strip('"')) for k, v in labels)
+            out[(match[1], labels)] = float(match[3])
+    return out
+
+
+def class_sample(samples: dict[Any, float], name: str, work: str) -> float:
+    return sum(v for (n, labels), v in samples.items() if n == name and ("class", work) in labels)
+
+
+def wait_for(predicate: Any, what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"waited {WAIT_S:.0f} s for {what}")
+        time.sleep(POLL_S)
+
+
+class Scorer:
+    """Posts the body to ``/score`` again and again until stopped; counts the lines it gets."""
+
+    def __init__(self, port: int, model: str, body: bytes) -> None:
+        self.port, self.model, self.body = port, model, body
+        self.lines = 0
+        self.errors: list[str] = []
+        self._stop = threading.Event()
+        self._conn: http.client.HTTPConnection | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        seed = 0
+        while not self._stop.is_set():
+            conn = self._conn = http.client.HTTPConnection("127.0.0.1", self.port, timeout=600)
+            try:
+                conn.request(
+                    "POST",
+                    f"/v1/models/{self.model}/score?seed={seed}",
+                    body=self.body,
+                    headers={"content-type": "application/x-ndjson"},
+                )
+                response = conn.getresponse()
+                while not self._stop.is_set():
+                    piece = response.read1(1 << 16)
+                    if not piece:
+                        break
+                    self.lines += piece.count(b"\n")
+            except (OSError, http.client.HTTPException) as exc:
+                if not self._stop.is_set():
+                    self.errors.append(f"{type(exc).__name__}: {exc}"[:200])
+                    return
+            finally:
+                conn.close()
+            seed += 1
+
+    def stop(self) -> None:
+        """Stop, closing the connection mid-stream."""
+        self._stop.set()
+        if self._conn is not None and self._conn.sock is not None:
+            self._conn.sock.close()
+        self._thread.join(30)
+
+
+class Robot:
+    """The robot: lock-step calls, one starting every ``period_s``, until stopped; each call's
+    start time and latency (ms) recorded."""
+
+    def __init__(self, port: int, obs: dict[str, Any], period_s: float) -> None:
+        from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+        self.ws = WebsocketClientPolicy(host="127.0.0.1", port=port)
+        self.obs, self.period_s = obs, period_s
+        self.calls: list[tuple[float, float]] = []  # (start, latency ms)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> None:
+        for i in range(20):  # warm-up, not recorded
+            self.ws.infer({**self.obs, "seed": 10**6 + i})
+        self._thread.start()
+
+    def _run(self) -> None:
+        next_start = time.perf_counter()
+        seed = 0
+        while not self._stop.is_set():
+            now = time.perf_counter()
+            if now < next_start:
+                time.sleep(next_start - now)
+            started = time.perf_counter()
+            self.ws.infer({**self.obs, "seed": seed})
+            self.calls.append((started, (time.perf_counter() - started) * 1e3))
+            next_start = started + self.period_s
+            seed += 1
+
+    def between(self, start: float, end: float) -> list[float]:
+        return [ms for t, ms in self.calls if start <= t and t + ms / 1e3 <= end]
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(30)
+        self.ws._ws.close()
+
+
+def measure(
+    started: Started, model: str, obs: dict[str, Any], body: bytes, args: argparse.Namespace
+) -> dict[str, Any]:
+    port = started.http_port
+    robot = Robot(port, obs, args.period_ms / 1e3)
+    robot.start()
+    alone: list[float] = []
+    scoring: list[float] = []
+    scored_frames, scored_seconds = 0.0, 0.0
+    rows: dict[str, list[float]] = {"live": [0.0, 0.0], "batch": [0.0, 0.0]}  # sum, count
+    try:
+        for r in range(args.rounds):
+            t0 = time.perf_counter()
+            time.sleep(args.phase_s)
+            alone_calls = robot.between(t0, time.perf_counter())
+            before = metrics(port)
+            scorer = Scorer(port, model, body)
+            scorer.start()
+
+            def batch_started(before: dict[Any, float] = before) -> bool:
+                steps = class_sample(metrics(port), "geco_batch_size_by_class_count", "batch")
+                return steps > class_sample(before, "geco_batch_size_by_class_count", "batch")
+
+            wait_for(batch_started, "the scoring job to start computing")
+            mid, t1 = metrics(port), time.perf_counter()
+            time.sleep(args.phase_s)
+            after, t2 = metrics(port), time.perf_counter()
+            scoring_calls = robot.between(t1, t2)
+            scored_seconds += t2 - t1
+            scored_frames += sum(
+                v - mid.get(key, 0.0)
+                for key, v in after.items()
+                if key[0] == "geco_batch_items_total"
+            )
+            for work in rows:
+                for i, suffix in enumerate(("_sum", "_count")):
+                    name = "geco_batch_size_by_class" + suffix
+                    rows[work][i] += class_sample(after, name, work) - class_sample(mid, name, work)
+            scorer.stop()
+            if scorer.errors:
+                raise RuntimeError(f"the scorer failed: {scorer.errors}")
+
+            def drained() -> bool:
+                return class_sample(metrics(port), "geco_queue_depth_by_class", "batch") == 0
+
+            wait_for(drained, "the cancelled job's items to leave the queue")
+            alone += alone_calls
+            scoring += scoring_calls
+            print(
+                f"  round {r + 1}: alone {len(alone_calls)} calls p50 "
+                f"{np.percentile(alone_calls, 50):.2f} ms; with scoring {len(scoring_calls)} "
+                f"calls p50 {np.percentile(scoring_calls, 50):.2f} ms",
+                flush=True,
+            )
+    finally:
+        robot.stop()
+    a, s = summarize(alone), summarize(scoring)
+    return {
+        "robot_alone": a,
+        "robot_while_scoring": s,
+        "p50_ratio": ratio(s["p50_ms"], a["p50_ms"]),
+        "p99_ratio": ratio(s["p99_ms"], a["p99_ms"]),
+        "scoring_frames_per_s_while_live": round(scored_frames / scored_seconds, 1),
+        "rows_per_step_while_scoring": {
+            work: round(total / count, 2) if count else None
+            for work, (total, count) in rows.items()
+        },
+        "steps_while_scoring": {work: int(count) for work, (_, count) in rows.items()},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--phase-s", type=float, default=8.0, help="seconds per phase per round")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--period-ms", type=float, default=20.0, help="0: back to back")
+    parser.add_argument("--items", type=int, default=8192, help="items per scoring body")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="40 calls, 1 round (smoke)")
+    parser.add_argument("--out", type=Path, default=RESULTS / "live_under_scoring.json")
+    parser.add_argument("--server-flag", action="append", default=[], help="more geco-serve flags")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.phase_s, args.rounds, args.items = 2.0, 1, 2048
+    with tempfile.TemporaryDirectory() as tmp:
+        repo = state_repository(Path(tmp))
+        model, policy = served_policy(repo, "cpu")
+        obs = observation(policy)
+        body = Items.of(policy, args.items).json_lines()
+        with Launcher(Path(tmp), args.threads, "cpu") as launcher:
+            launcher.geco("live", repo, extra=args.server_flag)
+            (started,) = launcher.wait()
+            result = measure(started, model, obs, body, args)
+    result |= {
+        "phase_s": args.phase_s,
+        "rounds": args.rounds,
+        "period_ms": args.period_ms,
+        "items_per_body": args.items,
+        "threads": args.threads,
+        "server_flags": args.server_flag,
+        "note": "shared 2-core machine: read the ratios",
+    }
+    print(json.dumps(result, indent=2))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
