@@ -120,6 +120,20 @@ $(LEROBOT_VENV)/.async-installed: $(LEROBOT_VENV)/.installed tests/fixtures/lero
 .PHONY: lerobot-async-venv
 lerobot-async-venv: $(LEROBOT_VENV)/.async-installed
 
+# LeRobot 0.3.x's RobotClient (lerobot.scripts.server) for tests/lerobot, in a side environment
+# of its own (.venv-lerobot03, git-ignored): torch==2.13.0 (the CPU build on this machine's
+# disk) and requirements-0.3.txt (lerobot 0.3.3, what its client imports, torch's own
+# dependencies, Meta-World), pinned, in one pip run without declared dependencies. About two
+# minutes; the 0.3.x tests of tests/lerobot skip without it.
+LEROBOT03_VENV ?= .venv-lerobot03
+$(LEROBOT03_VENV)/.installed: tests/fixtures/lerobot/requirements-0.3.txt
+	$(PYTHON) -m venv $(LEROBOT03_VENV)
+	$(LEROBOT03_VENV)/bin/python -m pip install --quiet --no-deps torch==2.13.0 \
+		-r tests/fixtures/lerobot/requirements-0.3.txt
+	touch $@
+.PHONY: lerobot03-async-venv
+lerobot03-async-venv: $(LEROBOT03_VENV)/.installed
+
 # One target per bundled Meta-World model, rebuilding it from scratch (recipes/, hours on 2
 # cores; MODEL_RUN_DIR holds the intermediate runs). The state model: demonstrations, the
 # 20,000-step field, its unknown-prompt row, the warm-start fine-tune and the served defaults

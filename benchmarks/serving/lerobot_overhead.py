@@ -1,141 +1,139 @@
 """What LeRobot's protocol adds over a ``geco.v1`` gRPC call, for the same observation.
 
-One server (``--lerobot-port``), one model, the two paths taking turns in blocks:
+One server (``--lerobot-port``), one model, three paths taking turns in blocks
+(``lerobot_rounds.py`` says exactly what each times):
 
-- ``geco_v1``: ``PolicyService.Infer`` of the observation (the request built once);
-- ``lerobot``: what a stock ``RobotClient`` does per chunk: ``pickle.dumps`` of its
-  ``TimedObservation`` (must_go, a new timestep each time, so every call is planned cold, like
-  ``geco_v1``'s), ``SendObservations`` in one ``TRANSFER_END`` piece while its ``GetActions``
-  long-poll is already waiting, then ``pickle.loads`` of the ``list[TimedAction]`` reply
-  (LeRobot's classes as ``tests/lerobot/peer_classes.py`` writes them; real torch tensors).
+- ``geco_v1``: ``PolicyService.Infer`` of the observation;
+- ``protocol``: LeRobot's own messages pickled as the stock client pickles them, driven
+  directly over gRPC: ``SendObservations`` with the ``GetActions`` long-poll already waiting,
+  then ``pickle.loads`` of the ``list[TimedAction]`` (real torch tensors). ``protocol −
+  geco_v1`` is what serving LeRobot's protocol adds (the target: at most 2 ms at p50);
+- ``stock``: the same observation through LeRobot's own ``RobotClient`` (``send_observation``
+  until its action-receiver thread has merged the chunk). ``stock − protocol`` is the stock
+  client's own machinery (its logging, its receiver thread's hand-off), not the server's.
 
-Prints p50/p90/p99 of both and the p50 difference (the target: at most 2 ms), and the server's
-own time per call of each path (``geco_request_duration_seconds`` sums of its transport: the
-LeRobot path's two calls, the long-poll's wait excluded), which tells the server's share from
-the client's (the stock client starts a thread per ``SendObservations`` to read its pieces and
-takes ``GetActions``' answer on another). Noise seeds are the server's own on both paths.
-Run on a quiet machine, or read the difference, not the absolute figures::
+By default all three run in LeRobot's side environment of ``--lerobot`` (0.4: ``make
+lerobot-async-venv``, 0.3: ``make lerobot03-async-venv``) with LeRobot's own classes and
+transport. Without it, or with ``--in-process``, ``geco_v1`` and ``protocol`` run here with
+LeRobot's classes as ``lerobot_peer`` writes them, and ``stock`` is left out.
 
-    python -m benchmarks.serving.lerobot_overhead [--requests 400] [--model geco-metaworld-mt10]
+Also printed: the server's own time per call of each path (``geco_request_duration_seconds``
+of its transport, read around each block; ``GetActions``' wait for the observation is not in
+it). Noise seeds are the server's own on every path. Run on a quiet machine, or read the
+differences, not the absolute figures::
+
+    python -m benchmarks.serving.lerobot_overhead [--requests 400] [--lerobot 0.3] [--in-process]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import pickle
+import os
+import subprocess
 import sys
 import tempfile
-import urllib.request
 from pathlib import Path
 from typing import Any
 
-import grpc
-import numpy as np
-from prometheus_client.parser import text_string_to_metric_families
-
-from benchmarks.serving.common import ROOT, interleaved, summarize
-from geco_client.proto.geco.v1 import policy_pb2 as pb
-from geco_client.proto.geco.v1 import policy_pb2_grpc as pb_grpc
-from geco_client.proto.lerobot import services_pb2, services_pb2_grpc
+from benchmarks.serving import lerobot_rounds
+from benchmarks.serving.common import ROOT, summarize
+from benchmarks.serving.lerobot_peer import installed
+from benchmarks.serving.lerobot_side import SIDES, Side, side_env
 from geco_server.launcher import free_ports, launch, server_command, source_env
 
-sys.path.insert(0, str(ROOT / "tests" / "lerobot"))
-from peer_classes import installed  # LeRobot's message classes, for pickling
-
 TARGET_MS = 2.0
-HELPERS = "lerobot.async_inference.helpers"
-PROMPT = "close the drawer"
+PATHS = ("geco_v1", "protocol", "stock")
 
 
-def _observation(model: str) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
-    """The model's observation (geco.v1 keys), the robot's raw observation and its features."""
-    state = np.linspace(-0.3, 0.3, 39).astype(np.float32)
-    names = [f"s{i}.pos" for i in range(39)]
-    obs: dict[str, Any] = {"observation/state": state, "prompt": PROMPT}
-    raw: dict[str, Any] = {n: float(v) for n, v in zip(names, state, strict=True)}
-    features: dict[str, Any] = {
-        "observation.state": {"dtype": "float32", "shape": (39,), "names": names}
+def in_process(ports: tuple[int, int, int], args: argparse.Namespace) -> dict[str, Any]:
+    """``geco_v1`` and ``protocol`` in this process (LeRobot's classes from ``lerobot_peer``)."""
+    from geco_client.proto.lerobot import services_pb2, services_pb2_grpc
+
+    http_port, grpc_port, lerobot_port = ports
+    transport = lerobot_rounds.Transport(
+        services_pb2,
+        services_pb2_grpc.AsyncInferenceStub,
+        lambda data: lerobot_rounds.lerobot_pieces(services_pb2, data),
+    )
+    obs, raw, features = lerobot_rounds.observation(args.model)
+    with installed() as modules:
+        helpers = modules[SIDES[args.lerobot].helpers]
+        paths = {
+            "geco_v1": lerobot_rounds.geco_v1(grpc_port, args.model, obs),
+            "protocol": lerobot_rounds.protocol(
+                lerobot_port, args.model, raw, features, helpers, transport
+            ),
+        }
+        figures = lerobot_rounds.run(
+            paths, args.requests, args.block, args.warmup, http_port, args.model
+        )
+    return {"lerobot": f"{args.lerobot}.x classes (lerobot_peer)", **figures}
+
+
+def in_side(
+    side: Side, ports: tuple[int, int, int], args: argparse.Namespace, workdir: Path
+) -> dict[str, Any]:
+    """All three paths in the side environment (its stock client's ``logs/`` in ``workdir``)."""
+    http_port, grpc_port, lerobot_port = ports
+    env = side_env()
+    env["PYTHONPATH"] = os.pathsep.join(str(ROOT / p) for p in ("", "client", "tests/lerobot"))
+    command = [
+        str(side.python), "-m", "benchmarks.serving.lerobot_rounds",
+        "--http-port", str(http_port), "--grpc-port", str(grpc_port),
+        "--lerobot-port", str(lerobot_port), "--model", args.model,
+        "--requests", str(args.requests), "--block", str(args.block),
+        "--warmup", str(args.warmup),
+    ]  # fmt: skip
+    done = subprocess.run(
+        command, cwd=workdir, env=env, capture_output=True, text=True, timeout=3600
+    )
+    if done.returncode != 0:
+        raise RuntimeError(f"the side environment's rounds failed:\n{done.stderr[-4000:]}")
+    figures: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return figures
+
+
+def report(figures: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    summary = {name: summarize(ms) for name, ms in figures["ms"].items()}
+    print(
+        f"model {args.model}, LeRobot {figures['lerobot']}, {args.requests} calls per path, "
+        f"interleaved in blocks of {args.block}"
+    )
+    heads = " ".join(f"{h:>8s}" for h in ("p50 ms", "p90 ms", "p99 ms", "mean ms"))
+    print(f"{'path':10s} {heads} {'server ms':>9s}")
+    for name, s in summary.items():
+        figures_ = " ".join(f"{s[k]:8.3f}" for k in ("p50_ms", "p90_ms", "p99_ms", "mean_ms"))
+        print(f"{name:10s} {figures_} {figures['server_ms'][name]:9.3f}")
+    differences: dict[str, dict[str, float]] = {}
+    for later, earlier in (("protocol", "geco_v1"), ("stock", "protocol"), ("stock", "geco_v1")):
+        if later in summary and earlier in summary:
+            differences[f"{later}-{earlier}"] = {
+                q: round(summary[later][f"{q}_ms"] - summary[earlier][f"{q}_ms"], 3)
+                for q in ("p50", "p99")
+            }
+            differences[f"{later}-{earlier}"]["server_ms"] = round(
+                figures["server_ms"][later] - figures["server_ms"][earlier], 3
+            )
+    for name, d in differences.items():
+        print(
+            f"{name:18s} p50 {d['p50']:+7.3f} ms   p99 {d['p99']:+7.3f} ms   "
+            f"server time {d['server_ms']:+7.3f} ms"
+        )
+    added = differences["protocol-geco_v1"]["p50"]
+    verdict = "within" if added <= TARGET_MS else "OVER"
+    print(
+        f"added by serving LeRobot's protocol at p50: {added:.3f} ms "
+        f"({verdict} the {TARGET_MS} ms target)"
+    )
+    return {
+        "model": args.model,
+        "lerobot": figures["lerobot"],
+        "paths": summary,
+        "server_ms_per_call": figures["server_ms"],
+        "differences": differences,
+        "added_p50_ms": added,
     }
-    if model.endswith("camera"):
-        frame = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
-        obs = {
-            "observation/state": state[:4],
-            "prompt": PROMPT,
-            "observation/images/corner3": frame,
-        }
-        raw = {n: float(v) for n, v in zip(names[:4], state[:4], strict=True)}
-        raw["corner3"] = frame
-        features = {
-            "observation.state": {"dtype": "float32", "shape": (4,), "names": names[:4]},
-            "observation.images.corner3": {
-                "dtype": "image",
-                "shape": (64, 64, 3),
-                "names": ["height", "width", "channels"],
-            },
-        }
-    return obs, raw, features
-
-
-def _tensor(array: np.ndarray) -> pb.Tensor:
-    return pb.Tensor(dtype=array.dtype.name, shape=list(array.shape), data=array.tobytes())
-
-
-def geco_v1(port: int, model: str, obs: dict[str, Any]) -> tuple[Any, Any]:
-    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-    stub = pb_grpc.PolicyServiceStub(channel)
-    arrays = {k: _tensor(v) for k, v in obs.items() if not isinstance(v, str)}
-    request = pb.InferRequest(model=model, observation=arrays, prompt=obs["prompt"])
-
-    def call(_: int) -> object:
-        return stub.Infer(request, timeout=60)
-
-    return call, channel.close
-
-
-def lerobot(
-    port: int, model: str, raw: dict[str, Any], features: dict[str, Any], helpers: Any
-) -> tuple[Any, Any]:
-    """``helpers``: LeRobot's helpers module, importable while the calls run."""
-    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
-    stub = services_pb2_grpc.AsyncInferenceStub(channel)
-    stub.Ready(services_pb2.Empty(), timeout=10)
-    setup = helpers.RemotePolicyConfig("act", model, features, 8, "cpu")
-    stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(setup)), timeout=10)
-    step = [0]
-
-    def call(_: int) -> object:
-        step[0] += 1000  # beyond the last chunk: planned cold, like geco_v1
-        with installed() as modules:
-            waiting = stub.GetActions.future(services_pb2.Empty(), timeout=60)
-            observation = modules["lerobot.async_inference.helpers"].TimedObservation(
-                1000.0, step[0], {**raw, "task": PROMPT}, must_go=True
-            )
-            piece = services_pb2.Observation(
-                transfer_state=services_pb2.TransferState.TRANSFER_END,
-                data=pickle.dumps(observation),
-            )
-            stub.SendObservations(iter([piece]), timeout=60)
-            chunk = pickle.loads(waiting.result().data)  # as the client reads it
-        assert len(chunk) == 8
-        return chunk
-
-    return call, channel.close
-
-
-def server_seconds(http_port: int, model: str) -> dict[str, float]:
-    """``geco_request_duration_seconds_sum`` of ``model`` by transport, so far."""
-    with urllib.request.urlopen(f"http://127.0.0.1:{http_port}/metrics", timeout=10) as reply:
-        text = reply.read().decode()
-    out: dict[str, float] = {}
-    for family in text_string_to_metric_families(text):
-        for sample in family.samples:
-            if (
-                sample.name == "geco_request_duration_seconds_sum"
-                and sample.labels.get("model") == model
-            ):
-                out[sample.labels["transport"]] = sample.value
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,9 +142,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--block", type=int, default=20, help="calls per turn")
     parser.add_argument("--warmup", type=int, default=30)
     parser.add_argument("--model", default="geco-metaworld-mt10")
+    parser.add_argument("--lerobot", choices=sorted(SIDES), default="0.4", help="release line")
+    parser.add_argument(
+        "--in-process", action="store_true", help="no side environment: geco_v1 and protocol"
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
-    http_port, grpc_port, lerobot_port = free_ports(3)
+    side = SIDES[args.lerobot]
+    if not args.in_process and not side.present:
+        print(f"{side.absent_reason()}; the stock path is left out", file=sys.stderr)
+        args.in_process = True
+    ports = free_ports(3)
+    http_port, grpc_port, lerobot_port = ports
     flags = ["--threads", "1", "--log-level", "warning", "--log-format", "text",
              "--lerobot-port", str(lerobot_port)]  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
@@ -158,56 +165,16 @@ def main(argv: list[str] | None = None) -> int:
             env=source_env(ROOT),
         )
         try:
-            with installed() as modules:
-                child.wait_ready()
-                obs, raw, features = _observation(args.model)
-                made = {
-                    "geco_v1": geco_v1(grpc_port, args.model, obs),
-                    "lerobot": lerobot(lerobot_port, args.model, raw, features, modules[HELPERS]),
-                }
-                before = server_seconds(http_port, args.model)
-                ms = interleaved(
-                    {k: c[0] for k, c in made.items()}, args.requests, args.block, args.warmup
-                )
-                after = server_seconds(http_port, args.model)
-                for _, close in made.values():
-                    close()
+            child.wait_ready()
+            if args.in_process:
+                figures = in_process(ports, args)
+            else:
+                figures = in_side(side, ports, args, Path(tmp))
         finally:
             child.stop()
-    summary = {name: summarize(values) for name, values in ms.items()}
-    added = round(summary["lerobot"]["p50_ms"] - summary["geco_v1"]["p50_ms"], 3)
-    print(
-        f"model {args.model}, {args.requests} calls per path, interleaved in blocks of {args.block}"
-    )
-    print(f"{'path':10s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'mean ms':>8s}")
-    for name, s in summary.items():
-        figures = " ".join(f"{s[k]:8.3f}" for k in ("p50_ms", "p90_ms", "p99_ms", "mean_ms"))
-        print(f"{name:10s} {figures}")
-    calls = args.requests + args.warmup
-    server_ms = {
-        name: round((after.get(t, 0.0) - before.get(t, 0.0)) / calls * 1e3, 3)
-        for name, t in (("geco_v1", "grpc"), ("lerobot", "lerobot"))
-    }
-    print(
-        f"server time per call: geco_v1 {server_ms['geco_v1']:.3f} ms, lerobot "
-        f"{server_ms['lerobot']:.3f} ms (SendObservations + GetActions)"
-    )
-    verdict = "within" if added <= TARGET_MS else "OVER"
-    print(
-        f"added by LeRobot's protocol at p50: {added:.3f} ms ({verdict} the {TARGET_MS} ms target)"
-    )
+    result = report(figures, args)
     if args.json:
-        args.json.write_text(
-            json.dumps(
-                {
-                    "model": args.model,
-                    "paths": summary,
-                    "added_p50_ms": added,
-                    "server_ms_per_call": server_ms,
-                },
-                indent=2,
-            )
-        )
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -3,8 +3,9 @@ and layout seeds, one server.
 
 - ``geco-robot``: ``geco-robot grpc://… --warm-start`` (replans every ``steps_per_call`` = 8
   of 16 actions, each warm-started from the unexecuted rest);
-- ``lerobot``: LeRobot 0.4.4's own client (``tests/lerobot/run_robot_client.py``, the side
-  environment of ``make lerobot-async-venv``) with ``--actions_per_chunk=8``, driving the
+- ``lerobot``: LeRobot's own client (``tests/lerobot/run_robot_client.py`` in a side
+  environment, ``benchmarks/serving/lerobot_side.py``: 0.4.4 by default, ``--lerobot 0.3`` for
+  0.3.3) with ``--actions_per_chunk=8``, driving the
   Meta-World robot of ``tests/lerobot/lerobot_robot_metaworld``; the server warm-starts its
   replans the same way. LeRobot's similarity filter (atol 1) drops the observations sent
   while the queue is half full, so it replans when the 8 actions run out, as ``geco-robot``.
@@ -15,6 +16,7 @@ steps an episode; the noise seeds are the server's own on the LeRobot path, ``ge
 points). CPU-heavy: run it with ``nice`` and few episodes::
 
     nice -n 10 python -m benchmarks.serving.lerobot_success --episodes 3 [--tasks mt10] [--robots 4]
+        [--lerobot 0.3]
 
 ``--robots 4`` runs four LeRobot clients at once (four tasks) and reports how many scheduler
 steps computed more than one row (``geco_batch_size``).
@@ -34,14 +36,12 @@ from typing import Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from benchmarks.serving import lerobot_side
 from benchmarks.serving.common import ROOT
+from benchmarks.serving.lerobot_side import SIDES, Side
 from geco_client.sim.envs import resolve_tasks
 from geco_server.launcher import free_ports, launch, server_command, source_env
 
-sys.path.insert(0, str(ROOT / "tests" / "lerobot"))
-import stock_client  # LeRobot's own client, run in the side environment
-
-SIDE_PYTHON = ROOT / ".venv-lerobot" / "bin" / "python"
 MODEL = "geco-metaworld-mt10"
 
 
@@ -61,21 +61,21 @@ def geco_robot(
 
 
 def lerobot(
-    port: int, tasks: tuple[str, ...], episodes: int, workdir: Path, robots: int
+    side: Side, port: int, tasks: tuple[str, ...], episodes: int, workdir: Path, robots: int
 ) -> dict[str, float]:
     """Each task's episodes by one client process, ``robots`` processes at a time."""
     success: dict[str, float] = {}
     for first in range(0, len(tasks), robots):
         group = tasks[first : first + robots]
         started = [
-            (task, stock_client.start(
-                SIDE_PYTHON, f"127.0.0.1:{port}", workdir / task, task,
+            (task, lerobot_side.start(
+                side, f"127.0.0.1:{port}", workdir / task, task,
                 model=MODEL, episodes=episodes, fps=200,
             ))
             for task in group
         ]  # fmt: skip
         for task, process in started:
-            run = stock_client.finish(process, workdir / task, timeout_s=1800)
+            run = lerobot_side.finish(process, workdir / task, timeout_s=1800)
             if run.returncode != 0 or len(run.episodes) != episodes:
                 raise RuntimeError(f"{task}: the stock client failed:\n{run.log[-3000:]}")
             success[task] = sum(bool(e["success"]) for e in run.episodes) / episodes
@@ -103,10 +103,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default="mt10")
     parser.add_argument("--episodes", type=int, default=3, help="per task and path")
     parser.add_argument("--robots", type=int, default=1, help="LeRobot clients at once")
+    parser.add_argument("--lerobot", choices=sorted(SIDES), default="0.4", help="release line")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args(argv)
-    if not (ROOT / ".venv-lerobot" / ".async-installed").exists():
-        print("the LeRobot side environment is absent: make lerobot-async-venv", file=sys.stderr)
+    side = SIDES[args.lerobot]
+    if not side.present:
+        print(side.absent_reason(), file=sys.stderr)
         return 2
     tasks = resolve_tasks(args.tasks)
     http_port, grpc_port, lerobot_port = free_ports(3)
@@ -126,13 +128,15 @@ def main(argv: list[str] | None = None) -> int:
             child.wait_ready()
             ours = geco_robot(grpc_port, tasks, args.episodes, work / "geco-robot.json")
             before = batch_rows(http_port)
-            theirs = lerobot(lerobot_port, tasks, args.episodes, work / "lerobot", args.robots)
+            theirs = lerobot(
+                side, lerobot_port, tasks, args.episodes, work / "lerobot", args.robots
+            )
             after = batch_rows(http_port)
         finally:
             child.stop()
     rows: list[dict[str, Any]] = []
     print(f"{args.episodes} episodes per task and path (layout seeds from EVAL_SEED_BASE)")
-    print("| task | geco-robot | LeRobot RobotClient |")
+    print(f"| task | geco-robot | LeRobot {side.release} RobotClient |")
     print("|---|---:|---:|")
     for task in tasks:
         rows.append({"task": task, "geco_robot": ours[task], "lerobot": theirs[task]})
@@ -154,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
         payload = {
             "episodes": args.episodes,
             "robots": args.robots,
+            "lerobot": side.release,
             "tasks": rows,
             "gap_points": gap,
             "lerobot_steps": steps,

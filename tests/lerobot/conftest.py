@@ -2,18 +2,21 @@
 
 ``lerobot_server`` (one per module) serves ``models/`` with ``--lerobot-port`` and the alias
 ``user/act_so100`` for ``geco-metaworld-mt10``; its ``lerobot_target`` is ``127.0.0.1:<port>``.
-``side_python`` is the LeRobot side environment's interpreter (``make lerobot-async-venv``);
-the tests that run LeRobot's own client skip, saying so, where it is absent.
+``side`` is a LeRobot release line's side environment (``benchmarks/serving/lerobot_side.py``),
+parametrized over 0.4.x and 0.3.x by the tests that ask for ``side`` and pinned to 0.4.x by
+those that ask for ``side_04``; each skips, saying which ``make`` target builds it, where
+that environment is absent.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
-from served import ALIAS, ROOT, SIDE_VENV, LeRobotServer
+from served import ALIAS, ROOT, LeRobotServer
 from server_harness import ServerFactory, free_port
+
+from benchmarks.serving.lerobot_side import SIDES, Side
 
 
 @pytest.fixture(scope="module")
@@ -29,12 +32,18 @@ def lerobot_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LeRobot
         factory.close()
 
 
-@pytest.fixture(scope="session")
-def side_python() -> Path:
-    python = SIDE_VENV / "bin" / "python"
-    if not (SIDE_VENV / ".async-installed").exists():
-        pytest.skip(
-            "LeRobot's side environment is absent: `make lerobot-async-venv` builds "
-            f"{SIDE_VENV.name} (lerobot 0.4.4, its async client and Meta-World)"
-        )
-    return python
+def _present(line: str) -> Side:
+    side = SIDES[line]
+    if not side.present:
+        pytest.skip(side.absent_reason())
+    return side
+
+
+@pytest.fixture(params=sorted(SIDES, reverse=True), ids=lambda line: f"lerobot{line}")
+def side(request: pytest.FixtureRequest) -> Side:
+    return _present(request.param)
+
+
+@pytest.fixture
+def side_04() -> Side:
+    return _present("0.4")

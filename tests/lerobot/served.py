@@ -7,7 +7,6 @@ from pathlib import Path
 from server_harness import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[2]
-SIDE_VENV = ROOT / ".venv-lerobot"
 #: The operator alias the test server gives ``geco-metaworld-mt10``.
 ALIAS = "user/act_so100"
 

@@ -1,8 +1,9 @@
 """The allow-list decoder of LeRobot payloads, in process: what it admits and what it refuses.
 
-The pickles are written by ``pickle.dumps`` of LeRobot's message classes (``peer_classes``),
-for both release lines' module names and numpy's pickle spellings, as a stock client writes
-them; the hostile ones (``hostile.py``) must be refused without running anything.
+The pickles are written by ``pickle.dumps`` of LeRobot's message classes
+(``benchmarks/serving/lerobot_peer.py``), for both release lines' module names and numpy's
+pickle spellings, as a stock client writes them; the hostile ones (``hostile.py``) must be
+refused without running anything.
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hostile import corpus, crafted
-from peer_classes import MODULES, installed
 
+from benchmarks.serving.lerobot_peer import MODULES, installed
 from geco_server.lerobot.decode import read_observation, read_policy_setup
 from geco_server.lerobot.unpickler import RefusedPickle
 

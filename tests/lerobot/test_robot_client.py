@@ -1,6 +1,7 @@
-"""LeRobot's own ``RobotClient`` (0.4.4, the side environment) drives a Meta-World robot against
-a real ``geco-serve``: whole episodes through its control loop, four robots at once, errors as
-its user sees them. Skipped, saying so, without ``make lerobot-async-venv``."""
+"""LeRobot's own ``RobotClient`` drives a Meta-World robot against a real ``geco-serve``: whole
+episodes through its control loop, with a camera, errors as its user sees them, for both
+release lines (0.4.4 and 0.3.3, each in its side environment), and four 0.4.4 robots at once.
+Each line's tests skip, saying which ``make`` target builds its environment, without it."""
 
 from __future__ import annotations
 
@@ -11,10 +12,11 @@ from pathlib import Path
 import grpc
 import numpy as np
 import pytest
-import stock_client
 from served import LeRobotServer
 from wire import Robot
 
+from benchmarks.serving import lerobot_side
+from benchmarks.serving.lerobot_side import Side
 from geco_client.proto.lerobot import services_pb2
 from geco_server.lerobot.replies import timed_actions
 
@@ -32,11 +34,11 @@ def batched_steps(server: LeRobotServer) -> float:
     return total - process.metric("geco_batch_size_bucket", default=0.0, model=model, le="1.0")
 
 
-def test_the_reply_is_read_by_lerobots_own_classes(side_python: Path, tmp_path: Path) -> None:
+def test_the_reply_is_read_by_lerobots_own_classes(side: Side, tmp_path: Path) -> None:
     reply = tmp_path / "reply.pkl"
     reply.write_bytes(
         timed_actions(
-            "lerobot.async_inference.helpers",
+            side.helpers,
             np.arange(8, dtype=np.float32).reshape(2, 4),
             [3, 4],
             [1.0, 1.5],
@@ -44,10 +46,10 @@ def test_the_reply_is_read_by_lerobots_own_classes(side_python: Path, tmp_path: 
     )
     check = f"""
 import pickle, sys, torch
-sys.path.insert(0, {str(stock_client.RUNNER.parent)!r})
+sys.path.insert(0, {str(lerobot_side.RUNNER.parent)!r})
 from run_robot_client import _torchvision_without_c_ops
 keep = _torchvision_without_c_ops()
-from lerobot.async_inference.helpers import TimedAction
+from {side.helpers} import TimedAction
 chunk = pickle.loads(open({str(reply)!r}, "rb").read())
 assert all(type(a) is TimedAction for a in chunk), chunk
 assert [a.get_timestep() for a in chunk] == [3, 4]
@@ -57,15 +59,15 @@ assert action[2].item() == 6.0
 print("ok")
 """
     out = subprocess.run(
-        [str(side_python), "-c", check], capture_output=True, text=True, timeout=300
+        [str(side.python), "-c", check], capture_output=True, text=True, timeout=300
     )
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-3000:]
 
 
 def test_an_episode_through_the_stock_control_loop(
-    side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
+    side: Side, lerobot_server: LeRobotServer, tmp_path: Path
 ) -> None:
-    run = stock_client.run(side_python, lerobot_server.target, tmp_path, "drawer-close-v3")
+    run = lerobot_side.run(side, lerobot_server.target, tmp_path, "drawer-close-v3")
     assert run.returncode == 0, run.log[-4000:]
     assert len(run.episodes) == 1 and run.episodes[0]["success"], run.episodes
     nfe = lerobot_server.process.metric("geco_nfe_count", model="geco-metaworld-mt10", start="warm")
@@ -73,10 +75,10 @@ def test_an_episode_through_the_stock_control_loop(
 
 
 def test_a_camera_robot_for_the_camera_model(
-    side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
+    side: Side, lerobot_server: LeRobotServer, tmp_path: Path
 ) -> None:
-    run = stock_client.run(
-        side_python,
+    run = lerobot_side.run(
+        side,
         lerobot_server.target,
         tmp_path,
         "drawer-close-v3",
@@ -89,7 +91,7 @@ def test_a_camera_robot_for_the_camera_model(
 
 
 def test_four_robots_at_once_while_another_keeps_calling_ready(
-    side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
+    side_04: Side, lerobot_server: LeRobotServer, tmp_path: Path
 ) -> None:
     before = batched_steps(lerobot_server)
     stop = threading.Event()
@@ -115,11 +117,11 @@ def test_four_robots_at_once_while_another_keeps_calling_ready(
         processes = [
             (
                 tmp_path / task,
-                stock_client.start(side_python, lerobot_server.target, tmp_path / task, task),
+                lerobot_side.start(side_04, lerobot_server.target, tmp_path / task, task),
             )
             for task in TASKS
         ]
-        runs = {path.name: stock_client.finish(p, path, timeout_s=480) for path, p in processes}
+        runs = {path.name: lerobot_side.finish(p, path, timeout_s=480) for path, p in processes}
     finally:
         stop.set()
         spammer.join(timeout=30)
@@ -132,10 +134,10 @@ def test_four_robots_at_once_while_another_keeps_calling_ready(
 
 
 def test_an_unknown_model_stops_the_client_at_start(
-    side_python: Path, lerobot_server: LeRobotServer, tmp_path: Path
+    side: Side, lerobot_server: LeRobotServer, tmp_path: Path
 ) -> None:
-    run = stock_client.run(
-        side_python,
+    run = lerobot_side.run(
+        side,
         lerobot_server.target,
         tmp_path,
         "drawer-close-v3",

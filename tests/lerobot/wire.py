@@ -1,5 +1,6 @@
 """A LeRobot robot's side of the wire, in the main environment: the pickles a stock
-``RobotClient`` sends (``peer_classes``), its 2 MiB pieces, and its reading of the reply."""
+``RobotClient`` sends (``benchmarks/serving/lerobot_peer.py``), its 2 MiB pieces, and its
+reading of the reply."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ from typing import Any
 
 import grpc
 import numpy as np
-from peer_classes import installed
 
+from benchmarks.serving.lerobot_peer import installed
 from geco_client.proto.lerobot import services_pb2, services_pb2_grpc
 
 HELPERS = "lerobot.async_inference.helpers"

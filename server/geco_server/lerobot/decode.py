@@ -105,6 +105,10 @@ def read_policy_setup(data: bytes) -> PolicySetup:
 
 
 def _value(key: str, raw: Any) -> Any:
+    if type(raw) is float:  # a motor's position: most of an observation's entries
+        if not math.isfinite(raw):
+            raise RefusedPickle("type", f"observation[{key!r}] is not finite", key=key)
+        return raw
     value = unwrap(raw)
     if isinstance(value, str):
         return _text(value, f"observation[{key!r}]", empty=True)

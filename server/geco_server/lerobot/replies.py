@@ -43,6 +43,16 @@ def _global(module: str, name: str) -> bytes:
     return b"c" + module.encode("ascii") + b"\n" + name.encode("ascii") + b"\n"
 
 
+def _floats(values: np.ndarray) -> np.ndarray:
+    """``BINFLOAT`` of every element: ``[..., 9]`` bytes (``G`` and the big-endian double)."""
+    out = np.empty((*values.shape, 9), dtype=np.uint8)
+    out[..., 0] = ord("G")
+    out[..., 1:] = (
+        np.ascontiguousarray(values, dtype=">f8").view(np.uint8).reshape(*values.shape, 8)
+    )
+    return out
+
+
 def timed_actions(
     helpers: str, actions: np.ndarray, timesteps: Sequence[int], timestamps: Sequence[float]
 ) -> bytes:
@@ -51,19 +61,21 @@ def timed_actions(
         raise ValueError("one timestep and timestamp per action row")
     out = [_PROTO, _EMPTY_LIST, _MARK]
     keys = (_text("timestamp"), _text("timestep"), _text("action"))
-    for i, row in enumerate(np.asarray(actions, dtype=np.float64)):
+    rows = _floats(np.asarray(actions, dtype=np.float64))
+    stamps = _floats(np.asarray(timestamps, dtype=np.float64))
+    for i in range(len(rows)):
         # Memo 0: TimedAction, memo 1: torch.tensor (written once, then fetched).
         if i == 0:
             out += [_global(helpers, "TimedAction"), _BINPUT, b"\x00"]
         else:
             out += [_BINGET, b"\x00"]
         out += [_EMPTY_TUPLE, _NEWOBJ, _EMPTY_DICT, _MARK]
-        out += [keys[0], _float(float(timestamps[i])), keys[1], _int(int(timesteps[i])), keys[2]]
+        out += [keys[0], stamps[i].tobytes(), keys[1], _int(int(timesteps[i])), keys[2]]
         if i == 0:
             out += [_global("torch", "tensor"), _BINPUT, b"\x01"]
         else:
             out += [_BINGET, b"\x01"]
-        out += [_MARK, *(_float(float(v)) for v in row), _LIST, _TUPLE1, _REDUCE]
+        out += [_MARK, rows[i].tobytes(), _LIST, _TUPLE1, _REDUCE]
         out += [_SETITEMS, _BUILD]
     out += [_APPENDS, _STOP]
     return b"".join(out)

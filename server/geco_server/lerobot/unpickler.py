@@ -25,6 +25,7 @@ import io
 import math
 import pickle
 import pickletools
+import struct
 from typing import Any
 
 import numpy as np
@@ -195,68 +196,98 @@ class _AllowListUnpickler(pickle.Unpickler):
         raise RefusedPickle("persistent_id", "persistent ids are refused")
 
 
-#: Opcode byte -> (name, how its argument is laid out: pickletools' ``ArgumentDescriptor.n``;
-#: ``PAIR`` for the two newline-terminated strings of GLOBAL and INST).
-PAIR = -10
-_LAYOUT: dict[int, tuple[str, int]] = {
-    ord(op.code): (op.name, PAIR if op.name in ("GLOBAL", "INST") else (op.arg.n if op.arg else 0))
-    for op in pickletools.opcodes
+# How an opcode's argument is laid out: a fixed size, one or two newline-terminated lines
+# (GLOBAL and INST: two), or a little-endian length then that many bytes.
+_FIXED, _LINE, _PAIR, _SIZED = range(4)
+# What else the scan does at an opcode: nothing, check a memo index, stop, refuse.
+_PLAIN, _MEMO, _STOP, _REFUSE = range(4)
+_LENGTHS = {
+    pickletools.TAKEN_FROM_ARGUMENT1: struct.Struct("<B"),
+    pickletools.TAKEN_FROM_ARGUMENT4: struct.Struct("<i"),
+    pickletools.TAKEN_FROM_ARGUMENT4U: struct.Struct("<I"),
+    pickletools.TAKEN_FROM_ARGUMENT8U: struct.Struct("<Q"),
 }
-_LENGTH_BYTES = {
-    pickletools.TAKEN_FROM_ARGUMENT1: (1, False),
-    pickletools.TAKEN_FROM_ARGUMENT4: (4, True),
-    pickletools.TAKEN_FROM_ARGUMENT4U: (4, False),
-    pickletools.TAKEN_FROM_ARGUMENT8U: (8, False),
-}
+_MEMO_INDEX = {"BINPUT": struct.Struct("<B"), "LONG_BINPUT": struct.Struct("<I")}
+_Entry = tuple[int, Any, int, str]
 
 
-def _memo_index(name: str, arg: bytes) -> int:
+def _entry(op: pickletools.OpcodeInfo) -> _Entry:
+    n = op.arg.n if op.arg else 0
+    arg: Any  # the fixed size, or the length's struct
+    if op.name in ("GLOBAL", "INST"):
+        kind, arg = _PAIR, None
+    elif n == pickletools.UP_TO_NEWLINE:
+        kind, arg = _LINE, None
+    elif n < 0:
+        kind, arg = _SIZED, _LENGTHS[n]
+    else:
+        kind, arg = _FIXED, n
+    if op.name in REFUSED_OPCODES:
+        flag = _REFUSE
+    elif op.name in MEMO_PUTS:
+        flag = _MEMO
+    else:
+        flag = _STOP if op.name == "STOP" else _PLAIN
+    return kind, arg, flag, op.name
+
+
+#: Per opcode byte, its ``_Entry`` (None: no such opcode).
+_TABLE: list[_Entry | None] = [None] * 256
+for _op in pickletools.opcodes:
+    _TABLE[ord(_op.code)] = _entry(_op)
+
+
+def _memo_index(name: str, data: bytes, at: int, stop: int) -> int:
     if name == "PUT":
-        return int(arg) if arg.isdigit() else -1
-    return int.from_bytes(arg, "little")
+        text = data[at : stop - 1]
+        return int(text) if text.isdigit() else -1
+    index: int = _MEMO_INDEX[name].unpack_from(data, at)[0]
+    return index
 
 
 def prescan(data: bytes) -> None:
     """Walk the opcodes without running them: refuse what no LeRobot payload has, more than
     :data:`MAX_OPCODES`, and a memo index beyond the opcodes so far (the unpickler would grow
-    its memo to that size: ``LONG_BINPUT 2**31`` is a 16 GiB allocation in 6 bytes)."""
-    at, end, count = 0, len(data), 0
-    while at < end:
-        layout = _LAYOUT.get(data[at])
-        if layout is None:
-            raise RefusedPickle("malformed", f"the payload has no opcode {data[at]:#x}")
-        name, n = layout
-        count += 1
-        if count > MAX_OPCODES:
-            raise RefusedPickle("too_large", f"the payload has over {MAX_OPCODES} opcodes")
-        refused = REFUSED_OPCODES.get(name)
-        if refused is not None:
-            raise RefusedPickle(refused, f"the payload uses the {name} opcode")
-        at += 1
-        arg_at = at
-        if n >= 0:
-            at += n
-        elif n in (pickletools.UP_TO_NEWLINE, PAIR):
-            for _ in range(2 if n == PAIR else 1):
-                line_end = data.find(b"\n", at)
-                if line_end < 0:
-                    raise RefusedPickle("malformed", f"the payload's {name} has no newline")
-                at = line_end + 1
-        else:
-            size, signed = _LENGTH_BYTES[n]
-            length = int.from_bytes(data[at : at + size], "little", signed=signed)
-            if length < 0:
-                raise RefusedPickle("malformed", f"the payload's {name} has a negative length")
-            at += size + length
-        if at > end:
-            raise RefusedPickle("malformed", "the payload is truncated")
-        if name in MEMO_PUTS:
-            arg = data[arg_at : at - 1] if name == "PUT" else data[arg_at:at]
-            if not 0 <= _memo_index(name, arg) <= count:
+    its memo to that size: ``LONG_BINPUT 2**31`` is a 16 GiB allocation in 6 bytes).
+
+    One table lookup per opcode and at most :data:`MAX_OPCODES` of them (a stock observation
+    has a few hundred): this runs before every decode, on the path of every chunk."""
+    table, at, end = _TABLE, 0, len(data)
+    try:
+        for count in range(1, MAX_OPCODES + 1):
+            if at >= end:
+                short = "is truncated" if at > end else "ends before its STOP"
+                raise RefusedPickle("malformed", f"the payload {short}")
+            entry = table[data[at]]
+            if entry is None:
+                raise RefusedPickle("malformed", f"the payload has no opcode {data[at]:#x}")
+            kind, arg, flag, name = entry
+            at += 1
+            arg_at = at
+            if kind == _FIXED:
+                at += arg
+            elif kind == _SIZED:
+                length = arg.unpack_from(data, at)[0]
+                if length < 0:
+                    raise RefusedPickle("malformed", f"the payload's {name} has a negative length")
+                at += arg.size + length
+            else:
+                for _ in range(2 if kind == _PAIR else 1):
+                    line_end = data.find(b"\n", at)
+                    if line_end < 0:
+                        raise RefusedPickle("malformed", f"the payload's {name} has no newline")
+                    at = line_end + 1
+            if flag == _PLAIN:
+                continue
+            if flag == _REFUSE:
+                raise RefusedPickle(REFUSED_OPCODES[name], f"the payload uses the {name} opcode")
+            if flag == _STOP:
+                return
+            if at > end or not 0 <= _memo_index(name, data, arg_at, at) <= count:
                 raise RefusedPickle("malformed", "the payload's memo index is out of range")
-        elif name == "STOP":
-            return
-    raise RefusedPickle("malformed", "the payload ends before its STOP")
+    except struct.error:
+        raise RefusedPickle("malformed", "the payload is truncated") from None
+    raise RefusedPickle("too_large", f"the payload has over {MAX_OPCODES} opcodes")
 
 
 def load(data: bytes, expected: type[Inert]) -> tuple[Inert, str]:
