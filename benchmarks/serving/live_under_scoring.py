@@ -13,7 +13,11 @@ ratios, the batch items the server answered per second while the robot ran
 (``geco_batch_items_total``), and its rows per step by class (``geco_batch_size_by_class``).
 
     python -m benchmarks.serving.live_under_scoring [--phase-s 8] [--rounds 3]
-        [--period-ms 20] [--quick] [--out benchmarks/serving/results/live_under_scoring.json]
+        [--period-ms 20] [--tree NAME=PATH] [--quick]
+        [--out benchmarks/serving/results/live_under_scoring.json]
+
+``--tree NAME=PATH`` adds a server of another checkout (say the commit before this design),
+taking turns with this one round by round, each with its own robot alone and beside scoring.
 """
 
 from __future__ import annotations
@@ -157,75 +161,98 @@ class Robot:
         self.ws._ws.close()
 
 
-def measure(
-    started: Started, model: str, obs: dict[str, Any], body: bytes, args: argparse.Namespace
-) -> dict[str, Any]:
+class Totals:
+    """One server's figures over the rounds."""
+
+    def __init__(self) -> None:
+        self.alone: list[float] = []
+        self.scoring: list[float] = []
+        self.frames, self.seconds = 0.0, 0.0
+        self.rows: dict[str, list[float]] = {"live": [0.0, 0.0], "batch": [0.0, 0.0]}
+
+    def report(self) -> dict[str, Any]:
+        a, s = summarize(self.alone), summarize(self.scoring)
+        return {
+            "robot_alone": a,
+            "robot_while_scoring": s,
+            "p50_ratio": ratio(s["p50_ms"], a["p50_ms"]),
+            "p99_ratio": ratio(s["p99_ms"], a["p99_ms"]),
+            "scoring_frames_per_s_while_live": round(self.frames / self.seconds, 1),
+            "rows_per_step_while_scoring": {
+                work: round(total / count, 2) if count else None
+                for work, (total, count) in self.rows.items()
+            },
+            "steps_while_scoring": {work: int(n) for work, (_, n) in self.rows.items()},
+        }
+
+
+def one_round(
+    started: Started, model: str, obs: dict[str, Any], body: bytes, args: Any, totals: Totals
+) -> None:
+    """The robot alone, then beside a scoring job; the figures added to ``totals``. A server
+    without per-class metrics (an older checkout) counts the lines its scorer received."""
     port = started.http_port
     robot = Robot(port, obs, args.period_ms / 1e3)
     robot.start()
-    alone: list[float] = []
-    scoring: list[float] = []
-    scored_frames, scored_seconds = 0.0, 0.0
-    rows: dict[str, list[float]] = {"live": [0.0, 0.0], "batch": [0.0, 0.0]}  # sum, count
     try:
-        for r in range(args.rounds):
-            t0 = time.perf_counter()
-            time.sleep(args.phase_s)
-            alone_calls = robot.between(t0, time.perf_counter())
-            before = metrics(port)
-            scorer = Scorer(port, model, body)
-            scorer.start()
+        t0 = time.perf_counter()
+        time.sleep(args.phase_s)
+        alone = robot.between(t0, time.perf_counter())
+        before = metrics(port)
+        classes = any(key[0] == "geco_batch_size_by_class_count" for key in before)
+        scorer = Scorer(port, model, body)
+        scorer.start()
 
-            def batch_started(before: dict[Any, float] = before) -> bool:
-                steps = class_sample(metrics(port), "geco_batch_size_by_class_count", "batch")
-                return steps > class_sample(before, "geco_batch_size_by_class_count", "batch")
+        def scoring_started() -> bool:
+            if not classes:
+                return scorer.lines > 0
+            steps = class_sample(metrics(port), "geco_batch_size_by_class_count", "batch")
+            return steps > class_sample(before, "geco_batch_size_by_class_count", "batch")
 
-            wait_for(batch_started, "the scoring job to start computing")
-            mid, t1 = metrics(port), time.perf_counter()
-            time.sleep(args.phase_s)
-            after, t2 = metrics(port), time.perf_counter()
-            scoring_calls = robot.between(t1, t2)
-            scored_seconds += t2 - t1
-            scored_frames += sum(
+        wait_for(scoring_started, "the scoring job to start computing")
+        mid, lines, t1 = metrics(port), scorer.lines, time.perf_counter()
+        time.sleep(args.phase_s)
+        after, t2 = metrics(port), time.perf_counter()
+        scoring = robot.between(t1, t2)
+        totals.seconds += t2 - t1
+        if classes:
+            totals.frames += sum(
                 v - mid.get(key, 0.0)
                 for key, v in after.items()
                 if key[0] == "geco_batch_items_total"
             )
-            for work in rows:
-                for i, suffix in enumerate(("_sum", "_count")):
-                    name = "geco_batch_size_by_class" + suffix
-                    rows[work][i] += class_sample(after, name, work) - class_sample(mid, name, work)
-            scorer.stop()
-            if scorer.errors:
-                raise RuntimeError(f"the scorer failed: {scorer.errors}")
+        else:
+            totals.frames += scorer.lines - lines
+        for work in totals.rows if classes else ():
+            for i, suffix in enumerate(("_sum", "_count")):
+                name = "geco_batch_size_by_class" + suffix
+                totals.rows[work][i] += class_sample(after, name, work) - class_sample(
+                    mid, name, work
+                )
+        scorer.stop()
+        if scorer.errors:
+            raise RuntimeError(f"the scorer failed: {scorer.errors}")
+        if classes:
 
             def drained() -> bool:
                 return class_sample(metrics(port), "geco_queue_depth_by_class", "batch") == 0
 
             wait_for(drained, "the cancelled job's items to leave the queue")
-            alone += alone_calls
-            scoring += scoring_calls
-            print(
-                f"  round {r + 1}: alone {len(alone_calls)} calls p50 "
-                f"{np.percentile(alone_calls, 50):.2f} ms; with scoring {len(scoring_calls)} "
-                f"calls p50 {np.percentile(scoring_calls, 50):.2f} ms",
-                flush=True,
-            )
+        else:
+            wait_for(lambda: _depth(metrics(port)) == 0, "the cancelled job to leave the queue")
     finally:
         robot.stop()
-    a, s = summarize(alone), summarize(scoring)
-    return {
-        "robot_alone": a,
-        "robot_while_scoring": s,
-        "p50_ratio": ratio(s["p50_ms"], a["p50_ms"]),
-        "p99_ratio": ratio(s["p99_ms"], a["p99_ms"]),
-        "scoring_frames_per_s_while_live": round(scored_frames / scored_seconds, 1),
-        "rows_per_step_while_scoring": {
-            work: round(total / count, 2) if count else None
-            for work, (total, count) in rows.items()
-        },
-        "steps_while_scoring": {work: int(count) for work, (_, count) in rows.items()},
-    }
+    totals.alone += alone
+    totals.scoring += scoring
+    print(
+        f"  alone {len(alone)} calls p50 {np.percentile(alone, 50):.2f} ms; with scoring "
+        f"{len(scoring)} calls p50 {np.percentile(scoring, 50):.2f} ms",
+        flush=True,
+    )
+
+
+def _depth(samples: dict[Any, float]) -> float:
+    return sum(v for (name, _), v in samples.items() if name == "geco_queue_depth")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -238,9 +265,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="40 calls, 1 round (smoke)")
     parser.add_argument("--out", type=Path, default=RESULTS / "live_under_scoring.json")
     parser.add_argument("--server-flag", action="append", default=[], help="more geco-serve flags")
+    parser.add_argument(
+        "--tree", action="append", default=[], help="NAME=PATH: a server of another checkout too"
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.phase_s, args.rounds, args.items = 2.0, 1, 2048
+    trees = dict(t.split("=", 1) for t in args.tree)
     with tempfile.TemporaryDirectory() as tmp:
         repo = state_repository(Path(tmp))
         model, policy = served_policy(repo, "cpu")
@@ -248,8 +279,18 @@ def main(argv: list[str] | None = None) -> int:
         body = Items.of(policy, args.items).json_lines()
         with Launcher(Path(tmp), args.threads, "cpu") as launcher:
             launcher.geco("live", repo, extra=args.server_flag)
-            (started,) = launcher.wait()
-            result = measure(started, model, obs, body, args)
+            for name, path in trees.items():
+                tree = Path(path).resolve()
+                launcher.geco(f"live@{name}", state_repository(Path(tmp), tree), tree=tree)
+            servers = dict(zip(["this", *trees], launcher.wait(), strict=True))
+            totals = {name: Totals() for name in servers}
+            for r in range(args.rounds):
+                for name, started in servers.items():  # the servers take turns
+                    print(f"  round {r + 1}, {name}:", end="", flush=True)
+                    one_round(started, model, obs, body, args, totals[name])
+    result: dict[str, Any] = totals["this"].report()
+    if trees:
+        result["trees"] = {name: totals[name].report() for name in trees}
     result |= {
         "phase_s": args.phase_s,
         "rounds": args.rounds,

@@ -8,7 +8,11 @@ after round (the order rotating), so a slow minute on a shared machine hits each
 the ratios. Each round also checks that the server's NFE per item equals the floor's.
 
     python -m benchmarks.serving.score_floor [--items 4096] [--rounds 3] [--threads 1]
-        [--quick] [--out benchmarks/serving/results/score_floor.json]
+        [--tree NAME=PATH] [--quick] [--out benchmarks/serving/results/score_floor.json]
+
+Also reported: the CPU seconds per frame of the floor's process and of each server's (all its
+threads), a measure the machine's other load moves less than the wall clock. ``--tree``
+adds a server of another checkout (with ``--max-batch-size`` the floor's batch), taking turns.
 """
 
 from __future__ import annotations
@@ -133,7 +137,7 @@ def score(
 
 
 def measure(
-    started: Started,
+    servers: dict[str, Started],
     model: str,
     policy: GeCOPolicy,
     items: Items,
@@ -141,25 +145,33 @@ def measure(
     batch: int,
     only: tuple[str, ...] = tuple(BODIES),
 ) -> dict[str, Any]:
-    bodies = {name: (kind, make(items)) for name, (kind, make) in BODIES.items() if name in only}
+    """``servers``: by name, ``this`` first; the others' variants are named ``body@name``."""
+    made = {name: (kind, make(items)) for name, (kind, make) in BODIES.items() if name in only}
+    bodies = {
+        (body if server == "this" else f"{body}@{server}"): (kind, data, started)
+        for server, started in servers.items()
+        for body, (kind, data) in made.items()
+    }
     names = ["floor", *bodies]
     seconds: dict[str, list[float]] = {name: [] for name in names}
     cpu: dict[str, list[float]] = {name: [] for name in names}  # CPU seconds of the scorer
-    server_cpu = process_cpu_clock(started.pid)
     same_nfe: dict[str, list[float]] = {name: [] for name in bodies}
     # One untimed pass each: the server's first request and the floor's first batch.
     floor_nfe = floor(policy, items, batch)[1]
-    for kind, body in bodies.values():
+    for kind, body, started in bodies.values():
         score(started.http_port, model, body, kind)
     for r in range(rounds):
         order = names[r % len(names) :] + names[: r % len(names)]
         for name in order:
-            clock = this_process_cpu if name == "floor" else server_cpu
+            if name == "floor":
+                clock = this_process_cpu
+            else:
+                kind, body, started = bodies[name]
+                clock = process_cpu_clock(started.pid)
             before = clock()
             if name == "floor":
                 s, floor_nfe = floor(policy, items, batch)
             else:
-                kind, body = bodies[name]
                 s, lines, summary = score(started.http_port, model, body, kind)
                 assert summary["count"] == len(items) and summary["errors"] == 0, summary
                 nfe = [line["nfe"] for line in lines]
@@ -176,11 +188,15 @@ def measure(
         "frames_per_s": {k: round(v, 1) for k, v in rates.items()},
         "seconds": {k: [round(x, 3) for x in v] for k, v in seconds.items()},
         "ratio_to_floor": {name: ratio(rates[name], rates["floor"]) for name in bodies},
+        "cpu_ratio_floor_to_server": {
+            name: ratio(float(np.median(cpu["floor"])), float(np.median(cpu[name])))
+            for name in bodies
+        },
         "cpu_us_per_frame": {
             k: round(1e6 * float(np.median(v)) / len(items), 1) for k, v in cpu.items()
         },
         "same_nfe_as_floor": {k: min(v) for k, v in same_nfe.items()},
-        "bytes": {name: len(body) for name, (_, body) in bodies.items()},
+        "bytes": {name: len(data) for name, (_, data) in made.items()},
     }
 
 
@@ -194,6 +210,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="256 items, 1 round (smoke)")
     parser.add_argument("--out", type=Path, default=RESULTS / "score_floor.json")
     parser.add_argument("--server-flag", action="append", default=[], help="more geco-serve flags")
+    parser.add_argument(
+        "--tree",
+        action="append",
+        default=[],
+        help="NAME=PATH: a server of another checkout too (with --max-batch-size BATCH)",
+    )
     args = parser.parse_args(argv)
     if args.quick:
         args.items, args.rounds = 256, 1
@@ -208,12 +230,21 @@ def main(argv: list[str] | None = None) -> int:
         repo = state_repository(Path(tmp))
         model, policy = served_policy(repo, "cpu")
         items = Items.of(policy, args.items)
+        trees = dict(t.split("=", 1) for t in args.tree)
         with Launcher(Path(tmp), args.threads, "cpu") as launcher:
             flags = ["--score-batch-size", str(args.batch), *args.server_flag]
             launcher.geco("score", repo, extra=flags)
-            (started,) = launcher.wait()
+            for name, path in trees.items():  # an older checkout: its best batch setting
+                tree = Path(path).resolve()
+                launcher.geco(
+                    f"score@{name}",
+                    state_repository(Path(tmp), tree),
+                    tree=tree,
+                    extra=["--max-batch-size", str(args.batch)],
+                )
+            servers = dict(zip(["this", *trees], launcher.wait(), strict=True))
             only = tuple(args.bodies.split(","))
-            result = measure(started, model, policy, items, args.rounds, args.batch, only)
+            result = measure(servers, model, policy, items, args.rounds, args.batch, only)
     result |= {
         "items": args.items,
         "rounds": args.rounds,

@@ -22,6 +22,7 @@ MODEL = "toy"
 N = CHUNK_ITEMS + 44  # two chunks, so two batch jobs
 SEED = 11
 BAD = (5, CHUNK_ITEMS + 3)  # a bad shape in each chunk
+BAD_PLAN = 9  # prepares, but its warm start is refused when it is planned
 
 
 @pytest.fixture(scope="module")
@@ -56,11 +57,13 @@ def test_each_item_scores_as_the_same_live_call_in_order(client: httpx.Client) -
     items = [_item(i) for i in range(N)]
     for i in BAD:
         items[i][STATE_KEY] = [1.0]
+    items[BAD_PLAN]["prev_actions"] = [[1.0]]
     results = _scored(client, items)
     assert [r["index"] for r in results] == list(range(N))
     for i in BAD:
         assert results[i]["error"]["key"] == STATE_KEY
-    for i in (0, 1, 2, 4, 6, CHUNK_ITEMS - 1, CHUNK_ITEMS, CHUNK_ITEMS + 4, N - 1):
+    assert results[BAD_PLAN]["error"]["key"] == "prev_actions"
+    for i in (0, 1, 2, 4, 6, 8, 10, CHUNK_ITEMS - 1, CHUNK_ITEMS, CHUNK_ITEMS + 4, N - 1):
         live = client.post(f"/v1/models/{MODEL}/infer", json={**_item(i), "seed": SEED + i})
         assert live.status_code == 200, live.text
         answer = live.json()

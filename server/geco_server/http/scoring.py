@@ -42,11 +42,11 @@ import json
 import math
 import time
 from collections.abc import AsyncIterator
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import torch
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 from torch import Tensor
@@ -74,6 +74,8 @@ DECODE_DUTY = 0.5
 CARRIED_KEYS = ("episode_index", "frame_index")
 #: Chunks of one request prepared or queued for compute at once.
 LOOKAHEAD_JOBS = 3
+#: Items prepared in one call: the most the preparing thread holds the GIL for in one go.
+PREPARE_SLICE = 32
 
 
 def scoring_router(service: InferenceService) -> APIRouter:
@@ -246,7 +248,8 @@ class ScoringJob:
         of it reached the model). A ``ServerError`` answers each of its items."""
         async with self._window:
             loop = asyncio.get_running_loop()
-            prepared = await loop.run_in_executor(_preparer(), self._prepare, chunk)
+            preparer = self.scheduler.batch_preparer
+            prepared = await loop.run_in_executor(preparer, self._prepare, chunk)
             if prepared is None:
                 return None
             if self.service.draining:
@@ -311,19 +314,25 @@ class ScoringJob:
     def _plan(
         self, chunk: _Chunk, requests: list[tuple[int, InferRequest]]
     ) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
-        """Prepare the requests' observations as one batch and plan each; an item the policy
-        refuses gets its error line, as a live call's would (prepare first, then plan)."""
-        policy = self.policy
-        failed = False
-        batch: dict[str, Tensor] | None = None
-        if requests:
+        """Prepare the requests' observations and plan each, a slice at a time (giving way to
+        live calls between slices); an item the policy refuses gets its error line, as a live
+        call's would (prepare first, then plan)."""
+        policy, pause = self.policy, self.scheduler.yield_to_live
+        parts: list[dict[str, Tensor]] = []
+        kept: list[tuple[int, InferRequest]] = []
+        for start in range(0, len(requests), PREPARE_SLICE):
+            pause()
+            part = requests[start : start + PREPARE_SLICE]
             try:
-                batch = policy.prepare([dict(r.observation) for _, r in requests])
+                parts.append(policy.prepare([dict(r.observation) for _, r in part]))
             except ObservationError:  # find which: one at a time
-                failed = True
-                requests = [r for r in requests if self._prepares(chunk, *r)]
+                part = [r for r in part if self._prepares(chunk, *r)]
+                if part:
+                    parts.append(policy.prepare([dict(r.observation) for _, r in part]))
+            kept += part
         planned: list[tuple[int, CallPlan]] = []
-        for offset, request in requests:
+        rows: list[int] = []  # of the prepared batch, the rows whose plan stands
+        for row, (offset, request) in enumerate(kept):
             params = request.parameters
             try:
                 plan = policy.plan(
@@ -337,15 +346,18 @@ class ScoringJob:
                     )
                 )
             except ObservationError as exc:
-                failed = True
                 self._refuse(chunk, offset, exc)
                 continue
             planned.append((offset, plan))
+            rows.append(row)
         if not planned:
             return None
-        if failed or batch is None:
-            kept = {offset for offset, _ in planned}
-            batch = policy.prepare([dict(r.observation) for o, r in requests if o in kept])
+        batch = (
+            parts[0] if len(parts) == 1 else {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+        )
+        if len(rows) < len(kept):
+            index = torch.tensor(rows)
+            batch = {k: v.index_select(0, index) for k, v in batch.items()}
         chunk.computed = [offset for offset, _ in planned]
         return batch, [plan for _, plan in planned]
 
@@ -416,18 +428,6 @@ class ScoringJob:
         if self.return_actions:
             return b"".join(encode_json(line) + b"\n" for line in lines)
         return "".join(_line(line) for line in lines).encode()
-
-
-_PREPARER: ThreadPoolExecutor | None = None
-
-
-def _preparer() -> ThreadPoolExecutor:
-    """The one thread that prepares scoring chunks (all requests', in turn): off the event
-    loop, and out of the decode pool that live calls' images use."""
-    global _PREPARER
-    if _PREPARER is None:
-        _PREPARER = ThreadPoolExecutor(1, thread_name_prefix="geco-score-prepare")
-    return _PREPARER
 
 
 def _line(line: dict[str, Any]) -> str:

@@ -39,7 +39,7 @@ thread: ``live`` calls (every transport's infer, :meth:`Scheduler.submit`) and `
   ``BatchLimits.threads`` (``--score-threads``; 0: the same) for full-size batch steps;
 - batch preparation off the worker (the scoring route's decode threads) calls
   :meth:`Scheduler.yield_to_live` between items: it waits while live rows compute, and
-  hands the GIL over at each item while live calls are recent.
+  otherwise hands the GIL over at each item.
 
 The batch queue is bounded by ``max_queue_size`` batch jobs; batch jobs have no deadline.
 """
@@ -52,6 +52,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Hashable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import cast
 
@@ -137,6 +138,7 @@ class Scheduler:
         self._live_idle.set()
         self._last_live = -float("inf")  # time.monotonic() of the last live call seen
         self._threads_now = 0  # torch threads the worker last set (0: not yet known)
+        self._preparer: ThreadPoolExecutor | None = None
         #: Steps by class, and the most batch steps any live call waited behind in the queue
         #: (``Job.batch_steps_waited``; at most one): what tests and benchmarks observe.
         self.steps = {"live": 0, "batch": 0}
@@ -212,12 +214,24 @@ class Scheduler:
 
     def yield_to_live(self) -> None:
         """Batch work's preparation off the worker calls this between items: it waits while
-        live calls are queued or computing, and while live calls are recent hands the GIL to
-        whichever thread wants it (the event loop reading a robot's request)."""
+        live calls are queued or computing, and otherwise hands the GIL to whichever thread
+        wants it (the worker between torch ops, the event loop reading a robot's request), so
+        a preparing thread holds it for about one item at a time."""
         if not self._live_idle.is_set():
             self._live_idle.wait(YIELD_WAIT_S)
-        else:
+        else:  # the worker's next torch op, or the loop, takes the GIL now, not at a switch
             time.sleep(0)
+
+    @property
+    def batch_preparer(self) -> ThreadPoolExecutor:
+        """The one thread that prepares this model's batch work off the event loop (started
+        on first use, ended by :meth:`stop`), apart from the decode pool live calls use."""
+        with self._wake:
+            if self._preparer is None:
+                self._preparer = ThreadPoolExecutor(
+                    1, thread_name_prefix=f"geco-score-prepare-{self.name}"
+                )
+            return self._preparer
 
     @property
     def live_recent(self) -> bool:
@@ -252,6 +266,9 @@ class Scheduler:
             self._accepting = False
             self._stopping = True
             self._wake.notify()
+            preparer, self._preparer = self._preparer, None
+        if preparer is not None:
+            preparer.shutdown(wait=False, cancel_futures=True)
         if self._thread.is_alive():
             self._thread.join(timeout)
         if self._thread.is_alive():
