@@ -110,3 +110,17 @@ def test_per_class_metrics_appear(client: httpx.Client) -> None:
         for w in ("live", "batch")
     )
     assert total == by_class
+
+
+def test_a_request_is_never_refused_its_own_later_chunks(toy_repository: Path) -> None:
+    """A batch queue of one job: the request it admitted gets every chunk computed (each later
+    chunk waits for the earlier one), not refusals for the items past its first chunk."""
+    served = InProcessServer.start(toy_repository, "--max-queue-size", "1")
+    try:
+        with served.client() as c:
+            items = [_item(i) for i in range(3 * CHUNK_ITEMS + 5)]
+            results = _scored(c, items)
+    finally:
+        served.stop()
+    assert [r["index"] for r in results] == list(range(len(items)))
+    assert [r for r in results if "error" in r] == []

@@ -63,7 +63,7 @@ from geco_server.codec.limits import refusal_delay
 from geco_server.http.body import connection_of, read_body
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.dataplane import InferRequest
-from geco_server.runtime.errors import InvalidRequest, ServerError, Unavailable
+from geco_server.runtime.errors import InvalidRequest, Overloaded, ServerError, Unavailable
 from geco_server.runtime.jobs import BatchJob
 from geco_server.runtime.parameters import RequestSplitter
 from geco_server.runtime.service import InferenceService
@@ -258,9 +258,25 @@ class ScoringJob:
             job = BatchJob(batch, plans, loop, loop.create_future())
             self.service.in_flight += 1
             try:
-                return await self.scheduler.submit_batch(job)
+                while True:
+                    try:
+                        return await self.scheduler.submit_batch(job)
+                    except Overloaded:
+                        # The queue admitted this request already: a later chunk of it waits
+                        # for its own earlier one to leave the queue rather than be refused.
+                        earlier = self._pending_before(chunk)
+                        if earlier is None:
+                            raise
+                        await asyncio.wait({earlier})
             finally:
                 self.service.in_flight -= 1
+
+    def _pending_before(self, chunk: _Chunk) -> asyncio.Future[Any] | None:
+        """The nearest earlier chunk of this request still computing, if any."""
+        for other in reversed(self.chunks[: self.chunks.index(chunk)]):
+            if other.task is not None and not other.task.done():
+                return other.task
+        return None
 
     def _prepare(self, chunk: _Chunk) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
         """The chunk's items checked, split and planned, their observations prepared as one
