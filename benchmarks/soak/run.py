@@ -29,6 +29,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -77,6 +78,59 @@ def queue_depth(client: httpx.Client) -> float:
 # --- a phase ------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class PhaseResult:
+    """One phase's counts per outcome (``OUTCOMES``), latency quantiles (ms; ``None`` with no
+    sample), per-transport counts, and the peak queue depth sampled while it ran."""
+
+    phase: str
+    clients: int
+    duration_s: float
+    sent: int
+    ok: int
+    refused: int
+    lost: int
+    wrong_id: int
+    error_5xx: int
+    invalid: int
+    stuck_clients: int
+    throughput_rps: float
+    ok_p50_ms: float | None
+    ok_p99_ms: float | None
+    refused_p50_ms: float | None
+    refused_p99_ms: float | None
+    by_transport: dict[str, dict[str, int]]
+    refused_p99_ms_by_transport: dict[str, float | None]
+    queue_depth_max: float | None = None
+
+
+@dataclass(frozen=True)
+class Rss:
+    """The server's RSS (MiB) over the soak: at its start and end, the peak sample, the samples."""
+
+    start: float
+    end: float
+    peak: float
+    growth: float
+    samples: list[float]
+
+
+@dataclass(frozen=True)
+class SoakReport:
+    """What ``soak.json`` holds (``to_json``); ``failed``: the checks that did not pass."""
+
+    mode: str
+    model: str
+    max_queue_size: int
+    phases: dict[str, PhaseResult]
+    rss_mib: Rss
+    server_exit_code: int | None
+    failed: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 class Phase:
     """``clients`` threads, round-robin over the transports, sending until ``duration_s``."""
 
@@ -110,7 +164,7 @@ class Phase:
         finally:
             client.close()
 
-    def run(self) -> dict[str, Any]:
+    def run(self) -> PhaseResult:
         stop_at = time.monotonic() + self.duration_s
         threads = [
             threading.Thread(target=self._client, args=(i, stop_at), daemon=True)
@@ -123,34 +177,41 @@ class Phase:
         stuck = sum(t.is_alive() for t in threads)
         return self.summary(stuck)
 
-    def summary(self, stuck: int) -> dict[str, Any]:
+    def summary(self, stuck: int) -> PhaseResult:
         sent = sum(self.counts.values())
 
         def pct(values: list[float], q: float) -> float | None:
             return round(float(np.percentile(values, q)) * 1e3, 2) if values else None
 
-        return {
-            "phase": self.name,
-            "clients": self.clients,
-            "duration_s": self.duration_s,
-            "sent": sent,
-            **{o: self.counts[o] for o in OUTCOMES},
-            "stuck_clients": stuck,
-            "throughput_rps": round(self.counts["ok"] / self.duration_s, 1),
-            "ok_p50_ms": pct(self.latency["ok"], 50),
-            "ok_p99_ms": pct(self.latency["ok"], 99),
-            "refused_p50_ms": pct(self.latency["refused"], 50),
-            "refused_p99_ms": pct(self.latency["refused"], 99),
-            "by_transport": {t: dict(c) for t, c in self.by_transport.items()},
-            "refused_p99_ms_by_transport": {
+        return PhaseResult(
+            phase=self.name,
+            clients=self.clients,
+            duration_s=self.duration_s,
+            sent=sent,
+            ok=self.counts["ok"],
+            refused=self.counts["refused"],
+            lost=self.counts["lost"],
+            wrong_id=self.counts["wrong_id"],
+            error_5xx=self.counts["error_5xx"],
+            invalid=self.counts["invalid"],
+            stuck_clients=stuck,
+            throughput_rps=round(self.counts["ok"] / self.duration_s, 1),
+            ok_p50_ms=pct(self.latency["ok"], 50),
+            ok_p99_ms=pct(self.latency["ok"], 99),
+            refused_p50_ms=pct(self.latency["refused"], 50),
+            refused_p99_ms=pct(self.latency["refused"], 99),
+            by_transport={t: dict(c) for t, c in self.by_transport.items()},
+            refused_p99_ms_by_transport={
                 t: pct(v, 99) for t, v in self.refused_by_transport.items() if v
             },
-        }
+        )
 
 
-def sample_while(phase: Phase, http_port: int, pid: int) -> tuple[dict[str, Any], dict[str, Any]]:
+def sample_while(
+    phase: Phase, http_port: int, pid: int
+) -> tuple[PhaseResult, dict[str, list[float]]]:
     """Run ``phase`` while sampling queue depth and RSS every 0.5 s."""
-    samples: dict[str, Any] = {"queue_depth": [], "rss_mib": []}
+    samples: dict[str, list[float]] = {"queue_depth": [], "rss_mib": []}
     done = threading.Event()
 
     def sample() -> None:
@@ -166,48 +227,51 @@ def sample_while(phase: Phase, http_port: int, pid: int) -> tuple[dict[str, Any]
     result = phase.run()
     done.set()
     sampler.join(10)
-    result["queue_depth_max"] = max(samples["queue_depth"], default=None)
-    return result, samples
+    return replace(result, queue_depth_max=max(samples["queue_depth"], default=None)), samples
 
 
 # --- checks and report --------------------------------------------------------------------
 
 
-def checks(report: dict[str, Any], args: argparse.Namespace) -> list[str]:
-    soak, burst, recovery = (report["phases"][k] for k in ("soak", "overload", "recovery"))
+def checks(report: SoakReport, args: argparse.Namespace) -> list[str]:
+    soak, burst, recovery = (report.phases[k] for k in ("soak", "overload", "recovery"))
     failed = []
     for phase in (soak, burst, recovery):
-        for bad in ("lost", "wrong_id", "error_5xx", "invalid", "stuck_clients"):
-            if phase[bad]:
-                failed.append(f"{phase['phase']}: {phase[bad]} {bad}")
-    if soak["ok"] == 0:
+        for bad, count in (
+            ("lost", phase.lost), ("wrong_id", phase.wrong_id), ("error_5xx", phase.error_5xx),
+            ("invalid", phase.invalid), ("stuck_clients", phase.stuck_clients),
+        ):  # fmt: skip
+            if count:
+                failed.append(f"{phase.phase}: {count} {bad}")
+    if soak.ok == 0:
         failed.append("soak: nothing answered")
-    if burst["refused"] == 0:
+    if burst.refused == 0:
         failed.append("overload: the server never shed load")
-    if burst["refused_p99_ms"] is not None and burst["refused_p99_ms"] > 1000:
-        failed.append(f"overload: refusals are slow (p99 {burst['refused_p99_ms']} ms)")
-    if recovery["ok"] != recovery["sent"]:
-        failed.append(f"recovery: {recovery['sent'] - recovery['ok']} requests not answered")
-    growth = report["rss_mib"]["growth"]
+    if burst.refused_p99_ms is not None and burst.refused_p99_ms > 1000:
+        failed.append(f"overload: refusals are slow (p99 {burst.refused_p99_ms} ms)")
+    if recovery.ok != recovery.sent:
+        failed.append(f"recovery: {recovery.sent - recovery.ok} requests not answered")
+    growth = report.rss_mib.growth
     if growth > args.max_rss_growth_mib:
         failed.append(f"soak: RSS grew {growth} MiB (> {args.max_rss_growth_mib})")
     return failed
 
 
-def markdown(report: dict[str, Any]) -> str:
+def markdown(report: SoakReport) -> str:
     cols = ["phase", "clients", "duration_s", "sent", *OUTCOMES, "throughput_rps",
             "ok_p50_ms", "ok_p99_ms", "refused_p99_ms", "queue_depth_max"]  # fmt: skip
     rows = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for phase in report["phases"].values():
-        rows.append("| " + " | ".join(str(phase.get(c)) for c in cols) + " |")
-    rss = report["rss_mib"]
+    for phase in report.phases.values():
+        row = asdict(phase)
+        rows.append("| " + " | ".join(str(row[c]) for c in cols) + " |")
+    rss = report.rss_mib
     return "\n".join([
-        f"# Soak and overload ({report['mode']}, model `{report['model']}`)", "",
-        f"Server: `--max-queue-size {report['max_queue_size']}`, one torch thread; clients "
+        f"# Soak and overload ({report.mode}, model `{report.model}`)", "",
+        f"Server: `--max-queue-size {report.max_queue_size}`, one torch thread; clients "
         f"round-robin over {', '.join(TRANSPORTS)}.", "", *rows, "",
-        f"RSS during the soak: start {rss['start']} MiB, end {rss['end']} MiB, "
-        f"peak {rss['peak']} MiB (growth {rss['growth']} MiB).", "",
-        "Checks: " + ("all passed" if not report["failed"] else "; ".join(report["failed"])), "",
+        f"RSS during the soak: start {rss.start} MiB, end {rss.end} MiB, "
+        f"peak {rss.peak} MiB (growth {rss.growth} MiB).", "",
+        "Checks: " + ("all passed" if not report.failed else "; ".join(report.failed)), "",
     ])  # fmt: skip
 
 
@@ -249,27 +313,28 @@ def main(argv: list[str] | None = None) -> int:
         )  # fmt: skip
     finally:
         exit_code = server.stop(60)
-    report: dict[str, Any] = {
-        "mode": "quick" if args.quick else "full",
-        "model": target.model,
-        "max_queue_size": args.max_queue_size,
-        "phases": {"soak": soak, "overload": burst, "recovery": recovery},
-        "rss_mib": {
-            "start": round(rss_start, 1),
-            "end": round(rss_end, 1),
-            "peak": max(samples["rss_mib"], default=rss_end),
-            "growth": round(rss_end - rss_start, 1),
-            "samples": samples["rss_mib"],
-        },
-        "server_exit_code": exit_code,
-    }
-    report["failed"] = checks(report, args)
+    report = SoakReport(
+        mode="quick" if args.quick else "full",
+        model=target.model,
+        max_queue_size=args.max_queue_size,
+        phases={"soak": soak, "overload": burst, "recovery": recovery},
+        rss_mib=Rss(
+            start=round(rss_start, 1),
+            end=round(rss_end, 1),
+            peak=max(samples["rss_mib"], default=rss_end),
+            growth=round(rss_end - rss_start, 1),
+            samples=samples["rss_mib"],
+        ),
+        server_exit_code=exit_code,
+    )
+    failed = checks(report, args)
     if exit_code != 0:
-        report["failed"].append(f"server exited {exit_code} after SIGTERM")
-    (args.out / "soak.json").write_text(json.dumps(report, indent=2) + "\n")
+        failed.append(f"server exited {exit_code} after SIGTERM")
+    report = replace(report, failed=failed)
+    (args.out / "soak.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
     (args.out / "soak.md").write_text(markdown(report))
     print(markdown(report))
-    return 1 if report["failed"] else 0
+    return 1 if report.failed else 0
 
 
 if __name__ == "__main__":
