@@ -62,6 +62,71 @@ NOTES = "<!-- notes: kept when the page is rewritten -->"
 CALIBRATION_SEED = 500_000  # demonstration layouts disjoint from training's (seeds 0, 1, …)
 
 
+@dataclass(frozen=True)
+class TrainRecord:
+    """A training (or fine-tuning) run's figures, as ``train.json`` or ``finetune.json`` keep."""
+
+    steps: int
+    steps_this_run: int
+    seconds: float
+    ms_per_step: float
+    ranks: int
+    rows: int
+    dataset_steps: int
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class TrainedFrom:
+    """The train stage's result when ``--trained`` gave the checkpoint: where from, its steps."""
+
+    source: str
+    steps: int | None
+    reused: bool = True
+
+    def to_json(self) -> dict[str, Any]:
+        return {"from": self.source, "steps": self.steps, "reused": self.reused}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainedFrom:
+        return cls(source=d["from"], steps=d["steps"], reused=d["reused"])
+
+
+@dataclass(frozen=True)
+class Flips:
+    """One evaluation against its reference on the same episodes: successes lost and gained,
+    McNemar's exact two-sided p-value, and the reference's name."""
+
+    lost: int
+    gained: int
+    p: float
+    against: str
+
+
+@dataclass(frozen=True)
+class CameraReport:
+    """What ``results.json`` holds (``to_json``). ``collect``, ``calibration``, ``ood`` and
+    ``evals`` are the library's own summaries, kept as they come."""
+
+    command: str
+    profile: dict[str, Any]
+    collect: dict[str, Any]
+    train: TrainRecord | TrainedFrom
+    finetune: TrainRecord
+    calibration: dict[str, Any]
+    ood: dict[str, Any]
+    ood_page: str
+    timings: dict[str, str]
+    evals: dict[str, dict[str, Any]]
+    paired: dict[str, Flips]
+    cold_on_ood_layouts: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "train": self.train.to_json()}
+
+
 def collect_stage(
     p: Profile, out: Path, resume: bool, name: str = "train", demos: int = 0, seed: int = 0
 ) -> dict[str, Any]:
@@ -85,7 +150,7 @@ def collect_stage(
     return summary
 
 
-def train_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+def train_stage(p: Profile, out: Path, resume: bool) -> TrainRecord:
     """Train the camera policy on ``p.ranks`` DDP processes of one torch thread each (on a
     shared machine, one process with two intra-op threads stalls at every op whenever
     either core is taken); ``resume`` continues a stopped run (``train_state``)."""
@@ -111,19 +176,19 @@ def train_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
     return _run_job(p, job, out / "train.json", resume, len(rows), len(dataset))
 
 
-def use_trained(out: Path, source: Path, resume: bool) -> dict[str, Any]:
+def use_trained(out: Path, source: Path, resume: bool) -> TrainedFrom:
     """``source`` (a trained camera checkpoint) as the train stage's result."""
     folder, record = out / "checkpoints" / "camera", out / "train.json"
     if resume and record.is_file() and (folder / "config.json").is_file():
-        return json.loads(record.read_text())
+        return TrainedFrom.from_json(json.loads(record.read_text()))
     cfg = load_config(source)
     save_checkpoint(folder, cfg, load_state_dict(source), (source / "README.md").read_text())
-    info = {"from": str(source), "steps": cfg.provenance.get("steps"), "reused": True}
-    (out / "train.json").write_text(json.dumps(info, indent=2) + "\n")
+    info = TrainedFrom(source=str(source), steps=cfg.provenance.get("steps"))
+    (out / "train.json").write_text(json.dumps(info.to_json(), indent=2) + "\n")
     return info
 
 
-def finetune_stage(p: Profile, out: Path, resume: bool) -> dict[str, Any]:
+def finetune_stage(p: Profile, out: Path, resume: bool) -> TrainRecord:
     """``p.finetune_steps`` more steps from the trained policy with JPEG artefacts in half the
     frames (``geco finetune --from … --warm-fraction 0 --image-shift S --image-jpeg LO,HI``)."""
     train = TrainConfig(
@@ -169,13 +234,13 @@ class TrainJob:
 
 def _run_job(
     p: Profile, job: TrainJob, record: Path, resume: bool, rows: int, steps: int
-) -> dict[str, Any]:
+) -> TrainRecord:
     """Run ``job`` on ``p.ranks`` processes (continuing a stopped run with ``resume``), or
     reuse a finished one; its figures are kept in ``record``."""
     state = job.folder / "train_state" / "state.json"
     done = json.loads(state.read_text())["step"] if state.is_file() else 0
     if resume and done >= job.train.steps and record.is_file():
-        return json.loads(record.read_text())
+        return TrainRecord(**json.loads(record.read_text()))
     job = replace(job, resume=resume and state.is_file())
     started = time.perf_counter()
     if p.ranks == 1:
@@ -184,16 +249,16 @@ def _run_job(
     else:
         _train_ranks(p.ranks, job)
     seconds = time.perf_counter() - started
-    info = {
-        "steps": job.train.steps,
-        "steps_this_run": job.train.steps - done,
-        "seconds": round(seconds, 1),
-        "ms_per_step": round(1000 * seconds / max(job.train.steps - done, 1), 1),
-        "ranks": p.ranks,
-        "rows": rows,
-        "dataset_steps": steps,
-    }
-    record.write_text(json.dumps(info, indent=2) + "\n")
+    info = TrainRecord(
+        steps=job.train.steps,
+        steps_this_run=job.train.steps - done,
+        seconds=round(seconds, 1),
+        ms_per_step=round(1000 * seconds / max(job.train.steps - done, 1), 1),
+        ranks=p.ranks,
+        rows=rows,
+        dataset_steps=steps,
+    )
+    record.write_text(json.dumps(info.to_json(), indent=2) + "\n")
     return info
 
 
@@ -334,7 +399,7 @@ def cold_success(folder: Path, episodes: int) -> float:
     return round(sum(chosen) / len(chosen), 4)
 
 
-def paired(out: Path, pairs: dict[str, str]) -> dict[str, dict[str, float]]:
+def paired(out: Path, pairs: dict[str, str]) -> dict[str, Flips]:
     """Each evaluation (a key of ``pairs``) against its reference (the value) on the same
     episodes: successes lost and gained, and McNemar's exact two-sided p-value."""
 
@@ -342,14 +407,14 @@ def paired(out: Path, pairs: dict[str, str]) -> dict[str, dict[str, float]]:
         payload = json.loads((out / "evals" / name / "eval.json").read_text())
         return {(e["task"], e["seed"]): bool(e["success"]) for e in payload["episodes"]}
 
-    table: dict[str, dict[str, float]] = {}
+    table: dict[str, Flips] = {}
     for name, reference in pairs.items():
         raw, other = outcomes(reference), outcomes(name)
         lost = sum(raw[k] and not other[k] for k in raw)
         gained = sum(other[k] and not raw[k] for k in raw)
         n, k = lost + gained, min(lost, gained)
         p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
-        table[name] = {"lost": lost, "gained": gained, "p": round(p, 3), "against": reference}
+        table[name] = Flips(lost=lost, gained=gained, p=round(p, 3), against=reference)
     return table
 
 
@@ -362,13 +427,13 @@ def comparisons(names: list[str]) -> dict[str, str]:
     return pairs
 
 
-def markdown(p: Profile, report: dict[str, Any]) -> str:
-    evals = report["evals"]
+def markdown(p: Profile, report: CameraReport) -> str:
+    evals = report.evals
     names = list(evals)
     lines = [
         "# Meta-World MT10 from one camera",
         "",
-        f"Command: `{report['command']}`",
+        f"Command: `{report.command}`",
         "",
         f"Observation: the `{p.camera}` camera at {p.image_size}×{p.image_size} (rendered "
         f"without shadows or reflections, `geco.sim.camera`), proprioception (hand xyz + "
@@ -395,8 +460,8 @@ def markdown(p: Profile, report: dict[str, Any]) -> str:
     means = [f"**{evals[n]['mean']['success']:.3f}** ({evals[n]['mean']['mean_nfe']:.2f})"
              for n in names]  # fmt: skip
     lines += ["| **mean** | " + " | ".join(means) + " |"]
-    flips = [f"{report['paired'][n]['lost']} / {report['paired'][n]['gained']} "
-             f"(p {report['paired'][n]['p']})" if n in report["paired"] else ""
+    flips = [f"{report.paired[n].lost} / {report.paired[n].gained} "
+             f"(p {report.paired[n].p})" if n in report.paired else ""
              for n in names]  # fmt: skip
     lines += ["| episodes lost / gained | " + " | ".join(flips) + " |", ""]
     lines += [
@@ -417,14 +482,14 @@ def markdown(p: Profile, report: dict[str, Any]) -> str:
         f"shifts {', '.join(p.ood_shifts)} (a lighting shift only a camera sees; the sensor "
         "shift moves object 1's position in a state the camera policy does not read).",
         "",
-        report["ood_page"].strip(),
+        report.ood_page.strip(),
         "",
         "## Timings",
         "",
         "| stage | |",
         "|---|---|",
     ]
-    for stage, info in report["timings"].items():
+    for stage, info in report.timings.items():
         lines.append(f"| {stage} | {info} |")
     return "\n".join(lines) + "\n"
 
@@ -462,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"collect: {timings['collect']}", flush=True)
     if args.trained is not None:
         trained = use_trained(out, args.trained, args.resume)
-        timings["train"] = f"reused: {args.trained} ({trained['steps']} steps)"
+        timings["train"] = f"reused: {args.trained} ({trained.steps} steps)"
     else:
         trained = train_stage(p, out, args.resume)
         timings["train"] = _train_timing(trained)
@@ -481,21 +546,21 @@ def main(argv: list[str] | None = None) -> int:
     walls = [s["mean"]["wall_seconds"] for s in evals.values()]
     timings["evaluate"] = f"{sum(walls):.0f} s in {len(evals)} evaluations (reused or not)"
     command = "python -m benchmarks.metaworld.camera " + shlex.join(sys.argv[1:])
-    report = {
-        "command": command.strip(),
-        "profile": asdict(p),
-        "collect": collected,
-        "train": trained,
-        "finetune": tuned,
-        "calibration": calibrated,
-        "ood": {k: ood[k] for k in ("per_call_auroc", "per_episode", "success")},
-        "ood_page": shift_markdown(ood),
-        "timings": timings,
-        "evals": {n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
-        "paired": paired(out, comparisons(list(evals))),
-        "cold_on_ood_layouts": cold_success(out / "evals" / "tuned-raw", p.ood_episodes),
-    }
-    (out / "results.json").write_text(json.dumps(report, indent=2) + "\n")
+    report = CameraReport(
+        command=command.strip(),
+        profile=asdict(p),
+        collect=collected,
+        train=trained,
+        finetune=tuned,
+        calibration=calibrated,
+        ood={k: ood[k] for k in ("per_call_auroc", "per_episode", "success")},
+        ood_page=shift_markdown(ood),
+        timings=timings,
+        evals={n: {"per_task": s["per_task"], "mean": s["mean"]} for n, s in evals.items()},
+        paired=paired(out, comparisons(list(evals))),
+        cold_on_ood_layouts=cold_success(out / "evals" / "tuned-raw", p.ood_episodes),
+    )
+    (out / "results.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
     page = markdown(p, report)
     if args.md is not None:
         kept = args.md.read_text().partition(NOTES)[2] if args.md.is_file() else ""
@@ -504,11 +569,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _train_timing(info: dict[str, Any]) -> str:
+def _train_timing(info: TrainRecord) -> str:
     return (
-        f"{info['seconds']:.0f} s for {info['steps_this_run']} steps "
-        f"({info['ms_per_step']:.0f} ms/step, {info['ranks']} DDP ranks × 1 thread; "
-        f"{info['rows']} rendered rows of {info['dataset_steps']} steps)"
+        f"{info.seconds:.0f} s for {info.steps_this_run} steps "
+        f"({info.ms_per_step:.0f} ms/step, {info.ranks} DDP ranks × 1 thread; "
+        f"{info.rows} rendered rows of {info.dataset_steps} steps)"
     )
 
 
