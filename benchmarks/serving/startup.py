@@ -30,6 +30,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,70 @@ runpy.run_module("geco_server.main", run_name="__main__", alter_sys=True)
 """
 
 
+@dataclass(frozen=True)
+class StartRun:
+    """One start: seconds to ready, RSS and peak RSS (MiB) then, the exit code after SIGTERM,
+    and what the wrapper reported (the packages' files, the module count, ``WATCHED``)."""
+
+    ready_s: float
+    rss_mib: float
+    hwm_mib: float
+    exit_code: int | None
+    geco: str | None
+    geco_server: str | None
+    geco_client: str | None
+    modules: int
+    watched: dict[str, bool]
+
+    def rounded(self) -> StartRun:
+        """The floats to 3 decimals, as the JSON keeps them."""
+        return replace(
+            self,
+            ready_s=round(self.ready_s, 3),
+            rss_mib=round(self.rss_mib, 3),
+            hwm_mib=round(self.hwm_mib, 3),
+        )
+
+
+@dataclass(frozen=True)
+class TreeSummary:
+    """One checkout's medians over its runs, and the runs."""
+
+    tree: str
+    revision: str
+    geco: str | None
+    geco_server: str | None
+    geco_client: str | None
+    ready_s_median: float
+    rss_mib_median: float
+    hwm_mib_median: float
+    modules_median: float
+    watched: dict[str, bool]
+    runs: list[StartRun]
+
+
+@dataclass(frozen=True)
+class Machine:
+    cpus: int | None
+    python: str
+    platform: str
+
+
+@dataclass(frozen=True)
+class StartupResults:
+    """What ``startup.json`` holds (``to_json``)."""
+
+    command: str
+    models: str
+    runs: int
+    warmup: int
+    machine: Machine
+    trees: dict[str, TreeSummary]
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 def proc_status(pid: int) -> dict[str, float]:
     """VmRSS and VmHWM of ``pid`` in MiB."""
     out = {}
@@ -70,7 +135,7 @@ def proc_status(pid: int) -> dict[str, float]:
     return out
 
 
-def one_run(tree: Path, models: Path, timeout_s: float, workdir: Path) -> dict[str, Any]:
+def one_run(tree: Path, models: Path, timeout_s: float, workdir: Path) -> StartRun:
     http_port, grpc_port = free_ports(2)
     report = workdir / f"report-{http_port}.json"
     log_path = workdir / f"server-{http_port}.log"
@@ -96,13 +161,13 @@ def one_run(tree: Path, models: Path, timeout_s: float, workdir: Path) -> dict[s
         path = imported[name]
         if path is None or Path(path).resolve().parent != where.resolve():
             raise RuntimeError(f"{name} came from {path}, not from the tree {where}")
-    return {
-        "ready_s": ready_s,
-        "rss_mib": memory["VmRSS"],
-        "hwm_mib": memory["VmHWM"],
-        "exit_code": proc.returncode,
+    return StartRun(
+        ready_s=ready_s,
+        rss_mib=memory["VmRSS"],
+        hwm_mib=memory["VmHWM"],
+        exit_code=proc.returncode,
         **imported,
-    }
+    )
 
 
 def _revision(tree: Path) -> str:
@@ -117,8 +182,8 @@ def _revision(tree: Path) -> str:
 
 def measure(
     trees: dict[str, Path], models: Path, runs: int, warmup: int, timeout_s: float
-) -> dict[str, Any]:
-    per_tree: dict[str, list[dict[str, Any]]] = {label: [] for label in trees}
+) -> StartupResults:
+    per_tree: dict[str, list[StartRun]] = {label: [] for label in trees}
     with tempfile.TemporaryDirectory(prefix="geco-startup-") as tmp:
         workdir = Path(tmp)
         for _ in range(warmup):
@@ -131,53 +196,49 @@ def measure(
                 per_tree[label].append(one_run(tree, models, timeout_s, workdir))
                 last = per_tree[label][-1]
                 print(
-                    f"{label} run {i + 1}/{runs}: ready {last['ready_s']:.2f} s, "
-                    f"RSS {last['rss_mib']:.0f} MiB, {last['modules']} modules",
+                    f"{label} run {i + 1}/{runs}: ready {last.ready_s:.2f} s, "
+                    f"RSS {last.rss_mib:.0f} MiB, {last.modules} modules",
                     file=sys.stderr,
                 )
     summary = {}
     for label, rows in per_tree.items():
-        summary[label] = {
-            "tree": str(trees[label]),
-            "revision": _revision(trees[label]),
-            "geco": rows[0]["geco"],
-            "geco_server": rows[0]["geco_server"],
-            "geco_client": rows[0]["geco_client"],
-            "ready_s_median": round(statistics.median(r["ready_s"] for r in rows), 3),
-            "rss_mib_median": round(statistics.median(r["rss_mib"] for r in rows), 1),
-            "hwm_mib_median": round(statistics.median(r["hwm_mib"] for r in rows), 1),
-            "modules_median": statistics.median(r["modules"] for r in rows),
-            "watched": rows[0]["watched"],
-            "runs": [
-                {k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()} for r in rows
-            ],
-        }
-    return {
-        "command": "python -m geco_server.main --model-repository MODELS --http-port P "
+        summary[label] = TreeSummary(
+            tree=str(trees[label]),
+            revision=_revision(trees[label]),
+            geco=rows[0].geco,
+            geco_server=rows[0].geco_server,
+            geco_client=rows[0].geco_client,
+            ready_s_median=round(statistics.median(r.ready_s for r in rows), 3),
+            rss_mib_median=round(statistics.median(r.rss_mib for r in rows), 1),
+            hwm_mib_median=round(statistics.median(r.hwm_mib for r in rows), 1),
+            modules_median=statistics.median(r.modules for r in rows),
+            watched=rows[0].watched,
+            runs=[r.rounded() for r in rows],
+        )
+    return StartupResults(
+        command="python -m geco_server.main --model-repository MODELS --http-port P "
         "--grpc-port Q --host 127.0.0.1",
-        "models": str(models),
-        "runs": runs,
-        "warmup": warmup,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "platform": platform.platform(),
-        },
-        "trees": summary,
-    }
+        models=str(models),
+        runs=runs,
+        warmup=warmup,
+        machine=Machine(
+            cpus=os.cpu_count(), python=platform.python_version(), platform=platform.platform()
+        ),
+        trees=summary,
+    )
 
 
-def markdown_table(results: dict[str, Any]) -> str:
+def markdown_table(results: StartupResults) -> str:
     rows = [
         "| tree | revision | ready s (median) | RSS MiB (median) | peak RSS MiB | modules "
         "| geco.training loaded | tqdm loaded |",
         "|---|---|---:|---:|---:|---:|---|---|",
     ]
-    for label, t in results["trees"].items():
-        w = t["watched"]
+    for label, t in results.trees.items():
+        w = t.watched
         rows.append(
-            f"| {label} | {t['revision']} | {t['ready_s_median']:.2f} | {t['rss_mib_median']:.0f} "
-            f"| {t['hwm_mib_median']:.0f} | {t['modules_median']:.0f} | {w['geco.training']} "
+            f"| {label} | {t.revision} | {t.ready_s_median:.2f} | {t.rss_mib_median:.0f} "
+            f"| {t.hwm_mib_median:.0f} | {t.modules_median:.0f} | {w['geco.training']} "
             f"| {w['tqdm']} |"
         )
     return "\n".join(rows) + "\n"
@@ -213,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--runs must be at least 1")
     results = measure(trees, args.models.resolve(), args.runs, args.warmup, args.timeout)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    args.out.write_text(json.dumps(results.to_json(), indent=2) + "\n")
     print(markdown_table(results), end="")
     print(f"written to {args.out}")
     return 0
