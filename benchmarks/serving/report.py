@@ -76,7 +76,7 @@ def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
     if "one_robot" in results:
         out += one_robot_targets(results["one_robot"])
     if "wire" in results:
-        out += wire.targets(results["wire"])
+        out += wire.targets(wire.WireSection.from_json(results["wire"]))
     state, image = results["overhead"]["state"], results["overhead"]["image"]
     for t in ("websocket", "grpc_unary", "grpc_stream"):
         r = state[t]["ratio_p50"]
@@ -233,7 +233,7 @@ def markdown(results: dict[str, Any]) -> str:
         f"| client imports torch | {client['imports_torch']} |",
     ]
     if "wire" in results:
-        lines += ["", *wire.markdown(results["wire"])]
+        lines += ["", *wire.markdown(wire.WireSection.from_json(results["wire"]))]
     lines += ["", f"Section wall times (s): {results.get('seconds')}."]
     return "\n".join(lines) + "\n"
 

@@ -107,7 +107,7 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
         results["wire"] = wire.measure(
             requests, min(profile.block, requests), wire.warmup_calls(profile),
             image.http_port, image.grpc_port, image_name, wire_obs,
-        )  # fmt: skip
+        ).to_json()  # fmt: skip
         timings["wire"] = time.perf_counter() - started
 
         results["footprint"] = {

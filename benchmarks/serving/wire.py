@@ -28,6 +28,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,69 @@ LABELS = {
 }
 TARGET_RATIO = 5.0
 Client = tuple[Callable[[int], object], Callable[[], None]]
+
+
+@dataclass(frozen=True)
+class Link:
+    """A constrained link's shape: the rate each way and the one-way delay."""
+
+    mbit_s: float
+    one_way_delay_ms: float
+
+
+@dataclass(frozen=True)
+class WireRow:
+    """One transport × encoding on one link: latency quantiles (``common.summarize``); through
+    the relay also bytes per call each way; on the constrained link also the p50 against raw,
+    the link's share of the p50 (``link_ms``) and that share against raw's. Absent: ``None``,
+    left out of the JSON."""
+
+    n: int
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    mean_ms: float
+    request_bytes: int | None = None
+    reply_bytes: int | None = None
+    p50_vs_raw: float | None = None
+    link_ms: float | None = None
+    link_vs_raw: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class WireSection:
+    """Section 7's results: rows keyed ``transport/encoding`` per link; ``wall_s`` and
+    ``command`` only when run on its own (``main``)."""
+
+    model: str
+    requests: int
+    links: dict[str, Link | None]
+    raw_image_bytes: int
+    loopback: dict[str, WireRow]
+    constrained: dict[str, WireRow]
+    wall_s: float | None = None
+    command: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["loopback"] = {k: r.to_json() for k, r in self.loopback.items()}
+        out["constrained"] = {k: r.to_json() for k, r in self.constrained.items()}
+        for key in ("wall_s", "command"):
+            if out[key] is None:
+                del out[key]
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> WireSection:
+        return cls(**{
+            **d,
+            "links": {k: None if v is None else Link(**v) for k, v in d["links"].items()},
+            "loopback": {k: WireRow(**r) for k, r in d["loopback"].items()},
+            "constrained": {k: WireRow(**r) for k, r in d["constrained"].items()},
+        })  # fmt: skip
 
 
 def observation(cfg: Any) -> dict[str, Any]:
@@ -137,7 +201,7 @@ def _settled(relays: list[relay.Relay], timeout_s: float = 2.0) -> tuple[int, in
 def measure_link(
     link: str, http_port: int, grpc_port: int, model: str, obs: dict[str, Any],
     requests: int, block: int, warmup: int,
-) -> dict[str, Any]:  # fmt: skip
+) -> dict[str, WireRow]:  # fmt: skip
     shape = LINKS[link]
     relays: list[relay.Relay] = []
     if shape is not None:
@@ -152,16 +216,19 @@ def measure_link(
                 )
         calls = {k: c[0] for k, c in made.items()}
         ms = interleaved(calls, requests, block, warmup)
-        out: dict[str, Any] = {}
+        out: dict[str, WireRow] = {}
         for key, call in calls.items():
-            row = summarize(ms[key])
+            row = WireRow(**summarize(ms[key]))
             if relays:  # bytes per call, measured on their own (3 calls)
                 before = _settled(relays)
                 for i in range(3):
                     call(10**7 + i)
                 after = _settled(relays)
-                row["request_bytes"] = round((after[0] - before[0]) / 3)
-                row["reply_bytes"] = round((after[1] - before[1]) / 3)
+                row = replace(
+                    row,
+                    request_bytes=round((after[0] - before[0]) / 3),
+                    reply_bytes=round((after[1] - before[1]) / 3),
+                )
             out[key] = row
         return out
     finally:
@@ -172,57 +239,63 @@ def measure_link(
 
 
 def measure(requests: int, block: int, warmup: int, http_port: int, grpc_port: int,
-            model: str, obs: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
-    out: dict[str, Any] = {
-        "model": model,
-        "requests": requests,
-        "links": {k: None if v is None else {"mbit_s": v[0], "one_way_delay_ms": v[1]}
-                  for k, v in LINKS.items()},
-        "raw_image_bytes": int(sum(np.asarray(v).nbytes for v in obs.values()
-                                   if isinstance(v, np.ndarray) and v.dtype == np.uint8)),
-    }  # fmt: skip
-    for link in LINKS:
-        out[link] = measure_link(link, http_port, grpc_port, model, obs, requests, block, warmup)
-    constrained, near = out["constrained"], out["loopback"]
+            model: str, obs: dict[str, Any]) -> WireSection:  # fmt: skip
+    rows = {link: measure_link(link, http_port, grpc_port, model, obs, requests, block, warmup)
+            for link in LINKS}  # fmt: skip
+    constrained, near = dict(rows["constrained"]), rows["loopback"]
     for transport in TRANSPORTS:
         raw = constrained[f"{transport}/raw"]
-        raw_link = raw["p50_ms"] - near[f"{transport}/raw"]["p50_ms"]
+        raw_link = raw.p50_ms - near[f"{transport}/raw"].p50_ms
         for name in ENCODINGS:
             key = f"{transport}/{name}"
             row = constrained[key]
-            row["p50_vs_raw"] = ratio(raw["p50_ms"], row["p50_ms"])
             # What the link adds: the constrained p50 less the same variant's loopback p50.
-            row["link_ms"] = round(row["p50_ms"] - near[key]["p50_ms"], 3)
-            row["link_vs_raw"] = ratio(raw_link, row["link_ms"])
-    return out
+            link_ms = round(row.p50_ms - near[key].p50_ms, 3)
+            constrained[key] = replace(
+                row,
+                p50_vs_raw=ratio(raw.p50_ms, row.p50_ms),
+                link_ms=link_ms,
+                link_vs_raw=ratio(raw_link, link_ms),
+            )
+    return WireSection(
+        model=model,
+        requests=requests,
+        links={k: None if v is None else Link(*v) for k, v in LINKS.items()},
+        raw_image_bytes=int(sum(np.asarray(v).nbytes for v in obs.values()
+                                if isinstance(v, np.ndarray) and v.dtype == np.uint8)),
+        loopback=near,
+        constrained=constrained,
+    )  # fmt: skip
 
 
-def targets(section: dict[str, Any]) -> list[tuple[str, bool, str]]:
+def targets(section: WireSection) -> list[tuple[str, bool, str]]:
     rows = []
     for transport in TRANSPORTS:
-        raw = section["constrained"][f"{transport}/raw"]
+        raw = section.constrained[f"{transport}/raw"]
         for name in ("jpeg90", "jpeg50"):
-            row = section["constrained"][f"{transport}/{name}"]
-            cut = row["p50_vs_raw"]
+            row = section.constrained[f"{transport}/{name}"]
+            cut = row.p50_vs_raw
+            assert cut is not None, "a constrained row has its p50 against raw"
             rows.append((
                 f"{LABELS[transport]}: {name} cuts the constrained p50 ≥ {TARGET_RATIO:g}× vs raw",
                 cut >= TARGET_RATIO,
-                f"{cut}× ({raw['p50_ms']} → {row['p50_ms']} ms); the link's share "
-                f"{row['link_vs_raw']}× ({raw['link_ms']} → {row['link_ms']} ms)",
+                f"{cut}× ({raw.p50_ms} → {row.p50_ms} ms); the link's share "
+                f"{row.link_vs_raw}× ({raw.link_ms} → {row.link_ms} ms)",
             ))  # fmt: skip
     return rows
 
 
-def markdown(section: dict[str, Any]) -> list[str]:
-    link = section["links"]["constrained"]
+def markdown(section: WireSection) -> list[str]:
+    link = section.links["constrained"]
+    assert link is not None, "the constrained link has a shape"
     lines = [
-        f"## 7. On the wire: raw against encoded images (`{section['model']}`)",
+        f"## 7. On the wire: raw against encoded images (`{section.model}`)",
         "",
-        f"Three 224×224×3 views ({section['raw_image_bytes']} bytes of pixels a call), encoded "
+        f"Three 224×224×3 views ({section.raw_image_bytes} bytes of pixels a call), encoded "
         "by the client on every call. **constrained**: through a relay on 127.0.0.1 at "
-        f"{link['mbit_s']:g} Mbit/s each way, {link['one_way_delay_ms']:g} ms one-way delay; "
+        f"{link.mbit_s:g} Mbit/s each way, {link.one_way_delay_ms:g} ms one-way delay; "
         "bytes per call are what it carried (headers and framing included). "
-        f"{section['requests']} requests per row, variants taking turns, same seeds. The link's "
+        f"{section.requests} requests per row, variants taking turns, same seeds. The link's "
         "share is the constrained p50 less the same row's loopback p50 (transfer and delay; "
         "the model's compute is the rest).",
         "",
@@ -234,12 +307,13 @@ def markdown(section: dict[str, Any]) -> list[str]:
     for transport in TRANSPORTS:
         for name in ENCODINGS:
             key = f"{transport}/{name}"
-            near, far = section["loopback"][key], section["constrained"][key]
+            near, far = section.loopback[key], section.constrained[key]
+            sent = "" if far.request_bytes is None else far.request_bytes
+            got = "" if far.reply_bytes is None else far.reply_bytes
             lines.append(
-                f"| {LABELS[transport]} | {name} | {far.get('request_bytes', '')} | "
-                f"{far.get('reply_bytes', '')} | {near['p50_ms']} | {near['p99_ms']} | "
-                f"{far['p50_ms']} | {far['p99_ms']} | {far['p50_vs_raw']}× | "
-                f"{far['link_ms']} | {far['link_vs_raw']}× |"
+                f"| {LABELS[transport]} | {name} | {sent} | {got} | {near.p50_ms} | "
+                f"{near.p99_ms} | {far.p50_ms} | {far.p99_ms} | {far.p50_vs_raw}× | "
+                f"{far.link_ms} | {far.link_vs_raw}× |"
             )
     lines += ["", "| target | met | measured |", "|---|---|---|"]
     for target, met, figures in targets(section):
@@ -271,12 +345,15 @@ def main() -> None:
             obs = observation(load_config(folder))
             section = measure(requests, block, warmup, server.http_port, server.grpc_port,
                               folder.name, obs)  # fmt: skip
-    section["wall_s"] = round(time.perf_counter() - started, 1)
-    section["command"] = " ".join(["python", "-m", "benchmarks.serving.wire", *sys.argv[1:]])
+    section = replace(
+        section,
+        wall_s=round(time.perf_counter() - started, 1),
+        command=" ".join(["python", "-m", "benchmarks.serving.wire", *sys.argv[1:]]),
+    )
     lines = markdown(section)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "wire.json").write_text(json.dumps(section, indent=2) + "\n")
+    (out / "wire.json").write_text(json.dumps(section.to_json(), indent=2) + "\n")
     (out / "wire.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
