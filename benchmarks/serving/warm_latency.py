@@ -19,6 +19,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,22 +34,61 @@ from geco_client.sim.envs import EVAL_SEED_BASE, MT10, TaskEnv, observation
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+@dataclass(frozen=True)
+class Call:
+    """One planning call: its round trip (ms), the server's NFE, whether it was warm-started."""
+
+    ms: float
+    nfe: int
+    warm: bool
+
+
+@dataclass(frozen=True)
+class ModeResult:
+    """One mode's calls (``common.summarize``'s quantiles), mean NFE, warm share, success."""
+
+    n: int
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    mean_ms: float
+    mean_nfe: float
+    warm_share: float
+    success: float
+
+
+@dataclass(frozen=True)
+class WarmLatencyReport:
+    """What ``warm_latency.json`` holds (``to_json``); reductions are warm against cold."""
+
+    command: str
+    tasks: list[str]
+    episodes_per_task: int
+    wall_s: float
+    modes: dict[str, ModeResult]
+    p50_reduction: float
+    p99_reduction: float
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
 class TimedOpenpi(BasePolicy):
     """The stock openpi client as a ``BasePolicy``, with every call's round trip recorded."""
 
     def __init__(self, client: WebsocketClientPolicy) -> None:
         self.client = client
-        self.calls: list[dict[str, Any]] = []
+        self.calls: list[Call] = []
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         started = time.perf_counter()
         reply = dict(self.client.infer(obs))
         self.calls.append(
-            {
-                "ms": (time.perf_counter() - started) * 1e3,
-                "nfe": int(reply["nfe"]),
-                "warm": bool(reply.get("warm_started", False)),
-            }
+            Call(
+                ms=(time.perf_counter() - started) * 1e3,
+                nfe=int(reply["nfe"]),
+                warm=bool(reply.get("warm_started", False)),
+            )
         )
         return reply
 
@@ -78,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     tasks = list(MT10) if args.tasks == "mt10" else args.tasks.split(",")
     modes = {"cold": False, "warm": True}
-    calls: dict[str, list[dict[str, Any]]] = {m: [] for m in modes}
+    calls: dict[str, list[Call]] = {m: [] for m in modes}
     successes: dict[str, list[bool]] = {m: [] for m in modes}
     started = time.perf_counter()
     with tempfile.TemporaryDirectory() as logs, Launcher(Path(logs), 1, "cpu") as launcher:
@@ -99,48 +139,55 @@ def main(argv: list[str] | None = None) -> int:
                         successes[mode].append(ok)
             finally:
                 env.close()
-    report: dict[str, Any] = {
-        "command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
-        "tasks": tasks,
-        "episodes_per_task": args.episodes,
-        "wall_s": round(time.perf_counter() - started, 1),
-        "modes": {},
+    wall_s = round(time.perf_counter() - started, 1)
+    results = {
+        mode: ModeResult(
+            **summarize([c.ms for c in calls[mode]]),
+            mean_nfe=float(np.mean([c.nfe for c in calls[mode]])),
+            warm_share=float(np.mean([c.warm for c in calls[mode]])),
+            success=float(np.mean(successes[mode])),
+        )
+        for mode in modes
     }
-    for mode in modes:
-        ms = [c["ms"] for c in calls[mode]]
-        report["modes"][mode] = {
-            **summarize(ms),
-            "mean_nfe": float(np.mean([c["nfe"] for c in calls[mode]])),
-            "warm_share": float(np.mean([c["warm"] for c in calls[mode]])),
-            "success": float(np.mean(successes[mode])),
-        }
-    cold, warm = report["modes"]["cold"], report["modes"]["warm"]
-    report["p50_reduction"] = round(1 - warm["p50_ms"] / cold["p50_ms"], 3)
-    report["p99_reduction"] = round(1 - warm["p99_ms"] / cold["p99_ms"], 3)
+    cold, warm = results["cold"], results["warm"]
+    report = WarmLatencyReport(
+        command=" ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
+        tasks=tasks,
+        episodes_per_task=args.episodes,
+        wall_s=wall_s,
+        modes=results,
+        p50_reduction=round(1 - warm.p50_ms / cold.p50_ms, 3),
+        p99_reduction=round(1 - warm.p99_ms / cold.p99_ms, 3),
+    )
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "warm_latency.json").write_text(json.dumps(report, indent=1) + "\n")
+    (RESULTS / "warm_latency.json").write_text(json.dumps(report.to_json(), indent=1) + "\n")
+    lines = markdown(report)
+    (RESULTS / "warm_latency.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def markdown(report: WarmLatencyReport) -> list[str]:
     lines = [
         "# Served latency, warm against cold (stock openpi client, bundled model)",
         "",
-        f"`{report['command']}`: {len(tasks)} tasks × {args.episodes} episodes per mode, "
-        f"modes alternating on the same layouts; {report['wall_s']} s.",
+        f"`{report.command}`: {len(report.tasks)} tasks × {report.episodes_per_task} episodes "
+        f"per mode, modes alternating on the same layouts; {report.wall_s} s.",
         "",
         "| mode | calls | p50 ms | p99 ms | mean ms | mean NFE | warm share | success |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for mode, m in report["modes"].items():
+    for mode, m in report.modes.items():
         lines.append(
-            f"| {mode} | {m['n']} | {m['p50_ms']:.2f} | {m['p99_ms']:.2f} | {m['mean_ms']:.2f} "
-            f"| {m['mean_nfe']:.2f} | {m['warm_share']:.2f} | {m['success']:.3f} |"
+            f"| {mode} | {m.n} | {m.p50_ms:.2f} | {m.p99_ms:.2f} | {m.mean_ms:.2f} "
+            f"| {m.mean_nfe:.2f} | {m.warm_share:.2f} | {m.success:.3f} |"
         )
     lines += [
         "",
-        f"p50 down {report['p50_reduction']:.0%}, p99 down {report['p99_reduction']:.0%} "
+        f"p50 down {report.p50_reduction:.0%}, p99 down {report.p99_reduction:.0%} "
         "(warm against cold).",
     ]
-    (RESULTS / "warm_latency.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-    return 0
+    return lines
 
 
 if __name__ == "__main__":
