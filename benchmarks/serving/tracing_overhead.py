@@ -25,6 +25,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
@@ -144,14 +145,58 @@ def interleaved(
     return ms
 
 
-def paired(a: list[float], b: list[float]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Paired:
+    """Median of per-seed differences (ms) and its 95 % interval ``[lo, hi]``."""
+
+    median_ms: float
+    ci95_ms: list[float]
+
+
+@dataclass(frozen=True)
+class TransportRow:
+    """One transport: each server's p50 (ms, keyed by variant), on − off and, with ``--base``,
+    off − base, paired per seed. The JSON row holds the p50s under the variants' names."""
+
+    p50_ms: dict[str, float]
+    on_minus_off: Paired
+    off_minus_base: Paired | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {**self.p50_ms, "on_minus_off": asdict(self.on_minus_off)}
+        if self.off_minus_base is not None:
+            out["off_minus_base"] = asdict(self.off_minus_base)
+        return out
+
+
+@dataclass(frozen=True)
+class TracingResults:
+    """What ``tracing_overhead.json`` holds (``to_json``)."""
+
+    command: str
+    requests: int
+    rows: dict[str, TransportRow]
+    otlp_exports: int
+    otlp_bytes: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "command": self.command,
+            "requests": self.requests,
+            "rows": {t: r.to_json() for t, r in self.rows.items()},
+            "otlp_exports": self.otlp_exports,
+            "otlp_bytes": self.otlp_bytes,
+        }
+
+
+def paired(a: list[float], b: list[float]) -> Paired:
     """Median of the per-seed differences a − b (ms) and its distribution-free 95 % interval."""
     d = np.sort(np.asarray(a) - np.asarray(b))
     n = d.size
     half = 1.96 * np.sqrt(n) / 2
     lo, hi = max(0, int(np.floor(n / 2 - half))), min(n - 1, int(np.ceil(n / 2 + half)))
-    return {"median_ms": round(float(np.median(d)), 4),
-            "ci95_ms": [round(float(d[lo]), 4), round(float(d[hi]), 4)]}  # fmt: skip
+    return Paired(median_ms=round(float(np.median(d)), 4),
+                  ci95_ms=[round(float(d[lo]), 4), round(float(d[hi]), 4)])  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
                 server.stop()  # the "on" server exports what it still holds
     sink.close()
 
-    out: dict[str, Any] = {"command": command, "requests": args.requests, "rows": {}}
+    rows: dict[str, TransportRow] = {}
     lines = [
         f"`{command}` — one geco_client robot per transport and server, {args.requests} "
         "requests each on the same seeds, variants taking turns; the machine was shared "
@@ -208,31 +253,42 @@ def main(argv: list[str] | None = None) -> int:
         "|---|" + "---:|" * (len(servers) + (2 if "base" in servers else 1)),
     ]  # fmt: skip
     for transport in TRANSPORTS:
-        row: dict[str, Any] = {
-            n: round(float(np.percentile(ms[f"{transport}@{n}"], 50)), 3) for n in servers
-        }
-        row["on_minus_off"] = paired(ms[f"{transport}@on"], ms[f"{transport}@off"])
-        cells = [f"{row[n]:.3f}" for n in servers]
-        if "base" in servers:
-            row["off_minus_base"] = paired(ms[f"{transport}@off"], ms[f"{transport}@base"])
-            cells.append(_cell(row["off_minus_base"]))
-        cells.append(_cell(row["on_minus_off"]))
-        out["rows"][transport] = row
+        p50 = {n: round(float(np.percentile(ms[f"{transport}@{n}"], 50)), 3) for n in servers}
+        row = TransportRow(
+            p50_ms=p50,
+            on_minus_off=paired(ms[f"{transport}@on"], ms[f"{transport}@off"]),
+            off_minus_base=(
+                paired(ms[f"{transport}@off"], ms[f"{transport}@base"])
+                if "base" in servers
+                else None
+            ),
+        )
+        cells = [f"{p50[n]:.3f}" for n in servers]
+        if row.off_minus_base is not None:
+            cells.append(_cell(row.off_minus_base))
+        cells.append(_cell(row.on_minus_off))
+        rows[transport] = row
         lines.append(f"| {transport} | " + " | ".join(cells) + " |")
-    out["otlp_exports"], out["otlp_bytes"] = sink.exports, sink.bytes
+    out = TracingResults(
+        command=command,
+        requests=args.requests,
+        rows=rows,
+        otlp_exports=sink.exports,
+        otlp_bytes=sink.bytes,
+    )
     lines += ["", f"The `on` server exported {sink.bytes} bytes of spans in {sink.exports} "
               "OTLP/HTTP requests."]  # fmt: skip
     text = "\n".join(lines)
     print(text)
     args.output.mkdir(parents=True, exist_ok=True)
     (args.output / "tracing_overhead.md").write_text(text + "\n")
-    (args.output / "tracing_overhead.json").write_text(json.dumps(out, indent=2) + "\n")
+    (args.output / "tracing_overhead.json").write_text(json.dumps(out.to_json(), indent=2) + "\n")
     return 0
 
 
-def _cell(p: dict[str, Any]) -> str:
-    lo, hi = p["ci95_ms"]
-    return f"{p['median_ms']:+.3f} ({lo:+.3f} … {hi:+.3f})"
+def _cell(p: Paired) -> str:
+    lo, hi = p.ci95_ms
+    return f"{p.median_ms:+.3f} ({lo:+.3f} … {hi:+.3f})"
 
 
 if __name__ == "__main__":
