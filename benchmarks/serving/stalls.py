@@ -53,6 +53,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -284,16 +285,82 @@ def good_calls(http: int, calls: int) -> list[float]:
     return latencies
 
 
-def stats(values: list[float]) -> dict[str, float]:
+@dataclass(frozen=True)
+class Latency:
+    """Latencies (ms) of ``n`` calls; no quantiles when ``n`` is 0, NaNs and ``error`` when
+    the good client could not run at all. Absent (``None``) fields are left out of the JSON."""
+
+    n: int
+    p50: float | None = None
+    p99: float | None = None
+    max: float | None = None
+    error: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One attack: the good client's latency alone right before and during it, the hostile
+    clients' latency and outcomes, the first answer one of them got, and the target met."""
+
+    payload_bytes: int
+    baseline: Latency
+    good: Latency
+    hostile: Latency
+    outcomes: dict[str, int]
+    first_answer: str
+    met: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            **asdict(self),
+            **{k: getattr(self, k).to_json() for k in ("baseline", "good", "hostile")},
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Phase:
+        return cls(**{**d, **{k: Latency(**d[k]) for k in ("baseline", "good", "hostile")}})
+
+
+@dataclass(frozen=True)
+class StallRun:
+    """One run of the attacks on one checkout (an entry of ``stalls.json``); ``baseline``:
+    the medians of the phases' baselines; ``pool``: ``pool_effect``'s table, with ``--pool``."""
+
+    label: str
+    tree: str
+    machine: str
+    hostile_clients: int
+    calls: int
+    grpc_receive_limit: int
+    pinned: dict[str, list[int]]
+    phases: dict[str, Phase]
+    baseline: dict[str, float]
+    pool: dict[str, dict[str, float]] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out = {**asdict(self), "phases": {k: p.to_json() for k, p in self.phases.items()}}
+        if self.pool is None:
+            del out["pool"]
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> StallRun:
+        return cls(**{**d, "phases": {k: Phase.from_json(p) for k, p in d["phases"].items()}})
+
+
+def stats(values: list[float]) -> Latency:
     if not values:
-        return {"n": 0}
+        return Latency(n=0)
     array = np.asarray(values)
-    return {
-        "n": len(values),
-        "p50": float(np.percentile(array, 50)),
-        "p99": float(np.percentile(array, 99)),
-        "max": float(array.max()),
-    }
+    return Latency(
+        n=len(values),
+        p50=float(np.percentile(array, 50)),
+        p99=float(np.percentile(array, 99)),
+        max=float(array.max()),
+    )
 
 
 def start_server(tree: Path, http: int, grpc_port: int, log: Path) -> subprocess.Popen[bytes]:
@@ -327,7 +394,7 @@ def grpc_receive_limit(tree: Path) -> int:
     return int(out.stdout.strip().splitlines()[-1])
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
+def run(args: argparse.Namespace) -> StallRun:
     tree = Path(args.tree).resolve()
     http, grpc_port = free_ports(2)
     grpc_limit = grpc_receive_limit(tree)
@@ -341,18 +408,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         os.sched_setaffinity(0, server_cpus)
     server = start_server(tree, http, grpc_port, log)
     context = mp.get_context("spawn")
-    results: dict[str, Any] = {
-        "label": args.label,
-        "tree": str(tree),
-        "machine": f"{platform.machine()} {os.cpu_count()} cpus, {platform.python_version()}",
-        "hostile_clients": args.hostile,
-        "calls": args.calls,
-        "grpc_receive_limit": grpc_limit,
-        "pinned": {"server_and_good_client": sorted(server_cpus), "hostile": sorted(hostile_cpus)},
-        "phases": {},
-    }
+    phases: dict[str, Phase] = {}
     try:
-        baselines: list[dict[str, float]] = []
+        baselines: list[Latency] = []
         for attack in args.attacks:
             if attack.endswith("_fit") and grpc_limit > 16 * 2**20:
                 print(f"{attack}: skipped (no spec-derived gRPC limit: it is {attack[:-4]})")
@@ -383,27 +441,37 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             try:
                 good = stats(good_calls(http, args.calls))
             except Exception as exc:  # the good client could not even connect (stalled)
-                good = {"n": 0, "p50": float("nan"), "p99": float("nan"), "max": float("nan"),
-                        "error": f"{type(exc).__name__}: {exc}"}  # fmt: skip
+                good = Latency(n=0, p50=float("nan"), p99=float("nan"), max=float("nan"),
+                               error=f"{type(exc).__name__}: {exc}")  # fmt: skip
             stop.set()
             latencies, outcomes, note, size = out.get(timeout=300)
             process.join(timeout=30)
             refused = stats(latencies)
+            assert good.p99 is not None and baseline.p99 is not None, "n > 0 or NaN"
             met = (
-                good["p99"] <= TARGET_FACTOR * baseline["p99"]
-                and good["p99"] < TARGET_MS
-                and (attack == "score_ndjson" or refused.get("p99", 0) < TARGET_MS)
+                good.p99 <= TARGET_FACTOR * baseline.p99
+                and good.p99 < TARGET_MS
+                and (attack == "score_ndjson" or (refused.p99 or 0) < TARGET_MS)
             )
-            phase = {"payload_bytes": size, "baseline": baseline, "good": good,
-                     "hostile": refused, "outcomes": outcomes, "first_answer": note,
-                     "met": met}  # fmt: skip
-            results["phases"][attack] = phase
-            print(f"{attack}: baseline {baseline} good {good} hostile {refused} {outcomes} "
-                  f"met={met}\n"
+            phases[attack] = Phase(payload_bytes=size, baseline=baseline, good=good,
+                                   hostile=refused, outcomes=outcomes, first_answer=note,
+                                   met=met)  # fmt: skip
+            print(f"{attack}: baseline {baseline.to_json()} good {good.to_json()} "
+                  f"hostile {refused.to_json()} {outcomes} met={met}\n"
                   f"    {note[:160]}", flush=True)  # fmt: skip
-        results["baseline"] = {
-            key: float(np.median([b[key] for b in baselines])) for key in ("p50", "p99", "max")
-        }
+        results = StallRun(
+            label=args.label,
+            tree=str(tree),
+            machine=f"{platform.machine()} {os.cpu_count()} cpus, {platform.python_version()}",
+            hostile_clients=args.hostile,
+            calls=args.calls,
+            grpc_receive_limit=grpc_limit,
+            pinned={"server_and_good_client": sorted(server_cpus),
+                    "hostile": sorted(hostile_cpus)},
+            phases=phases,
+            baseline={key: float(np.median([getattr(b, key) for b in baselines]))
+                      for key in ("p50", "p99", "max")},
+        )  # fmt: skip
     finally:
         server.send_signal(signal.SIGTERM)
         try:
@@ -480,14 +548,14 @@ def pool_effect(repeats: int = 8) -> dict[str, Any]:
     return results
 
 
-def markdown(runs: list[dict[str, Any]]) -> str:
+def markdown(runs: list[StallRun]) -> str:
     lines = ["# One client cannot stall the others", ""]
     for result in runs:
-        base = result["baseline"]
+        base = result.baseline
         lines += [
-            f"## {result['label']} ({result['machine']}; {result['hostile_clients']} hostile "
-            f"clients, {result['calls']} good calls a phase; gRPC receive limit "
-            f"{result['grpc_receive_limit']} bytes)",
+            f"## {result.label} ({result.machine}; {result.hostile_clients} hostile "
+            f"clients, {result.calls} good calls a phase; gRPC receive limit "
+            f"{result.grpc_receive_limit} bytes)",
             "",
             f"Good client alone (stock openpi WebSocket, one call at a time; median of the "
             f"baselines measured right before each attack): p50 {base['p50']:.1f} ms, p99 "
@@ -499,23 +567,24 @@ def markdown(runs: list[dict[str, Any]]) -> str:
             "| hostile n | hostile p50 | hostile p99 | outcomes | target met |",
             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
         ]
-        for name, phase in result["phases"].items():
-            g, h, b = phase["good"], phase["hostile"], phase["baseline"]
-            if "error" in g:
+        for name, phase in result.phases.items():
+            g, h, b = phase.good, phase.hostile, phase.baseline
+            h_p50, h_p99 = h.p50 or 0, h.p99 or 0
+            if g.error is not None:
                 lines.append(
-                    f"| {name} | {phase['payload_bytes'] / 1e6:.2f} MB | {b['p50']:.1f} / "
-                    f"{b['p99']:.1f} | — | — | — | {h.get('n', 0)} | {h.get('p50', 0):.1f} | "
-                    f"{h.get('p99', 0):.1f} | good client failed: {g['error'][:60]} | no |"
+                    f"| {name} | {phase.payload_bytes / 1e6:.2f} MB | {b.p50:.1f} / "
+                    f"{b.p99:.1f} | — | — | — | {h.n} | {h_p50:.1f} | "
+                    f"{h_p99:.1f} | good client failed: {g.error[:60]} | no |"
                 )
                 continue
-            outcomes = ", ".join(f"{k}×{v}" for k, v in phase["outcomes"].items())
+            outcomes = ", ".join(f"{k}×{v}" for k, v in phase.outcomes.items())
             lines.append(
-                f"| {name} | {phase['payload_bytes'] / 1e6:.2f} MB | {b['p50']:.1f} / "
-                f"{b['p99']:.1f} | {g['p50']:.1f} | {g['p99']:.1f} | {g['max']:.1f} | "
-                f"{h.get('n', 0)} | {h.get('p50', 0):.1f} | {h.get('p99', 0):.1f} | "
-                f"{outcomes} | {'yes' if phase['met'] else 'no'} |"
+                f"| {name} | {phase.payload_bytes / 1e6:.2f} MB | {b.p50:.1f} / "
+                f"{b.p99:.1f} | {g.p50:.1f} | {g.p99:.1f} | {g.max:.1f} | "
+                f"{h.n} | {h_p50:.1f} | {h_p99:.1f} | "
+                f"{outcomes} | {'yes' if phase.met else 'no'} |"
             )
-        if result.get("pool"):
+        if result.pool:
             lines += [
                 "",
                 "The event loop's lag (a 1 ms ticker) while large legitimate bodies decode "
@@ -524,7 +593,7 @@ def markdown(runs: list[dict[str, Any]]) -> str:
                 "| decode | decode ms | loop lag p99 ms | loop lag max ms |",
                 "|---|---:|---:|---:|",
             ]
-            for name, r in result["pool"].items():
+            for name, r in result.pool.items():
                 lines.append(
                     f"| {name} | {r['decode_ms']:.1f} | {r['lag_p99_ms']:.1f} | "
                     f"{r['lag_max_ms']:.1f} |"
@@ -532,8 +601,8 @@ def markdown(runs: list[dict[str, Any]]) -> str:
         lines.append("")
         lines.append("First answer to a hostile request, per attack:")
         lines.append("")
-        for name, phase in result["phases"].items():
-            lines.append(f"- `{name}`: {phase['first_answer'][:160]!r}")
+        for name, phase in result.phases.items():
+            lines.append(f"- `{name}`: {phase.first_answer[:160]!r}")
         lines.append("")
     return "\n".join(lines)
 
@@ -555,14 +624,15 @@ def main() -> None:
     args = parser.parse_args()
     result = run(args)
     if args.pool:
-        result["pool"] = pool_effect()
+        result = replace(result, pool=pool_effect())
     out = Path(args.out)
     runs = []
     if args.append and out.exists():
-        runs = [r for r in json.loads(out.read_text()) if r["label"] != args.label]
+        runs = [StallRun.from_json(r) for r in json.loads(out.read_text())]
+        runs = [r for r in runs if r.label != args.label]
     runs.append(result)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(runs, indent=2) + "\n")
+    out.write_text(json.dumps([r.to_json() for r in runs], indent=2) + "\n")
     out.with_suffix(".md").write_text(markdown(runs))
     print(f"wrote {out} and {out.with_suffix('.md')}")
 
