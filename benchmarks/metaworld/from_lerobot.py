@@ -30,6 +30,7 @@ import os
 import subprocess
 import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -97,9 +98,65 @@ def _settings(p: Profile, steps: int) -> TrainConfig:
     )  # fmt: skip
 
 
+@dataclass(frozen=True)
+class ReadFigures:
+    """Reading the LeRobot copy back: its size, the time it took (and its parts), its bytes."""
+
+    frames: int
+    episodes: int
+    wall_seconds: float
+    parquet_seconds: float
+    decode_seconds: float
+    bytes_on_disk: int
+
+
+@dataclass(frozen=True)
+class TrainingComparison:
+    """The same steps of the same recipe on the original and on the copy: what matched."""
+
+    steps: int
+    same_normalization: bool
+    same_losses: bool
+    same_weights: bool
+    last_loss: float
+
+
+@dataclass(frozen=True)
+class TrainFigures:
+    steps: int
+    seconds: float
+
+
+@dataclass(frozen=True)
+class LerobotReport:
+    """What ``lerobot.json`` holds (``to_json``); a stage that did not run (``None``) is left
+    out: ``collect`` (demos already there), ``lerobot_reader`` (no side environment),
+    ``same_training`` (``--compare-steps 0``), ``train`` and ``success`` (``--no-eval``)."""
+
+    profile: str
+    command: str
+    collect: dict[str, Any] | None
+    write_seconds: float
+    read: ReadFigures
+    same_frames_as_original: bool
+    lerobot_reader: dict[str, Any] | None
+    same_training: TrainingComparison | None
+    train: TrainFigures | None
+    success: dict[str, float] | None
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+    def ok(self) -> bool:
+        """The copy reads back frame for frame, LeRobot's reader agrees, training matches."""
+        reader_ok = (self.lerobot_reader or {}).get("ok", True)
+        same = self.same_training.same_weights if self.same_training is not None else True
+        return bool(self.same_frames_as_original and reader_ok and same)
+
+
 def compare_training(
     p: Profile, original: EpisodeDataset, copy: EpisodeDataset, steps: int, out: Path
-) -> dict[str, Any]:
+) -> TrainingComparison:
     """``steps`` steps of the profile's recipe on each: the same normalisation, losses, weights?"""
     runs = []
     for name, dataset in (("original", original), ("lerobot", copy)):
@@ -108,20 +165,20 @@ def compare_training(
         losses = [trainer.train_step(step) for step in range(steps)]
         runs.append((cfg, losses, trainer.model.state_dict()))
     (cfg_a, loss_a, w_a), (cfg_b, loss_b, w_b) = runs
-    return {
-        "steps": steps,
-        "same_normalization": cfg_a.normalization == cfg_b.normalization,
-        "same_losses": loss_a == loss_b,
-        "same_weights": all(bool((w_a[k] == w_b[k]).all()) for k in w_a),
-        "last_loss": loss_b[-1],
-    }
+    return TrainingComparison(
+        steps=steps,
+        same_normalization=cfg_a.normalization == cfg_b.normalization,
+        same_losses=loss_a == loss_b,
+        same_weights=all(bool((w_a[k] == w_b[k]).all()) for k in w_a),
+        last_loss=loss_b[-1],
+    )
 
 
-def train(p: Profile, dataset: EpisodeDataset, out: Path) -> dict[str, Any]:
+def train(p: Profile, dataset: EpisodeDataset, out: Path) -> TrainFigures:
     started = time.perf_counter()
     trainer = Trainer(_config(p, dataset), _settings(p, p.train_steps), dataset, out)
     trainer.run(resume=(out / "train_state" / "state.json").is_file())
-    return {"steps": trainer.step, "seconds": round(time.perf_counter() - started, 1)}
+    return TrainFigures(steps=trainer.step, seconds=round(time.perf_counter() - started, 1))
 
 
 def main() -> int:
@@ -138,29 +195,26 @@ def main() -> int:
     p = QUICK if args.quick else FULL
     out = args.out or ROOT / "runs" / f"metaworld-lerobot-{p.name}"
     out.mkdir(parents=True, exist_ok=True)
-    report: dict[str, Any] = {
-        "profile": p.name,
-        "command": " ".join(["python", "-m", "benchmarks.metaworld.from_lerobot", *sys.argv[1:]]),
-    }
-
     data = args.data or out / "data" / "train"
+    collected = None
     if not (data / "dataset.json").is_file():
-        report["collect"] = collect(p.tasks, p.demos, data, seed=0, workers=p.workers)
+        collected = collect(p.tasks, p.demos, data, seed=0, workers=p.workers)
     original = EpisodeDataset(data)
     t = time.perf_counter()
     copy = to_lerobot(original, out / "data" / "lerobot")
-    report["write_seconds"] = round(time.perf_counter() - t, 3)
+    write_seconds = round(time.perf_counter() - t, 3)
     t = time.perf_counter()
     dataset = EpisodeDataset(copy)
-    report["read"] = {
-        "frames": len(dataset),
-        "episodes": dataset.meta.num_episodes,
-        "wall_seconds": round(time.perf_counter() - t, 3),
-        "parquet_seconds": dataset.meta.info["read_seconds"],
-        "decode_seconds": dataset.meta.info["decode_seconds"],
-        "bytes_on_disk": sum(f.stat().st_size for f in copy.rglob("*") if f.is_file()),
-    }
-    report["same_frames_as_original"] = same_frames(original, dataset)
+    read = ReadFigures(
+        frames=len(dataset),
+        episodes=dataset.meta.num_episodes,
+        wall_seconds=round(time.perf_counter() - t, 3),
+        parquet_seconds=dataset.meta.info["read_seconds"],
+        decode_seconds=dataset.meta.info["decode_seconds"],
+        bytes_on_disk=sum(f.stat().st_size for f in copy.rglob("*") if f.is_file()),
+    )
+    same = same_frames(original, dataset)
+    reader = None
     if SIDE_PYTHON.is_file():
         check = subprocess.run(
             [str(SIDE_PYTHON), "-m", "benchmarks.metaworld.lerobot_check", str(copy)],
@@ -168,15 +222,13 @@ def main() -> int:
             env={**os.environ, "PYTHONPATH": str(ROOT / "client")},
         )  # fmt: skip
         lines = check.stdout.strip().splitlines()
-        report["lerobot_reader"] = (
-            json.loads(lines[-1]) if lines else {"error": check.stderr[-500:]}
-        )
+        reader = json.loads(lines[-1]) if lines else {"error": check.stderr[-500:]}
+    compared = None
     if args.compare_steps:
-        report["same_training"] = compare_training(
-            p, original, dataset, args.compare_steps, out / "compare"
-        )
+        compared = compare_training(p, original, dataset, args.compare_steps, out / "compare")
+    trained, success = None, None
     if not args.no_eval:
-        report["train"] = train(p, dataset, out / "checkpoints" / "geco-lerobot")
+        trained = train(p, dataset, out / "checkpoints" / "geco-lerobot")
         sampler = json.loads((BUNDLED / "config.json").read_text())["sampler"]
         settings = EvalSettings(  # the bundled model's K_max and τ for both
             tasks=p.tasks, episodes=p.episodes, max_steps=sampler["max_steps"],
@@ -186,16 +238,26 @@ def main() -> int:
         models = {"lerobot": out / "checkpoints" / "geco-lerobot"}
         if p is FULL:
             models["bundled"] = BUNDLED
-        report["success"] = {}
+        success = {}
         for name, folder in models.items():
             summary, results = evaluate(PlannerSpec(str(folder)), settings, desc=name)
             write_eval(out / "evals" / name, summary, results)
-            report["success"][name] = summary["mean"]["success"]
-    (out / "lerobot.json").write_text(json.dumps(report, indent=2) + "\n")
-    print(json.dumps(report, indent=2))
-    ok = report["same_frames_as_original"] and report.get("lerobot_reader", {}).get("ok", True)
-    ok = ok and report.get("same_training", {}).get("same_weights", True)
-    return 0 if ok else 1
+            success[name] = summary["mean"]["success"]
+    report = LerobotReport(
+        profile=p.name,
+        command=" ".join(["python", "-m", "benchmarks.metaworld.from_lerobot", *sys.argv[1:]]),
+        collect=collected,
+        write_seconds=write_seconds,
+        read=read,
+        same_frames_as_original=same,
+        lerobot_reader=reader,
+        same_training=compared,
+        train=trained,
+        success=success,
+    )
+    (out / "lerobot.json").write_text(json.dumps(report.to_json(), indent=2) + "\n")
+    print(json.dumps(report.to_json(), indent=2))
+    return 0 if report.ok() else 1
 
 
 if __name__ == "__main__":
