@@ -14,6 +14,7 @@ import statistics
 import subprocess
 import sys
 import time
+from dataclasses import asdict, dataclass
 from typing import Any
 
 
@@ -26,7 +27,21 @@ def _wall(code: str, runs: int) -> float:
     return statistics.median(times)
 
 
-def client_import(runs: int = 5) -> dict[str, Any]:
+@dataclass(frozen=True)
+class ClientImport:
+    """``import geco_client``: wall ms over a bare interpreter (median of ``runs``),
+    ``-X importtime``'s cumulative ms, and whether torch came with it."""
+
+    import_ms: float
+    importtime_cumulative_ms: float
+    imports_torch: bool
+    runs: int
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def client_import(runs: int = 5) -> ClientImport:
     baseline = _wall("pass", runs)
     wall = _wall("import geco_client", runs)
     code = "import sys, geco_client; print('torch' in sys.modules)"
@@ -39,9 +54,9 @@ def client_import(runs: int = 5) -> dict[str, Any]:
         parts = [p.strip() for p in line.removeprefix("import time:").split("|")]
         if len(parts) == 3 and parts[2] == "geco_client":
             cumulative_us = int(parts[1])
-    return {
-        "import_ms": round((wall - baseline) * 1e3, 1),
-        "importtime_cumulative_ms": round(cumulative_us / 1e3, 1),
-        "imports_torch": probe.stdout.strip() == "True",
-        "runs": runs,
-    }
+    return ClientImport(
+        import_ms=round((wall - baseline) * 1e3, 1),
+        importtime_cumulative_ms=round(cumulative_us / 1e3, 1),
+        imports_torch=probe.stdout.strip() == "True",
+        runs=runs,
+    )

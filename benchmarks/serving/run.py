@@ -115,7 +115,7 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
             "server_rss_mb_after_load": rss_mb(state.pid),
             "openpi_server_rss_mb_after_load": rss_mb(theirs.pid),
             "start_to_ready_s": round(state.ready_s, 2),
-            "client": footprint.client_import(3 if profile is QUICK else 7),
+            "client": footprint.client_import(3 if profile is QUICK else 7).to_json(),
         }
     results["seconds"] = {k: round(v, 1) for k, v in timings.items()}
     results["malloc_tuned"] = malloc_tuned

@@ -24,6 +24,7 @@ import asyncio
 import contextlib
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,19 @@ ROOT = Path(__file__).resolve().parents[2]
 MODULE = "benchmarks.serving.ws_servers"
 SERVE = "--serve"
 VARIANTS = ("uvicorn-raw", "uvicorn-starlette", "websockets")
+
+
+@dataclass(frozen=True)
+class ServerRow:
+    """One server's round trips (``common.summarize``) and CPU ms per message, by clock
+    (``server``, ``client``)."""
+
+    n: int
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    mean_ms: float
+    cpu_ms: dict[str, float]
 
 
 def _reply() -> bytes:
@@ -104,7 +118,7 @@ def serve(variant: str, port: int) -> None:
         asyncio.run(_uvicorn(port, starlette=variant == "uvicorn-starlette"))
 
 
-def measure(requests: int) -> dict[str, Any]:
+def measure(requests: int) -> dict[str, ServerRow]:
     import subprocess
 
     from websockets.sync.client import connect
@@ -148,7 +162,7 @@ def measure(requests: int) -> dict[str, Any]:
     finally:
         for p in procs.values():
             stop(p)
-    return {v: {**summarize(ms[v]), "cpu_ms": cpu_ms[v]} for v in VARIANTS}
+    return {v: ServerRow(**summarize(ms[v]), cpu_ms=cpu_ms[v]) for v in VARIANTS}
 
 
 def _connect(connect: Any, port: int) -> Any:
@@ -173,8 +187,8 @@ def main() -> None:
     print("| server | p50 µs | p99 µs | server CPU µs / message | client CPU µs / message |")
     print("|---|---:|---:|---:|---:|")
     for v, s in out.items():
-        cpu = s["cpu_ms"]
-        print(f"| {v} | {1e3 * s['p50_ms']:.0f} | {1e3 * s['p99_ms']:.0f} | "
+        cpu = s.cpu_ms
+        print(f"| {v} | {1e3 * s.p50_ms:.0f} | {1e3 * s.p99_ms:.0f} | "
               f"{1e3 * cpu['server']:.0f} | {1e3 * cpu['client']:.0f} |")  # fmt: skip
 
 
