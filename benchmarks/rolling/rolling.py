@@ -525,6 +525,31 @@ class Step:
     back_s: float  # start → HAProxy has it up again
 
 
+@dataclass(frozen=True)
+class Window:
+    """Latencies (ms) of the calls started in a time window; NaN quantiles when ``n`` is 0."""
+
+    n: int
+    p50_ms: float
+    p99_ms: float
+
+
+@dataclass(frozen=True)
+class TransportSummary:
+    """One transport's robots over the whole run: calls sent, answered, lost, errors and
+    reconnects; latency while steady and during the roll; up to 5 distinct errors."""
+
+    clients: int
+    sent: int
+    answered: int
+    lost: int
+    errors: int
+    reconnects: int
+    steady: Window
+    during_roll: Window
+    error_examples: list[str]
+
+
 @dataclass
 class RollResult:
     mode: str
@@ -539,8 +564,8 @@ class RollResult:
     lb: dict[str, int]
     fatal: list[str]
 
-    def by_transport(self) -> dict[str, dict[str, Any]]:
-        out: dict[str, dict[str, Any]] = {}
+    def by_transport(self) -> dict[str, TransportSummary]:
+        out: dict[str, TransportSummary] = {}
         for transport in TRANSPORTS:
             group = [s for s in self.stats if s.transport == transport]
             if not group:
@@ -549,30 +574,30 @@ class RollResult:
             answered = sum(s.answered for s in group)
             errors = sum(len(s.errors) for s in group)
             samples = [x for s in group for x in s.samples]
-            out[transport] = {
-                "clients": len(group),
-                "sent": sent,
-                "answered": answered,
-                "lost": sent - answered,
-                "errors": errors,
-                "reconnects": sum(s.reconnects for s in group),
-                "steady": percentiles(samples, [self.steady_before, self.steady_after]),
-                "during_roll": percentiles(samples, [self.roll]),
-                "error_examples": sorted({e for s in group for e in s.errors})[:5],
-            }
+            out[transport] = TransportSummary(
+                clients=len(group),
+                sent=sent,
+                answered=answered,
+                lost=sent - answered,
+                errors=errors,
+                reconnects=sum(s.reconnects for s in group),
+                steady=percentiles(samples, [self.steady_before, self.steady_after]),
+                during_roll=percentiles(samples, [self.roll]),
+                error_examples=sorted({e for s in group for e in s.errors})[:5],
+            )
         return out
 
 
-def percentiles(samples: list[Sample], windows: list[tuple[float, float]]) -> dict[str, float]:
+def percentiles(samples: list[Sample], windows: list[tuple[float, float]]) -> Window:
     values = [s.latency_s for s in samples if any(a <= s.started < b for a, b in windows)]
     if not values:
-        return {"n": 0, "p50_ms": float("nan"), "p99_ms": float("nan")}
+        return Window(n=0, p50_ms=float("nan"), p99_ms=float("nan"))
     array = np.asarray(values) * 1e3
-    return {
-        "n": len(values),
-        "p50_ms": float(np.percentile(array, 50)),
-        "p99_ms": float(np.percentile(array, 99)),
-    }
+    return Window(
+        n=len(values),
+        p50_ms=float(np.percentile(array, 50)),
+        p99_ms=float(np.percentile(array, 99)),
+    )
 
 
 def make_replicas(

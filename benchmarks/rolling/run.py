@@ -57,13 +57,14 @@ def table(result: rolling.RollResult, command: str) -> str:
     ]
     total = {"sent": 0, "answered": 0, "lost": 0, "errors": 0, "reconnects": 0}
     for transport, row in rows.items():
-        for key in total:
-            total[key] += row[key]
+        for key, value in (("sent", row.sent), ("answered", row.answered), ("lost", row.lost),
+                           ("errors", row.errors), ("reconnects", row.reconnects)):  # fmt: skip
+            total[key] += value
         lines.append(
-            f"| {transport} | {row['clients']} | {row['sent']} | {row['answered']} | "
-            f"{row['lost']} | {row['errors']} | {row['reconnects']} | "
-            f"{ms(row['steady']['p50_ms'])} | {ms(row['steady']['p99_ms'])} | "
-            f"{ms(row['during_roll']['p50_ms'])} | {ms(row['during_roll']['p99_ms'])} |"
+            f"| {transport} | {row.clients} | {row.sent} | {row.answered} | "
+            f"{row.lost} | {row.errors} | {row.reconnects} | "
+            f"{ms(row.steady.p50_ms)} | {ms(row.steady.p99_ms)} | "
+            f"{ms(row.during_roll.p50_ms)} | {ms(row.during_roll.p99_ms)} |"
         )
     lines.append(
         f"| **all** | {sum(result.clients.values())} | {total['sent']} | {total['answered']} | "
@@ -88,8 +89,8 @@ def table(result: rolling.RollResult, command: str) -> str:
         f"(retried), {lb['retries']} retries, {lb['redispatches']} redispatches.",
     ]
     for transport, row in rows.items():
-        if row["error_examples"]:
-            lines.append(f"- {transport} errors: {'; '.join(row['error_examples'])}")
+        if row.error_examples:
+            lines.append(f"- {transport} errors: {'; '.join(row.error_examples)}")
     if result.fatal:
         lines.append(f"- robots that died: {result.fatal}")
     return "\n".join(lines)
@@ -98,8 +99,8 @@ def table(result: rolling.RollResult, command: str) -> str:
 def failures(result: rolling.RollResult) -> list[str]:
     out = []
     for transport, row in result.by_transport().items():
-        if row["lost"] or row["errors"]:
-            out.append(f"{transport}: {row['lost']} lost, {row['errors']} errors")
+        if row.lost or row.errors:
+            out.append(f"{transport}: {row.lost} lost, {row.errors} errors")
     if result.lb["frontend_5xx"]:
         out.append(f"HAProxy answered {result.lb['frontend_5xx']} 5xx")
     out += [f"{s.replica} exited {s.exit_code}" for s in result.steps if s.exit_code != 0]
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "command": command,
             "mode": mode,
-            "by_transport": result.by_transport(),
+            "by_transport": {t: asdict(r) for t, r in result.by_transport().items()},
             "steps": [asdict(s) for s in result.steps],
             "haproxy": result.lb,
             "fatal": result.fatal,
@@ -196,9 +197,9 @@ def runs_table(results: list[rolling.RollResult], command: str) -> str:
         downs = [s.lb_down_s for s in result.steps if s.lb_down_s is not None]
         lines.append(
             f"| {i} | "
-            + " | ".join(f"{rows[t]['lost']} / {rows[t]['sent']}" for t in transports)
-            + f" | {sum(r['lost'] for r in rows.values())}"
-            + f" | {sum(r['errors'] for r in rows.values())}"
+            + " | ".join(f"{rows[t].lost} / {rows[t].sent}" for t in transports)
+            + f" | {sum(r.lost for r in rows.values())}"
+            + f" | {sum(r.errors for r in rows.values())}"
             + f" | {' '.join(str(s.exit_code) for s in result.steps)}"
             + (f" | {max(downs):.2f}" if downs else " | –")
             + f" | {result.lb['frontend_5xx']} |"

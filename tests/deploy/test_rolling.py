@@ -99,8 +99,8 @@ def test_rolling_restart_behind_haproxy_loses_nothing(
     assert not result.fatal, report
     assert [s.exit_code for s in result.steps] == [0, 0, 0], f"{report}\n{logs}"
     for transport, row in rows.items():
-        assert row["sent"] > 0 and row["lost"] == 0 and row["errors"] == 0, (transport, report)
-        assert row["during_roll"]["n"] > 0, (transport, report)  # served while it rolled
+        assert row.sent > 0 and row.lost == 0 and row.errors == 0, (transport, report)
+        assert row.during_roll.n > 0, (transport, report)  # served while it rolled
     assert result.lb["frontend_5xx"] == 0, report
     # the drained WebSocket sessions were closed, and their robots came back elsewhere
-    assert rows["ws"]["reconnects"] > 0 and rows["openpi"]["reconnects"] > 0, report
+    assert rows["ws"].reconnects > 0 and rows["openpi"].reconnects > 0, report
