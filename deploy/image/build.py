@@ -39,7 +39,7 @@ from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from engine import Engine, EngineError, find_engine, run_bounded
+from engine import Engine, EngineError, HelperSpin, find_engine, run_bounded
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
@@ -55,6 +55,7 @@ DEBIAN_MIRROR = "http://deb.debian.org/debian"
 DEBOOTSTRAP_TIMEOUT_S = 1200.0
 IMPORT_TIMEOUT_S = 180.0
 IMPORT_ATTEMPTS = 3
+HELPER_SPIN_ATTEMPTS = 3
 BUILD_STEP_TIMEOUT_S = 1500.0
 #: One build at a time per machine: a second ``make image`` waits here, then finds the layers
 #: (and the base) cached, as the container tests' build does after CI's early one.
@@ -236,6 +237,21 @@ def debootstrap_base(engine: Engine, tag: str = BASE_TAG) -> str:
         import_base(engine, archive, tag)
     print(f"base image: {tag} in {time.monotonic() - started:.0f} s", flush=True)
     return tag
+
+
+def build_step(command: list[str]) -> subprocess.CompletedProcess[str]:
+    """One ``build`` invocation, its output to ours; run again (from the layer cache) where a
+    helper of the engine spun and was killed (``engine.HelperSpin``)."""
+    for attempt in range(1, HELPER_SPIN_ATTEMPTS + 1):
+        try:
+            return run_bounded(command, timeout=BUILD_STEP_TIMEOUT_S, output=sys.stdout)
+        except HelperSpin as spin:
+            print(
+                f"make image: {str(spin.stderr).strip().splitlines()[-1]} "
+                f"(attempt {attempt} of {HELPER_SPIN_ATTEMPTS}); killed, building again",
+                flush=True,
+            )
+    raise EngineError(f"the engine's helpers spun {HELPER_SPIN_ATTEMPTS} times: giving up")
 
 
 def import_base(engine: Engine, archive: Path, tag: str) -> None:
@@ -433,7 +449,7 @@ def build(engine: Engine, args: argparse.Namespace) -> int:
             build_started = time.monotonic()
             for command in steps:
                 print("+ " + shlex.join(command), flush=True)
-                done = run_bounded(command, timeout=BUILD_STEP_TIMEOUT_S, output=sys.stdout)
+                done = build_step(command)
                 if done.returncode != 0:
                     print(f"make image: the build failed ({done.returncode})", file=sys.stderr)
                     return done.returncode

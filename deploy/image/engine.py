@@ -28,6 +28,7 @@ import resource
 import shutil
 import signal
 import subprocess
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -81,6 +82,20 @@ class EngineError(RuntimeError):
 
 #: Seconds to wait for a killed session's pipes to close.
 REAP_S = 10.0
+#: podman's and buildah's helpers, re-executed from their own binary, that have been seen to
+#: hang at start, spinning at full CPU without a syscall that blocks, never ending.
+SPINNING_HELPERS = ("storage-untar", "buildah-copier")
+#: A helper is spinning once it has used this much CPU with fewer voluntary context switches
+#: than this (a working one waits on its pipe thousands of times; a spinning one had 5 to 20).
+SPIN_CPU_S = 60.0
+SPIN_MAX_SWITCHES = 200
+#: Seconds between two looks at the session's helpers.
+SPIN_POLL_S = 5.0
+
+
+class HelperSpin(subprocess.TimeoutExpired):
+    """The command's session was killed because one of its helpers spun (``SPINNING_HELPERS``);
+    the command itself did nothing wrong and may be run again."""
 
 
 def run_bounded(
@@ -92,8 +107,9 @@ def run_bounded(
     env: Mapping[str, str] | None = None,
 ) -> subprocess.CompletedProcess[str]:
     """``argv`` in a session of its own, its output captured (or written to ``output``). Past
-    ``timeout`` seconds, or when the caller is interrupted, every process of the session is
-    killed; a timeout then raises ``subprocess.TimeoutExpired`` as ``subprocess.run`` does."""
+    ``timeout`` seconds, when one of its helpers spins (``HelperSpin``), or when the caller is
+    interrupted, every process of the session is killed; a timeout then raises
+    ``subprocess.TimeoutExpired`` as ``subprocess.run`` does."""
     captured = subprocess.PIPE if output is None else output
     process = subprocess.Popen(
         list(argv),
@@ -105,17 +121,61 @@ def run_bounded(
         env=None if env is None else dict(env),
         start_new_session=True,
     )
+    deadline = time.monotonic() + timeout
+    pending = input  # given once: a retried communicate() takes no input
     try:
-        stdout, stderr = process.communicate(input, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        kill_session(process)
-        stdout, stderr = _reap(process)
-        raise subprocess.TimeoutExpired(list(argv), timeout, stdout, stderr) from None
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                stdout, stderr = process.communicate(
+                    pending, timeout=max(0.01, min(left, SPIN_POLL_S))
+                )
+                break
+            except subprocess.TimeoutExpired:
+                pending = None
+                spinning = spinning_helper(process.pid)
+                if spinning is None and time.monotonic() < deadline:
+                    continue
+                kill_session(process)
+                stdout, stderr = _reap(process)
+                if spinning is not None:
+                    raise HelperSpin(list(argv), timeout, stdout, f"{stderr}\n{spinning}") from None
+                raise subprocess.TimeoutExpired(list(argv), timeout, stdout, stderr) from None
     except BaseException:  # interrupted (a test's time limit, Ctrl-C): leave nothing running
         kill_session(process)
         _reap(process)
         raise
     return subprocess.CompletedProcess(list(argv), process.returncode, stdout or "", stderr or "")
+
+
+def spinning_helper(session: int) -> str | None:
+    """A description of a helper of ``session`` (``SPINNING_HELPERS``) that is spinning, if one
+    is: ``SPIN_CPU_S`` of CPU used with fewer than ``SPIN_MAX_SWITCHES`` voluntary switches."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+            comm = text[text.index("(") + 1 : text.rindex(")")]
+            fields = text[text.rindex(")") + 2 :].split()  # fields[0] is stat's field 3
+            if comm not in SPINNING_HELPERS or int(fields[3]) != session:
+                continue
+            cpu_s = (int(fields[11]) + int(fields[12])) / ticks
+            if cpu_s < SPIN_CPU_S:
+                continue
+            switches = sum(
+                int(line.split()[1])
+                for task in (stat.parent / "task").iterdir()
+                for line in (task / "status").read_text().splitlines()
+                if line.startswith("voluntary_ctxt_switches")
+            )
+        except (OSError, ValueError, IndexError):
+            continue  # it ended meanwhile
+        if switches < SPIN_MAX_SWITCHES:
+            return (
+                f"{comm} (pid {stat.parent.name}) spun: {cpu_s:.0f} s of CPU, "
+                f"{switches} voluntary context switches"
+            )
+    return None
 
 
 def kill_session(process: subprocess.Popen[str]) -> None:

@@ -8,7 +8,9 @@ the pipe open and never ends); no engine is needed.
 
 from __future__ import annotations
 
+import importlib
 import os
+import shutil
 import subprocess
 import time
 from pathlib import Path
@@ -17,6 +19,8 @@ import pytest
 from waiting import wait_for
 
 from .containers import run_bounded
+
+engine = importlib.import_module("engine")  # deploy/image's, on sys.path through containers
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -52,3 +56,33 @@ def test_output_to_a_file_takes_both_streams(tmp_path: Path) -> None:
         done = run_bounded(["sh", "-c", "echo one; echo two >&2"], timeout=30.0, output=out)
     assert done.returncode == 0
     assert sorted(log.read_text().split()) == ["one", "two"]
+
+
+def test_a_spinning_helper_is_killed_early_and_said_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A helper named as podman's (a copy of sh called ``buildah-copier``) that spins without a
+    blocking syscall is caught once it has used ``SPIN_CPU_S`` of CPU, long before the limit."""
+    monkeypatch.setattr(engine, "SPIN_CPU_S", 1.0)
+    monkeypatch.setattr(engine, "SPIN_POLL_S", 0.2)
+    helper = tmp_path / "buildah-copier"
+    shutil.copy("/bin/sh", helper)
+    started = time.monotonic()
+    with pytest.raises(engine.HelperSpin) as raised:
+        engine.run_bounded(["sh", "-c", f"{helper} -c 'while :; do :; done' & wait"], timeout=50.0)
+    assert time.monotonic() - started < 30
+    assert "buildah-copier" in str(raised.value.stderr)
+
+
+def test_a_busy_helper_that_blocks_on_its_pipe_is_left_alone(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A helper of the same name that uses CPU while waiting on a full pipe time and again (as
+    a working one does) is not taken for a spin."""
+    monkeypatch.setattr(engine, "SPIN_CPU_S", 0.3)
+    monkeypatch.setattr(engine, "SPIN_POLL_S", 0.2)
+    helper = tmp_path / "storage-untar"
+    shutil.copy(shutil.which("yes") or "/usr/bin/yes", helper)
+    script = f"{helper} | (sleep 1; head -c 300000000 > /dev/null); echo ok"
+    done = engine.run_bounded(["sh", "-c", script], timeout=50.0)
+    assert done.stdout == "ok\n"
