@@ -31,7 +31,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.metaworld.warm import BUNDLED, FULL_SIZES, Bench, summarize, warm_start_json
+from benchmarks.metaworld.warm import (
+    BUNDLED,
+    FULL_SIZES,
+    Bench,
+    rf_unfinished,
+    summarize,
+    warm_start_json,
+)
 from geco.commands.plots import roc_points, save_figure
 from geco.sim.evaluate import EvalPool
 from geco.sim.rollout import Chunking, EpisodeResult
@@ -150,10 +157,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--resume", action="store_true", help="reuse the rows in --out")
     parser.add_argument("--no-rf", action="store_true", help="the GeCO rows only")
     args = parser.parse_args(argv)
-    if not args.no_rf and not (args.rf / "config.json").is_file():
-        parser.error(
-            f"{args.rf}: no RF checkpoint (python -m benchmarks.metaworld.warm --train-rf)"
-        )
+    why = None if args.no_rf else rf_unfinished(args.rf)
+    if why is not None:
+        parser.error(f"{args.rf}: {why} (python -m benchmarks.metaworld.warm --train-rf)")
     torch.set_num_threads(1)
     sizes = replace(
         FULL_SIZES, episodes=args.episodes, ood_episodes=args.ood_episodes, workers=args.workers

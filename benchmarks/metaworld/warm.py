@@ -54,6 +54,7 @@ from geco.sim.envs import EVAL_SEED_BASE, HELD_OUT, MT10, TaskEnv, observation
 from geco.sim.evaluate import EvalPool, run_episodes
 from geco.sim.planner import PlannerSpec
 from geco.sim.rollout import Chunking, EpisodeResult, EvalSettings, episode_specs
+from geco.training import STATE_DIR
 from recipes.metaworld_profiles import FULL, QUICK
 from recipes.warm_defaults import NEUTRAL, served_warm_start
 
@@ -856,11 +857,27 @@ def _compute_page(c: dict[str, Any]) -> list[str]:
 # --- the RF checkpoint --------------------------------------------------------------------------
 
 
+def rf_unfinished(path: Path) -> str | None:
+    """Why ``path`` is not a finished checkpoint, or None when it is one.
+
+    A training run stopped between saves leaves a ``config.json`` beside its last save; its
+    ``train_state`` says how far it got, and ``--train-rf`` resumes it from there."""
+    if not (path / "config.json").is_file():
+        return "no RF checkpoint"
+    state = path / STATE_DIR / "state.json"
+    if state.is_file():
+        saved = json.loads(state.read_text())
+        if saved["step"] < saved["train"]["steps"]:
+            return f"an unfinished training run (step {saved['step']} of {saved['train']['steps']})"
+    return None
+
+
 def ensure_rf(path: Path, quick: bool, train: bool, command: str) -> Path:
-    if (path / "config.json").is_file():
+    why = rf_unfinished(path)
+    if why is None:
         return path
     if not train:
-        raise SystemExit(f"{path}: no RF checkpoint; pass --train-rf (or --rf DIR)")
+        raise SystemExit(f"{path}: {why}; pass --train-rf (or --rf DIR)")
     from geco.sim.collect import collect
     from recipes.lanes import train_all
 
