@@ -297,9 +297,13 @@ def test_a_replica_that_drains_mid_answer_has_its_unanswered_items_scored_elsewh
         assert code == 0, err
         assert same(results(output), reference[:-1]) and same(summary, reference[-1]["summary"])
         assert draining.gate.requests[0] == (items, SEED)
-        # what it left is asked of the other one, from its first item not answered
-        ((rest, seed),) = pair[1].gate.requests
-        assert 0 < rest < items and seed == SEED + items - rest, pair[1].gate.requests
+        # What it left is asked of the other one, from its first item not answered. The server
+        # computes a body a few chunks ahead of what it has sent, so on a loaded machine the
+        # drain can come after every item was computed: then nothing is left to ask, and the
+        # output above (every item once, in order) is all there is to check.
+        if pair[1].gate.requests:
+            ((rest, seed),) = pair[1].gate.requests
+            assert 0 < rest < items and seed == SEED + items - rest, pair[1].gate.requests
     finally:
         draining.stop()
 

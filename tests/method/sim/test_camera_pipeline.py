@@ -163,11 +163,12 @@ def test_evaluation_renders_at_planning_calls_only(dataset: EpisodeDataset, tmp_
 
 
 @pytest.mark.bench_smoke
+@pytest.mark.timeout(480)  # every stage of the benchmark: 1 to 4 minutes on 2 busy cores
 def test_camera_benchmark_quick_runs_every_stage(tmp_path: Path) -> None:
     out, page = tmp_path / "run", tmp_path / "CAMERA.md"
     command = [sys.executable, "-m", "benchmarks.metaworld.camera", "--quick", "--out", str(out),
                "--md", str(page)]  # fmt: skip
-    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=200)
+    run = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=420)
     assert run.returncode == 0, run.stderr[-3000:]
     report = json.loads((out / "results.json").read_text())
     policies = {f"{p}-{v}" for p in ("camera", "tuned") for v in ("raw", "jpeg90")}
