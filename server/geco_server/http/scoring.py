@@ -54,7 +54,6 @@ from torch import Tensor
 from geco.errors import ObservationError
 from geco.execution import PolicyOutput
 from geco.plan import CallPlan
-from geco.policy import PolicyRequest
 from geco_client.summary import episode_stop_call, summarize
 from geco_server.codec.bodies import encode_json
 from geco_server.codec.images import decode_all, is_encoded
@@ -349,18 +348,8 @@ class ScoringJob:
         planned: list[tuple[int, CallPlan]] = []
         rows: list[int] = []  # of the prepared batch, the rows whose plan stands
         for row, (offset, request) in enumerate(kept):
-            params = request.parameters
             try:
-                plan = policy.plan(
-                    PolicyRequest(
-                        request.observation,
-                        max_steps=params.max_steps,
-                        tolerance=params.tolerance,
-                        seed=params.seed,
-                        prev_actions=params.prev_actions,
-                        inference_delay=params.inference_delay,
-                    )
-                )
+                plan = policy.plan(request.policy_request())
             except ObservationError as exc:
                 self._refuse(chunk, offset, exc)
                 continue

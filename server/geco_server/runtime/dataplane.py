@@ -12,9 +12,12 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from geco.policy import PolicyRequest
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,20 @@ class InferRequest:
 
     observation: Mapping[str, Any]
     parameters: InferParameters = field(default_factory=InferParameters)
+
+    def policy_request(self) -> PolicyRequest:
+        """The method's request for this call, what ``GeCOPolicy.plan`` takes."""
+        from geco.policy import PolicyRequest  # the method (torch) only where a model runs
+
+        params = self.parameters
+        return PolicyRequest(
+            self.observation,
+            max_steps=params.max_steps,
+            tolerance=params.tolerance,
+            seed=params.seed,
+            prev_actions=params.prev_actions,
+            inference_delay=params.inference_delay,
+        )
 
 
 @dataclass(frozen=True)

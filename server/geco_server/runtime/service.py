@@ -16,7 +16,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import replace
 
 from geco.errors import ObservationError
-from geco.policy import GeCOPolicy, PolicyOutput, PolicyRequest
+from geco.policy import GeCOPolicy, PolicyOutput
 from geco_server.codec.served import ServedCodec
 from geco_server.runtime.accounting import RequestCount
 from geco_server.runtime.auth import authorized
@@ -230,16 +230,7 @@ class InferenceService:
         params = request.parameters
         try:
             batch = policy.prepare([dict(request.observation)])
-            plan = policy.plan(
-                PolicyRequest(
-                    request.observation,
-                    max_steps=params.max_steps,
-                    tolerance=params.tolerance,
-                    seed=params.seed,
-                    prev_actions=params.prev_actions,
-                    inference_delay=params.inference_delay,
-                )
-            )
+            plan = policy.plan(request.policy_request())
         except ObservationError as exc:
             raise InvalidRequest(str(exc), key=exc.key) from exc
         timeout = params.timeout if params.timeout is not None else timeout_s
