@@ -67,8 +67,9 @@ def test_overload_answers_503_fast_with_retry_after_then_recovers(
     refused = [o for o in outcomes if o.status == 503]
     served = [o for o in outcomes if o.status == 200]
     assert len(refused) + len(served) == flood, [o.status for o in outcomes]
-    # One computing and two queued fit; the rest are refused (a fast worker may fit one more).
-    assert 3 <= len(served) <= 5, [o.status for o in outcomes]
+    # Two queued fit, and one computing once the worker has taken the first (it may not have
+    # yet when the flood arrives; a fast worker may fit one more); the rest are refused.
+    assert 2 <= len(served) <= 5, [o.status for o in outcomes]
     for outcome in refused:
         assert outcome.seconds < 0.5, f"503 took {outcome.seconds:.3f} s"
         retry_after = outcome.headers.get("retry-after")

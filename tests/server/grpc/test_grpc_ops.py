@@ -120,8 +120,11 @@ def test_resource_exhausted_on_a_full_queue(limits_server: ServerProcess) -> Non
     limits_server.wait_idle(MODEL)
     started = time.monotonic()
     calls = [stub.Infer.future(_long(f"long-{i}"), timeout=60) for i in range(4)]
+    done_at: dict[int, float] = {}  # when each call ended, not when this loop reads it
+    for i, call in enumerate(calls):
+        call.add_done_callback(lambda _, i=i: done_at.setdefault(i, time.monotonic()))
     codes = []
-    for call in calls:
+    for i, call in enumerate(calls):
         try:
             call.result()
             codes.append(grpc.StatusCode.OK)
@@ -129,7 +132,7 @@ def test_resource_exhausted_on_a_full_queue(limits_server: ServerProcess) -> Non
             codes.append(exc.code())
             if exc.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
                 assert "queued" in exc.details()
-                assert time.monotonic() - started < 5.0
+                assert done_at[i] - started < 5.0
                 assert "retry-after" in dict(exc.trailing_metadata() or ())
     # one computing, one queued, the rest refused at once
     assert codes.count(grpc.StatusCode.RESOURCE_EXHAUSTED) >= 2, codes
