@@ -3,7 +3,7 @@
 The long request runs with tolerance 0 (never converges, so it uses all its steps). At the
 brief's 128 steps the tiny model finishes in a few milliseconds, too short a window to send the
 second request "after the first started" reliably, so both servers take a
-``--max-steps-limit`` of ``LONG_STEPS`` and the long request runs that many steps. The short
+``--max-steps-limit`` of ``LONG`` and the long request runs that many steps. The short
 request is sent once ``/metrics`` shows the worker computing the long one (not after a fixed
 head start), and the test checks the long one was still running then. In ``--batching
 iteration`` the short one (1 step) joins at the next step and returns at once; in ``--batching
@@ -21,15 +21,17 @@ import pytest
 
 from .support import (
     LONG_STEPS,
-    LONG_STEPS_LIMIT,
     MODEL,
     ServerFactory,
     ServerProcess,
     json_observation,
-    long_request,
 )
 
 INFER = f"/v1/models/{MODEL}/infer"
+#: This module's long request: three times the suite's, because it must still be running after
+#: a ``/metrics`` read has seen it computing and the short request has been sent (the suite's
+#: 8,000 steps were once over between two reads on a loaded machine).
+LONG = 3 * LONG_STEPS
 
 
 @dataclass
@@ -63,21 +65,22 @@ def long_then_short(server: ServerProcess) -> tuple[Timed, Timed]:
         assert c1.get("/healthz").status_code == 200
         assert c2.get("/healthz").status_code == 200
         before = server.wait_idle(MODEL)
-        thread = threading.Thread(target=_post, args=(c1, long_request(), long), daemon=True)
+        long_request = json_observation(0, max_steps=LONG, tolerance=0.0, seed=1)
+        thread = threading.Thread(target=_post, args=(c1, long_request, long), daemon=True)
         thread.start()
         server.wait_computing(before, MODEL)
         _post(c2, json_observation(1, max_steps=1, seed=2), short)
         thread.join(timeout=60)
     assert not thread.is_alive()
     assert (long.status, short.status) == (200, 200)
-    assert (long.nfe, short.nfe) == (LONG_STEPS, 1)
+    assert (long.nfe, short.nfe) == (LONG, 1)
     assert short.sent < long.done, "the long request was answered before the short one was sent"
     return long, short
 
 
 @pytest.fixture(scope="module")
 def servers(module_server_factory: ServerFactory) -> dict[str, ServerProcess]:
-    flags = ("--max-steps-limit", str(LONG_STEPS_LIMIT))
+    flags = ("--max-steps-limit", str(LONG))
     started = {
         mode: module_server_factory(*flags, "--batching", mode, wait=False)
         for mode in ("iteration", "batch")
