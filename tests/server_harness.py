@@ -24,6 +24,7 @@ import shutil
 import signal
 import ssl
 import subprocess
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,6 +70,11 @@ def merge_flags(flags: Sequence[str], base: Mapping[str, str] = BASE_FLAGS) -> l
         if flag not in given:
             merged += [flag, value]
     return merged
+
+
+class AnsweredFirst(AssertionError):
+    """A request meant to be seen computing was answered before ``/metrics`` showed it
+    computing: it was too short for this machine (a caller may retry a longer one)."""
 
 
 @dataclass(frozen=True)
@@ -183,9 +189,16 @@ class ServerProcess:
         """One sample of this server's ``/metrics`` (see :func:`metric_value`)."""
         return metric_value(self.metrics_text(), name, default=default, **labels)
 
-    def progress(self, model: str) -> WorkerProgress:
-        """How far ``model``'s worker has got: scheduler steps run and answers computed."""
-        text = self.metrics_text()
+    def progress(self, model: str, client: httpx.Client | None = None) -> WorkerProgress:
+        """How far ``model``'s worker has got: scheduler steps run and answers computed
+        (read over ``client`` when given: a kept-alive connection answers sooner on a busy
+        server than a new one)."""
+        if client is None:
+            text = self.metrics_text()
+        else:
+            response = client.get("/metrics")
+            response.raise_for_status()
+            text = response.text
         # Both histograms are exported from the start; before the first request has been
         # computed (resp. stepped) for this model, its series has no sample yet: 0.
         return WorkerProgress(
@@ -198,19 +211,22 @@ class ServerProcess:
     ) -> WorkerProgress:
         """Wait until ``model``'s worker has run a step since ``before`` and answered nothing
         since: the (long) request sent after reading ``before`` is being computed, on a server
-        that had nothing else to do. Fails at once if an answer came first (the request was
-        too short to be seen computing)."""
+        that had nothing else to do. Raises :class:`AnsweredFirst` at once if an answer came
+        first (the request was too short to be seen computing on this machine)."""
+        with self.client(timeout=10.0) as client:
 
-        def computing() -> WorkerProgress | Unmet:
-            now = self.progress(model)
-            if now.answered != before.answered:
-                raise AssertionError(
-                    f"{model}: a request was answered before one was seen computing "
-                    f"({before} -> {now}); is LONG_STEPS too short for this machine?"
-                )
-            return now if now.steps > before.steps else Unmet(f"no step since {before}")
+            def computing() -> WorkerProgress | Unmet:
+                asked = time.monotonic()
+                now = self.progress(model, client)
+                if now.answered != before.answered:
+                    raise AnsweredFirst(
+                        f"{model}: a request was answered before one was seen computing "
+                        f"({before} -> {now}; that /metrics read took "
+                        f"{time.monotonic() - asked:.2f} s)"
+                    )
+                return now if now.steps > before.steps else Unmet(f"no step since {before}")
 
-        return wait_for(computing, timeout_s, f"the worker of {model} to compute a request")
+            return wait_for(computing, timeout_s, f"the worker of {model} to compute a request")
 
     def wait_idle(self, model: str = "toy", timeout_s: float = 10.0) -> WorkerProgress:
         """Wait until nothing waits in ``model``'s queue and its worker runs no step between

@@ -17,6 +17,7 @@ from server_harness import (  # noqa: F401  (re-exported: the integration tests 
     LONG_STEPS,
     READY_TIMEOUT_S,
     STOP_TIMEOUT_S,
+    AnsweredFirst,
     ServerFactory,
     ServerProcess,
     ServerStartError,

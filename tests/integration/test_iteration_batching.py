@@ -2,10 +2,12 @@
 
 The long request runs with tolerance 0 (never converges, so it uses all its steps). At the
 brief's 128 steps the tiny model finishes in a few milliseconds, too short a window to send the
-second request "after the first started" reliably, so both servers take a
-``--max-steps-limit`` of ``LONG`` and the long request runs that many steps. The short
+second request "after the first started" reliably, so the long request runs thousands of
+steps (``LONG_TRIES``; both servers take a ``--max-steps-limit`` of the longest). The short
 request is sent once ``/metrics`` shows the worker computing the long one (not after a fixed
-head start), and the test checks the long one was still running then. In ``--batching
+head start), and the test checks the long one was still running then. Where the long one was
+answered before any ``/metrics`` read saw it computing (a busy machine answered that read
+late), it is sent again four times longer. In ``--batching
 iteration`` the short one (1 step) joins at the next step and returns at once; in ``--batching
 batch`` it has to wait for the whole long batch.
 """
@@ -22,16 +24,17 @@ import pytest
 from .support import (
     LONG_STEPS,
     MODEL,
+    AnsweredFirst,
     ServerFactory,
     ServerProcess,
     json_observation,
 )
 
 INFER = f"/v1/models/{MODEL}/infer"
-#: This module's long request: three times the suite's, because it must still be running after
-#: a ``/metrics`` read has seen it computing and the short request has been sent (the suite's
-#: 8,000 steps were once over between two reads on a loaded machine).
-LONG = 3 * LONG_STEPS
+#: The steps of this module's long request, tried in turn until one is seen computing: it must
+#: still be running after a ``/metrics`` read has seen it and the short request has been sent
+#: (CI once answered 24,000 steps, a few seconds here, before one read came back).
+LONG_TRIES = (3 * LONG_STEPS, 12 * LONG_STEPS)
 
 
 @dataclass
@@ -59,28 +62,37 @@ def _post(client: httpx.Client, body: dict, out: Timed) -> None:
 
 
 def long_then_short(server: ServerProcess) -> tuple[Timed, Timed]:
-    long, short = Timed(), Timed()
-    with server.client() as c1, server.client() as c2:
-        # Warm both connections so neither pays a connect inside the measured window.
-        assert c1.get("/healthz").status_code == 200
-        assert c2.get("/healthz").status_code == 200
-        before = server.wait_idle(MODEL)
-        long_request = json_observation(0, max_steps=LONG, tolerance=0.0, seed=1)
-        thread = threading.Thread(target=_post, args=(c1, long_request, long), daemon=True)
-        thread.start()
-        server.wait_computing(before, MODEL)
-        _post(c2, json_observation(1, max_steps=1, seed=2), short)
-        thread.join(timeout=60)
+    for steps in LONG_TRIES:
+        long, short = Timed(), Timed()
+        with server.client() as c1, server.client() as c2:
+            # Warm both connections so neither pays a connect inside the measured window.
+            assert c1.get("/healthz").status_code == 200
+            assert c2.get("/healthz").status_code == 200
+            before = server.wait_idle(MODEL)
+            long_request = json_observation(0, max_steps=steps, tolerance=0.0, seed=1)
+            thread = threading.Thread(target=_post, args=(c1, long_request, long), daemon=True)
+            thread.start()
+            try:
+                server.wait_computing(before, MODEL)
+            except AnsweredFirst as exc:
+                thread.join(timeout=120)
+                if steps == LONG_TRIES[-1]:
+                    raise
+                print(f"{exc}: again with {4 * steps} steps")
+                continue
+            _post(c2, json_observation(1, max_steps=1, seed=2), short)
+            thread.join(timeout=120)
+        break
     assert not thread.is_alive()
     assert (long.status, short.status) == (200, 200)
-    assert (long.nfe, short.nfe) == (LONG, 1)
+    assert (long.nfe, short.nfe) == (steps, 1)
     assert short.sent < long.done, "the long request was answered before the short one was sent"
     return long, short
 
 
 @pytest.fixture(scope="module")
 def servers(module_server_factory: ServerFactory) -> dict[str, ServerProcess]:
-    flags = ("--max-steps-limit", str(LONG))
+    flags = ("--max-steps-limit", str(LONG_TRIES[-1]))
     started = {
         mode: module_server_factory(*flags, "--batching", mode, wait=False)
         for mode in ("iteration", "batch")
