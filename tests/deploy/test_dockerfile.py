@@ -26,7 +26,6 @@ import httpx
 import pytest
 from server_harness import free_port
 
-from .containers import engine
 from .docker_build import DockerBuildEmulator
 from .dockerfile import DockerIgnore, env_pairs, exec_form, expand, parse_dockerfile
 from .processes import Server, grpc_health, stop_process, wait_http_ok
@@ -171,13 +170,7 @@ def test_dockerfile_install_and_start_steps_in_a_fresh_venv(
     image_root: Path, tmp_path: Path
 ) -> None:
     """What ``docker build`` + ``docker run`` + ``docker stop`` would do, outside a container
-    (under a minute: the torch wheel is local, the rest comes from pip's index). Where an
-    engine answers, the image tests build and run the real image instead."""
-    if engine() is not None:
-        pytest.skip(
-            "a container engine answers here: test_container.py builds the image and checks "
-            "the same steps in a real container (this emulation is for machines without one)"
-        )
+    (under a minute: the torch wheel is local, the rest comes from pip's index)."""
     root = image_root
     emulator = DockerBuildEmulator(_dockerfile(), ROOT, root)
     started = time.monotonic()
