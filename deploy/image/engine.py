@@ -155,9 +155,11 @@ def spinning_helper(session: int) -> str | None:
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
             text = stat.read_text()
-            comm = text[text.index("(") + 1 : text.rindex(")")]
             fields = text[text.rindex(")") + 2 :].split()  # fields[0] is stat's field 3
-            if comm not in SPINNING_HELPERS or int(fields[3]) != session:
+            if int(fields[3]) != session:
+                continue
+            comm = _helper_name(stat.parent, text[text.index("(") + 1 : text.rindex(")")])
+            if comm not in SPINNING_HELPERS:
                 continue
             cpu_s = (int(fields[11]) + int(fields[12])) / ticks
             if cpu_s < SPIN_CPU_S:
@@ -176,6 +178,15 @@ def spinning_helper(session: int) -> str | None:
                 f"{switches} voluntary context switches"
             )
     return None
+
+
+def _helper_name(proc: Path, comm: str) -> str:
+    """The name a process goes by: podman re-executes its own binary (``/proc/self/exe``, so the
+    kernel's ``comm`` is ``exe``) with the helper's name as ``argv[0]``."""
+    if comm in SPINNING_HELPERS:
+        return comm
+    argv0 = (proc / "cmdline").read_bytes().split(b"\0", 1)[0]
+    return os.path.basename(argv0.decode(errors="replace"))
 
 
 def kill_session(process: subprocess.Popen[str]) -> None:

@@ -74,6 +74,21 @@ def test_a_spinning_helper_is_killed_early_and_said_so(
     assert "buildah-copier" in str(raised.value.stderr)
 
 
+def test_a_helper_re_executed_under_its_own_name_is_caught(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """podman starts its helpers as ``/proc/self/exe`` with the helper's name as ``argv[0]``:
+    the kernel calls the process ``exe`` (here: ``sh``), the helper's name is only in its
+    command line, and it is caught by that name."""
+    monkeypatch.setattr(engine, "SPIN_CPU_S", 1.0)
+    monkeypatch.setattr(engine, "SPIN_POLL_S", 0.2)
+    bash = shutil.which("bash") or "/bin/bash"
+    script = "exec -a buildah-copier sh -c 'while :; do :; done'"
+    with pytest.raises(engine.HelperSpin) as raised:
+        engine.run_bounded([bash, "-c", f'{bash} -c "{script}" & wait'], timeout=50.0)
+    assert "buildah-copier" in str(raised.value.stderr)
+
+
 def test_a_busy_helper_that_blocks_on_its_pipe_is_left_alone(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import shutil
+import threading
 from pathlib import Path
 from types import ModuleType
 
@@ -271,3 +273,23 @@ def test_rows_that_disagree_with_the_episode_table_name_the_data_file(tmp_path: 
     with pytest.raises(DatasetError, match="episode 2 has 13 rows") as err:
         EpisodeDataset(root)
     assert err.value.path == str(root / DATA)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling calls")
+def test_encoding_leaves_the_calling_thread_s_scheduling_as_it_was(tmp_path: Path) -> None:
+    """SVT-AV1, run as root (as CI and many robot computers run), puts the thread that opens
+    an encoder into SCHED_FIFO 99 and leaves it there; every process that thread starts later
+    inherits it. The encoder runs on a thread of its own here, so a failure cannot leak into
+    the rest of the test process."""
+    seen: dict[str, object] = {}
+
+    def encode() -> None:
+        seen["before"] = (os.sched_getscheduler(0), os.sched_getparam(0))
+        seen["codec"] = encode_video(tmp_path / "v.mp4", np.zeros((4, 16, 16, 3), np.uint8), 10)
+        seen["after"] = (os.sched_getscheduler(0), os.sched_getparam(0))
+
+    thread = threading.Thread(target=encode)
+    thread.start()
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    assert seen["after"] == seen["before"], (seen["codec"], seen)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,23 @@ def _av() -> Any:
     except ImportError as exc:
         raise ImportError("LeRobot video needs PyAV: pip install 'geco-client[lerobot]'") from exc
     return av
+
+
+@contextlib.contextmanager
+def _scheduling_kept() -> Iterator[None]:
+    """Give the calling thread its scheduling policy back afterwards. SVT-AV1, run as root, puts
+    the thread that opens an encoder into ``SCHED_FIFO`` at priority 99 and leaves it there:
+    every thread and process it starts later would inherit that, and a busy one would then
+    starve the machine (a robot's control loop, a server's event loop)."""
+    if not hasattr(os, "sched_getscheduler"):  # not Linux
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)
 
 
 def decode_video(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -48,12 +67,13 @@ def encode_video(
 ) -> str:
     """Write uint8 RGB ``frames [F, H, W, 3]`` as an mp4 at ``fps`` (yuv420p, every frame a
     presentation time of index / fps); returns the codec used (the first of ``CODECS`` that
-    this PyAV has, unless ``codec`` names one)."""
+    this PyAV has, unless ``codec`` names one). The calling thread keeps its scheduling
+    policy (see ``_scheduling_kept``)."""
     av = _av()
     name = codec or next(c for c in CODECS if c in av.codecs_available)
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     height, width = frames.shape[1:3]
-    with av.open(str(path), "w") as container:
+    with _scheduling_kept(), av.open(str(path), "w") as container:
         stream = container.add_stream(name, rate=fps)
         stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
         stream.time_base = Fraction(1, fps)
