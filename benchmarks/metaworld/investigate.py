@@ -28,24 +28,21 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
 
 import torch
 
+from benchmarks.metaworld.loaders import call_detection_from_json
 from benchmarks.metaworld.report import write_model_card
 from benchmarks.metaworld.run import Runner, _set_defaults, ood_settings_for
 from geco.checkpoint import load_config
 from geco.commands.reports import write_call_detection
-from geco.sim.call_detection import run_call_detection
+from geco.sim.call_detection import CallDetectionReport, run_call_detection
 from geco.sim.evaluate import EvalPool
 from geco.sim.planner import PlannerSpec
 from recipes.metaworld_profiles import FULL, QUICK, Profile
 
 REFERENCE_RF20 = 0.980  # RF at 20 Euler steps, RESULTS.md Table 1 (same layouts)
 REFERENCE_BASELINE_AUROC = 0.831  # the flow-matching-loss baseline, RESULTS.md (τ-independent)
-
-
-RATES = ("tnr", "tpr", "time_saved", "id_aborted")
 
 
 class CheckpointRunner(Runner):
@@ -63,17 +60,17 @@ def _ood(
     pool: EvalPool | None,
     write: bool = False,
     resume: bool = False,
-) -> dict[str, Any]:
+) -> CallDetectionReport:
     folder = out / f"ood-tau{tau:g}"
     if resume and not write and (folder / "ood.json").is_file():
-        return json.loads((folder / "ood.json").read_text())
+        return call_detection_from_json(json.loads((folder / "ood.json").read_text()))
     settings = ood_settings_for(p, tau, progress=False)
     report = run_call_detection(
         PlannerSpec(checkpoint), None, settings, pool, write_thresholds=write
-    ).to_json()
-    write_call_detection(folder, report)
-    best = max(report["rows"], key=lambda r: r["auroc"])
-    print(f"ood τ={tau:g}: best {best['method']} AUROC {best['auroc']:.3f}", flush=True)
+    )
+    write_call_detection(folder, report.to_json())
+    best = max(report.rows, key=lambda r: r.auroc)
+    print(f"ood τ={tau:g}: best {best.method} AUROC {best.auroc:.3f}", flush=True)
     return report
 
 
@@ -90,16 +87,16 @@ def _grid_table(runner: Runner, ks: list[int], taus: list[float], weakest: str) 
     return "\n".join(lines) + "\n"
 
 
-def _ood_table(reports: dict[float, dict[str, Any]]) -> str:
+def _ood_table(reports: dict[float, CallDetectionReport]) -> str:
     lines = [
         "| τ | detector | AUROC | TNR (%) | TPR (%) | Time Saved (%) | ID aborted (%) |",
         "|---:|---|---:|---:|---:|---:|---:|",
     ]
     for tau, report in reports.items():
         label = f"{tau:g}" + (" (no early exit)" if tau == 0 else "")
-        for r in report["rows"]:
-            rates = " | ".join(f"{100 * r[k]:.1f}" for k in RATES)
-            lines.append(f"| {label} | {r['method']} | {r['auroc']:.3f} | {rates} |")
+        for r in report.rows:
+            rates = " | ".join(f"{100 * v:.1f}" for v in (r.tnr, r.tpr, r.time_saved, r.id_aborted))
+            lines.append(f"| {label} | {r.method} | {r.auroc:.3f} | {rates} |")
     return "\n".join(lines) + "\n"
 
 

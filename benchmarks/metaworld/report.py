@@ -4,32 +4,81 @@ from __future__ import annotations
 
 import json
 import platform
-from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from benchmarks.metaworld.tables import per_task_table, tau_table, timings_table
+from benchmarks.metaworld.tables import (
+    Summary,
+    Timing,
+    per_task_table,
+    tau_table,
+    timings_table,
+)
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
 from geco.commands.reports import call_detection_markdown as ood_table
+from geco.sim.call_detection import CallDetectionReport
 from recipes.metaworld_profiles import Profile
 
-Summary = Mapping[str, Any]
+
+@dataclass(frozen=True)
+class Tables:
+    """The evaluations behind Table 1 (label, summary), the α ablation (α, summary) and the τ
+    ablation (τ, summary); summaries are ``geco.sim.evaluate``'s, kept as they come."""
+
+    table1: list[tuple[str, Summary]]
+    alpha: list[tuple[float, Summary]]
+    tau: list[tuple[float, Summary]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            name: [(label, dict(s)) for label, s in rows]
+            for name, rows in (("table1", self.table1), ("alpha", self.alpha), ("tau", self.tau))
+        }
 
 
-def _claims(
-    tables: Mapping[str, Sequence[tuple[Any, Summary]]],
-    ood: Mapping[str, Any],
-    full: Mapping[str, Any],
-) -> str:
-    t1 = dict(tables["table1"])
+@dataclass(frozen=True)
+class RunResults:
+    """What ``results.json`` holds (``to_json``): τ*, the tables, the served OOD report
+    (without its per-call scores), the stage timings and ``recipes.lanes.train_all``'s
+    per-model training figures, kept as they come."""
+
+    command: str
+    tau: float
+    tables: Tables
+    ood: CallDetectionReport
+    timings: dict[str, Timing]
+    trained: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "command": self.command,
+            "tau": self.tau,
+            "tables": self.tables.to_json(),
+            "ood": _without_scores(self.ood),
+            "timings": {k: t.to_json() for k, t in self.timings.items()},
+            "trained": self.trained,
+        }
+
+
+def _without_scores(report: CallDetectionReport) -> dict[str, Any]:
+    payload = report.to_json()
+    return {
+        **payload,
+        "rows": [{k: v for k, v in r.items() if k != "scores"} for r in payload["rows"]],
+    }
+
+
+def _claims(tables: Tables, ood: CallDetectionReport, full: CallDetectionReport) -> str:
+    t1 = dict(tables.table1)
     success = {k: v["mean"]["success"] for k, v in t1.items()}
     rf_top = max((k for k in success if k.startswith("RF")), key=lambda k: int(k.split()[1]))
     geco_low = min((k for k in success if k.startswith("GeCO")), key=lambda k: int(k.split()[-1]))
     k20 = next((v for k, v in t1.items() if k == "GeCO, K_max 20"), None)
-    alpha = {a: s["mean"]["success"] for a, s in tables["alpha"]}
-    rows = {r["method"]: r["auroc"] for r in ood["rows"]}
+    alpha = {a: s["mean"]["success"] for a, s in tables.alpha}
+    rows = {r.method: r.auroc for r in ood.rows}
     base = next((v for k, v in rows.items() if k.startswith("Baseline")), None)
     raw = next(v for k, v in rows.items() if k.startswith("GeCO (raw"))
     lines = [
@@ -52,24 +101,22 @@ def _claims(
             f"- OOD AUROC: GeCO raw score {raw:.3f} vs flow-matching loss {base:.3f} "
             "(paper: 0.93 vs 0.53)"
         )
-    best = max(full["rows"], key=lambda r: r["auroc"])
-    lines.append(
-        f"- Without early exit the best GeCO score is {best['method']}: {best['auroc']:.3f}"
-    )
+    best = max(full.rows, key=lambda r: r.auroc)
+    lines.append(f"- Without early exit the best GeCO score is {best.method}: {best.auroc:.3f}")
     return "\n".join(lines) + "\n"
 
 
-def _ood_per_task(ood: Mapping[str, Any]) -> str:
+def _ood_per_task(ood: CallDetectionReport) -> str:
     """Per held-out task: how often each policy still succeeds, and the AUROC of each score."""
-    rows = ood["rows"]
+    rows = ood.rows
     head = "| held-out task | GeCO success | RF success | " + " | ".join(
-        f"AUROC {r['method']}" for r in rows
+        f"AUROC {r.method}" for r in rows
     )
     lines = [head + " |", "|---|" + "---:|" * (2 + len(rows))]
-    geco, base = ood["success"]["geco"], ood["success"].get("baseline", {})
+    geco, base = ood.success["geco"], ood.success.get("baseline", {})
     for task, rate in geco["ood_per_task"].items():
         rf = base.get("ood_per_task", {}).get(task)
-        cells = [f"{r['auroc_per_task'][task]:.3f}" for r in rows]
+        cells = [f"{r.auroc_per_task[task]:.3f}" for r in rows]
         rf_cell = "" if rf is None else f"{rf:.2f}"
         lines.append(f"| {task} | {rate:.2f} | {rf_cell} | " + " | ".join(cells) + " |")
     parts = {k: v for k, v in geco.items() if k != "ood_per_task"}
@@ -77,25 +124,18 @@ def _ood_per_task(ood: Mapping[str, Any]) -> str:
 
 
 def write_results(
-    out: Path,
-    p: Profile,
-    command: str,
-    tau: float,
-    tables: Mapping[str, Sequence[tuple[Any, Summary]]],
-    oods: tuple[Mapping[str, Any], Mapping[str, Any]],
-    timings: Mapping[str, Mapping[str, Any]],
-    trained: Mapping[str, Any],
-    results_md: str | None,
+    out: Path, p: Profile, results: RunResults, full: CallDetectionReport, results_md: str | None
 ) -> str:
     """Write ``results.json`` and ``RESULTS.md`` into ``out`` (and ``results_md``); the text.
 
-    ``oods``: the OOD reports as served (with the baseline) and without early exit."""
-    ood, full = oods
-    alpha_rows = [(f"α = {a:g}", s) for a, s in tables["alpha"]]
+    ``results.ood``: the OOD report as served (with the baseline); ``full``: without early
+    exit."""
+    command, tau, tables, ood = results.command, results.tau, results.tables, results.ood
+    alpha_rows = [(f"α = {a:g}", s) for a, s in tables.alpha]
     machine = (
         f"{platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}"
     )
-    ood_s = ood["settings"]
+    ood_s = ood.settings
     text = "\n".join(
         [
             f"# Meta-World benchmark ({p.name})",
@@ -110,7 +150,7 @@ def write_results(
             "",
             f"## Table 1: efficiency vs performance ({p.episodes} episodes per task, τ* = {tau:g})",
             "",
-            per_task_table(tables["table1"]),
+            per_task_table(tables.table1),
             f"## α ablation (K_max {p.ablation_k}, τ*; α = 0.8 is the Table 1 model)",
             "",
             per_task_table(alpha_rows, first="α"),
@@ -118,16 +158,16 @@ def write_results(
             "separate layouts; τ* = the largest τ within "
             f"{p.tau_slack} of the best success)",
             "",
-            tau_table(tables["tau"], tau),
-            f"## OOD detection (K_max {ood_s['max_steps']}; ID {', '.join(ood_s['id_tasks'])}; "
-            f"OOD {', '.join(ood_s['ood_tasks'])})",
+            tau_table(tables.tau, tau),
+            f"## OOD detection (K_max {ood_s.max_steps}; ID {', '.join(ood_s.id_tasks)}; "
+            f"OOD {', '.join(ood_s.ood_tasks)})",
             "",
             f"As served (τ* = {tau:g}; these thresholds are in the checkpoints):",
             "",
-            ood_table(ood),
+            ood_table(ood.to_json()),
             "Without early exit (τ = 0: every call runs all K_max steps):",
             "",
-            ood_table(full),
+            ood_table(full.to_json()),
             "TPR: ID calls left unflagged; TNR: OOD calls flagged (the paper's naming).",
             "",
             _ood_per_task(ood),
@@ -136,7 +176,7 @@ def write_results(
             _claims(tables, ood, full),
             "## Timings",
             "",
-            timings_table(timings),
+            timings_table(results.timings),
             "Plots: `plots/nfe_rollouts.png`, `plots/nfe_histogram.png`, `plots/roc.png`, "
             "`plots/roc_no_early_exit.png`.",
             "",
@@ -145,29 +185,11 @@ def write_results(
     (out / "RESULTS.md").write_text(text)
     if results_md:
         Path(results_md).write_text(text)
-    payload = {
-        "command": command,
-        "tau": tau,
-        "tables": {k: [(label, dict(s)) for label, s in v] for k, v in tables.items()},
-        "ood": {
-            **ood,
-            "rows": [{k: v for k, v in r.items() if k != "scores"} for r in ood["rows"]],
-        },
-        "timings": timings,
-        "trained": trained,
-    }
-    (out / "results.json").write_text(json.dumps(payload, indent=1, default=str) + "\n")
+    (out / "results.json").write_text(json.dumps(results.to_json(), indent=1, default=str) + "\n")
     return text
 
 
-def _without_scores(report: Mapping[str, Any]) -> dict[str, Any]:
-    return {
-        **report,
-        "rows": [{k: v for k, v in r.items() if k != "scores"} for r in report["rows"]],
-    }
-
-
-def write_model_card(path: Path, summary: Summary, ood: Mapping[str, Any], command: str) -> None:
+def write_model_card(path: Path, summary: Summary, ood: CallDetectionReport, command: str) -> None:
     """The main checkpoint's README.md: its evaluation, its OOD thresholds, how it was built."""
     cfg = load_config(path)
     m = summary["mean"]
@@ -185,7 +207,7 @@ def write_model_card(path: Path, summary: Summary, ood: Mapping[str, Any], comma
             cfg.ood.leaky_bucket.capacity,
         ),
         "OOD AUROC (raw score, held-out tasks)": next(
-            r["auroc"] for r in ood["rows"] if r["method"].startswith("GeCO (raw")
+            r.auroc for r in ood.rows if r.method.startswith("GeCO (raw")
         ),
     }
     card = model_card(cfg, results) + f"\n## Rebuild\n\n`{command}`\n"

@@ -22,7 +22,8 @@ from typing import Any
 
 import torch
 
-from benchmarks.metaworld.report import write_model_card, write_results
+from benchmarks.metaworld.report import RunResults, Tables, write_model_card, write_results
+from benchmarks.metaworld.tables import Summary, Timing
 from geco.checkpoint import load_config, load_state_dict, model_card, save_checkpoint
 from geco.commands.plots import nfe_along_rollouts, nfe_histogram, roc_curves
 from geco.commands.reports import write_call_detection, write_eval
@@ -39,11 +40,12 @@ TAU_SEED = 500_000  # the τ table picks τ* on layouts disjoint from the report
 
 
 class Runner:
-    """Evaluations of the pipeline, cached as ``evals/<name>/eval.json`` when resuming."""
+    """Evaluations of the pipeline, cached as ``evals/<name>/eval.json`` when resuming; their
+    summaries are ``geco.sim.evaluate``'s, kept as they come."""
 
     def __init__(self, p: Profile, out: Path, pool: EvalPool | None, resume: bool) -> None:
         self.p, self.out, self.pool, self.resume = p, out, pool, resume
-        self.summaries: dict[str, dict[str, Any]] = {}
+        self.summaries: dict[str, Summary] = {}
         self.episodes: dict[str, list[EpisodeResult]] = {}
 
     def ckpt(self, model: str) -> PlannerSpec:
@@ -51,7 +53,7 @@ class Runner:
 
     def eval(
         self, name: str, model: str, episodes: int, max_steps: int, tau: float | None, seed: int = 0
-    ) -> dict[str, Any]:
+    ) -> Summary:
         folder = self.out / "evals" / name
         cached = folder / "eval.json"
         if self.resume and cached.is_file():
@@ -81,7 +83,7 @@ class Runner:
         return summary
 
 
-def choose_tau(p: Profile, runner: Runner) -> tuple[float, list[tuple[float, dict[str, Any]]]]:
+def choose_tau(p: Profile, runner: Runner) -> tuple[float, list[tuple[float, Summary]]]:
     """τ* = the largest τ whose mean success is within ``tau_slack`` of the best τ's."""
     rows = [
         (
@@ -152,24 +154,19 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     command = "python -m benchmarks.metaworld.run " + shlex.join(sys.argv[1:])
     started = time.perf_counter()
-    timings: dict[str, dict[str, Any]] = {}
+    timings: dict[str, Timing] = {}
 
     data = out / "data" / "train"
     if args.resume and (data / "dataset.json").is_file():
         stats: dict[str, Any] = {"seconds": 0.0, "steps_per_second": 0.0, "reused": True}
     else:
         stats = collect(p.tasks, p.demos, data, seed=0, workers=p.workers)
-    timings["collect"] = {
-        "seconds": stats["seconds"],
-        "rate": f"{stats['steps_per_second']:.0f} env steps/s",
-    }
+    timings["collect"] = Timing(stats["seconds"], f"{stats['steps_per_second']:.0f} env steps/s")
 
     t = time.perf_counter()
     trained = train_all(p, data, out, command)
-    timings["train"] = {
-        "seconds": time.perf_counter() - t,
-        "rate": ", ".join(f"{k} {v['ms_per_step']} ms/step" for k, v in trained.items()),
-    }
+    rates = ", ".join(f"{k} {v['ms_per_step']} ms/step" for k, v in trained.items())
+    timings["train"] = Timing(time.perf_counter() - t, rates)
 
     pool = EvalPool(p.workers) if p.workers > 1 else None
     try:
@@ -182,7 +179,7 @@ def main() -> None:
             runner.eval(f"rf-{n}", "rf", p.episodes, n, None)
         for k in p.k_max:
             runner.eval(f"geco-k{k}", "geco", p.episodes, k, tau)
-        alpha_rows = []
+        alpha_rows: list[tuple[float, Summary]] = []
         for alpha in p.alphas:
             name, k = f"geco-alpha{alpha:g}", p.ablation_k
             summary = (
@@ -191,7 +188,7 @@ def main() -> None:
                 else runner.eval(f"{name}-k{k}", name, p.ablation_episodes, k, tau)
             )
             alpha_rows.append((alpha, summary))
-        timings["evaluate"] = {"seconds": time.perf_counter() - t, "rate": _rate(runner)}
+        timings["evaluate"] = Timing(time.perf_counter() - t, _rate(runner))
 
         t = time.perf_counter()
         ood_settings = ood_settings_for(p, tau)
@@ -199,12 +196,12 @@ def main() -> None:
         # early exit (τ = 0, every call runs all K_max steps), the setting of the paper's table.
         ood = run_call_detection(
             runner.ckpt("geco"), runner.ckpt("rf"), ood_settings, pool, write_thresholds=True
-        ).to_json()
-        write_call_detection(out / "ood", ood)
+        )
+        write_call_detection(out / "ood", ood.to_json())
         no_exit = replace(ood_settings, tolerance=0.0)
-        full = run_call_detection(runner.ckpt("geco"), None, no_exit, pool).to_json()
-        write_call_detection(out / "ood-no-early-exit", full)
-        timings["ood"] = {"seconds": time.perf_counter() - t}
+        full = run_call_detection(runner.ckpt("geco"), None, no_exit, pool)
+        write_call_detection(out / "ood-no-early-exit", full.to_json())
+        timings["ood"] = Timing(time.perf_counter() - t)
     finally:
         if pool is not None:
             pool.close()
@@ -220,23 +217,22 @@ def main() -> None:
         },
         plots / "nfe_histogram.png",
     )
-    roc_curves(ood["rows"], plots / "roc.png")
-    roc_curves(full["rows"], plots / "roc_no_early_exit.png")
-    timings["plots"] = {"seconds": time.perf_counter() - t}
-    timings["total"] = {"seconds": time.perf_counter() - started}
+    roc_curves(ood.to_json()["rows"], plots / "roc.png")
+    roc_curves(full.to_json()["rows"], plots / "roc_no_early_exit.png")
+    timings["plots"] = Timing(time.perf_counter() - t)
+    timings["total"] = Timing(time.perf_counter() - started)
 
-    tables = {
-        "table1": [(f"RF, {n} steps", runner.summaries[f"rf-{n}"]) for n in p.rf_steps]
+    tables = Tables(
+        table1=[(f"RF, {n} steps", runner.summaries[f"rf-{n}"]) for n in p.rf_steps]
         + [(f"GeCO, K_max {k}", runner.summaries[f"geco-k{k}"]) for k in p.k_max],
-        "alpha": alpha_rows,
-        "tau": tau_rows,
-    }
+        alpha=alpha_rows,
+        tau=tau_rows,
+    )
     # The card reports the evaluation at the checkpoint's served defaults (K_max = ood_k, τ*).
     served = f"geco-k{p.ood_k}" if p.ood_k in p.k_max else main_eval
     write_model_card(out / "checkpoints" / "geco", runner.summaries[served], ood, command)
-    text = write_results(
-        out, p, command, tau, tables, (ood, full), timings, trained, args.results_md
-    )
+    results = RunResults(command, tau, tables, ood, timings, trained)
+    text = write_results(out, p, results, full, args.results_md)
     print(text)
     (out / "profile.json").write_text(json.dumps(asdict(p), indent=1) + "\n")
 

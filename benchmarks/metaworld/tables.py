@@ -3,9 +3,21 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-Summary = Mapping[str, Any]  # a geco.sim.evaluate summary
+Summary = Mapping[str, Any]  # a geco.sim.evaluate summary, kept as it comes
+
+
+@dataclass(frozen=True)
+class Timing:
+    """One stage's wall time, and its throughput where the stage has one."""
+
+    seconds: float
+    rate: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {"seconds": self.seconds} | ({} if self.rate is None else {"rate": self.rate})
 
 
 def _short(task: str) -> str:
@@ -40,8 +52,8 @@ def tau_table(rows: Sequence[tuple[float, Summary]], chosen: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def timings_table(timings: Mapping[str, Mapping[str, Any]]) -> str:
+def timings_table(timings: Mapping[str, Timing]) -> str:
     lines = ["| stage | seconds | rate |", "|---|---:|---|"]
     for stage, t in timings.items():
-        lines.append(f"| {stage} | {t['seconds']:.1f} | {t.get('rate', '')} |")
+        lines.append(f"| {stage} | {t.seconds:.1f} | {t.rate or ''} |")
     return "\n".join(lines) + "\n"
