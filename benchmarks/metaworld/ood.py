@@ -27,15 +27,17 @@ import argparse
 import json
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from benchmarks.metaworld.loaders import shift_report_from_json
 from geco.commands.reports import SHIFT_NAMES, shift_markdown, write_shift_detection
 from geco.sim.envs import HELD_OUT, MT10
 from geco.sim.planner import PlannerSpec
 from geco.sim.served_calibration import write_served
 from geco.sim.shift_detection import (
-    ServedCalibration,
+    ShiftReport,
     ShiftSettings,
     quick_settings,
     run_shift_detection,
@@ -45,6 +47,27 @@ ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = ROOT / "models" / "geco-metaworld-mt10"
 RF = ROOT / "runs" / "warm-rf" / "checkpoints" / "rf"
 COMMAND = "python -m benchmarks.metaworld.ood --md benchmarks/metaworld/OOD.md --apply"
+
+
+@dataclass(frozen=True)
+class ShiftRun:
+    """One model's shift-detection report and the run's wall time; ``to_json`` is the
+    ``ood-shifts.json`` it writes (``wall_s`` None: a cached report that did not record it)."""
+
+    report: ShiftReport
+    wall_s: float | None
+
+    def to_json(self) -> dict[str, Any]:
+        out = self.report.to_json()
+        return out if self.wall_s is None else {**out, "wall_s": self.wall_s}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> ShiftRun:
+        return cls(shift_report_from_json(d), d.get("wall_s"))
+
+    @classmethod
+    def load(cls, path: Path) -> ShiftRun:
+        return cls.from_json(json.loads(path.read_text()))
 
 
 def _settings(quick: bool, shifts: tuple[str, ...], workers: int) -> ShiftSettings:
@@ -63,10 +86,10 @@ def _run(
     settings: ShiftSettings,
     out: Path,
     resume: bool,
-) -> dict[str, Any] | None:
+) -> ShiftRun | None:
     cached = out / name / "ood-shifts.json"
     if resume and cached.is_file():
-        return json.loads(cached.read_text())
+        return ShiftRun.load(cached)
     if not _finished(checkpoint):
         print(f"{name}: no finished checkpoint at {checkpoint}, not run", flush=True)
         return None
@@ -74,11 +97,11 @@ def _run(
         checkpoint = _sampled_like_bundled(checkpoint, out / name / "checkpoint")
     started = time.perf_counter()
     rf = PlannerSpec(str(baseline)) if baseline and baseline.is_dir() else None
-    report = run_shift_detection(PlannerSpec(str(checkpoint)), rf, settings).to_json()
-    report["wall_s"] = round(time.perf_counter() - started, 1)
-    write_shift_detection(out / name, report)
-    print(f"{name}: {report['wall_s']} s", flush=True)
-    return report
+    report = run_shift_detection(PlannerSpec(str(checkpoint)), rf, settings)
+    run = ShiftRun(report, round(time.perf_counter() - started, 1))
+    write_shift_detection(out / name, run.to_json())
+    print(f"{name}: {run.wall_s} s", flush=True)
+    return run
 
 
 def _finished(checkpoint: Path) -> bool:
@@ -103,29 +126,30 @@ def _sampled_like_bundled(checkpoint: Path, copy: Path) -> Path:
     return copy
 
 
-def _variant_row(label: str, r: dict[str, Any] | None) -> str:
-    if r is None:
+def _variant_row(label: str, run: ShiftRun | None) -> str:
+    if run is None:
         return f"| {label} | not run | | | | |"
-    ep = r["per_episode"]["episode test (contrast)"]
+    r = run.report
+    ep = r.per_episode["episode test (contrast)"]
     return (
-        f"| {label} | {r['success']['none']:.3f} | {r['per_call_auroc']['contrast']['task']:.3f} "
-        f"| {100 * ep['none']['stopped']:.1f} | {100 * ep['task']['stopped']:.0f} "
-        f"| {100 * ep['task']['time_saved']:.0f} |"
+        f"| {label} | {r.success['none']:.3f} | {r.per_call_auroc['contrast']['task']:.3f} "
+        f"| {100 * ep['none'].stopped:.1f} | {100 * ep['task'].stopped:.0f} "
+        f"| {100 * ep['task'].time_saved:.0f} |"
     )
 
 
-def _reading(main: dict[str, Any], variants: dict[str, dict[str, Any] | None]) -> list[str]:
+def _reading(main: ShiftReport, variants: dict[str, ShiftRun | None]) -> list[str]:
     """What the tables say, with their own numbers."""
-    auc, ep = main["per_call_auroc"]["contrast"], main["per_episode"]["episode test (contrast)"]
-    base = main.get("baseline", {}).get("per_call_auroc", {})
-    missed = {k: 100 * (1 - ep[k]["stopped"]) for k in ("layout", "sensor", "instruction")}
+    auc, ep = main.per_call_auroc["contrast"], main.per_episode["episode test (contrast)"]
+    base = {} if main.baseline is None else main.baseline.per_call_auroc
+    missed = {k: 100 * (1 - ep[k].stopped) for k in ("layout", "sensor", "instruction")}
 
     def cell(k: str) -> str:
         r = ep[k]
         return (
-            f"{SHIFT_NAMES[k]}: AUROC {auc[k]:.3f}, {100 * r['stopped']:.0f} % of episodes "
-            f"stopped after {r['calls_to_detection'] or 0:.1f} calls, Time Saved "
-            f"{100 * r['time_saved']:.0f} %"
+            f"{SHIFT_NAMES[k]}: AUROC {auc[k]:.3f}, {100 * r.stopped:.0f} % of episodes "
+            f"stopped after {r.calls_to_detection or 0:.1f} calls, Time Saved "
+            f"{100 * r.time_saved:.0f} %"
         )
 
     lines = [
@@ -138,46 +162,47 @@ def _reading(main: dict[str, Any], variants: dict[str, dict[str, Any] | None]) -
         + ", ".join(f"{missed[k]:.0f} % of {SHIFT_NAMES[k]}" for k in missed)
         + " episodes run to their end); the policy solves part of these shifted episodes "
         "anyway (success in the line above).",
-        f"- **False alarms**: the episode test stops {100 * ep['none']['stopped']:.1f} % of MT10 "
+        f"- **False alarms**: the episode test stops {100 * ep['none'].stopped:.1f} % of MT10 "
         "test episodes (budget 5 %); stopping at the first per-call flag would stop "
-        f"{100 * main['per_episode']['per-call flag (contrast)']['none']['stopped']:.1f} %.",
+        f"{100 * main.per_episode['per-call flag (contrast)']['none'].stopped:.1f} %.",
         "- **Against the baseline**: the served contrast is above the flow-matching-loss score on "
         "every shift ("
         + ", ".join(f"{auc[k]:.3f} vs {base[k]:.3f}" for k in auc if k in base)
         + ").",
     ]
-    null = variants.get("null")
-    if null is not None:
+    null_run = variants.get("null")
+    if null_run is not None:
+        null = null_run.report
         lines.append(
             "- **The task-shift column measures the instruction as well as the scene**: the "
             "shipped model gives instructions outside its list their own untrained row, so a "
             "held-out task's own instruction is itself evidence. With the trained null token "
             f"(the previous default) the same episodes give AUROC "
-            f"{null['per_call_auroc']['contrast']['task']:.3f} and are stopped at "
-            f"{100 * null['per_episode']['episode test (contrast)']['task']['stopped']:.0f} % "
+            f"{null.per_call_auroc['contrast']['task']:.3f} and are stopped at "
+            f"{100 * null.per_episode['episode test (contrast)']['task'].stopped:.0f} % "
             "(scene evidence alone); the other columns use known instructions and do not change."
         )
     return [*lines, ""]
 
 
-def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick: bool) -> str:
-    s = main["settings"]
+def page(run: ShiftRun, variants: dict[str, ShiftRun | None], quick: bool) -> str:
+    main, s = run.report, run.report.settings
     lines = [
         "# OOD detection over several kinds of shift (Meta-World MT10)",
         "",
         f"Command: `{COMMAND}`" + (" (`--quick`: a smoke run)" if quick else "") + ".",
         "",
         f"Policy: the bundled `geco-metaworld-mt10` weights, served as robots run it by default "
-        f"(warm-started replanning, K_max 10, τ 2). Calibration: {s['calibration_episodes']} "
+        f"(warm-started replanning, K_max 10, τ 2). Calibration: {s.calibration_episodes} "
         f"MT10 episodes per task on layouts no table reports (seeds EVAL_SEED_BASE + 700000 on); "
-        f"ID test: {s['episodes']} per task (the Table 1 layouts); task shift: "
-        f"{s['ood_episodes']} per held-out task; layout, sensor and instruction shifts: "
-        f"{s['shift_episodes']} per MT10 task each (`geco.sim.shifts`). Episode test: CUSUM "
-        f"k = {s['drift']}, budget {100 * s['budget']:.0f} % of ID episodes at "
-        f"{100 * s['confidence']:.0f} % confidence; per-call flag at the ID quantile "
-        f"{s['quantile']}. Wall time {main.get('wall_s', 0)} s.",
+        f"ID test: {s.episodes} per task (the Table 1 layouts); task shift: "
+        f"{s.ood_episodes} per held-out task; layout, sensor and instruction shifts: "
+        f"{s.shift_episodes} per MT10 task each (`geco.sim.shifts`). Episode test: CUSUM "
+        f"k = {s.drift}, budget {100 * s.budget:.0f} % of ID episodes at "
+        f"{100 * s.confidence:.0f} % confidence; per-call flag at the ID quantile "
+        f"{s.quantile}. Wall time {0 if run.wall_s is None else run.wall_s} s.",
         "",
-        shift_markdown(main),
+        shift_markdown(run.to_json()),
         *_reading(main, variants),
         "## Prompt handling (task shift; ID success of warm rollouts on the test layouts)",
         "",
@@ -185,7 +210,7 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         "| task-shift episodes stopped (%) | Time Saved (%) |",
         "|---|---:|---:|---:|---:|---:|",
         _variant_row("trained null token (before)", variants.get("null")),
-        _variant_row("**untrained, separately marked unknown-prompt row (shipped)**", main),
+        _variant_row("**untrained, separately marked unknown-prompt row (shipped)**", run),
         _variant_row("hashed word/character n-grams, trained", variants.get("hashed")),
         "",
         "Chosen: the separate unknown-prompt row (`encoder.unknown_prompt: separate`, "
@@ -205,26 +230,27 @@ def page(main: dict[str, Any], variants: dict[str, dict[str, Any] | None], quick
         "token): compare its task-shift column with the null-token row of the table above.",
         "",
         "| field | ID success | "
-        + " | ".join(SHIFT_NAMES[k] for k in main["per_call_auroc"]["contrast"])
+        + " | ".join(SHIFT_NAMES[k] for k in main.per_call_auroc["contrast"])
         + " | ID stopped |",
-        "|---|---:|" + "---:|" * len(main["per_call_auroc"]["contrast"]) + "---:|",
+        "|---|---:|" + "---:|" * len(main.per_call_auroc["contrast"]) + "---:|",
     ]
+    long_run = variants.get("long")
     for label, r in (
         ("bundled (20,000 steps)", main),
-        ("twice as long (40,000 steps)", variants.get("long")),
+        ("twice as long (40,000 steps)", None if long_run is None else long_run.report),
     ):
         if r is None:
             lines.append(f"| {label} | not run |")
             continue
-        aurocs = " | ".join(f"{v:.3f}" for v in r["per_call_auroc"]["contrast"].values())
-        stopped = r["per_episode"]["episode test (contrast)"]["none"]["stopped"]
-        lines.append(f"| {label} | {r['success']['none']:.3f} | {aurocs} | {100 * stopped:.1f} |")
-    long = variants.get("long")
-    if long is not None:
+        aurocs = " | ".join(f"{v:.3f}" for v in r.per_call_auroc["contrast"].values())
+        stopped = r.per_episode["episode test (contrast)"]["none"].stopped
+        lines.append(f"| {label} | {r.success['none']:.3f} | {aurocs} | {100 * stopped:.1f} |")
+    if long_run is not None:
+        long = long_run.report
         known = ("layout", "sensor", "instruction")  # the columns both models see alike
 
-        def mean(r: dict[str, Any]) -> float:
-            return sum(r["per_call_auroc"]["contrast"][k] for k in known) / len(known)
+        def mean(r: ShiftReport) -> float:
+            return sum(r.per_call_auroc["contrast"][k] for k in known) / len(known)
 
         better = mean(long) > mean(main) + 0.01
         lines += [
@@ -271,7 +297,7 @@ def main() -> None:
         shutil.copytree(BUNDLED, target)
     report = _run("bundled", target, RF, settings, args.out, args.resume)
     assert report is not None
-    variants: dict[str, dict[str, Any] | None] = {}
+    variants: dict[str, ShiftRun | None] = {}
     wanted = {v.strip() for v in args.variants.split(",") if v.strip()}
     task_only = _settings(False, ("task",), args.workers)
     runs = (
@@ -283,14 +309,13 @@ def main() -> None:
         if name in wanted and not args.quick:
             variants[name] = _run(name, path, None, s, args.out, args.resume)
         elif args.resume and (args.out / name / "ood-shifts.json").is_file():
-            variants[name] = json.loads((args.out / name / "ood-shifts.json").read_text())
+            variants[name] = ShiftRun.load(args.out / name / "ood-shifts.json")
     text = page(report, variants, args.quick)
     print(text)
     if args.md:
         args.md.write_text(text)
     if args.apply:
-        served = ServedCalibration.from_json(report["served"])
-        write_served(target, served, ShiftSettings.from_json(report["settings"]))
+        write_served(target, report.report.served, report.report.settings)
         print(f"calibration written to {target}/config.json")
 
 
