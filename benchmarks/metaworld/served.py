@@ -35,10 +35,11 @@ from benchmarks.metaworld.warm import (
     BUNDLED,
     FULL_SIZES,
     Bench,
+    Layouts,
     rf_unfinished,
-    summarize,
     warm_start_json,
 )
+from benchmarks.metaworld.warm_results import summarize
 from geco.commands.plots import roc_points, save_figure
 from geco.sim.evaluate import EvalPool
 from geco.sim.rollout import Chunking, EpisodeResult
@@ -66,21 +67,28 @@ class ServedRow:
 
 @dataclass(frozen=True)
 class ServedRun:
+    """The run; ``to_json`` is its ``served.json``."""
+
     command: str
     seconds: float
     episodes: int  # per MT10 task
     ood_episodes: int  # per held-out task
     rows: list[ServedRow]
 
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
 
 def _row(name: str, ids: Sequence[EpisodeResult], oods: Sequence[EpisodeResult]) -> ServedRow:
     s = summarize(ids, oods)
+    if s.auroc is None:
+        raise ValueError(f"{name}: no held-out episodes to score (--ood-episodes must be > 0)")
     return ServedRow(
         name=name,
-        success=round(s["success"], 4),
-        mean_nfe=round(s["mean_nfe"], 3),
-        mean_nfe_after_first=round(s["mean_nfe_after_first"], 3),
-        auroc=round(s["auroc"], 4),
+        success=round(s.success, 4),
+        mean_nfe=round(s.mean_nfe, 3),
+        mean_nfe_after_first=round(s.mean_nfe_after_first, 3),
+        auroc=round(s.auroc, 4),
         nfe=[n for e in ids for n in e.nfe],
         id_scores=[round(x, 5) for e in ids for x in e.scores],
         ood_scores=[round(x, 5) for e in oods for x in e.scores],
@@ -89,7 +97,7 @@ def _row(name: str, ids: Sequence[EpisodeResult], oods: Sequence[EpisodeResult])
 
 def measure(b: Bench, rf: Path | None) -> list[ServedRow]:
     """The rows (rectified flow's when ``rf`` names its checkpoint), cached in ``b.out``."""
-    kw = {"ood_episodes": b.sizes.ood_episodes}
+    kw: Layouts = {"ood_episodes": b.sizes.ood_episodes}
     rf_warm = warm_start_json({"rf_start_time": RF_START_TIME})
     runs = {
         "GeCO cold": b.episodes("served/geco cold", b.geco, Chunking(), **kw),
@@ -133,7 +141,7 @@ def plot_nfe(rows: Sequence[ServedRow], path: Path) -> Path:
 
     geco = [r for r in rows if r.name.startswith("GeCO")]
     top = max(max(r.nfe) for r in geco)
-    bins = np.arange(0.5, top + 1.5)
+    bins = np.arange(0.5, top + 1.5).tolist()
     fig, ax = plt.subplots(figsize=(5.6, 3.6))
     for row in geco:
         label = f"{row.name}\n{row.mean_nfe:.3f} NFE per call, success {row.success:.3f}"
@@ -181,8 +189,7 @@ def main(argv: list[str] | None = None) -> None:
         rows=rows,
     )
     args.results.mkdir(parents=True, exist_ok=True)
-    payload: dict[str, Any] = asdict(run)
-    (args.results / "served.json").write_text(json.dumps(payload) + "\n")
+    (args.results / "served.json").write_text(json.dumps(run.to_json()) + "\n")
     print(plot_roc(rows, args.results / "roc_served.png"))
     print(plot_nfe(rows, args.results / "nfe_warm_cold.png"))
     for row in rows:

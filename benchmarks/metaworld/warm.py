@@ -42,11 +42,23 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
 
+from benchmarks.metaworld.warm_results import (
+    CallTiming,
+    Compute,
+    Design,
+    OodDesign,
+    OodRow,
+    RowSummary,
+    WarmMeta,
+    WarmResults,
+    WarmTables,
+    summarize,
+)
 from geco.checkpoint import load_config
 from geco.config import OODConfig
 from geco.ood import auroc, calibrate
@@ -131,6 +143,15 @@ PROBE_BUDGETS = (1, 2, 3, 4, 5, 10)
 SLACK = 0.01  # a design may give up at most this much success on the tuning layouts
 
 
+class Layouts(TypedDict, total=False):
+    """Which episodes a row runs (``Bench.episodes``' keyword arguments)."""
+
+    seed: int
+    episodes: int
+    ood_episodes: int
+    trace: bool
+
+
 def warm_start_json(changes: dict[str, Any]) -> str:
     """A ``sampler`` override: the whole warm-start sub-config, ``changes`` over NEUTRAL."""
     return json.dumps({"warm_start": {**NEUTRAL, **changes}}, sort_keys=True)
@@ -148,7 +169,7 @@ class Bench:
     geco: str
     rf: str
     base: str | None = None  # the GeCO field before warm-start fine-tuning, if compared
-    summaries: dict[str, dict[str, Any]] = field(default_factory=dict)
+    summaries: dict[str, RowSummary] = field(default_factory=dict)
 
     def episodes(
         self,
@@ -197,7 +218,7 @@ class Bench:
         print(f"{name}: {time.perf_counter() - started:.1f} s", flush=True)
         return ids, oods
 
-    def row(self, name: str, *args: Any, **kwargs: Any) -> dict[str, Any]:
+    def row(self, name: str, *args: Any, **kwargs: Any) -> RowSummary:
         ids, oods = self.episodes(name, *args, **kwargs)
         summary = summarize(ids, oods)
         self.summaries[name] = summary
@@ -205,59 +226,35 @@ class Bench:
         return summary
 
 
-def summarize(ids: Sequence[EpisodeResult], oods: Sequence[EpisodeResult]) -> dict[str, Any]:
-    """Success (mean of per-task rates), NFE per call (all calls; warm calls), probe NFE,
-    boundary jump, within-chunk step, per-call OOD AUROC (when held-out episodes ran)."""
-    tasks = list(dict.fromkeys(e.task for e in ids))
-    per_task = {t: float(np.mean([e.success for e in ids if e.task == t])) for t in tasks}
-    nfe = [n for e in ids for n in e.nfe]
-    later = [n for e in ids for n in e.nfe[1:]]
-    jumps = [j for e in ids for j in e.jumps]
-    pairs = sum(e.inner_pairs for e in ids)
-    out: dict[str, Any] = {
-        "success": float(np.mean(list(per_task.values()))),
-        "per_task": per_task,
-        "episodes": len(ids),
-        "calls": len(nfe),
-        "mean_nfe": float(np.mean(nfe)),
-        "mean_nfe_after_first": float(np.mean(later)) if later else float("nan"),
-        "probe_nfe": float(np.mean([n for e in ids for n in e.probe_nfe])),
-        "sequential_nfe": float(
-            np.mean([max(a, b) for e in ids for a, b in zip(e.nfe, e.probe_nfe, strict=True)])
-        ),
-        "warm_fraction": sum(e.warm for e in ids) / max(len(nfe), 1),
-        "jump": float(np.mean(jumps)) if jumps else float("nan"),
-        "inner": sum(e.inner_jump_sum for e in ids) / max(pairs, 1),
-    }
-    if oods:
-        out["auroc"] = auroc(
-            [s for e in ids for s in e.scores], [s for e in oods for s in e.scores]
-        )
-        out["ood_success"] = float(np.mean([e.success for e in oods]))
-    return out
-
-
-def _brief(s: dict[str, Any]) -> str:
+def _brief(s: RowSummary) -> str:
     text = (
-        f"success {s['success']:.3f}, NFE {s['mean_nfe']:.2f} ({s['mean_nfe_after_first']:.2f} "
-        f"after the first call), jump {s['jump']:.3f}"
+        f"success {s.success:.3f}, NFE {s.mean_nfe:.2f} ({s.mean_nfe_after_first:.2f} "
+        f"after the first call), jump {s.jump:.3f}"
     )
-    return text + (f", AUROC {s['auroc']:.3f}" if "auroc" in s else "")
+    return text + (f", AUROC {s.auroc:.3f}" if s.auroc is not None else "")
 
 
-def pick(rows: dict[str, dict[str, Any]], reference: float, key: str) -> str:
+def pick(rows: dict[str, RowSummary], reference: float, key: Callable[[RowSummary], float]) -> str:
     """The row with the smallest ``key`` among those within ``SLACK`` of ``reference``
     success (all rows if none is)."""
-    fair = [k for k, s in rows.items() if s["success"] >= reference - SLACK - 1e-9] or list(rows)
-    return min(fair, key=lambda k: (rows[k][key], -rows[k]["success"]))
+    fair = [k for k, s in rows.items() if s.success >= reference - SLACK - 1e-9] or list(rows)
+    return min(fair, key=lambda k: (key(rows[k]), -rows[k].success))
+
+
+def _nfe(s: RowSummary) -> float:
+    return s.mean_nfe
+
+
+def _jump(s: RowSummary) -> float:
+    return s.jump
 
 
 # --- stage 1: design ----------------------------------------------------------------------------
 
 
-def design(b: Bench) -> dict[str, Any]:
+def design(b: Bench) -> Design:
     s = b.sizes
-    tune = {"seed": TUNE_SEED, "episodes": s.design_episodes}
+    tune: Layouts = {"seed": TUNE_SEED, "episodes": s.design_episodes}
     cold = b.row("design/cold", b.geco, Chunking(), **tune)
     warm = Chunking(mode="warm")
     iterate = {
@@ -266,7 +263,7 @@ def design(b: Bench) -> dict[str, Any]:
         )
         for name, c in ITERATE_DESIGNS.items()
     }
-    chosen_iterate = pick(iterate, cold["success"], "mean_nfe")
+    chosen_iterate = pick(iterate, cold.success, _nfe)
     base = ITERATE_DESIGNS[chosen_iterate]
     overlap = {
         name: b.row(
@@ -278,7 +275,7 @@ def design(b: Bench) -> dict[str, Any]:
         )
         for name, c in OVERLAP_DESIGNS.items()
     }
-    chosen_overlap = pick(overlap, cold["success"], "jump")
+    chosen_overlap = pick(overlap, cold.success, _jump)
     with_overlap = {**base, **OVERLAP_DESIGNS[chosen_overlap]}
     # Under delay: are the d executing actions frozen during the descent, or only copied into
     # the output? (With and without the chosen overlap pull.) Chosen by success at d = 4.
@@ -299,13 +296,13 @@ def design(b: Bench) -> dict[str, Any]:
             warm_start_json({**c, **NO_PROBE}),
             **tune,
         )
-    chosen_hold = max(hold_designs, key=lambda k: (hold_rows[k]["success"], -hold_rows[k]["jump"]))
+    chosen_hold = max(hold_designs, key=lambda k: (hold_rows[k].success, -hold_rows[k].jump))
     warm_start = hold_designs[chosen_hold]
 
     # What the robot asks for on its warm calls (max_steps / tolerance with prev_actions):
     # the served default (the checkpoint's K_max and τ) or a smaller budget / looser τ.
     cfg = load_config(b.geco).sampler
-    budget_rows: dict[str, dict[str, Any]] = {}
+    budget_rows: dict[str, RowSummary] = {}
     budgets: dict[str, tuple[int | None, float | None]] = {}
     for k, tol in WARM_BUDGETS:
         name = f"K_max {k or cfg.max_steps}, τ {tol if tol is not None else cfg.tolerance:g}"
@@ -318,7 +315,7 @@ def design(b: Bench) -> dict[str, Any]:
             warm_start_json({**warm_start, **NO_PROBE}),
             **tune,
         )
-    chosen_budget = pick(budget_rows, cold["success"], "mean_nfe")
+    chosen_budget = pick(budget_rows, cold.success, _nfe)
 
     rf_cold = b.row("design/rf-5 cold", b.rf, Chunking(), max_steps=5, **tune)
     rf_rows = {
@@ -332,39 +329,44 @@ def design(b: Bench) -> dict[str, Any]:
         )
         for t in RF_START_TIMES
     }
-    chosen_rf = pick(rf_rows, rf_cold["success"], "mean_nfe")
+    chosen_rf = pick(rf_rows, rf_cold.success, _nfe)
     rf_start_time = RF_START_TIMES[list(rf_rows).index(chosen_rf)]
 
     ood = ood_design(b, warm_start)
-    return {
-        "cold": cold,
-        "iterate": iterate,
-        "chosen_iterate": chosen_iterate,
-        "overlap": overlap,
-        "chosen_overlap": chosen_overlap,
-        "hold": hold_rows,
-        "chosen_hold": chosen_hold,
-        "hold_delay": dd,
-        "budget": budget_rows,
-        "chosen_budget": chosen_budget,
-        "warm_budget": budgets[chosen_budget],
-        "rf_cold": rf_cold,
-        "rf": rf_rows,
-        "chosen_rf": chosen_rf,
-        "rf_start_time": rf_start_time,
-        "warm_start": warm_start,
-        **ood,
-    }
+    return Design(
+        cold=cold,
+        iterate=iterate,
+        chosen_iterate=chosen_iterate,
+        overlap=overlap,
+        chosen_overlap=chosen_overlap,
+        hold=hold_rows,
+        chosen_hold=chosen_hold,
+        hold_delay=dd,
+        budget=budget_rows,
+        chosen_budget=chosen_budget,
+        warm_budget=budgets[chosen_budget],
+        rf_cold=rf_cold,
+        rf=rf_rows,
+        chosen_rf=chosen_rf,
+        rf_start_time=rf_start_time,
+        warm_start=warm_start,
+        ood_rows=ood.rows,
+        chosen_ood=ood.chosen,
+        ood_score=ood.ood_score,
+        probe_budget=ood.probe_budget,
+        warm_ood=ood.warm_ood,
+        design_probe_budget=ood.probe_budget,
+    )
 
 
-def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
+def ood_design(b: Bench, warm_start: dict[str, Any]) -> OodDesign:
     """Per-call AUROC (MT10 vs held-out) of each candidate OOD score on the same episodes:
     the cold call's (as served), the warm call's own final residual and its first one (at the
     warm iterate), and a cold probe row of P steps (r_{P−1}; P = 10 with τ is the cold call's
     trace exactly). The warm rollout runs a 10-step probe with τ = 0 once: a probe does not
     change the actions, so every shorter probe is a prefix of its trace."""
     s = b.sizes
-    kw = {
+    kw: Layouts = {
         "seed": TUNE_SEED,
         "episodes": s.design_episodes,
         "ood_episodes": s.design_ood_episodes,
@@ -389,7 +391,7 @@ def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
 
     tau = load_config(b.geco).sampler.tolerance
     wi, wo = warm_calls(ids), warm_calls(oods)
-    rows: dict[str, dict[str, float]] = {}
+    rows: dict[str, OodRow] = {}
 
     def add(
         name: str,
@@ -398,7 +400,7 @@ def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
         cost: float,
         serve: tuple[str, int | None] | None = None,
     ) -> None:
-        rows[name] = {"auroc": auroc(ids_, oods_), "extra_nfe": cost, "serve": serve}
+        rows[name] = OodRow(auroc(ids_, oods_), cost, serve)
 
     ci, co = cold_calls(cold_ids), cold_calls(cold_oods)
     add("cold call (as served)", [r[-1] for r in ci], [r[-1] for r in co], 0.0)
@@ -412,13 +414,15 @@ def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
         early_i, early_o = [_early(q[:p], tau) for _, q in wi], [_early(q[:p], tau) for _, q in wo]
         nfe = float(np.mean([len(_cut(q[:p], tau)) for _, q in wi]))
         add(f"probe row, ≤ {p} steps (τ = {tau:g})", early_i, early_o, nfe)
-    reference = rows["cold call (as served)"]["auroc"]
-    servable = {k: r for k, r in rows.items() if r["serve"] is not None}
-    fair = [k for k, r in servable.items() if r["auroc"] >= reference - 0.02 + 1e-9]
-    chosen = min(fair or servable, key=lambda k: (servable[k]["extra_nfe"], -servable[k]["auroc"]))
-    kind, budget = servable[chosen]["serve"]
+    reference = rows["cold call (as served)"].auroc
+    servable = {k: r.serve for k, r in rows.items() if r.serve is not None}
+    fair = [k for k in servable if rows[k].auroc >= reference - 0.02 + 1e-9]
+    chosen = min(fair or servable, key=lambda k: (rows[k].extra_nfe, -rows[k].auroc))
+    kind, budget = servable[chosen]
     probes = [p for p in PROBE_BUDGETS if f"probe row, {p} steps (τ = 0)" in fair]
-    probe_budget = budget if kind == "probe" else (min(probes) if probes else max(PROBE_BUDGETS))
+    probe_budget = min(probes) if probes else max(PROBE_BUDGETS)
+    if kind == "probe" and budget is not None:  # a probe row's serve always names its steps
+        probe_budget = budget
     # Thresholds for warm calls' score: calibrated on the warm rollout's MT10 calls of the first
     # half of its layouts, as geco.ood.calibrate does for cold calls (the 0.9 quantile).
     half = EVAL_SEED_BASE + TUNE_SEED + max(s.design_episodes // 2, 1)
@@ -438,13 +442,7 @@ def ood_design(b: Bench, warm_start: dict[str, Any]) -> dict[str, Any]:
         "seed": TUNE_SEED,
     }
     warm_ood = warm_ood.model_copy(update={"calibration": provenance})
-    return {
-        "ood_rows": rows,
-        "chosen_ood": chosen,
-        "ood_score": kind,
-        "probe_budget": probe_budget,
-        "warm_ood": warm_ood.model_dump(mode="json"),
-    }
+    return OodDesign(rows, chosen, kind, probe_budget, warm_ood)
 
 
 def _cut(trace: Sequence[float], tau: float) -> Sequence[float]:
@@ -461,20 +459,20 @@ def _early(trace: Sequence[float], tau: float) -> float:
 # --- stages 2 and 3: the tables -----------------------------------------------------------------
 
 
-def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
+def tables(b: Bench, d: Design) -> WarmTables:
     s = b.sizes
-    served = warm_start_json(served_warm_start(d))
-    rf_warm = warm_start_json({"rf_start_time": d["rf_start_time"]})
-    kw = {"ood_episodes": s.ood_episodes}
+    served = warm_start_json(served_warm_start(d.to_json()))
+    rf_warm = warm_start_json({"rf_start_time": d.rf_start_time})
+    kw: Layouts = {"ood_episodes": s.ood_episodes}
     main = {
         "GeCO cold": b.row("table/geco cold", b.geco, Chunking(), **kw),
         "GeCO warm": b.row(
-            f"table/geco warm ood={d['ood_score']}", b.geco, Chunking(mode="warm"), served, **kw
+            f"table/geco warm ood={d.ood_score}", b.geco, Chunking(mode="warm"), served, **kw
         ),
     }
-    if d["ood_score"] not in ("probe", "contrast"):  # the probe design, end to end
-        probe = warm_start_json(served_warm_start(d, probe=True))
-        main[f"GeCO warm, OOD from a {d['probe_budget']}-step probe row"] = b.row(
+    if d.ood_score not in ("probe", "contrast"):  # the probe design, end to end
+        probe = warm_start_json(served_warm_start(d.to_json(), probe=True))
+        main[f"GeCO warm, OOD from a {d.probe_budget}-step probe row"] = b.row(
             "table/geco warm probe", b.geco, Chunking(mode="warm"), probe, **kw
         )
     # The chosen warm-call budget is part of the served defaults (served_warm_start).
@@ -483,12 +481,12 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             "table/base cold", b.base, Chunking(), **kw
         )
         main["GeCO warm, field not trained on warm iterates"] = b.row(
-            f"table/base warm ood={d['ood_score']}", b.base, Chunking(mode="warm"), served, **kw
+            f"table/base warm ood={d.ood_score}", b.base, Chunking(mode="warm"), served, **kw
         )
-    if d["chosen_overlap"] != "soft, RTC weights × 10":
-        soft = {**served_warm_start(d), "overlap": "soft", "soft_weight": 10.0}
+    if d.chosen_overlap != "soft, RTC weights × 10":
+        soft = {**served_warm_start(d.to_json()), "overlap": "soft", "soft_weight": 10.0}
         main["GeCO warm, soft overlap × 10 (not chosen)"] = b.row(
-            f"table/geco warm soft10 ood={d['ood_score']}",
+            f"table/geco warm soft10 ood={d.ood_score}",
             b.geco,
             Chunking(mode="warm"),
             warm_start_json(soft),
@@ -498,13 +496,13 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
         main[f"RF {n} steps, cold"] = b.row(
             f"table/rf-{n} cold", b.rf, Chunking(), max_steps=n, **kw
         )
-    main[f"RF 5 steps, warm (SDEdit t₀ = {d['rf_start_time']:g})"] = b.row(
+    main[f"RF 5 steps, warm (SDEdit t₀ = {d.rf_start_time:g})"] = b.row(
         "table/rf-5 warm", b.rf, Chunking(mode="warm"), rf_warm, max_steps=5, **kw
     )
-    main[f"RF 10 steps, warm (SDEdit t₀ = {d['rf_start_time']:g})"] = b.row(
+    main[f"RF 10 steps, warm (SDEdit t₀ = {d.rf_start_time:g})"] = b.row(
         "table/rf-10 warm", b.rf, Chunking(mode="warm"), rf_warm, max_steps=10, **kw
     )
-    delay: dict[int, dict[str, dict[str, Any]]] = {}
+    delay: dict[int, dict[str, RowSummary]] = {}
     for dd in DELAYS:
         delay[dd] = {
             "GeCO, naive switching": main["GeCO cold"]
@@ -520,13 +518,13 @@ def tables(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             if dd == 0
             else b.row(f"delay/rf-5 naive d={dd}", b.rf, Chunking(delay=dd), max_steps=5),
         }
-    return {"main": main, "delay": delay}
+    return WarmTables(main, delay)
 
 
 # --- stage 4: compute per call ------------------------------------------------------------------
 
 
-def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
+def compute(b: Bench, d: Design) -> Compute:
     """In-process ms per call at batch 1 on one thread: cold, warm, warm + probe row, on the
     (observation, prev_actions) pairs of a short warm rollout per task."""
     from geco.config import replace as replace_config
@@ -534,9 +532,10 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     policy = GeCOPolicy.from_checkpoint(b.geco)
-    policy.cfg = replace_config(policy.cfg, sampler={"warm_start": served_warm_start(d)})
+    design = d.to_json()
+    policy.cfg = replace_config(policy.cfg, sampler={"warm_start": served_warm_start(design)})
     probed = GeCOPolicy(
-        replace_config(policy.cfg, sampler={"warm_start": served_warm_start(d, probe=True)}),
+        replace_config(policy.cfg, sampler={"warm_start": served_warm_start(design, probe=True)}),
         policy.model,
     )
     pairs: list[tuple[dict[str, Any], np.ndarray, int]] = []
@@ -555,14 +554,13 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             prev = out.actions[8:].copy()
     modes: dict[str, Callable[[dict[str, Any], np.ndarray, int], Any]] = {
         "cold": lambda o, p, j: policy.infer([PolicyRequest(o, seed=j)])[0],
-        f"warm (served: OOD {d['ood_score']})": lambda o, p, j: policy.infer(
+        f"warm (served: OOD {d.ood_score})": lambda o, p, j: policy.infer(
             [PolicyRequest(o, seed=j, prev_actions=p)]
         )[0],
-        f"warm + {d['probe_budget']}-step probe row": lambda o, p, j: probed.infer(
+        f"warm + {d.probe_budget}-step probe row": lambda o, p, j: probed.infer(
             [PolicyRequest(o, seed=j, prev_actions=p)]
         )[0],
     }
-    result: dict[str, Any] = {}
     for call in modes.values():  # warm-up
         for o, p, j in pairs[:5]:
             call(o, p, j)
@@ -579,16 +577,18 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
                 ms[name].append(1e3 * (time.perf_counter() - t0))
                 nfe[name].append(out.nfe)
                 rows[name].append(out.nfe + out.probe_nfe)
+    timings: dict[str, CallTiming] = {}
     for name in modes:
-        result[name] = {
-            "calls": len(ms[name]),
-            "mean_ms": float(np.mean(ms[name])),
-            "p50_ms": float(np.percentile(ms[name], 50)),
-            "p99_ms": float(np.percentile(ms[name], 99)),
-            "mean_nfe": float(np.mean(nfe[name])),
-            "rows_evaluated": float(np.mean(rows[name])),
-        }
-        print(f"compute {name}: {result[name]}", flush=True)
+        timings[name] = CallTiming(
+            calls=len(ms[name]),
+            mean_ms=float(np.mean(ms[name])),
+            p50_ms=float(np.percentile(ms[name], 50)),
+            p99_ms=float(np.percentile(ms[name], 99)),
+            mean_nfe=float(np.mean(nfe[name])),
+            rows_evaluated=float(np.mean(rows[name])),
+        )
+        print(f"compute {name}: {asdict(timings[name])}", flush=True)
+    field_ms: dict[int, float] = {}
     # What one more row costs: a field evaluation of a batch of 2 vs 1 (the probe's price).
     with torch.inference_mode():
         cond = policy.encode([pairs[0][0]])
@@ -600,8 +600,8 @@ def compute(b: Bench, d: dict[str, Any]) -> dict[str, Any]:
             t0 = time.perf_counter()
             for _ in range(200):
                 policy.model.geco_field(xs, cs)
-            result[f"field_ms_batch{rows_}"] = 1e3 * (time.perf_counter() - t0) / 200
-    return result
+            field_ms[rows_] = 1e3 * (time.perf_counter() - t0) / 200
+    return Compute(timings, field_ms_batch1=field_ms[1], field_ms_batch2=field_ms[2])
 
 
 # --- the page -----------------------------------------------------------------------------------
@@ -611,20 +611,20 @@ def _f(v: float, digits: int = 3) -> str:
     return "–" if v != v else f"{v:.{digits}f}"
 
 
-def page(d: dict[str, Any], t: dict[str, Any], c: dict[str, Any], meta: dict[str, Any]) -> str:
+def page(d: Design, t: WarmTables, c: Compute, meta: WarmMeta) -> str:
     lines = [
         "# Warm-started, real-time chunked inference (Meta-World MT10)",
         "",
-        f"Command: `{meta['command']}` — {meta['seconds']:.0f} s, {meta['machine']}. "
+        f"Command: `{meta.command}` — {meta.seconds:.0f} s, {meta.machine}. "
         "From scratch: `python -m benchmarks.metaworld.warm --md benchmarks/metaworld/WARM.md` "
         "(add `--train-rf` without an RF checkpoint; `--resume` reuses the evaluations in "
         "`--out`), then `python -m recipes.warm_defaults runs/metaworld-warm/results.json "
         "models/geco-metaworld-mt10` writes the chosen defaults.",
-        f"GeCO: `{meta['geco']}`{meta.get('geco_note', '')}; RF: `{meta['rf']}` "
+        f"GeCO: `{meta.geco}`{meta.geco_note}; RF: `{meta.rf}` "
         "(retrained on the same demonstrations, backbone and budget; normalisation statistics "
-        f"{'identical to' if meta['same_stats'] else 'DIFFERENT from'} the bundled model's).",
+        f"{'identical to' if meta.same_stats else 'DIFFERENT from'} the bundled model's).",
         "",
-        f"Served defaults: K_max {meta['k_max']}, τ {meta['tau']:g}. "
+        f"Served defaults: K_max {meta.k_max}, τ {meta.tau:g}. "
         "Definitions. *NFE per call*: field evaluations of the call's action row, averaged over "
         "every call (an episode's first call is always cold); *after first*: over the warm "
         "calls only. The probe row's evaluations are not in NFE: they run beside the warm row "
@@ -645,17 +645,17 @@ def page(d: dict[str, Any], t: dict[str, Any], c: dict[str, Any], meta: dict[str
     return "\n".join(lines) + "\n"
 
 
-def _row(name: str, s: dict[str, Any], ood: bool = True) -> str:
+def _row(name: str, s: RowSummary, ood: bool = True) -> str:
     cells = [
-        _f(s["success"]),
-        _f(s["mean_nfe"], 2),
-        _f(s["mean_nfe_after_first"], 2),
-        _f(s["probe_nfe"], 2),
-        _f(s["jump"]),
-        _f(s["inner"]),
+        _f(s.success),
+        _f(s.mean_nfe, 2),
+        _f(s.mean_nfe_after_first, 2),
+        _f(s.probe_nfe, 2),
+        _f(s.jump),
+        _f(s.inner),
     ]
     if ood:
-        cells.append(_f(s.get("auroc", float("nan"))))
+        cells.append(_f(_auroc(s)))
     return f"| {name} | " + " | ".join(cells) + " |"
 
 
@@ -665,42 +665,46 @@ HEAD = (
 )
 
 
-def _targets_page(t: dict[str, Any]) -> list[str]:
-    main, delay = t["main"], t["delay"]
+def _auroc(s: RowSummary) -> float:
+    return float("nan") if s.auroc is None else s.auroc
+
+
+def _targets_page(t: WarmTables) -> list[str]:
+    main, delay = t.main, t.delay
     cold, warm = main["GeCO cold"], main["GeCO warm"]
 
     def met(ok: bool) -> str:
         return "**met**" if ok else "**not met**"
 
-    def nfe_line(name: str, s: dict[str, Any]) -> str:
-        ok = s["mean_nfe"] <= 3.0 and s["success"] >= cold["success"] - 0.005 - 1e-9
+    def nfe_line(name: str, s: RowSummary) -> str:
+        ok = s.mean_nfe <= 3.0 and s.success >= cold.success - 0.005 - 1e-9
         return (
             f"- NFE ≤ 3.0 per call at success ≥ cold − 0.005 ({name}): {met(ok)} — "
-            f"{s['mean_nfe']:.2f} per call ({s['mean_nfe_after_first']:.2f} on warm calls), "
-            f"success {s['success']:.3f} vs cold {cold['success']:.3f}"
+            f"{s.mean_nfe:.2f} per call ({s.mean_nfe_after_first:.2f} on warm calls), "
+            f"success {s.success:.3f} vs cold {cold.success:.3f}"
         )
 
     lines = ["## Targets", "", nfe_line("served defaults, the chosen warm-call budget", warm)]
-    drop = 1.0 - warm["jump"] / cold["jump"]
+    drop = 1.0 - warm.jump / cold.jump
     lines.append(
-        f"- boundary jump down ≥ 30 %: {met(drop >= 0.3)} — {warm['jump']:.3f} vs cold "
-        f"{cold['jump']:.3f} ({100 * drop:.0f} % lower)"
+        f"- boundary jump down ≥ 30 %: {met(drop >= 0.3)} — {warm.jump:.3f} vs cold "
+        f"{cold.jump:.3f} ({100 * drop:.0f} % lower)"
     )
     lines.append(
-        f"- per-call OOD AUROC warm ≥ cold − 0.02: {met(warm['auroc'] >= cold['auroc'] - 0.02)}"
-        f" — {warm['auroc']:.3f} vs {cold['auroc']:.3f}"
+        f"- per-call OOD AUROC warm ≥ cold − 0.02: {met(_auroc(warm) >= _auroc(cold) - 0.02)}"
+        f" — {_auroc(warm):.3f} vs {_auroc(cold):.3f}"
     )
     d4, d0 = delay[max(DELAYS)], delay[0]
     held = "GeCO, held prefix (warm, inference_delay = d)"
     naive, avg = "GeCO, naive switching", "GeCO, weighted average (0.3·old + 0.7·new)"
-    loss = d0[held]["success"] - d4[held]["success"]
-    beats = d4[held]["success"] > max(d4[naive]["success"], d4[avg]["success"])
+    loss = d0[held].success - d4[held].success
+    beats = d4[held].success > max(d4[naive].success, d4[avg].success)
     lines.append(
         f"- at d = {max(DELAYS)} the held prefix loses ≤ 1 point vs d = 0 and beats naive "
         f"switching and weighted averaging: {met(loss <= 0.01 + 1e-9 and beats)} — "
-        f"{d4[held]['success']:.3f} vs {d0[held]['success']:.3f} at d = 0 "
-        f"({100 * loss:.1f} points); naive {d4[naive]['success']:.3f}, weighted average "
-        f"{d4[avg]['success']:.3f}"
+        f"{d4[held].success:.3f} vs {d0[held].success:.3f} at d = 0 "
+        f"({100 * loss:.1f} points); naive {d4[naive].success:.3f}, weighted average "
+        f"{d4[avg].success:.3f}"
     )
     lines += [
         "",
@@ -710,12 +714,12 @@ def _targets_page(t: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def _design_page(d: dict[str, Any]) -> list[str]:
+def _design_page(d: Design) -> list[str]:
     head = "| design | success | NFE / call | NFE after first | probe NFE | boundary jump | "
     head += "within-chunk |\n|---|---:|---:|---:|---:|---:|---:|"
     out = [
         "## 1. Design (tuning layouts: seeds from EVAL_SEED_BASE + 500000, "
-        f"{d['cold']['episodes'] // max(len(d['cold']['per_task']), 1)} episodes per task)",
+        f"{d.cold.episodes // max(len(d.cold.per_task), 1)} episodes per task)",
         "",
         f"Rule: among designs within {SLACK} of cold GeCO's success on these layouts, the "
         "lowest mean NFE (initial iterate), the lowest boundary jump (overlap), the lowest "
@@ -726,27 +730,27 @@ def _design_page(d: dict[str, Any]) -> list[str]:
         "### Initial iterate and schedule (overlap free, no probe)",
         "",
         head,
-        _row("cold GeCO (reference)", d["cold"], ood=False),
+        _row("cold GeCO (reference)", d.cold, ood=False),
     ]
     out += [
-        _row(("**" + k + "** ←" if k == d["chosen_iterate"] else k), s, ood=False)
-        for k, s in d["iterate"].items()
+        _row(("**" + k + "** ←" if k == d.chosen_iterate else k), s, ood=False)
+        for k, s in d.iterate.items()
     ]
     out += ["", "### Overlap after the held prefix (on the chosen iterate)", "", head]
     out += [
-        _row(("**" + k + "** ←" if k == d["chosen_overlap"] else k), s, ood=False)
-        for k, s in d["overlap"].items()
+        _row(("**" + k + "** ←" if k == d.chosen_overlap else k), s, ood=False)
+        for k, s in d.overlap.items()
     ]
     out += [
         "",
-        f"### The held prefix under inference delay d = {d['hold_delay']}: frozen during the "
+        f"### The held prefix under inference delay d = {d.hold_delay}: frozen during the "
         "descent, or copied into the output only (rule: the highest success)",
         "",
         head,
     ]
     out += [
-        _row(("**" + k + "** ←" if k == d["chosen_hold"] else k), s, ood=False)
-        for k, s in d["hold"].items()
+        _row(("**" + k + "** ←" if k == d.chosen_hold else k), s, ood=False)
+        for k, s in d.hold.items()
     ]
     out += [
         "",
@@ -756,14 +760,13 @@ def _design_page(d: dict[str, Any]) -> list[str]:
         head,
     ]
     out += [
-        _row(("**" + k + "** ←" if k == d["chosen_budget"] else k), s, ood=False)
-        for k, s in d["budget"].items()
+        _row(("**" + k + "** ←" if k == d.chosen_budget else k), s, ood=False)
+        for k, s in d.budget.items()
     ]
     out += ["", "### Rectified flow warm-started (SDEdit, 5 Euler steps)", "", head]
-    out.append(_row("RF 5 steps cold (reference)", d["rf_cold"], ood=False))
+    out.append(_row("RF 5 steps cold (reference)", d.rf_cold, ood=False))
     out += [
-        _row(("**" + k + "** ←" if k == d["chosen_rf"] else k), s, ood=False)
-        for k, s in d["rf"].items()
+        _row(("**" + k + "** ←" if k == d.chosen_rf else k), s, ood=False) for k, s in d.rf.items()
     ]
     out += [
         "",
@@ -773,19 +776,19 @@ def _design_page(d: dict[str, Any]) -> list[str]:
         "| score | per-call AUROC | extra evaluations per call |",
         "|---|---:|---:|",
     ]
-    for k, r in d["ood_rows"].items():
-        out.append(f"| {k} | {r['auroc']:.3f} | {r['extra_nfe']:.2f} |")
+    for k, r in d.ood_rows.items():
+        out.append(f"| {k} | {r.auroc:.3f} | {r.extra_nfe:.2f} |")
     out += [
         "",
-        f"Chosen: **{d['chosen_ood']}** (the cheapest servable score within 0.02 of the cold "
-        f"call's AUROC; the smallest probe that qualifies has {d['design_probe_budget']} "
+        f"Chosen: **{d.chosen_ood}** (the cheapest servable score within 0.02 of the cold "
+        f"call's AUROC; the smallest probe that qualifies has {d.design_probe_budget} "
         "steps). An AUROC below 0.5 means the score is *lower* on the held-out tasks.",
         "",
     ]
-    if d.get("contrast_served"):
+    if d.contrast_served:
         out += [
             "Served instead, and in every table below: the contrast score "
-            f"(`ood_score: contrast`, a {d['probe_budget']}-step probe row), which "
+            f"(`ood_score: contrast`, a {d.probe_budget}-step probe row), which "
             "`benchmarks/metaworld/ood.py --apply` calibrated into the checkpoint "
             "(`benchmarks/metaworld/OOD.md`); this table does not measure it.",
             "",
@@ -793,28 +796,27 @@ def _design_page(d: dict[str, Any]) -> list[str]:
     return out
 
 
-def served_ood(d: dict[str, Any], checkpoint: Path) -> dict[str, Any]:
+def served_ood(d: Design, checkpoint: Path) -> Design:
     """``d`` with the checkpoint's OOD design for warm calls where ``ood.py`` calibrated the
     contrast score into it (``ood.py``'s calibration supersedes this page's OOD choice)."""
     ws = load_config(checkpoint).sampler.warm_start
-    d = {**d, "design_probe_budget": d["probe_budget"]}
     if ws.ood_score != "contrast" or ws.ood is None or ws.probe.max_steps is None:
         return d
-    return {
-        **d,
-        "contrast_served": True,
-        "ood_score": "contrast",
-        "warm_ood": ws.ood.model_dump(mode="json"),
-        "probe_budget": ws.probe.max_steps,
-    }
+    return replace(
+        d,
+        contrast_served=True,
+        ood_score="contrast",
+        warm_ood=ws.ood,
+        probe_budget=ws.probe.max_steps,
+    )
 
 
-def _table_page(t: dict[str, Any]) -> list[str]:
+def _table_page(t: WarmTables) -> list[str]:
     out = [
         "## 2. Cold vs warm (Table 1 layouts; OOD on the held-out tasks' layouts)",
         "",
         HEAD,
-        *[_row(k, s) for k, s in t["main"].items()],
+        *[_row(k, s) for k, s in t.main.items()],
         "",
         "## 3. Inference delay d (the robot executes d more actions of its chunk while a call "
         "computes)",
@@ -822,33 +824,32 @@ def _table_page(t: dict[str, Any]) -> list[str]:
         "| d | method | success | NFE / call | boundary jump | within-chunk |",
         "|---:|---|---:|---:|---:|---:|",
     ]
-    for dd, rows in t["delay"].items():
+    for dd, rows in t.delay.items():
         for k, s in rows.items():
             out.append(
-                f"| {dd} | {k} | {_f(s['success'])} | {_f(s['mean_nfe'], 2)} | "
-                f"{_f(s['jump'])} | {_f(s['inner'])} |"
+                f"| {dd} | {k} | {_f(s.success)} | {_f(s.mean_nfe, 2)} | "
+                f"{_f(s.jump)} | {_f(s.inner)} |"
             )
     out.append("")
     return out
 
 
-def _compute_page(c: dict[str, Any]) -> list[str]:
+def _compute_page(c: Compute) -> list[str]:
     out = [
         "## 4. Compute per call (in-process, batch 1, one torch thread)",
         "",
         "| mode | calls | mean ms | p50 ms | p99 ms | NFE (action row) | rows evaluated |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for k, r in c.items():
-        if isinstance(r, dict):
-            out.append(
-                f"| {k} | {r['calls']} | {r['mean_ms']:.2f} | {r['p50_ms']:.2f} | "
-                f"{r['p99_ms']:.2f} | {r['mean_nfe']:.2f} | {r['rows_evaluated']:.2f} |"
-            )
+    for k, r in c.modes.items():
+        out.append(
+            f"| {k} | {r.calls} | {r.mean_ms:.2f} | {r.p50_ms:.2f} | "
+            f"{r.p99_ms:.2f} | {r.mean_nfe:.2f} | {r.rows_evaluated:.2f} |"
+        )
     out += [
         "",
-        f"One field evaluation: {c['field_ms_batch1']:.3f} ms for 1 row, "
-        f"{c['field_ms_batch2']:.3f} ms for 2 (the probe row's marginal price).",
+        f"One field evaluation: {c.field_ms_batch1:.3f} ms for 1 row, "
+        f"{c.field_ms_batch2:.3f} ms for 2 (the probe row's marginal price).",
         "",
     ]
     return out
@@ -954,24 +955,22 @@ def main() -> None:
         if pool is not None:
             pool.close()
     c = compute(b, d)
-    meta = {
-        "command": command,
-        "seconds": time.perf_counter() - started,
-        "machine": f"{platform.machine()}, 1 torch thread per process, {sizes.workers} "
+    meta = WarmMeta(
+        command=command,
+        seconds=time.perf_counter() - started,
+        machine=f"{platform.machine()}, 1 torch thread per process, {sizes.workers} "
         f"evaluation processes, torch {torch.__version__}",
-        "geco": str(geco.relative_to(ROOT)) if geco.is_relative_to(ROOT) else str(geco),
-        "rf": str(rf),
-        "geco_note": " (the bundled checkpoint's weights)" if geco == BUNDLED else "",
-        "same_stats": same,
-        "k_max": load_config(geco).sampler.max_steps,
-        "tau": load_config(geco).sampler.tolerance,
-    }
+        geco=str(geco.relative_to(ROOT)) if geco.is_relative_to(ROOT) else str(geco),
+        rf=str(rf),
+        geco_note=" (the bundled checkpoint's weights)" if geco == BUNDLED else "",
+        same_stats=same,
+        k_max=load_config(geco).sampler.max_steps,
+        tau=load_config(geco).sampler.tolerance,
+    )
     text = page(d, t, c, meta)
     (out / "WARM.md").write_text(text)
-    (out / "results.json").write_text(
-        json.dumps({"design": d, "tables": t, "compute": c, "meta": meta}, indent=1, default=str)
-        + "\n"
-    )
+    results = WarmResults(d, t, c, meta)
+    (out / "results.json").write_text(json.dumps(results.to_json(), indent=1, default=str) + "\n")
     if args.md:
         Path(args.md).write_text(text)
     print(text)
