@@ -16,14 +16,16 @@ exit.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from benchmarks.serving.common import Profile, summarize
+from benchmarks.serving.common import LatencySummary, Profile, summarize
 from benchmarks.serving.models import rf_model
 from geco.policy import GeCOPolicy, PolicyRequest
 from geco.sampler import rf_euler_sample
@@ -35,6 +37,57 @@ RF_STEPS = tuple(RF_SUCCESS)
 #: GeCO success at K_max 10 by the served τ: benchmarks/metaworld/INVESTIGATION.md (τ = 2, 4,
 #: 8; 50 episodes/task, same weights) and RESULTS.md Table 1 (τ* = 16). Another τ has no figure.
 GECO_SUCCESS = {2.0: 0.978, 4.0: 0.976, 8.0: 0.972, 16.0: 0.962}
+
+
+@dataclass(frozen=True)
+class PerCall:
+    """One variant, one call at a time: latency, mean field evaluations per call, and its
+    Meta-World success where a figure exists (``None``: left out of the JSON)."""
+
+    latency: LatencySummary
+    mean_field_evals: float
+    success_metaworld: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {**self.latency.to_json(), "mean_field_evals": self.mean_field_evals}
+        if self.success_metaworld is not None:
+            out["success_metaworld"] = self.success_metaworld
+        return out
+
+
+@dataclass(frozen=True)
+class Batched:
+    """One call over every recorded observation: its batch, Σ NFE, the sampling rows the
+    network evaluated (RF: no OOD proxy) and its wall time."""
+
+    batch: int
+    sum_nfe: int
+    rows_evaluated: int
+    ms: float
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class AdaptiveSection:
+    """Section 4: the recorded observations, the served τ and K_max, GeCO's success at that τ
+    (``None``: no figure) and the RF variant matched to it, per call and batched."""
+
+    observations: int
+    tasks: list[str]
+    k_max: int
+    tolerance: float
+    geco_success: float | None
+    matched_rf: str
+    per_call: dict[str, PerCall]
+    batched: dict[str, Batched]
+
+    def to_json(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        out["per_call"] = {k: v.to_json() for k, v in self.per_call.items()}
+        out["batched"] = {k: v.to_json() for k, v in self.batched.items()}
+        return out
 
 
 def matched_rf(geco_success: float | None) -> str:
@@ -100,28 +153,34 @@ def _variants(policy: GeCOPolicy, rf: GeCOPolicy) -> dict[str, Callable[[dict, i
     return out
 
 
-def _batched(policy: GeCOPolicy, rf: GeCOPolicy, obs: list[dict]) -> dict[str, Any]:
+def _batched(policy: GeCOPolicy, rf: GeCOPolicy, obs: list[dict]) -> dict[str, Batched]:
     """One call over every recorded observation: rows the network evaluated vs Σ NFE."""
-    out: dict[str, Any] = {}
-    for name, who, kwargs in (
-        ("geco_early_exit", policy, {}),
-        ("geco_forced_kmax", policy, {"tolerance": 0.0}),
-        *((f"rf_{n}", rf, {"max_steps": n}) for n in RF_STEPS),
-    ):
+    out: dict[str, Batched] = {}
+    runs: list[tuple[str, GeCOPolicy, float | None, int | None]] = [
+        ("geco_early_exit", policy, None, None),
+        ("geco_forced_kmax", policy, 0.0, None),
+        *((f"rf_{n}", rf, None, n) for n in RF_STEPS),
+    ]  # name, policy, tolerance, max_steps (None: the checkpoint's)
+    for name, who, tolerance, max_steps in runs:
         before = who.rows_evaluated
         started = time.perf_counter()
-        outputs = who.infer([PolicyRequest(o, seed=i, **kwargs) for i, o in enumerate(obs)])
+        outputs = who.infer(
+            [
+                PolicyRequest(o, seed=i, tolerance=tolerance, max_steps=max_steps)
+                for i, o in enumerate(obs)
+            ]
+        )
         ms = (time.perf_counter() - started) * 1e3
-        out[name] = {
-            "batch": len(obs),
-            "sum_nfe": int(sum(o.nfe for o in outputs)),
-            "rows_evaluated": int(who.rows_evaluated - before),  # sampling rows (RF: no proxy)
-            "ms": round(ms, 2),
-        }
+        out[name] = Batched(
+            batch=len(obs),
+            sum_nfe=int(sum(o.nfe for o in outputs)),
+            rows_evaluated=int(who.rows_evaluated - before),  # sampling rows (RF: no proxy)
+            ms=round(ms, 2),
+        )
     return out
 
 
-def measure(profile: Profile, policy: GeCOPolicy) -> dict[str, Any]:
+def measure(profile: Profile, policy: GeCOPolicy) -> AdaptiveSection:
     obs = record(policy, profile.tasks, profile.calls_per_episode)
     cfg, model = rf_model()
     rf = GeCOPolicy(cfg, model, policy.device)
@@ -139,22 +198,21 @@ def measure(profile: Profile, policy: GeCOPolicy) -> dict[str, Any]:
                 evaluations = runs[name](o, rep * 10_000 + i)
                 ms[name].append((time.perf_counter() - started) * 1e3)
                 nfe[name].append(evaluations)
-    per_call = {
-        n: {**summarize(ms[n]), "mean_field_evals": round(float(np.mean(nfe[n])), 2)} for n in names
-    }
     tolerance = float(policy.cfg.sampler.tolerance)  # the checkpoint's served τ
     geco_success = GECO_SUCCESS.get(tolerance) if policy.cfg.sampler.max_steps == 10 else None
-    if geco_success is not None:
-        per_call["geco_early_exit"]["success_metaworld"] = geco_success
-    for n, s in RF_SUCCESS.items():
-        per_call[f"rf_{n}"]["success_metaworld"] = s
-    return {
-        "observations": len(obs),
-        "tasks": list(MT10)[: profile.tasks],
-        "k_max": policy.cfg.sampler.max_steps,
-        "tolerance": tolerance,
-        "geco_success": geco_success,
-        "matched_rf": matched_rf(geco_success),
-        "per_call": per_call,
-        "batched": _batched(policy, rf, obs),
+    success: dict[str, float | None] = {"geco_early_exit": geco_success}
+    success |= {f"rf_{n}": s for n, s in RF_SUCCESS.items()}
+    per_call = {
+        n: PerCall(summarize(ms[n]), round(float(np.mean(nfe[n])), 2), success.get(n))
+        for n in names
     }
+    return AdaptiveSection(
+        observations=len(obs),
+        tasks=list(MT10)[: profile.tasks],
+        k_max=policy.cfg.sampler.max_steps,
+        tolerance=tolerance,
+        geco_success=geco_success,
+        matched_rf=matched_rf(geco_success),
+        per_call=per_call,
+        batched=_batched(policy, rf, obs),
+    )

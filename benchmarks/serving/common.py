@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -57,18 +57,40 @@ FULL = Profile(
 )  # fmt: skip
 
 
-def summarize(ms: Sequence[float]) -> dict[str, float]:
+@dataclass(frozen=True)
+class LatencySummary:
+    """Quantiles and mean of latencies in milliseconds (rounded to the µs). An empty sample
+    has ``n`` 0 and NaN figures; its JSON is ``{"n": 0}``."""
+
+    n: int
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    mean_ms: float
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self) if self.n else {"n": 0}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> LatencySummary:
+        if not d["n"]:
+            return summarize(())
+        return cls(d["n"], d["p50_ms"], d["p90_ms"], d["p99_ms"], d["mean_ms"])
+
+
+def summarize(ms: Sequence[float]) -> LatencySummary:
     """p50/p90/p99/mean of latencies in milliseconds."""
     a = np.asarray(ms, dtype=np.float64)
     if a.size == 0:
-        return {"n": 0}
-    return {
-        "n": int(a.size),
-        "p50_ms": round(float(np.percentile(a, 50)), 3),
-        "p90_ms": round(float(np.percentile(a, 90)), 3),
-        "p99_ms": round(float(np.percentile(a, 99)), 3),
-        "mean_ms": round(float(a.mean()), 3),
-    }
+        nan = float("nan")
+        return LatencySummary(0, nan, nan, nan, nan)
+    return LatencySummary(
+        n=int(a.size),
+        p50_ms=round(float(np.percentile(a, 50)), 3),
+        p90_ms=round(float(np.percentile(a, 90)), 3),
+        p99_ms=round(float(np.percentile(a, 99)), 3),
+        mean_ms=round(float(a.mean()), 3),
+    )
 
 
 def ratio(a: float, b: float) -> float:
@@ -130,7 +152,18 @@ def interleaved(
     return ms
 
 
-def paired_median(a: Sequence[float], b: Sequence[float]) -> dict[str, float]:
+@dataclass(frozen=True)
+class PairedDifference:
+    """The median of per-seed differences (ms) and its 95 % interval ``(low, high)``."""
+
+    median_ms: float
+    ci95_ms: tuple[float, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"median_ms": self.median_ms, "ci95_ms": list(self.ci95_ms)}
+
+
+def paired_median(a: Sequence[float], b: Sequence[float]) -> PairedDifference:
     """Median of the per-seed differences ``a[i] − b[i]`` (ms) and its distribution-free 95 %
     interval (order statistics of the differences). Pairing on the seed takes the compute's
     own variation (NFE per seed) out of the comparison, which a difference of p50s keeps."""
@@ -138,10 +171,10 @@ def paired_median(a: Sequence[float], b: Sequence[float]) -> dict[str, float]:
     n = d.size
     half = 1.96 * np.sqrt(n) / 2
     lo, hi = max(0, int(np.floor(n / 2 - half))), min(n - 1, int(np.ceil(n / 2 + half)))
-    return {
-        "median_ms": round(float(np.median(d)), 3),
-        "ci95_ms": [round(float(d[lo]), 3), round(float(d[hi]), 3)],
-    }
+    return PairedDifference(
+        median_ms=round(float(np.median(d)), 3),
+        ci95_ms=(round(float(d[lo]), 3), round(float(d[hi]), 3)),
+    )
 
 
 @dataclass(frozen=True)
@@ -202,16 +235,30 @@ def load(
     return LoadRound(requests=len(flat), seconds=seconds, latencies_ms=flat, errors=errors)
 
 
-def merge_rounds(rounds: Sequence[LoadRound]) -> dict[str, Any]:
+@dataclass(frozen=True)
+class LoadSummary:
+    """Rounds of :func:`load` merged: throughput, latency over every request, and the first
+    five errors (left out of the JSON when there are none)."""
+
+    throughput_rps: float
+    latency: LatencySummary
+    errors: list[str]
+
+    def to_json(self) -> dict[str, Any]:
+        out = {"throughput_rps": self.throughput_rps, **self.latency.to_json()}
+        if self.errors:
+            out["errors"] = self.errors
+        return out
+
+
+def merge_rounds(rounds: Sequence[LoadRound]) -> LoadSummary:
     """Throughput = all requests / all seconds of the rounds; quantiles over all latencies."""
     requests = sum(r.requests for r in rounds)
     seconds = sum(r.seconds for r in rounds)
     flat = [x for r in rounds for x in r.latencies_ms]
     errors = [e for r in rounds for e in r.errors]
-    out: dict[str, Any] = {
-        "throughput_rps": round(requests / seconds, 1) if seconds else 0.0,
-        **summarize(flat),
-    }
-    if errors:
-        out["errors"] = errors[:5]
-    return out
+    return LoadSummary(
+        throughput_rps=round(requests / seconds, 1) if seconds else 0.0,
+        latency=summarize(flat),
+        errors=errors[:5],
+    )

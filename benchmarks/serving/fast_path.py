@@ -27,8 +27,12 @@ import runpy
 import sys
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the server (``SERVE``) imports no more than it runs
+    from benchmarks.serving.common import LatencySummary, LoadSummary, PairedDifference
 
 #: Argument that makes this file the server (patched as described above) instead of the bench.
 SERVE = "--serve-with-loop-path-variants"
@@ -36,6 +40,32 @@ TRANSPORTS = ("websocket", "http")
 
 
 LOOP_KEY = "loop-path"  # the HTTP requests answered from the loop carry this API key
+
+
+@dataclass(frozen=True)
+class PathFigures:
+    """One (transport, reply path): latency and CPU ms per request by clock."""
+
+    latency: LatencySummary
+    cpu_ms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class OneRobot:
+    """One robot: by ``TRANSPORT/worker`` and ``TRANSPORT/loop``, and per transport the
+    paired per-seed difference worker − loop."""
+
+    paths: dict[str, PathFigures]
+    worker_minus_loop: dict[str, PairedDifference]
+
+
+@dataclass(frozen=True)
+class ManyRobots:
+    """Many robots: each server's merged rounds, and the median of per-round throughput
+    ratios by ``"A / B"``."""
+
+    servers: dict[str, LoadSummary]
+    per_round_ratio: dict[str, float]
 
 
 def serve(argv: list[str]) -> None:
@@ -57,7 +87,7 @@ def serve(argv: list[str]) -> None:
     def on_headers_complete(self: http_protocol.WorkerReplyProtocol) -> None:
         headers_complete(self)
         if (b"authorization", f"Api-Key {LOOP_KEY}".encode()) in self.headers:
-            self.scope.get("extensions", {}).pop(HTTP_WORKER_SEND, None)  # type: ignore[attr-defined]
+            self.scope.get("extensions", {}).pop(HTTP_WORKER_SEND, None)
 
     protocol.LockstepWebSocketProtocol.handle_connect = handle_connect  # type: ignore[method-assign]
     http_protocol.WorkerReplyProtocol.on_headers_complete = on_headers_complete  # type: ignore[method-assign]
@@ -87,7 +117,7 @@ def patched_server(repo: Path, work: Path) -> Iterator[tuple[int, int]]:
         child.stop()
 
 
-def one_robot(requests: int, work: Path) -> dict[str, Any]:
+def one_robot(requests: int, work: Path) -> OneRobot:
     from benchmarks.serving import clients
     from benchmarks.serving.common import (
         FULL,
@@ -119,13 +149,15 @@ def one_robot(requests: int, work: Path) -> dict[str, Any]:
         finally:
             for _, close in made.values():
                 close()
-    out: dict[str, Any] = {k: {**summarize(ms[k]), "cpu_ms": cpu_ms[k]} for k in made}
-    for t in TRANSPORTS:
-        out[f"{t}/worker_minus_loop"] = paired_median(ms[f"{t}/worker"], ms[f"{t}/loop"])
-    return out
+    return OneRobot(
+        paths={k: PathFigures(summarize(ms[k]), cpu_ms[k]) for k in made},
+        worker_minus_loop={
+            t: paired_median(ms[f"{t}/worker"], ms[f"{t}/loop"]) for t in TRANSPORTS
+        },
+    )
 
 
-def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, Any]:
+def many_robots(robots: int, base: Path, work: Path, rounds: int) -> ManyRobots:
     """``robots`` concurrent stock clients, rounds rotating between: this file's server with
     the fast path and without it (its two session kinds, one process), a base checkout's
     server, and openpi-server."""
@@ -154,15 +186,14 @@ def many_robots(robots: int, base: Path, work: Path, rounds: int) -> dict[str, A
         for r in range(rounds):
             for v in names[r % len(names) :] + names[: r % len(names)]:
                 done[v].append(load(make[v], robots, FULL.per_client, FULL.load_timeout_s))
-    out: dict[str, Any] = {v: merge_rounds(done[v]) for v in names}
     # Round by round, taken side by side: the machine's drift between rounds cancels.
     rate = {v: np.array([d.requests / d.seconds for d in done[v]]) for v in names}
-    out["per_round_ratio"] = {
+    per_round_ratio = {
         f"{a} / {b}": round(float(np.median(rate[a] / rate[b])), 3)
         for a, b in (("ours, fast path", "ours, loop path"), ("ours, fast path", "base"),
                      ("ours, loop path", "base"), ("ours, fast path", "openpi"))
     }  # fmt: skip
-    return out
+    return ManyRobots({v: merge_rounds(done[v]) for v in names}, per_round_ratio)
 
 
 def main() -> None:
@@ -189,22 +220,22 @@ def main() -> None:
         print("|---|---:|---:|---:|---:|")
         for t in TRANSPORTS:
             for path in ("worker", "loop"):
-                s = one[f"{t}/{path}"]
-                print(f"| {t}, reply from the {path} | {s['p50_ms']} | {s['p99_ms']} | "
-                      f"{s['cpu_ms']['server']:.3f} | {s['cpu_ms']['client']:.3f} |")  # fmt: skip
+                s = one.paths[f"{t}/{path}"]
+                print(f"| {t}, reply from the {path} | {s.latency.p50_ms} | "
+                      f"{s.latency.p99_ms} | {s.cpu_ms['server']:.3f} | "
+                      f"{s.cpu_ms['client']:.3f} |")  # fmt: skip
         print()
         for t in TRANSPORTS:
-            d = one[f"{t}/worker_minus_loop"]
-            print(f"{t}: worker − loop, paired per seed: {d['median_ms']:+.3f} ms, 95 % "
-                  f"[{d['ci95_ms'][0]:+.3f}, {d['ci95_ms'][1]:+.3f}]")  # fmt: skip
+            d = one.worker_minus_loop[t]
+            print(f"{t}: worker − loop, paired per seed: {d.median_ms:+.3f} ms, 95 % "
+                  f"[{d.ci95_ms[0]:+.3f}, {d.ci95_ms[1]:+.3f}]")  # fmt: skip
         if args.robots:
             many = many_robots(args.robots, args.base.resolve(), Path(work), args.rounds)
             print(f"\n| {args.robots} robots | req/s | p50 ms | p99 ms |\n|---|---:|---:|---:|")
-            ratios = many.pop("per_round_ratio")
-            for v, s in many.items():
-                print(f"| {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |")
+            for v, m in many.servers.items():
+                print(f"| {v} | {m.throughput_rps} | {m.latency.p50_ms} | {m.latency.p99_ms} |")
             print("\nthroughput, the median of per-round ratios:")
-            for pair, r in ratios.items():
+            for pair, r in many.per_round_ratio.items():
                 print(f"- {pair}: {r}×")
 
 

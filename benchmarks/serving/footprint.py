@@ -60,3 +60,18 @@ def client_import(runs: int = 5) -> ClientImport:
         imports_torch=probe.stdout.strip() == "True",
         runs=runs,
     )
+
+
+@dataclass(frozen=True)
+class FootprintSection:
+    """Section 5: our server's RSS (MiB) when ready and after the load sections,
+    openpi-server's after them, our start-to-ready seconds, the client's import."""
+
+    server_rss_mb_ready: float
+    server_rss_mb_after_load: float
+    openpi_server_rss_mb_after_load: float
+    start_to_ready_s: float
+    client: ClientImport
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)

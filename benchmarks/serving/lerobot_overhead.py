@@ -33,11 +33,12 @@ import os
 import subprocess
 import sys
 import tempfile
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from benchmarks.serving import lerobot_rounds
-from benchmarks.serving.common import ROOT, summarize
+from benchmarks.serving.common import ROOT, LatencySummary, summarize
 from benchmarks.serving.lerobot_peer import installed
 from benchmarks.serving.lerobot_side import SIDES, Side, side_env
 from geco_server.launcher import free_ports, launch, server_command, source_env
@@ -46,7 +47,42 @@ TARGET_MS = 2.0
 PATHS = ("geco_v1", "protocol", "stock")
 
 
-def in_process(ports: tuple[int, int, int], args: argparse.Namespace) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Measured:
+    """The rounds, and whose LeRobot classes made them (a release, or ``lerobot_peer``'s)."""
+
+    lerobot: str
+    rounds: lerobot_rounds.Rounds
+
+
+@dataclass(frozen=True)
+class Difference:
+    """A later path less an earlier one: p50 and p99 (ms), the server's own ms per call."""
+
+    p50: float
+    p99: float
+    server_ms: float
+
+
+@dataclass(frozen=True)
+class LeRobotOverhead:
+    """What ``--json`` writes: each path's latency and server ms per call, the differences
+    (``LATER-EARLIER``) and what LeRobot's protocol adds at p50."""
+
+    model: str
+    lerobot: str
+    paths: dict[str, LatencySummary]
+    server_ms_per_call: dict[str, float]
+    differences: dict[str, Difference]
+    added_p50_ms: float
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["paths"] = {name: s.to_json() for name, s in self.paths.items()}
+        return out
+
+
+def in_process(ports: tuple[int, int, int], args: argparse.Namespace) -> Measured:
     """``geco_v1`` and ``protocol`` in this process (LeRobot's classes from ``lerobot_peer``)."""
     from geco_client.proto.lerobot import services_pb2, services_pb2_grpc
 
@@ -65,15 +101,15 @@ def in_process(ports: tuple[int, int, int], args: argparse.Namespace) -> dict[st
                 lerobot_port, args.model, raw, features, helpers, transport
             ),
         }
-        figures = lerobot_rounds.run(
+        rounds = lerobot_rounds.run(
             paths, args.requests, args.block, args.warmup, http_port, args.model
         )
-    return {"lerobot": f"{args.lerobot}.x classes (lerobot_peer)", **figures}
+    return Measured(f"{args.lerobot}.x classes (lerobot_peer)", rounds)
 
 
 def in_side(
     side: Side, ports: tuple[int, int, int], args: argparse.Namespace, workdir: Path
-) -> dict[str, Any]:
+) -> Measured:
     """All three paths in the side environment (its stock client's ``logs/`` in ``workdir``)."""
     http_port, grpc_port, lerobot_port = ports
     env = side_env()
@@ -90,50 +126,51 @@ def in_side(
     )
     if done.returncode != 0:
         raise RuntimeError(f"the side environment's rounds failed:\n{done.stderr[-4000:]}")
-    figures: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
-    return figures
+    # The side environment's last line: {"lerobot", "line", "ms", "server_ms"} (side_main).
+    printed = json.loads(done.stdout.strip().splitlines()[-1])
+    return Measured(printed["lerobot"], lerobot_rounds.Rounds(printed["ms"], printed["server_ms"]))
 
 
-def report(figures: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
-    summary = {name: summarize(ms) for name, ms in figures["ms"].items()}
+def report(measured: Measured, args: argparse.Namespace) -> LeRobotOverhead:
+    summary = {name: summarize(ms) for name, ms in measured.rounds.ms.items()}
+    server_ms = measured.rounds.server_ms
     print(
-        f"model {args.model}, LeRobot {figures['lerobot']}, {args.requests} calls per path, "
+        f"model {args.model}, LeRobot {measured.lerobot}, {args.requests} calls per path, "
         f"interleaved in blocks of {args.block}"
     )
     heads = " ".join(f"{h:>8s}" for h in ("p50 ms", "p90 ms", "p99 ms", "mean ms"))
     print(f"{'path':10s} {heads} {'server ms':>9s}")
     for name, s in summary.items():
-        figures_ = " ".join(f"{s[k]:8.3f}" for k in ("p50_ms", "p90_ms", "p99_ms", "mean_ms"))
-        print(f"{name:10s} {figures_} {figures['server_ms'][name]:9.3f}")
-    differences: dict[str, dict[str, float]] = {}
+        figures_ = " ".join(f"{q:8.3f}" for q in (s.p50_ms, s.p90_ms, s.p99_ms, s.mean_ms))
+        print(f"{name:10s} {figures_} {server_ms[name]:9.3f}")
+    differences: dict[str, Difference] = {}
     for later, earlier in (("protocol", "geco_v1"), ("stock", "protocol"), ("stock", "geco_v1")):
         if later in summary and earlier in summary:
-            differences[f"{later}-{earlier}"] = {
-                q: round(summary[later][f"{q}_ms"] - summary[earlier][f"{q}_ms"], 3)
-                for q in ("p50", "p99")
-            }
-            differences[f"{later}-{earlier}"]["server_ms"] = round(
-                figures["server_ms"][later] - figures["server_ms"][earlier], 3
+            a, b = summary[later], summary[earlier]
+            differences[f"{later}-{earlier}"] = Difference(
+                p50=round(a.p50_ms - b.p50_ms, 3),
+                p99=round(a.p99_ms - b.p99_ms, 3),
+                server_ms=round(server_ms[later] - server_ms[earlier], 3),
             )
     for name, d in differences.items():
         print(
-            f"{name:18s} p50 {d['p50']:+7.3f} ms   p99 {d['p99']:+7.3f} ms   "
-            f"server time {d['server_ms']:+7.3f} ms"
+            f"{name:18s} p50 {d.p50:+7.3f} ms   p99 {d.p99:+7.3f} ms   "
+            f"server time {d.server_ms:+7.3f} ms"
         )
-    added = differences["protocol-geco_v1"]["p50"]
+    added = differences["protocol-geco_v1"].p50
     verdict = "within" if added <= TARGET_MS else "OVER"
     print(
         f"added by serving LeRobot's protocol at p50: {added:.3f} ms "
         f"({verdict} the {TARGET_MS} ms target)"
     )
-    return {
-        "model": args.model,
-        "lerobot": figures["lerobot"],
-        "paths": summary,
-        "server_ms_per_call": figures["server_ms"],
-        "differences": differences,
-        "added_p50_ms": added,
-    }
+    return LeRobotOverhead(
+        model=args.model,
+        lerobot=measured.lerobot,
+        paths=summary,
+        server_ms_per_call=server_ms,
+        differences=differences,
+        added_p50_ms=added,
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -152,8 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.in_process and not side.present:
         print(f"{side.absent_reason()}; the stock path is left out", file=sys.stderr)
         args.in_process = True
-    ports = free_ports(3)
-    http_port, grpc_port, lerobot_port = ports
+    http_port, grpc_port, lerobot_port = free_ports(3)
+    ports = (http_port, grpc_port, lerobot_port)
     flags = ["--threads", "1", "--log-level", "warning", "--log-format", "text",
              "--lerobot-port", str(lerobot_port)]  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
@@ -167,14 +204,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             child.wait_ready()
             if args.in_process:
-                figures = in_process(ports, args)
+                measured = in_process(ports, args)
             else:
-                figures = in_side(side, ports, args, Path(tmp))
+                measured = in_side(side, ports, args, Path(tmp))
         finally:
             child.stop()
-    result = report(figures, args)
+    result = report(measured, args)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        args.json.write_text(json.dumps(result.to_json(), indent=2) + "\n")
     return 0
 
 

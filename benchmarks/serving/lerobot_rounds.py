@@ -123,6 +123,14 @@ def geco_v1(port: int, model: str, obs: dict[str, Any]) -> tuple[Round, Callable
     return call, channel.close
 
 
+@dataclass(frozen=True)
+class Rounds:
+    """The paths' latencies (ms, by path) and the server's own ms per call of each."""
+
+    ms: dict[str, list[float]]
+    server_ms: dict[str, float]
+
+
 @dataclass
 class Transport:
     """The AsyncInference messages and stub (LeRobot's own in a side environment, ours in the
@@ -229,7 +237,7 @@ def run(
     warmup: int,
     http_port: int,
     model: str,
-) -> dict[str, Any]:
+) -> Rounds:
     """The paths' latencies (ms) taking turns in blocks, and the server's own time per call of
     each (its transport's duration sum read around each of its blocks)."""
     clocks = {
@@ -244,7 +252,7 @@ def run(
     finally:
         for _, close in paths.values():
             close()
-    return {"ms": ms, "server_ms": {k: v["server"] for k, v in server_ms.items()}}
+    return Rounds(ms, {k: v["server"] for k, v in server_ms.items()})
 
 
 def side_main(argv: list[str] | None = None) -> int:
@@ -280,9 +288,10 @@ def side_main(argv: list[str] | None = None) -> int:
         "protocol": protocol(args.lerobot_port, args.model, raw, features, helpers, transport),
         "stock": stock(args.lerobot_port, args.model, raw, line),
     }
-    figures = run(paths, args.requests, args.block, args.warmup, args.http_port, args.model)
+    rounds = run(paths, args.requests, args.block, args.warmup, args.http_port, args.model)
     release = sys.modules["lerobot"].__version__
-    print(json.dumps({"lerobot": release, "line": line, **figures}), flush=True)
+    figures = {"lerobot": release, "line": line, "ms": rounds.ms, "server_ms": rounds.server_ms}
+    print(json.dumps(figures), flush=True)
     return 0
 
 

@@ -30,12 +30,13 @@ import tempfile
 import threading
 import time
 import urllib.request
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from benchmarks.serving.common import ratio, summarize
+from benchmarks.serving.common import LatencySummary, ratio, summarize
 from benchmarks.serving.models import observation, served_policy, state_repository
 from benchmarks.serving.score_floor import RESULTS, Items
 from benchmarks.serving.servers import Launcher, Started
@@ -161,6 +162,50 @@ class Robot:
         self.ws._ws.close()
 
 
+@dataclass(frozen=True)
+class LiveFigures:
+    """One server: the robot's latency alone and beside scoring, their p50 and p99 ratios,
+    batch items answered per second beside the robot, and by class (``live``, ``batch``) the
+    mean rows per step (``None``: no step) and the steps."""
+
+    robot_alone: LatencySummary
+    robot_while_scoring: LatencySummary
+    p50_ratio: float
+    p99_ratio: float
+    scoring_frames_per_s_while_live: float
+    rows_per_step_while_scoring: dict[str, float | None]
+    steps_while_scoring: dict[str, int]
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["robot_alone"] = self.robot_alone.to_json()
+        out["robot_while_scoring"] = self.robot_while_scoring.to_json()
+        return out
+
+
+@dataclass(frozen=True)
+class LiveUnderScoring:
+    """What ``--out`` holds: this checkout's figures (at the top level), each ``--tree``'s
+    (``None``: no tree, left out of the JSON) and the run's settings."""
+
+    this: LiveFigures
+    trees: dict[str, LiveFigures] | None
+    phase_s: float
+    rounds: int
+    period_ms: float
+    items_per_body: int
+    threads: int
+    server_flags: list[str]
+    note: str
+
+    def to_json(self) -> dict[str, Any]:
+        out = self.this.to_json()
+        if self.trees is not None:
+            out["trees"] = {name: figures.to_json() for name, figures in self.trees.items()}
+        settings = asdict(self)
+        return out | {k: v for k, v in settings.items() if k not in ("this", "trees")}
+
+
 class Totals:
     """One server's figures over the rounds."""
 
@@ -170,20 +215,20 @@ class Totals:
         self.frames, self.seconds = 0.0, 0.0
         self.rows: dict[str, list[float]] = {"live": [0.0, 0.0], "batch": [0.0, 0.0]}
 
-    def report(self) -> dict[str, Any]:
+    def report(self) -> LiveFigures:
         a, s = summarize(self.alone), summarize(self.scoring)
-        return {
-            "robot_alone": a,
-            "robot_while_scoring": s,
-            "p50_ratio": ratio(s["p50_ms"], a["p50_ms"]),
-            "p99_ratio": ratio(s["p99_ms"], a["p99_ms"]),
-            "scoring_frames_per_s_while_live": round(self.frames / self.seconds, 1),
-            "rows_per_step_while_scoring": {
+        return LiveFigures(
+            robot_alone=a,
+            robot_while_scoring=s,
+            p50_ratio=ratio(s.p50_ms, a.p50_ms),
+            p99_ratio=ratio(s.p99_ms, a.p99_ms),
+            scoring_frames_per_s_while_live=round(self.frames / self.seconds, 1),
+            rows_per_step_while_scoring={
                 work: round(total / count, 2) if count else None
                 for work, (total, count) in self.rows.items()
             },
-            "steps_while_scoring": {work: int(n) for work, (_, n) in self.rows.items()},
-        }
+            steps_while_scoring={work: int(n) for work, (_, n) in self.rows.items()},
+        )
 
 
 def one_round(
@@ -288,18 +333,17 @@ def main(argv: list[str] | None = None) -> int:
                 for name, started in servers.items():  # the servers take turns
                     print(f"  round {r + 1}, {name}:", end="", flush=True)
                     one_round(started, model, obs, body, args, totals[name])
-    result: dict[str, Any] = totals["this"].report()
-    if trees:
-        result["trees"] = {name: totals[name].report() for name in trees}
-    result |= {
-        "phase_s": args.phase_s,
-        "rounds": args.rounds,
-        "period_ms": args.period_ms,
-        "items_per_body": args.items,
-        "threads": args.threads,
-        "server_flags": args.server_flag,
-        "note": "shared 2-core machine: read the ratios",
-    }
+    result = LiveUnderScoring(
+        this=totals["this"].report(),
+        trees={name: totals[name].report() for name in trees} if trees else None,
+        phase_s=args.phase_s,
+        rounds=args.rounds,
+        period_ms=args.period_ms,
+        items_per_body=args.items,
+        threads=args.threads,
+        server_flags=args.server_flag,
+        note="shared 2-core machine: read the ratios",
+    ).to_json()
     print(json.dumps(result, indent=2))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -18,12 +18,15 @@ import argparse
 import dataclasses
 import json
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from benchmarks.serving import clients
 from benchmarks.serving.common import (
     Clock,
+    LatencySummary,
+    PairedDifference,
     Profile,
     interleaved,
     paired_median,
@@ -50,6 +53,74 @@ VARIANTS = (
 TREE_VARIANTS = ("websocket", "http_geco_client", "grpc_unary")
 
 
+@dataclass(frozen=True)
+class PathRow:
+    """One way of asking for a chunk: latency, lock-step throughput, CPU ms per request by
+    clock (``server``, ``client``); every path but the floor also its difference from the floor
+    (p50, paired per seed, CPU), a ``--tree`` path its paired difference from this checkout's.
+    Absent: ``None``, left out of the JSON."""
+
+    latency: LatencySummary
+    throughput_rps: float
+    cpu_ms: dict[str, float]
+    added_p50_ms: float | None = None
+    added_paired: PairedDifference | None = None
+    added_cpu_ms: float | None = None
+    vs_this_checkout: PairedDifference | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            **self.latency.to_json(),
+            "throughput_rps": self.throughput_rps,
+            "cpu_ms": self.cpu_ms,
+        }
+        if self.added_p50_ms is not None:
+            out["added_p50_ms"] = self.added_p50_ms
+        if self.added_paired is not None:
+            out["added_paired"] = self.added_paired.to_json()
+        if self.added_cpu_ms is not None:
+            out["added_cpu_ms"] = self.added_cpu_ms
+        if self.vs_this_checkout is not None:
+            out["vs_this_checkout"] = self.vs_this_checkout.to_json()
+        return out
+
+
+@dataclass(frozen=True)
+class VersusOpenpi:
+    """Ours over WebSocket against openpi-server: ratios (ours / theirs) and the paired
+    per-seed difference (ours − theirs)."""
+
+    throughput_ratio: float
+    p50_ratio: float
+    p99_ratio: float
+    paired: PairedDifference
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "throughput_ratio": self.throughput_ratio,
+            "p50_ratio": self.p50_ratio,
+            "p99_ratio": self.p99_ratio,
+            "paired": self.paired.to_json(),
+        }
+
+
+@dataclass(frozen=True)
+class OneRobotSection:
+    """Section 6: a row per path (``VARIANTS``, then ``TRANSPORT@TREE``; in the JSON each is
+    a key beside ``model``) and ours against openpi-server."""
+
+    model: str
+    requests: int
+    paths: dict[str, PathRow]
+    websocket_vs_openpi: VersusOpenpi
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"model": self.model, "requests": self.requests}
+        out |= {name: row.to_json() for name, row in self.paths.items()}
+        out["websocket_vs_openpi"] = self.websocket_vs_openpi.to_json()
+        return out
+
+
 def measure(
     profile: Profile,
     ours: Started,
@@ -58,7 +129,7 @@ def measure(
     policy: GeCOPolicy,
     obs: dict[str, Any],
     trees: dict[str, Started] | None = None,
-) -> dict[str, Any]:
+) -> OneRobotSection:
     """The section; ``trees``: servers of other checkouts, whose transports take turns too
     (``websocket@NAME`` …), so a change is measured against its base in one run."""
     made = {
@@ -91,29 +162,39 @@ def measure(
     finally:
         for _, close in made.values():
             close()
-    out: dict[str, Any] = {"model": model, "requests": profile.one_robot_requests}
-    for name in names:
-        s = summarize(ms[name])
-        s["throughput_rps"] = round(1e3 * len(ms[name]) / sum(ms[name]), 1)
-        s["cpu_ms"] = cpu_ms[name]
-        out[name] = s
-    floor, peer = out["in_process"], out["openpi_server"]
+    rows = {
+        name: PathRow(
+            latency=summarize(ms[name]),
+            throughput_rps=round(1e3 * len(ms[name]) / sum(ms[name]), 1),
+            cpu_ms=cpu_ms[name],
+        )
+        for name in names
+    }
+    floor, peer = rows["in_process"], rows["openpi_server"]
     for name in names[1:]:
-        row = out[name]
-        row["added_p50_ms"] = round(row["p50_ms"] - floor["p50_ms"], 3)
-        row["added_paired"] = paired_median(ms[name], ms["in_process"])
-        row["added_cpu_ms"] = round(sum(row["cpu_ms"].values()) - floor["cpu_ms"]["client"], 3)
+        row = rows[name]
+        rows[name] = dataclasses.replace(
+            row,
+            added_p50_ms=round(row.latency.p50_ms - floor.latency.p50_ms, 3),
+            added_paired=paired_median(ms[name], ms["in_process"]),
+            added_cpu_ms=round(sum(row.cpu_ms.values()) - floor.cpu_ms["client"], 3),
+        )
     for tree in trees or {}:
         for t in TREE_VARIANTS:
-            out[f"{t}@{tree}"]["vs_this_checkout"] = paired_median(ms[f"{t}@{tree}"], ms[t])
-    ws = out["websocket"]
-    out["websocket_vs_openpi"] = {
-        "throughput_ratio": ratio(ws["throughput_rps"], peer["throughput_rps"]),
-        "p50_ratio": ratio(ws["p50_ms"], peer["p50_ms"]),
-        "p99_ratio": ratio(ws["p99_ms"], peer["p99_ms"]),
-        "paired": paired_median(ms["websocket"], ms["openpi_server"]),
-    }
-    return out
+            key = f"{t}@{tree}"
+            rows[key] = dataclasses.replace(
+                rows[key], vs_this_checkout=paired_median(ms[key], ms[t])
+            )
+    ws = rows["websocket"]
+    versus = VersusOpenpi(
+        throughput_ratio=ratio(ws.throughput_rps, peer.throughput_rps),
+        p50_ratio=ratio(ws.latency.p50_ms, peer.latency.p50_ms),
+        p99_ratio=ratio(ws.latency.p99_ms, peer.latency.p99_ms),
+        paired=paired_median(ms["websocket"], ms["openpi_server"]),
+    )
+    return OneRobotSection(
+        model=model, requests=profile.one_robot_requests, paths=rows, websocket_vs_openpi=versus
+    )
 
 
 def main() -> None:
@@ -151,17 +232,17 @@ def main() -> None:
             section = measure(profile, ours, theirs, name, policy, observation(policy),
                               dict(zip(trees, others, strict=True)))  # fmt: skip
     if args.out:
-        Path(args.out).write_text(json.dumps(section, indent=2) + "\n")
-    print("\n".join(report._one_robot_section(section)))
+        Path(args.out).write_text(json.dumps(section.to_json(), indent=2) + "\n")
+    print("\n".join(report.one_robot_section(section)))
     if trees:
         print("\n| transport | " + " | ".join(["this checkout", *trees]) + " |")
         print("|---|" + "---:|" * (len(trees) + 1))
         for t in TREE_VARIANTS:
-            cells = [section[t]] + [section[f"{t}@{tree}"] for tree in trees]
-            figures = " | ".join(f"{c['p50_ms']} (+{c['added_p50_ms']})" for c in cells)
+            cells = [section.paths[t]] + [section.paths[f"{t}@{tree}"] for tree in trees]
+            figures = " | ".join(f"{c.latency.p50_ms} (+{c.added_p50_ms})" for c in cells)
             print(f"| {t} p50 ms (added) | {figures} |")
             shifts = " | ".join(
-                report._paired_cell(section[f"{t}@{tree}"]["vs_this_checkout"]) for tree in trees
+                report.paired_cell(section.paths[f"{t}@{tree}"].vs_this_checkout) for tree in trees
             )
             print(f"| {t}, paired per seed: other − this | | {shifts} |")
     print("\n| target | met | measured |\n|---|---|---|")

@@ -6,11 +6,15 @@ servers taking turns in blocks), then N concurrent clients, rounds alternating b
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
 from typing import Any
 
 from benchmarks.serving import clients
 from benchmarks.serving.common import (
+    LatencySummary,
     LoadRound,
+    LoadSummary,
     Profile,
     interleaved,
     load,
@@ -22,9 +26,34 @@ from benchmarks.serving.servers import Started
 VARIANTS = ("openpi_server", "geco_serve")
 
 
-def measure(
-    profile: Profile, ours: Started, theirs: Started, obs: dict[str, Any]
-) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Concurrent:
+    """N concurrent clients: each server's merged rounds (``VARIANTS``; in the JSON each is a
+    key beside the ratio) and our throughput over openpi-server's."""
+
+    servers: dict[str, LoadSummary]
+    throughput_ratio: float
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {v: s.to_json() for v, s in self.servers.items()}
+        return out | {"throughput_ratio": self.throughput_ratio}
+
+
+@dataclass(frozen=True)
+class PeerSection:
+    """Section 2: one client per server (``VARIANTS``), then by number of concurrent clients."""
+
+    one_client: dict[str, LatencySummary]
+    concurrent: dict[int, Concurrent]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "one_client": {v: s.to_json() for v, s in self.one_client.items()},
+            "concurrent": {str(n): c.to_json() for n, c in self.concurrent.items()},
+        }
+
+
+def measure(profile: Profile, ours: Started, theirs: Started, obs: dict[str, Any]) -> PeerSection:
     ports = {"openpi_server": theirs.http_port, "geco_serve": ours.http_port}
     single = {v: clients.websocket(ports[v], obs) for v in VARIANTS}
     try:
@@ -37,8 +66,7 @@ def measure(
     finally:
         for _, close in single.values():
             close()
-    out: dict[str, Any] = {"one_client": {v: summarize(ms[v]) for v in VARIANTS}}
-    concurrent: dict[str, dict[str, Any]] = {}
+    concurrent: dict[int, Concurrent] = {}
     for n in profile.peer_clients:
         rounds: dict[str, list[LoadRound]] = {v: [] for v in VARIANTS}
         for r in range(profile.rounds):
@@ -46,16 +74,16 @@ def measure(
             for v in order:
                 rounds[v].append(
                     load(
-                        lambda v=v: clients.websocket(ports[v], obs),
+                        functools.partial(clients.websocket, ports[v], obs),
                         n,
                         profile.per_client,
                         profile.load_timeout_s,
                     )
                 )
-        concurrent[str(n)] = {v: merge_rounds(rounds[v]) for v in VARIANTS}
-        ours_n, theirs_n = concurrent[str(n)]["geco_serve"], concurrent[str(n)]["openpi_server"]
-        concurrent[str(n)]["throughput_ratio"] = round(
-            ours_n["throughput_rps"] / max(theirs_n["throughput_rps"], 1e-9), 2
+        merged = {v: merge_rounds(rounds[v]) for v in VARIANTS}
+        ours_n, theirs_n = merged["geco_serve"], merged["openpi_server"]
+        concurrent[n] = Concurrent(
+            servers=merged,
+            throughput_ratio=round(ours_n.throughput_rps / max(theirs_n.throughput_rps, 1e-9), 2),
         )
-    out["concurrent"] = concurrent
-    return out
+    return PeerSection(one_client={v: summarize(ms[v]) for v in VARIANTS}, concurrent=concurrent)

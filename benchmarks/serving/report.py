@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Iterable
+from pathlib import Path
 
 from benchmarks.serving import wire
 from benchmarks.serving.batching import MODES
 from benchmarks.serving.clients import LABELS, TRANSPORTS
+from benchmarks.serving.common import LoadSummary, PairedDifference
+from benchmarks.serving.one_robot import OneRobotSection
+from benchmarks.serving.overhead import OverheadSection
+from benchmarks.serving.run_results import ServingResults
 
 TARGET_RATIO = 1.15  # transport p50 / in-process p50, state model
 TARGET_IMAGE_ADDED_MS = 2.0  # transport p50 − in-process p50, image model
@@ -19,138 +24,139 @@ TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, sto
 TARGET_ONE_ROBOT_ADDED_MS = {"websocket": 0.3, "grpc_unary": 0.5, "http_geco_client": 1.0}
 
 
-def _overhead_table(section: dict[str, Any]) -> list[str]:
+def _overhead_table(section: OverheadSection) -> list[str]:
     rows = [
         "| path | p50 ms | p99 ms | added p50 ms | ratio p50 | ratio p99 |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    floor = section["in_process"]
-    rows.append(f"| {LABELS['in_process']} | {floor['p50_ms']} | {floor['p99_ms']} | | 1 | 1 |")
+    floor = section.in_process
+    rows.append(f"| {LABELS['in_process']} | {floor.p50_ms} | {floor.p99_ms} | | 1 | 1 |")
     for t in TRANSPORTS:
-        s = section[t]
+        s = section.transports[t]
         rows.append(
-            f"| {LABELS[t]} | {s['p50_ms']} | {s['p99_ms']} | {s['added_p50_ms']} | "
-            f"{s['ratio_p50']} | {s['ratio_p99']} |"
+            f"| {LABELS[t]} | {s.latency.p50_ms} | {s.latency.p99_ms} | {s.added_p50_ms} | "
+            f"{s.ratio_p50} | {s.ratio_p99} |"
         )
     return rows
 
 
-def _clients_at(table: dict[str, Any], n: int) -> str | None:
-    if str(n) in table:
-        return str(n)
-    keys = sorted(table, key=int)
-    return keys[-1] if keys else None
+def _clients_at(clients: Iterable[int], n: int) -> int | None:
+    """``n`` if it was measured, else the most clients measured (``None``: none were)."""
+    measured = sorted(clients)
+    if n in measured:
+        return n
+    return measured[-1] if measured else None
 
 
-def one_robot_targets(section: dict[str, Any]) -> list[tuple[str, bool, str]]:
+def one_robot_targets(section: OneRobotSection) -> list[tuple[str, bool, str]]:
     """The one-robot rows: throughput and p99 against openpi-server, added p50s."""
-    ws, peer, floor = section["websocket"], section["openpi_server"], section["in_process"]
-    speed = section["websocket_vs_openpi"]["throughput_ratio"]
+    paths = section.paths
+    ws, peer, floor = paths["websocket"], paths["openpi_server"], paths["in_process"]
+    speed = section.websocket_vs_openpi.throughput_ratio
     out = [
         (
             f"1 robot, WebSocket throughput ≥ {TARGET_ONE_ROBOT_THROUGHPUT} × openpi-server",
             speed >= TARGET_ONE_ROBOT_THROUGHPUT,
-            f"{speed}× ({ws['throughput_rps']} vs {peer['throughput_rps']} req/s)",
+            f"{speed}× ({ws.throughput_rps} vs {peer.throughput_rps} req/s)",
         ),
         (
             "1 robot, WebSocket p99 ≤ openpi-server's",
-            ws["p99_ms"] <= peer["p99_ms"],
-            f"{ws['p99_ms']} vs {peer['p99_ms']} ms",
+            ws.latency.p99_ms <= peer.latency.p99_ms,
+            f"{ws.latency.p99_ms} vs {peer.latency.p99_ms} ms",
         ),
     ]
     for t, limit in TARGET_ONE_ROBOT_ADDED_MS.items():
-        a = section[t]["added_p50_ms"]
+        row = paths[t]
+        a = row.added_p50_ms
         out.append(
             (
                 f"1 robot, {t} added p50 ≤ {limit} ms over in-process",
-                a <= limit,
-                f"+{a} ms ({section[t]['p50_ms']} vs {floor['p50_ms']} ms)",
+                a is not None and a <= limit,
+                f"+{a} ms ({row.latency.p50_ms} vs {floor.latency.p50_ms} ms)",
             )
         )
     return out
 
 
-def targets(results: dict[str, Any]) -> list[tuple[str, bool, str]]:
+def targets(results: ServingResults) -> list[tuple[str, bool, str]]:
     """(target, met, the measured figures) for each serving target (the TARGET_* above)."""
-    out = []
-    if "one_robot" in results:
-        out += one_robot_targets(results["one_robot"])
-    if "wire" in results:
-        out += wire.targets(wire.WireSection.from_json(results["wire"]))
-    state, image = results["overhead"]["state"], results["overhead"]["image"]
+    s = results.sections
+    out = one_robot_targets(s.one_robot) + wire.targets(s.wire)
+    state, image = s.overhead["state"], s.overhead["image"]
     for t in ("websocket", "grpc_unary", "grpc_stream"):
-        r = state[t]["ratio_p50"]
+        r = state.transports[t].ratio_p50
         out.append(
             (
                 f"{t} p50 ≤ {TARGET_RATIO} × in-process (state model)",
                 r <= TARGET_RATIO,
-                f"{r}× ({state[t]['p50_ms']} vs {state['in_process']['p50_ms']} ms)",
+                f"{r}× ({state.transports[t].latency.p50_ms} vs {state.in_process.p50_ms} ms)",
             )
         )
-        a = image[t]["added_p50_ms"]
+        a = image.transports[t].added_p50_ms
         out.append(
             (
                 f"{t} added p50 ≤ {TARGET_IMAGE_ADDED_MS} ms (3-camera image model)",
                 a <= TARGET_IMAGE_ADDED_MS,
-                f"+{a} ms ({image[t]['p50_ms']} vs {image['in_process']['p50_ms']} ms)",
+                f"+{a} ms ({image.transports[t].latency.p50_ms} vs {image.in_process.p50_ms} ms)",
             )
         )
-    conc = results["openpi"]["concurrent"]
+    conc = s.openpi.concurrent
     n = _clients_at(conc, TARGET_CLIENTS)
     if n is not None:
-        ours, theirs = conc[n]["geco_serve"], conc[n]["openpi_server"]
-        speedup = conc[n]["throughput_ratio"]
+        ours, theirs = conc[n].servers["geco_serve"], conc[n].servers["openpi_server"]
+        speedup = conc[n].throughput_ratio
         out.append(
             (
                 f"throughput ≥ {TARGET_PEER_SPEEDUP} × openpi-server at {n} clients",
                 speedup >= TARGET_PEER_SPEEDUP,
-                f"{speedup}× ({ours['throughput_rps']} vs {theirs['throughput_rps']} req/s)",
+                f"{speedup}× ({ours.throughput_rps} vs {theirs.throughput_rps} req/s)",
             )
         )
         out.append(
             (
                 f"our p99 < openpi-server's at {n} clients",
-                ours["p99_ms"] < theirs["p99_ms"],
-                f"{ours['p99_ms']} vs {theirs['p99_ms']} ms",
+                ours.latency.p99_ms < theirs.latency.p99_ms,
+                f"{ours.latency.p99_ms} vs {theirs.latency.p99_ms} ms",
             )
         )
-    bat = results["batching"]
+    bat = s.batching.by_clients
     n = _clients_at(bat, TARGET_CLIENTS)
     if n is not None:
         it, bl = bat[n]["iteration"], bat[n]["batch"]
-        met = it["p99_ms"] < bl["p99_ms"] and it["throughput_rps"] >= bl["throughput_rps"]
+        met = it.latency.p99_ms < bl.latency.p99_ms and it.throughput_rps >= bl.throughput_rps
         out.append(
             (
                 f"iteration p99 < batch p99 at ≥ throughput, {n} clients",
                 met,
-                f"p99 {it['p99_ms']} vs {bl['p99_ms']} ms; "
-                f"{it['throughput_rps']} vs {bl['throughput_rps']} req/s",
+                f"p99 {it.latency.p99_ms} vs {bl.latency.p99_ms} ms; "
+                f"{it.throughput_rps} vs {bl.throughput_rps} req/s",
             )
         )
-    ad = results["adaptive"]["per_call"]
-    rf = results["adaptive"]["matched_rf"]
-    g = ad["geco_early_exit"]
+    ad = s.adaptive.per_call
+    rf = s.adaptive.matched_rf
+    g = ad["geco_early_exit"].latency
     for variant in (rf, f"{rf}_sampling_only"):
+        v = ad[variant].latency
         out.append(
             (
                 f"GeCO early exit faster than {variant} (p50, wall time)",
-                g["p50_ms"] < ad[variant]["p50_ms"],
-                f"{g['p50_ms']} vs {ad[variant]['p50_ms']} ms",
+                g.p50_ms < v.p50_ms,
+                f"{g.p50_ms} vs {v.p50_ms} ms",
             )
         )
     return out  # fmt: skip
 
 
-def markdown(results: dict[str, Any]) -> str:
-    run = results.get("run", {})
+def markdown(results: ServingResults) -> str:
+    run, s = results.run, results.sections
     lines = [
         "# Serving benchmark",
         "",
-        f"`{run.get('command', 'run.py')}` — profile **{run.get('profile')}**, device "
-        f"{run.get('device')}, {run.get('cpus')} CPUs, torch {run.get('torch')} with "
-        f"{run.get('torch_threads')} thread(s) in every server and in the in-process floor "
-        f"(both with the servers' malloc thresholds: {run.get('malloc_tuned')}), "
-        f"{run.get('wall_s')} s in all; load average at the end {run.get('load_average_at_end')}. "
+        f"`{run.command}` — profile **{run.profile}**, device "
+        f"{run.device}, {run.cpus} CPUs, torch {run.torch} with "
+        f"{run.torch_threads} thread(s) in every server and in the in-process floor "
+        f"(both with the servers' malloc thresholds: {run.malloc_tuned}), "
+        f"{run.wall_s} s in all; load average at the end {run.load_average_at_end}. "
         "All variants of a table were measured in the same run, taking turns (blocks or "
         "alternating rounds); on a shared, loaded machine the ratios are the figures to read.",
         "",
@@ -161,42 +167,43 @@ def markdown(results: dict[str, Any]) -> str:
     ]
     lines += [f"| {t} | {'yes' if ok else '**no**'} | {m} |" for t, ok, m in targets(results)]
     for kind, title in (("state", "bundled state model"), ("image", "three 224×224 RGB views")):
-        section = results["overhead"][kind]
-        lines += ["", f"## 1. Overhead vs in-process: {title} (`{section['model']}`)", ""]
+        section = s.overhead[kind]
+        lines += ["", f"## 1. Overhead vs in-process: {title} (`{section.model}`)", ""]
         lines += _overhead_table(section)
-        lines += ["", f"{section['requests']} requests per path, one client, same seeds."]
-    if "one_robot" in results:
-        lines += _one_robot_section(results["one_robot"])
-    op = results["openpi"]
+        lines += ["", f"{section.requests} requests per path, one client, same seeds."]
+    lines += one_robot_section(s.one_robot)
+    op = s.openpi
     lines += ["", "## 2. openpi-server 0.1.0 vs ours (same policy, stock openpi-client)", ""]
     lines += [
         "| clients | server | throughput req/s | p50 ms | p99 ms |",
         "|---:|---|---:|---:|---:|",
     ]
     for v in ("openpi_server", "geco_serve"):
-        s = op["one_client"][v]
-        lines.append(f"| 1 | {v} | | {s['p50_ms']} | {s['p99_ms']} |")
-    for n, row in op["concurrent"].items():
+        one = op.one_client[v]
+        lines.append(f"| 1 | {v} | | {one.p50_ms} | {one.p99_ms} |")
+    for n, row in op.concurrent.items():
         for v in ("openpi_server", "geco_serve"):
-            s = row[v]
-            lines.append(f"| {n} | {v} | {s['throughput_rps']} | {s['p50_ms']} | {s['p99_ms']} |")
+            m = row.servers[v]
+            lines.append(
+                f"| {n} | {v} | {m.throughput_rps} | {m.latency.p50_ms} | {m.latency.p99_ms} |"
+            )
     lines += ["", "## 3. Batching: throughput and p99 vs concurrent clients (WebSocket)", ""]
     lines += [
         "| clients | " + " | ".join(f"{m} req/s | {m} p99 ms" for m in MODES) + " |",
         "|---:|" + "---:|" * (2 * len(MODES)),
     ]
-    for n, row in results["batching"].items():
-        cells = " | ".join(f"{row[m]['throughput_rps']} | {row[m]['p99_ms']}" for m in MODES)
+    for n, modes in s.batching.by_clients.items():
+        cells = " | ".join(f"{modes[m].throughput_rps} | {modes[m].latency.p99_ms}" for m in MODES)
         lines.append(f"| {n} | {cells} |")
-    ad = results["adaptive"]
+    ad = s.adaptive
     lines += [
         "",
         "## 4. Adaptive compute in wall time (in-process, one call at a time)",
         "",
-        f"{ad['observations']} observations recorded from rollouts of the bundled model on "
-        f"{', '.join(ad['tasks'])}; K_max {ad['k_max']}, τ {ad['tolerance']} (read from the "
-        f"checkpoint). GeCO's success at this τ: {ad.get('geco_success') or 'no figure'}; it is "
-        f"compared with **{ad['matched_rf']}**, the fewest RF steps whose success matches it. RF: "
+        f"{ad.observations} observations recorded from rollouts of the bundled model on "
+        f"{', '.join(ad.tasks)}; K_max {ad.k_max}, τ {ad.tolerance} (read from the "
+        f"checkpoint). GeCO's success at this τ: {ad.geco_success or 'no figure'}; it is "
+        f"compared with **{ad.matched_rf}**, the fewest RF steps whose success matches it. RF: "
         "the same backbone with a time input, random weights (timing only; success from "
         "`benchmarks/metaworld/RESULTS.md`); as served it adds one field evaluation for its OOD "
         "proxy.",
@@ -204,47 +211,46 @@ def markdown(results: dict[str, Any]) -> str:
         "| variant | p50 ms | p99 ms | mean ms | field evals / call | Meta-World success |",
         "|---|---:|---:|---:|---:|---:|",
     ]
-    for name, s in ad["per_call"].items():
+    for name, call in ad.per_call.items():
+        success = "" if call.success_metaworld is None else call.success_metaworld
         lines.append(
-            f"| {name} | {s['p50_ms']} | {s['p99_ms']} | {s['mean_ms']} | "
-            f"{s['mean_field_evals']} | {s.get('success_metaworld', '')} |"
+            f"| {name} | {call.latency.p50_ms} | {call.latency.p99_ms} | {call.latency.mean_ms} | "
+            f"{call.mean_field_evals} | {success} |"
         )
     lines += ["", "| batched call over all observations | rows evaluated | Σ NFE | ms |"]
     lines += ["|---|---:|---:|---:|"]
-    for name, s in ad["batched"].items():
-        lines.append(
-            f"| {name} (batch {s['batch']}) | {s['rows_evaluated']} | {s['sum_nfe']} | {s['ms']} |"
-        )
-    fp = results["footprint"]
-    client = fp["client"]
+    for name, b in ad.batched.items():
+        lines.append(f"| {name} (batch {b.batch}) | {b.rows_evaluated} | {b.sum_nfe} | {b.ms} |")
+    fp = s.footprint
+    client = fp.client
     lines += [
         "",
         "## 5. Footprint",
         "",
         "| measurement | value |",
         "|---|---:|",
-        f"| server RSS, bundled model, after warm-up (ready) | {fp['server_rss_mb_ready']} MiB |",
-        f"| server RSS after the load sections | {fp['server_rss_mb_after_load']} MiB |",
+        f"| server RSS, bundled model, after warm-up (ready) | {fp.server_rss_mb_ready} MiB |",
+        f"| server RSS after the load sections | {fp.server_rss_mb_after_load} MiB |",
         f"| openpi-server RSS (same policy) after load | "
-        f"{fp['openpi_server_rss_mb_after_load']} MiB |",
-        f"| start-to-ready (process start → `/readyz` 200) | {fp['start_to_ready_s']} s |",
-        f"| `import geco_client` (wall, minus bare interpreter) | {client['import_ms']} ms |",
-        f"| `-X importtime` cumulative `geco_client` | {client['importtime_cumulative_ms']} ms |",
-        f"| client imports torch | {client['imports_torch']} |",
+        f"{fp.openpi_server_rss_mb_after_load} MiB |",
+        f"| start-to-ready (process start → `/readyz` 200) | {fp.start_to_ready_s} s |",
+        f"| `import geco_client` (wall, minus bare interpreter) | {client.import_ms} ms |",
+        f"| `-X importtime` cumulative `geco_client` | {client.importtime_cumulative_ms} ms |",
+        f"| client imports torch | {client.imports_torch} |",
     ]
-    if "wire" in results:
-        lines += ["", *wire.markdown(wire.WireSection.from_json(results["wire"]))]
-    lines += ["", f"Section wall times (s): {results.get('seconds')}."]
+    lines += ["", *wire.markdown(s.wire)]
+    lines += ["", f"Section wall times (s): {s.seconds}."]
     return "\n".join(lines) + "\n"
 
 
 ONE_ROBOT_LABELS = {**LABELS, "openpi_server": "openpi-server 0.1.0 (same policy, same client)"}
 
 
-def _one_robot_section(section: dict[str, Any]) -> list[str]:
+def one_robot_section(section: OneRobotSection) -> list[str]:
+    """Section 6's table and its note, as markdown lines."""
     lines = [
         "",
-        f"## 6. One robot: the floor, every transport and openpi-server (`{section['model']}`)",
+        f"## 6. One robot: the floor, every transport and openpi-server (`{section.model}`)",
         "",
         "| path | req/s | p50 ms | p99 ms | added p50 ms | added, paired per seed [95 %] ms "
         "| CPU ms / request: server + client | added CPU ms |",
@@ -252,52 +258,56 @@ def _one_robot_section(section: dict[str, Any]) -> list[str]:
     ]
     names = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
              "grpc_unary")  # fmt: skip
-    for name in (n for n in names if n in section):
-        s = section[name]
-        added = s.get("added_p50_ms", "")
-        paired = _paired_cell(s["added_paired"]) if "added_paired" in s else ""
-        cpu = s.get("cpu_ms", {})
+    for name in (n for n in names if n in section.paths):
+        row = section.paths[name]
+        added = "" if row.added_p50_ms is None else row.added_p50_ms
+        cpu = row.cpu_ms
         used = f"{cpu.get('server', 0):.3f} + {cpu['client']:.3f}" if cpu else ""
+        added_cpu = "" if row.added_cpu_ms is None else row.added_cpu_ms
         lines.append(
-            f"| {ONE_ROBOT_LABELS[name]} | {s['throughput_rps']} | {s['p50_ms']} | "
-            f"{s['p99_ms']} | {added} | {paired} | {used} | {s.get('added_cpu_ms', '')} |"
+            f"| {ONE_ROBOT_LABELS[name]} | {row.throughput_rps} | {row.latency.p50_ms} | "
+            f"{row.latency.p99_ms} | {added} | {paired_cell(row.added_paired)} | {used} | "
+            f"{added_cpu} |"
         )
-    vs = section["websocket_vs_openpi"]
+    vs = section.websocket_vs_openpi
     lines += [
         "",
-        f"{section['requests']} requests per path, one lock-step client each, taking turns in "
+        f"{section.requests} requests per path, one lock-step client each, taking turns in "
         f"blocks on the same seeds (req/s = requests / Σ latency). Paired: the median of the "
         f"per-seed differences from the floor, so the compute's own variation cancels. CPU: the "
         f"server's process (every thread) and the benchmark's (the client; the floor's compute), "
         f"over each path's own blocks. Ours over WebSocket vs openpi-server: throughput "
-        f"{vs['throughput_ratio']}×, p50 {vs['p50_ratio']}×, p99 {vs['p99_ratio']}×"
-        + (f", paired per seed {_paired_cell(vs['paired'])} ms." if "paired" in vs else "."),
+        f"{vs.throughput_ratio}×, p50 {vs.p50_ratio}×, p99 {vs.p99_ratio}×, paired per seed "
+        f"{paired_cell(vs.paired)} ms.",
     ]
     return lines
 
 
-def _paired_cell(p: dict[str, Any]) -> str:
-    lo, hi = p["ci95_ms"]
-    return f"{p['median_ms']:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+def paired_cell(p: PairedDifference | None) -> str:
+    """``median [low, high]`` in signed ms; empty where there is no paired figure."""
+    if p is None:
+        return ""
+    lo, hi = p.ci95_ms
+    return f"{p.median_ms:+.3f} [{lo:+.3f}, {hi:+.3f}]"
 
 
-def plot(results: dict[str, Any], path: Any) -> None:
+def plot(results: ServingResults, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax_p99, ax_rps) = plt.subplots(1, 2, figsize=(10, 4))
-    series: dict[str, dict[int, dict[str, Any]]] = {}
-    for n, row in results["batching"].items():
+    series: dict[str, dict[int, LoadSummary]] = {}
+    for n, modes in results.sections.batching.by_clients.items():
         for m in MODES:
-            series.setdefault(f"ours, batching {m}", {})[int(n)] = row[m]
-    for n, row in results["openpi"]["concurrent"].items():
-        series.setdefault("openpi-server 0.1.0", {})[int(n)] = row["openpi_server"]
+            series.setdefault(f"ours, batching {m}", {})[n] = modes[m]
+    for n, row in results.sections.openpi.concurrent.items():
+        series.setdefault("openpi-server 0.1.0", {})[n] = row.servers["openpi_server"]
     for label, points in series.items():
         xs = sorted(points)
-        ax_p99.plot(xs, [points[x]["p99_ms"] for x in xs], marker="o", label=label)
-        ax_rps.plot(xs, [points[x]["throughput_rps"] for x in xs], marker="o", label=label)
+        ax_p99.plot(xs, [points[x].latency.p99_ms for x in xs], marker="o", label=label)
+        ax_rps.plot(xs, [points[x].throughput_rps for x in xs], marker="o", label=label)
     for ax, ylabel in ((ax_p99, "p99 latency (ms)"), (ax_rps, "throughput (req/s)")):
         ax.set_xscale("log", base=2)
         ax.set_xlabel("concurrent clients")

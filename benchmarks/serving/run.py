@@ -28,7 +28,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import torch
 
@@ -44,24 +43,24 @@ from benchmarks.serving import (
 )
 from benchmarks.serving.common import FULL, QUICK, ROOT, Profile
 from benchmarks.serving.models import image_repository, observation, served_policy, state_repository
+from benchmarks.serving.run_results import RunInfo, Sections, ServingResults
 from benchmarks.serving.servers import Launcher, rss_mb
 from geco_server.runtime.allocator import keep_large_buffers
 
 
-def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, Any]:
+def run(profile: Profile, device: str, threads: int, work: Path) -> Sections:
     torch.set_num_threads(threads)  # the in-process floor runs as the servers do
     malloc_tuned = keep_large_buffers()  # the servers' malloc thresholds: a fair floor
     state_repo, image_repo = state_repository(work), image_repository(work)
     state_name, state_policy = served_policy(state_repo, device)
     image_name, image_policy = served_policy(image_repo, device)
-    results: dict[str, Any] = {}
     timings: dict[str, float] = {}
 
     started = time.perf_counter()  # before any server exists: a quiet machine for the rollouts
     sampler = state_policy.cfg.sampler
     print(f"section 4: served τ {sampler.tolerance} (checkpoint), K_max {sampler.max_steps}")
-    results["adaptive"] = adaptive.measure(profile, state_policy)
-    print(f"section 4: GeCO compared with {results['adaptive']['matched_rf']}")
+    adaptive_section = adaptive.measure(profile, state_policy)
+    print(f"section 4: GeCO compared with {adaptive_section.matched_rf}")
     timings["adaptive"] = time.perf_counter() - started
 
     with Launcher(work, threads, device) as launch:
@@ -76,7 +75,7 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
 
         started = time.perf_counter()
         state_obs, image_obs = observation(state_policy), observation(image_policy)
-        results["overhead"] = {
+        overhead_sections = {
             "state": overhead.measure(
                 profile, state, state_name, state_policy, state_obs, profile.requests
             ),
@@ -87,39 +86,47 @@ def run(profile: Profile, device: str, threads: int, work: Path) -> dict[str, An
         timings["overhead"] = time.perf_counter() - started
 
         started = time.perf_counter()
-        results["one_robot"] = one_robot.measure(
+        one_robot_section = one_robot.measure(
             profile, state, theirs, state_name, state_policy, state_obs
         )
         timings["one_robot"] = time.perf_counter() - started
 
         started = time.perf_counter()
-        results["openpi"] = peer.measure(profile, state, theirs, state_obs)
+        peer_section = peer.measure(profile, state, theirs, state_obs)
         timings["openpi"] = time.perf_counter() - started
 
         started = time.perf_counter()
         modes = {"none": none, "batch": batch, "iteration": state}
-        results["batching"] = batching.measure(profile, modes, state_obs)
+        batching_section = batching.measure(profile, modes, state_obs)
         timings["batching"] = time.perf_counter() - started
 
         started = time.perf_counter()
         wire_obs = wire.observation(image_policy.cfg)
         requests = profile.wire_requests
-        results["wire"] = wire.measure(
+        wire_section = wire.measure(
             requests, min(profile.block, requests), wire.warmup_calls(profile),
             image.http_port, image.grpc_port, image_name, wire_obs,
-        ).to_json()  # fmt: skip
+        )  # fmt: skip
         timings["wire"] = time.perf_counter() - started
 
-        results["footprint"] = {
-            "server_rss_mb_ready": rss_ready,
-            "server_rss_mb_after_load": rss_mb(state.pid),
-            "openpi_server_rss_mb_after_load": rss_mb(theirs.pid),
-            "start_to_ready_s": round(state.ready_s, 2),
-            "client": footprint.client_import(3 if profile is QUICK else 7).to_json(),
-        }
-    results["seconds"] = {k: round(v, 1) for k, v in timings.items()}
-    results["malloc_tuned"] = malloc_tuned
-    return results
+        footprint_section = footprint.FootprintSection(
+            server_rss_mb_ready=rss_ready,
+            server_rss_mb_after_load=rss_mb(state.pid),
+            openpi_server_rss_mb_after_load=rss_mb(theirs.pid),
+            start_to_ready_s=round(state.ready_s, 2),
+            client=footprint.client_import(3 if profile is QUICK else 7),
+        )
+    return Sections(
+        adaptive=adaptive_section,
+        overhead=overhead_sections,
+        one_robot=one_robot_section,
+        openpi=peer_section,
+        batching=batching_section,
+        wire=wire_section,
+        footprint=footprint_section,
+        seconds={k: round(v, 1) for k, v in timings.items()},
+        malloc_tuned=malloc_tuned,
+    )
 
 
 def main() -> None:
@@ -134,22 +141,25 @@ def main() -> None:
     profile = QUICK if args.quick else FULL
     started = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="geco-bench-serving-") as work:
-        results = run(profile, args.device, args.threads, Path(work))
-    results["run"] = {
-        "profile": profile.name,
-        "device": args.device,
-        "torch_threads": args.threads,
-        "malloc_tuned": results.pop("malloc_tuned"),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
-        "wall_s": round(time.perf_counter() - started, 1),
-        "command": " ".join(["python", "-m", "benchmarks.serving.run", *sys.argv[1:]]),
-    }
+        sections = run(profile, args.device, args.threads, Path(work))
+    results = ServingResults(
+        sections=sections,
+        run=RunInfo(
+            profile=profile.name,
+            device=args.device,
+            torch_threads=args.threads,
+            malloc_tuned=sections.malloc_tuned,
+            cpus=os.cpu_count(),
+            python=platform.python_version(),
+            torch=torch.__version__,
+            load_average_at_end=[round(x, 2) for x in os.getloadavg()],
+            wall_s=round(time.perf_counter() - started, 1),
+            command=" ".join(["python", "-m", "benchmarks.serving.run", *sys.argv[1:]]),
+        ),
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "results.json").write_text(json.dumps(results.to_json(), indent=2) + "\n")
     markdown = report.markdown(results)
     (out / "RESULTS.md").write_text(markdown)
     report.plot(results, out / "latency_vs_concurrency.png")

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from benchmarks.serving.common import ROOT, summarize
+from benchmarks.serving.common import ROOT, LatencySummary, summarize
 from benchmarks.serving.servers import Launcher
 from geco_client import ActionChunkBroker, BasePolicy
 from geco_client.sim.envs import EVAL_SEED_BASE, MT10, TaskEnv, observation
@@ -45,16 +45,19 @@ class Call:
 
 @dataclass(frozen=True)
 class ModeResult:
-    """One mode's calls (``common.summarize``'s quantiles), mean NFE, warm share, success."""
+    """One mode's calls: their round trips, mean NFE, warm share, and the episodes' success."""
 
-    n: int
-    p50_ms: float
-    p90_ms: float
-    p99_ms: float
-    mean_ms: float
+    latency: LatencySummary
     mean_nfe: float
     warm_share: float
     success: float
+
+    def to_json(self) -> dict[str, Any]:
+        return self.latency.to_json() | {
+            "mean_nfe": self.mean_nfe,
+            "warm_share": self.warm_share,
+            "success": self.success,
+        }
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,9 @@ class WarmLatencyReport:
     p99_reduction: float
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        out["modes"] = {mode: m.to_json() for mode, m in self.modes.items()}
+        return out
 
 
 class TimedOpenpi(BasePolicy):
@@ -131,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 for index in range(args.episodes):
                     seed = EVAL_SEED_BASE + index
-                    for mode, warm in modes.items():  # alternating, same layout
-                        broker = ActionChunkBroker(timed, warm_start=warm)
+                    for mode, warm_start in modes.items():  # alternating, same layout
+                        broker = ActionChunkBroker(timed, warm_start=warm_start)
                         before = len(timed.calls)
                         ok = episode(broker, env, seed, args.episode_steps)
                         calls[mode].extend(timed.calls[before:])
@@ -142,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     wall_s = round(time.perf_counter() - started, 1)
     results = {
         mode: ModeResult(
-            **summarize([c.ms for c in calls[mode]]),
+            latency=summarize([c.ms for c in calls[mode]]),
             mean_nfe=float(np.mean([c.nfe for c in calls[mode]])),
             warm_share=float(np.mean([c.warm for c in calls[mode]])),
             success=float(np.mean(successes[mode])),
@@ -156,8 +161,8 @@ def main(argv: list[str] | None = None) -> int:
         episodes_per_task=args.episodes,
         wall_s=wall_s,
         modes=results,
-        p50_reduction=round(1 - warm.p50_ms / cold.p50_ms, 3),
-        p99_reduction=round(1 - warm.p99_ms / cold.p99_ms, 3),
+        p50_reduction=round(1 - warm.latency.p50_ms / cold.latency.p50_ms, 3),
+        p99_reduction=round(1 - warm.latency.p99_ms / cold.latency.p99_ms, 3),
     )
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "warm_latency.json").write_text(json.dumps(report.to_json(), indent=1) + "\n")
@@ -179,7 +184,8 @@ def markdown(report: WarmLatencyReport) -> list[str]:
     ]
     for mode, m in report.modes.items():
         lines.append(
-            f"| {mode} | {m.n} | {m.p50_ms:.2f} | {m.p99_ms:.2f} | {m.mean_ms:.2f} "
+            f"| {mode} | {m.latency.n} | {m.latency.p50_ms:.2f} | {m.latency.p99_ms:.2f} "
+            f"| {m.latency.mean_ms:.2f} "
             f"| {m.mean_nfe:.2f} | {m.warm_share:.2f} | {m.success:.3f} |"
         )
     lines += [

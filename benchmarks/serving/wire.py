@@ -28,7 +28,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ import numpy as np
 
 import geco_client
 from benchmarks.serving import relay
-from benchmarks.serving.common import ROOT, interleaved, ratio, summarize
+from benchmarks.serving.common import ROOT, LatencySummary, interleaved, ratio, summarize
 from benchmarks.serving.image_decode import scene
 from geco_client.images import encode_image
 from geco_client.proto.inference import grpc_inference_pb2 as oip_pb
@@ -72,11 +72,7 @@ class WireRow:
     the link's share of the p50 (``link_ms``) and that share against raw's. Absent: ``None``,
     left out of the JSON."""
 
-    n: int
-    p50_ms: float
-    p90_ms: float
-    p99_ms: float
-    mean_ms: float
+    latency: LatencySummary
     request_bytes: int | None = None
     reply_bytes: int | None = None
     p50_vs_raw: float | None = None
@@ -84,7 +80,13 @@ class WireRow:
     link_vs_raw: float | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {k: v for k, v in asdict(self).items() if v is not None}
+        extra = {f.name: getattr(self, f.name) for f in fields(self)[1:]}
+        return self.latency.to_json() | {k: v for k, v in extra.items() if v is not None}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> WireRow:
+        extra = {f.name: d.get(f.name) for f in fields(cls)[1:]}
+        return cls(LatencySummary.from_json(d), **extra)
 
 
 @dataclass(frozen=True)
@@ -115,8 +117,8 @@ class WireSection:
         return cls(**{
             **d,
             "links": {k: None if v is None else Link(**v) for k, v in d["links"].items()},
-            "loopback": {k: WireRow(**r) for k, r in d["loopback"].items()},
-            "constrained": {k: WireRow(**r) for k, r in d["constrained"].items()},
+            "loopback": {k: WireRow.from_json(r) for k, r in d["loopback"].items()},
+            "constrained": {k: WireRow.from_json(r) for k, r in d["constrained"].items()},
         })  # fmt: skip
 
 
@@ -218,7 +220,7 @@ def measure_link(
         ms = interleaved(calls, requests, block, warmup)
         out: dict[str, WireRow] = {}
         for key, call in calls.items():
-            row = WireRow(**summarize(ms[key]))
+            row = WireRow(summarize(ms[key]))
             if relays:  # bytes per call, measured on their own (3 calls)
                 before = _settled(relays)
                 for i in range(3):
@@ -245,15 +247,15 @@ def measure(requests: int, block: int, warmup: int, http_port: int, grpc_port: i
     constrained, near = dict(rows["constrained"]), rows["loopback"]
     for transport in TRANSPORTS:
         raw = constrained[f"{transport}/raw"]
-        raw_link = raw.p50_ms - near[f"{transport}/raw"].p50_ms
+        raw_link = raw.latency.p50_ms - near[f"{transport}/raw"].latency.p50_ms
         for name in ENCODINGS:
             key = f"{transport}/{name}"
             row = constrained[key]
             # What the link adds: the constrained p50 less the same variant's loopback p50.
-            link_ms = round(row.p50_ms - near[key].p50_ms, 3)
+            link_ms = round(row.latency.p50_ms - near[key].latency.p50_ms, 3)
             constrained[key] = replace(
                 row,
-                p50_vs_raw=ratio(raw.p50_ms, row.p50_ms),
+                p50_vs_raw=ratio(raw.latency.p50_ms, row.latency.p50_ms),
                 link_ms=link_ms,
                 link_vs_raw=ratio(raw_link, link_ms),
             )
@@ -279,7 +281,7 @@ def targets(section: WireSection) -> list[tuple[str, bool, str]]:
             rows.append((
                 f"{LABELS[transport]}: {name} cuts the constrained p50 ≥ {TARGET_RATIO:g}× vs raw",
                 cut >= TARGET_RATIO,
-                f"{cut}× ({raw.p50_ms} → {row.p50_ms} ms); the link's share "
+                f"{cut}× ({raw.latency.p50_ms} → {row.latency.p50_ms} ms); the link's share "
                 f"{row.link_vs_raw}× ({raw.link_ms} → {row.link_ms} ms)",
             ))  # fmt: skip
     return rows
@@ -311,9 +313,9 @@ def markdown(section: WireSection) -> list[str]:
             sent = "" if far.request_bytes is None else far.request_bytes
             got = "" if far.reply_bytes is None else far.reply_bytes
             lines.append(
-                f"| {LABELS[transport]} | {name} | {sent} | {got} | {near.p50_ms} | "
-                f"{near.p99_ms} | {far.p50_ms} | {far.p99_ms} | {far.p50_vs_raw}× | "
-                f"{far.link_ms} | {far.link_vs_raw}× |"
+                f"| {LABELS[transport]} | {name} | {sent} | {got} | {near.latency.p50_ms} | "
+                f"{near.latency.p99_ms} | {far.latency.p50_ms} | {far.latency.p99_ms} | "
+                f"{far.p50_vs_raw}× | {far.link_ms} | {far.link_vs_raw}× |"
             )
     lines += ["", "| target | met | measured |", "|---|---|---|"]
     for target, met, figures in targets(section):

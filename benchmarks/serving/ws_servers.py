@@ -26,7 +26,10 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the servers (``--serve``) import no more than they run
+    from benchmarks.serving.common import LatencySummary
 
 ROOT = Path(__file__).resolve().parents[2]
 MODULE = "benchmarks.serving.ws_servers"
@@ -36,14 +39,9 @@ VARIANTS = ("uvicorn-raw", "uvicorn-starlette", "websockets")
 
 @dataclass(frozen=True)
 class ServerRow:
-    """One server's round trips (``common.summarize``) and CPU ms per message, by clock
-    (``server``, ``client``)."""
+    """One server's round trips and CPU ms per message, by clock (``server``, ``client``)."""
 
-    n: int
-    p50_ms: float
-    p90_ms: float
-    p99_ms: float
-    mean_ms: float
+    latency: LatencySummary
     cpu_ms: dict[str, float]
 
 
@@ -162,7 +160,7 @@ def measure(requests: int) -> dict[str, ServerRow]:
     finally:
         for p in procs.values():
             stop(p)
-    return {v: ServerRow(**summarize(ms[v]), cpu_ms=cpu_ms[v]) for v in VARIANTS}
+    return {v: ServerRow(summarize(ms[v]), cpu_ms[v]) for v in VARIANTS}
 
 
 def _connect(connect: Any, port: int) -> Any:
@@ -188,7 +186,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|")
     for v, s in out.items():
         cpu = s.cpu_ms
-        print(f"| {v} | {1e3 * s.p50_ms:.0f} | {1e3 * s.p99_ms:.0f} | "
+        print(f"| {v} | {1e3 * s.latency.p50_ms:.0f} | {1e3 * s.latency.p99_ms:.0f} | "
               f"{1e3 * cpu['server']:.0f} | {1e3 * cpu['client']:.0f} |")  # fmt: skip
 
 
