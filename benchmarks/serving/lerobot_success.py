@@ -31,6 +31,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,34 @@ from benchmarks.serving.common import ROOT
 from benchmarks.serving.lerobot_side import SIDES, Side
 from geco_client.sim.envs import resolve_tasks
 from geco_server.launcher import free_ports, launch, server_command, source_env
+
+
+@dataclass(frozen=True)
+class TaskSuccess:
+    """One task's success rate on each path."""
+
+    task: str
+    geco_robot: float
+    lerobot: float
+
+
+@dataclass(frozen=True)
+class SuccessReport:
+    """What ``--json`` writes: the episodes and concurrent LeRobot clients, LeRobot's release,
+    every task's success, the mean gap (percentage points, LeRobot − ours), and the scheduler
+    steps the LeRobot clients made, all and those batching more than one row."""
+
+    episodes: int
+    robots: int
+    lerobot: str
+    tasks: list[TaskSuccess]
+    gap_points: float
+    lerobot_steps: float
+    lerobot_steps_batched: float
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
 
 MODEL = "geco-metaworld-mt10"
 
@@ -134,12 +163,12 @@ def main(argv: list[str] | None = None) -> int:
             after = batch_rows(http_port)
         finally:
             child.stop()
-    rows: list[dict[str, Any]] = []
+    rows: list[TaskSuccess] = []
     print(f"{args.episodes} episodes per task and path (layout seeds from EVAL_SEED_BASE)")
     print(f"| task | geco-robot | LeRobot {side.release} RobotClient |")
     print("|---|---:|---:|")
     for task in tasks:
-        rows.append({"task": task, "geco_robot": ours[task], "lerobot": theirs[task]})
+        rows.append(TaskSuccess(task, ours[task], theirs[task]))
         print(f"| {task} | {ours[task]:.2f} | {theirs[task]:.2f} |")
     mean_ours = sum(ours.values()) / len(tasks)
     mean_theirs = sum(theirs.values()) / len(tasks)
@@ -155,16 +184,16 @@ def main(argv: list[str] | None = None) -> int:
         "them with more than one row (geco_batch_size)"
     )
     if args.json:
-        payload = {
-            "episodes": args.episodes,
-            "robots": args.robots,
-            "lerobot": side.release,
-            "tasks": rows,
-            "gap_points": gap,
-            "lerobot_steps": steps,
-            "lerobot_steps_batched": batched,
-        }
-        args.json.write_text(json.dumps(payload, indent=2) + "\n")
+        report = SuccessReport(
+            episodes=args.episodes,
+            robots=args.robots,
+            lerobot=side.release,
+            tasks=rows,
+            gap_points=gap,
+            lerobot_steps=steps,
+            lerobot_steps_batched=batched,
+        )
+        args.json.write_text(json.dumps(report.to_json(), indent=2) + "\n")
     return 0
 
 

@@ -23,7 +23,7 @@ import io
 import json
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,38 @@ class Items:
         return out.getvalue()
 
 
+@dataclass(frozen=True)
+class FloorFigures:
+    """By variant (``floor``, then ``body`` or ``body@tree``): frames per second over the
+    median round, each round's seconds, the ratio to the floor's rate, the floor's CPU over the
+    server's, CPU µs per frame, the least share of items with the floor's NFE, body bytes."""
+
+    frames_per_s: dict[str, float]
+    seconds: dict[str, list[float]]
+    ratio_to_floor: dict[str, float]
+    cpu_ratio_floor_to_server: dict[str, float]
+    cpu_us_per_frame: dict[str, float]
+    same_nfe_as_floor: dict[str, float]
+    bytes: dict[str, int]
+
+
+@dataclass(frozen=True)
+class ScoreFloor:
+    """What ``--out`` holds: the figures and the run's settings."""
+
+    figures: FloorFigures
+    items: int
+    rounds: int
+    threads: int
+    batch: int
+    server_flags: list[str]
+    note: str
+
+    def to_json(self) -> dict[str, Any]:
+        settings = {k: v for k, v in asdict(self).items() if k != "figures"}
+        return asdict(self.figures) | settings
+
+
 BODIES = {
     "jsonl": ("application/x-ndjson", Items.json_lines),
     "parquet": ("application/vnd.apache.parquet", Items.parquet),
@@ -144,7 +176,7 @@ def measure(
     rounds: int,
     batch: int,
     only: tuple[str, ...] = tuple(BODIES),
-) -> dict[str, Any]:
+) -> FloorFigures:
     """``servers``: by name, ``this`` first; the others' variants are named ``body@name``."""
     made = {name: (kind, make(items)) for name, (kind, make) in BODIES.items() if name in only}
     bodies = {
@@ -184,20 +216,20 @@ def measure(
                 flush=True,
             )
     rates = {name: len(items) / float(np.median(s)) for name, s in seconds.items()}
-    return {
-        "frames_per_s": {k: round(v, 1) for k, v in rates.items()},
-        "seconds": {k: [round(x, 3) for x in v] for k, v in seconds.items()},
-        "ratio_to_floor": {name: ratio(rates[name], rates["floor"]) for name in bodies},
-        "cpu_ratio_floor_to_server": {
+    return FloorFigures(
+        frames_per_s={k: round(v, 1) for k, v in rates.items()},
+        seconds={k: [round(x, 3) for x in v] for k, v in seconds.items()},
+        ratio_to_floor={name: ratio(rates[name], rates["floor"]) for name in bodies},
+        cpu_ratio_floor_to_server={
             name: ratio(float(np.median(cpu["floor"])), float(np.median(cpu[name])))
             for name in bodies
         },
-        "cpu_us_per_frame": {
+        cpu_us_per_frame={
             k: round(1e6 * float(np.median(v)) / len(items), 1) for k, v in cpu.items()
         },
-        "same_nfe_as_floor": {k: min(v) for k, v in same_nfe.items()},
-        "bytes": {name: len(data) for name, (_, data) in made.items()},
-    }
+        same_nfe_as_floor={k: min(v) for k, v in same_nfe.items()},
+        bytes={name: len(data) for name, (_, data) in made.items()},
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -244,15 +276,16 @@ def main(argv: list[str] | None = None) -> int:
                 )
             servers = dict(zip(["this", *trees], launcher.wait(), strict=True))
             only = tuple(args.bodies.split(","))
-            result = measure(servers, model, policy, items, args.rounds, args.batch, only)
-    result |= {
-        "items": args.items,
-        "rounds": args.rounds,
-        "threads": args.threads,
-        "batch": args.batch,
-        "server_flags": args.server_flag,
-        "note": "shared 2-core machine: read the ratios",
-    }
+            figures = measure(servers, model, policy, items, args.rounds, args.batch, only)
+    result = ScoreFloor(
+        figures=figures,
+        items=args.items,
+        rounds=args.rounds,
+        threads=args.threads,
+        batch=args.batch,
+        server_flags=args.server_flag,
+        note="shared 2-core machine: read the ratios",
+    ).to_json()
     print(json.dumps(result, indent=2))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
