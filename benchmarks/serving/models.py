@@ -85,7 +85,8 @@ def observation(policy: GeCOPolicy) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     for key in IMAGE_KEYS:
         if key in obs:
-            obs[key] = rng.integers(0, 256, size=np.shape(obs[key]), dtype=np.uint8)
+            shape = np.asarray(obs[key]).shape
+            obs[key] = rng.integers(0, 256, size=shape, dtype=np.uint8)
     return obs
 
 

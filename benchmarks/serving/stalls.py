@@ -484,7 +484,7 @@ def run(args: argparse.Namespace) -> StallRun:
 # --- the decode pool, in process: does a thread help the loop, given the GIL? ----------------
 
 
-def pool_effect(repeats: int = 8) -> dict[str, Any]:
+def pool_effect(repeats: int = 8) -> dict[str, dict[str, float]]:
     """The event loop's lag (a 1 ms ticker's lateness) while large legitimate bodies decode:
     on the loop, in a worker thread in one C call, and in a worker thread in pieces (what the
     server does). A thread cannot make one C call that holds the GIL cheaper for the loop;

@@ -199,6 +199,11 @@ def paired(a: list[float], b: list[float]) -> Paired:
                   ci95_ms=[round(float(d[lo]), 4), round(float(d[hi]), 4)])  # fmt: skip
 
 
+def _infer_with(policy: Any) -> Callable[[int], object]:
+    """``call(seed)``: one request of ``policy`` (a ``geco_client`` policy)."""
+    return lambda seed: policy.infer(observation(seed))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--base", type=Path, help="a checkout without tracing (today's code)")
@@ -232,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                 for name, server in servers.items():
                     policy = geco_client.connect(server.url(transport), model=MODEL, timeout=30)
                     policies.append(policy)
-                    calls[f"{transport}@{name}"] = lambda s, p=policy: p.infer(observation(s))
+                    calls[f"{transport}@{name}"] = _infer_with(policy)
             ms = interleaved(calls, args.requests, args.block, args.warmup)
         finally:
             for policy in policies:
