@@ -37,7 +37,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -261,7 +261,29 @@ def _run(variant: str, seconds: float, code: int, out: bytes, err: bytes, output
     return Run(variant, seconds, code, summary, err.decode(errors="replace"), results)
 
 
-def compare(run: Run, reference: Run, items: int) -> dict[str, Any]:
+@dataclass(frozen=True)
+class Comparison:
+    """A run's output against the reference's: its exit code and items, each exactly once in
+    order, items answered with an error, whether it is identical (every item, bit for bit) and
+    which result keys are, the largest ``ood_score`` differences, whether it is equal but for
+    float32 rounding, and whether ``geco-score``'s summaries are identical."""
+
+    exit_code: int
+    items: int
+    exactly_once_in_order: bool
+    errors: int
+    identical: bool
+    same: dict[str, bool]
+    ood_score_max_abs_diff: float
+    ood_score_max_rel_diff: float
+    equal_to_float32: bool
+    summary_identical: bool
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def compare(run: Run, reference: Run, items: int) -> Comparison:
     """Exactly once, in order, the same results as ``reference``."""
     indexes = [r["index"] for r in run.results]
     same = {
@@ -276,21 +298,103 @@ def compare(run: Run, reference: Run, items: int) -> dict[str, Any]:
         (abs(a["ood_score"] / b["ood_score"] - 1) for a, b in pairs if b["ood_score"]), default=0.0
     )
     exact = ("index", "nfe", "ood", "converged", "episode_index", "frame_index", "error")
-    return {
-        "exit_code": run.code,
-        "items": len(run.results),
-        "exactly_once_in_order": indexes == list(range(items)),
-        "errors": sum("error" in r for r in run.results),
-        "identical": len(run.results) == len(reference.results) and all(same.values()),
-        "same": same,
-        "ood_score_max_abs_diff": diff,
-        "ood_score_max_rel_diff": rel,
+    return Comparison(
+        exit_code=run.code,
+        items=len(run.results),
+        exactly_once_in_order=indexes == list(range(items)),
+        errors=sum("error" in r for r in run.results),
+        identical=len(run.results) == len(reference.results) and all(same.values()),
+        same=same,
+        ood_score_max_abs_diff=diff,
+        ood_score_max_rel_diff=rel,
         # an item's score but for the float32 rounding of the batch it was computed in
-        "equal_to_float32": len(pairs) == items == len(reference.results)
+        equal_to_float32=len(pairs) == items == len(reference.results)
         and all(all(a.get(k) == b.get(k) for k in exact) for a, b in pairs)
         and rel <= FLOAT32_REL,
-        "summary_identical": run.summary == reference.summary,
-    }
+        summary_identical=run.summary == reference.summary,
+    )
+
+
+#: What the restart thread recorded (``restart_mid_job``): seconds and items at SIGTERM and
+#: back, the victim's exit code, or ``missed`` and why.
+RestartEvents = dict[str, float | int | str | None]
+
+
+@dataclass(frozen=True)
+class Machine:
+    """The machine the run shared: CPUs, platform, load averages before and after."""
+
+    cpus: int | None
+    platform: str
+    shared: bool
+    loadavg_1_5_15_before: tuple[float, float, float]
+    loadavg_1_5_15_after: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The job and the replicas behind it."""
+
+    model: str
+    items: int
+    batch: int
+    concurrency: int
+    rounds: int
+    replicas: int
+    torch_threads_per_replica: int
+    load_balancer: str
+
+
+@dataclass(frozen=True)
+class Ratios:
+    """Median rates against each other (``one_replica_best``: the better one-replica one;
+    the names are the JSON's keys)."""
+
+    lb_cN_over_one_replica_best: float
+    lb_cN_over_one_c1: float
+    urls_cN_over_one_replica_best: float
+    one_cN_over_one_c1: float
+
+
+@dataclass(frozen=True)
+class Restarted:
+    """The restart run: its rate, the restart's events, ``geco-score``'s "sent again" lines,
+    and its output against the reference (beside them in the JSON)."""
+
+    items_per_s: float
+    events: RestartEvents
+    retries_reported: list[str]
+    comparison: Comparison
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "items_per_s": self.items_per_s,
+            "events": self.events,
+            "retries_reported": self.retries_reported,
+            **self.comparison.to_json(),
+        }
+
+
+@dataclass(frozen=True)
+class Scaleout:
+    """What ``--out`` holds: by variant every run's and the median rate, the ratios, every
+    run's output (``variant#i``) against the reference, the restart run, and the target."""
+
+    benchmark: str
+    command: str
+    machine: Machine
+    setup: Setup
+    items_per_s: dict[str, list[float]]
+    median_items_per_s: dict[str, float]
+    ratios: Ratios
+    outputs: dict[str, Comparison]
+    restart_mid_job: Restarted
+    target: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["restart_mid_job"] = self.restart_mid_job.to_json()
+        return out
 
 
 def restart_mid_job(
@@ -300,11 +404,11 @@ def restart_mid_job(
     victim: ReplicaProcess,
     items: int,
     flags: Sequence[str],
-) -> tuple[Run, dict[str, Any]]:
+) -> tuple[Run, RestartEvents]:
     """``lb-cN`` while ``victim`` gets SIGTERM a third of the way in and comes back."""
     started = time.perf_counter()
     process = geco_score(recording, output, [lb.url], *flags)
-    events: dict[str, Any] = {}
+    events: RestartEvents = {}
 
     def restart() -> None:
         deadline = time.monotonic() + 300
@@ -402,49 +506,49 @@ def main(argv: Sequence[str] | None = None) -> int:
     rates = {name: [r.rate() for r in rs] for name, rs in runs.items()}
     median = {name: float(np.median(v)) for name, v in rates.items()}
     single = max(median["one-c1"], median["one-cN"])
-    result = {
-        "benchmark": "benchmarks/serving/score_scaleout.py",
-        "command": "python -m benchmarks.serving.score_scaleout " + " ".join(argv or sys.argv[1:]),
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "shared": True,
-            "loadavg_1_5_15_before": load_before,
-            "loadavg_1_5_15_after": os.getloadavg(),
-        },
-        "setup": {
-            "model": args.model,
-            "items": args.items,
-            "batch": args.batch,
-            "concurrency": args.concurrency,
-            "rounds": args.rounds,
-            "replicas": 2,
-            "torch_threads_per_replica": 1,
-            "load_balancer": "haproxy leastconn",
-        },
-        "items_per_s": rates,
-        "median_items_per_s": median,
-        "ratios": {
-            "lb_cN_over_one_replica_best": median["lb-cN"] / single,
-            "lb_cN_over_one_c1": median["lb-cN"] / median["one-c1"],
-            "urls_cN_over_one_replica_best": median["urls-cN"] / single,
-            "one_cN_over_one_c1": median["one-cN"] / median["one-c1"],
-        },
-        "outputs": {
+    result = Scaleout(
+        benchmark="benchmarks/serving/score_scaleout.py",
+        command="python -m benchmarks.serving.score_scaleout " + " ".join(argv or sys.argv[1:]),
+        machine=Machine(
+            cpus=os.cpu_count(),
+            platform=platform.platform(),
+            shared=True,
+            loadavg_1_5_15_before=load_before,
+            loadavg_1_5_15_after=os.getloadavg(),
+        ),
+        setup=Setup(
+            model=args.model,
+            items=args.items,
+            batch=args.batch,
+            concurrency=args.concurrency,
+            rounds=args.rounds,
+            replicas=2,
+            torch_threads_per_replica=1,
+            load_balancer="haproxy leastconn",
+        ),
+        items_per_s=rates,
+        median_items_per_s=median,
+        ratios=Ratios(
+            lb_cN_over_one_replica_best=median["lb-cN"] / single,
+            lb_cN_over_one_c1=median["lb-cN"] / median["one-c1"],
+            urls_cN_over_one_replica_best=median["urls-cN"] / single,
+            one_cN_over_one_c1=median["one-cN"] / median["one-c1"],
+        ),
+        outputs={
             f"{r.variant}#{i}": compare(r, reference, args.items)
             for rs in runs.values()
             for i, r in enumerate(rs)
         },
-        "restart_mid_job": {
-            "items_per_s": restarted.rate(),
-            "events": events,
-            "retries_reported": [
+        restart_mid_job=Restarted(
+            items_per_s=restarted.rate(),
+            events=events,
+            retries_reported=[
                 line for line in restarted.stderr.splitlines() if "sent again" in line
             ],
-            **compare(restarted, reference, args.items),
-        },
-        "target": {"lb_over_one_replica": 1.5},
-    }
+            comparison=compare(restarted, reference, args.items),
+        ),
+        target={"lb_over_one_replica": 1.5},
+    ).to_json()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps({k: result[k] for k in ("median_items_per_s", "ratios")}, indent=2))
