@@ -75,7 +75,7 @@ def test_a_replica_restarting_mid_job_loses_and_repeats_nothing(
     assert [r["index"] for r in run.results] == list(range(ITEMS)), report
     assert not any("error" in r for r in run.results), report
     compared = bench.compare(run, alone, ITEMS)
-    assert compared["equal_to_float32"], f"{compared}\n{report}"
+    assert compared.equal_to_float32, f"{compared}\n{report}"
     assert run.summary is not None and alone.summary is not None
     assert run.summary["count"] == alone.summary["count"] == ITEMS, report
     assert run.summary["nfe"] == alone.summary["nfe"], report
