@@ -53,6 +53,8 @@ def start_server(args: argparse.Namespace, log_path: Path) -> Child:
         "--max-queue-size", str(args.max_queue_size), "--threads", "1",
         "--log-format", "text", "--log-level", "warning",
     ]  # fmt: skip
+    if args.max_batch_size is not None:
+        flags += ["--max-batch-size", str(args.max_batch_size)]
     command = server_command(args.model_repository, http_port, grpc_port, flags)
     env = source_env(ROOT)
     child = launch(command, log_path, http_port=http_port, grpc_port=grpc_port, env=env, cwd=ROOT)
@@ -286,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--burst-duration", type=float, default=20.0)
     parser.add_argument("--recovery-duration", type=float, default=5.0)
     parser.add_argument("--max-queue-size", type=int, default=48)
+    parser.add_argument(
+        "--max-batch-size", type=int, default=None, help="the server's (default: its own)"
+    )
     parser.add_argument("--max-rss-growth-mib", type=float, default=64.0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "soak" / "results")
     args = parser.parse_args(argv)

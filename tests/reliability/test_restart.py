@@ -123,12 +123,16 @@ def test_skip_bad_models_serves_the_rest_and_reports_it(
 @pytest.mark.slow  # the soak benchmark starts its own server and clients
 @pytest.mark.bench_smoke
 def test_soak_benchmark_bounded_run(toy_repository: Path, tmp_path: Path) -> None:
-    """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost."""
+    """32 clients on all five transports for 8 s, a 64-client burst, recovery: zero lost. The
+    server holds 8 rows a step and 16 queued: the burst overloads it even where a busy machine
+    lets the clients' threads send slowly (at the server's default 32 rows and 24 queued,
+    56 requests had to be outstanding at once, and on a loaded CI machine never were)."""
     out = tmp_path / "soak"
     command = [
         sys.executable, "-m", "benchmarks.soak.run", "--model-repository", str(toy_repository),
         "--clients", "32", "--duration", "8", "--burst-clients", "64", "--burst-duration", "4",
-        "--recovery-duration", "2", "--max-queue-size", "24", "--out", str(out),
+        "--recovery-duration", "2", "--max-queue-size", "16", "--max-batch-size", "8",
+        "--out", str(out),
     ]  # fmt: skip
     started = time.monotonic()
     done = subprocess.run(
