@@ -1,11 +1,12 @@
 """``/score`` throughput against the in-process compute floor, on JSON lines and on parquet.
 
-The floor is ``GeCOPolicy.infer`` in this process, ``--batch`` items a call (256, the
-server's ``--score-batch-size``), at the server's torch thread count; the server is a real
-``geco-serve`` subprocess (``--threads`` the same) scoring the same items with the same seeds
-(item i: seed + i) over HTTP, its reply read as it streams. The variants take turns, round
-after round (the order rotating), so a slow minute on a shared machine hits each alike; read
-the ratios. Each round also checks that the server's NFE per item equals the floor's.
+The floor is ``GeCOPolicy.infer`` in this process, ``--batch`` items a call (256), at the
+server's torch thread count; the server is a real ``geco-serve`` subprocess (``--threads``
+the same, its own ``--score-batch-size`` unless ``--server-flag`` gives one) scoring the
+same items with the same seeds (item i: seed + i) over HTTP, its reply read as it streams.
+The variants take turns, round after round (the order rotating), so a slow minute on a
+shared machine hits each alike; read the ratios. Each round also checks that the server's
+NFE per item equals the floor's.
 
     python -m benchmarks.serving.score_floor [--items 4096] [--rounds 3] [--threads 1]
         [--tree NAME=PATH] [--quick] [--out benchmarks/serving/results/score_floor.json]
@@ -237,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--items", type=int, default=4096)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads, both sides")
-    parser.add_argument("--batch", type=int, default=256, help="floor batch, --score-batch-size")
+    parser.add_argument("--batch", type=int, default=256, help="the floor's items a call")
     parser.add_argument("--bodies", default=",".join(BODIES), help="which: jsonl,parquet")
     parser.add_argument("--quick", action="store_true", help="256 items, 1 round (smoke)")
     parser.add_argument("--out", type=Path, default=RESULTS / "score_floor.json")
@@ -264,8 +265,7 @@ def main(argv: list[str] | None = None) -> int:
         items = Items.of(policy, args.items)
         trees = dict(t.split("=", 1) for t in args.tree)
         with Launcher(Path(tmp), args.threads, "cpu") as launcher:
-            flags = ["--score-batch-size", str(args.batch), *args.server_flag]
-            launcher.geco("score", repo, extra=flags)
+            launcher.geco("score", repo, extra=args.server_flag)
             for name, path in trees.items():  # an older checkout: its best batch setting
                 tree = Path(path).resolve()
                 launcher.geco(

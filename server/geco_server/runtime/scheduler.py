@@ -89,7 +89,7 @@ class BatchLimits:
     """How the ``batch`` class uses the worker (the ``--score-*`` settings)."""
 
     #: Rows a batch step holds when no live call is recent: sized for throughput.
-    rows: int = 256
+    rows: int = 512
     #: Rows a batch step holds while live calls are recent: a live call waits at most one.
     rows_under_live: int = 16
     #: Seconds since the last live call within which live traffic counts as recent.

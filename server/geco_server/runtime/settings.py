@@ -53,8 +53,10 @@ class ServerSettings(BaseModel):
     )
     # /score: its rows' own batch size, and how it gives way to live calls
     # (runtime/scheduler.BatchLimits; docs/architecture.md, "Live calls and batch work").
+    # 512: /score at 0.86x (JSON lines) and 0.91x (parquet) of the in-process floor, against
+    # 0.77x and 0.81x at 256, side by side (benchmarks/serving/score_floor.py); 128 was slower.
     score_batch_size: int = Field(
-        256, gt=0, description="rows a /score step computes when no live call is recent"
+        512, gt=0, description="rows a /score step computes when no live call is recent"
     )
     score_live_rows: int = Field(
         16,
