@@ -9,7 +9,7 @@ One client is lock-step, so its throughput is requests / Σ latency.
 
 Part of ``run.py``; on its own (two servers, about a minute):
 ``python -m benchmarks.serving.one_robot [--requests N] [--out FILE.json]`` prints the table and
-its target rows (``report.one_robot_targets``).
+its target rows (:func:`one_robot_targets`).
 """
 
 from __future__ import annotations
@@ -197,10 +197,99 @@ def measure(
     )
 
 
+# --- the section's targets and markdown (RESULTS.md, section 6) ------------------------
+
+# One robot: ours over WebSocket vs openpi-server, added p50 per transport.
+TARGET_ONE_ROBOT_THROUGHPUT = 1.0  # our req/s / openpi-server's, WebSocket, stock client
+#: The added-p50 targets. HTTP's is measured through our own client (the robot's);
+#: the httpx row beside it shows what a generic client adds on its side.
+TARGET_ONE_ROBOT_ADDED_MS = {"websocket": 0.3, "grpc_unary": 0.5, "http_geco_client": 1.0}
+
+
+def one_robot_targets(section: OneRobotSection) -> list[tuple[str, bool, str]]:
+    """The one-robot rows: throughput and p99 against openpi-server, added p50s."""
+    paths = section.paths
+    ws, peer, floor = paths["websocket"], paths["openpi_server"], paths["in_process"]
+    speed = section.websocket_vs_openpi.throughput_ratio
+    out = [
+        (
+            f"1 robot, WebSocket throughput ≥ {TARGET_ONE_ROBOT_THROUGHPUT} × openpi-server",
+            speed >= TARGET_ONE_ROBOT_THROUGHPUT,
+            f"{speed}× ({ws.throughput_rps} vs {peer.throughput_rps} req/s)",
+        ),
+        (
+            "1 robot, WebSocket p99 ≤ openpi-server's",
+            ws.latency.p99_ms <= peer.latency.p99_ms,
+            f"{ws.latency.p99_ms} vs {peer.latency.p99_ms} ms",
+        ),
+    ]
+    for t, limit in TARGET_ONE_ROBOT_ADDED_MS.items():
+        row = paths[t]
+        a = row.added_p50_ms
+        out.append(
+            (
+                f"1 robot, {t} added p50 ≤ {limit} ms over in-process",
+                a is not None and a <= limit,
+                f"+{a} ms ({row.latency.p50_ms} vs {floor.latency.p50_ms} ms)",
+            )
+        )
+    return out
+
+
+ONE_ROBOT_LABELS = {
+    **clients.LABELS,
+    "openpi_server": "openpi-server 0.1.0 (same policy, same client)",
+}
+
+
+def one_robot_section(section: OneRobotSection) -> list[str]:
+    """Section 6's table and its note, as markdown lines."""
+    lines = [
+        "",
+        f"## 6. One robot: the floor, every transport and openpi-server (`{section.model}`)",
+        "",
+        "| path | req/s | p50 ms | p99 ms | added p50 ms | added, paired per seed [95 %] ms "
+        "| CPU ms / request: server + client | added CPU ms |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    names = ("in_process", "websocket", "openpi_server", "http_geco_client", "http_msgpack",
+             "grpc_unary")  # fmt: skip
+    for name in (n for n in names if n in section.paths):
+        row = section.paths[name]
+        added = "" if row.added_p50_ms is None else row.added_p50_ms
+        cpu = row.cpu_ms
+        used = f"{cpu.get('server', 0):.3f} + {cpu['client']:.3f}" if cpu else ""
+        added_cpu = "" if row.added_cpu_ms is None else row.added_cpu_ms
+        lines.append(
+            f"| {ONE_ROBOT_LABELS[name]} | {row.throughput_rps} | {row.latency.p50_ms} | "
+            f"{row.latency.p99_ms} | {added} | {paired_cell(row.added_paired)} | {used} | "
+            f"{added_cpu} |"
+        )
+    vs = section.websocket_vs_openpi
+    lines += [
+        "",
+        f"{section.requests} requests per path, one lock-step client each, taking turns in "
+        f"blocks on the same seeds (req/s = requests / Σ latency). Paired: the median of the "
+        f"per-seed differences from the floor, so the compute's own variation cancels. CPU: the "
+        f"server's process (every thread) and the benchmark's (the client; the floor's compute), "
+        f"over each path's own blocks. Ours over WebSocket vs openpi-server: throughput "
+        f"{vs.throughput_ratio}×, p50 {vs.p50_ratio}×, p99 {vs.p99_ratio}×, paired per seed "
+        f"{paired_cell(vs.paired)} ms.",
+    ]
+    return lines
+
+
+def paired_cell(p: PairedDifference | None) -> str:
+    """``median [low, high]`` in signed ms; empty where there is no paired figure."""
+    if p is None:
+        return ""
+    lo, hi = p.ci95_ms
+    return f"{p.median_ms:+.3f} [{lo:+.3f}, {hi:+.3f}]"
+
+
 def main() -> None:
     import torch
 
-    from benchmarks.serving import report
     from benchmarks.serving.common import FULL
     from benchmarks.serving.models import observation, served_policy, state_repository
     from benchmarks.serving.servers import Launcher
@@ -233,7 +322,7 @@ def main() -> None:
                               dict(zip(trees, others, strict=True)))  # fmt: skip
     if args.out:
         Path(args.out).write_text(json.dumps(section.to_json(), indent=2) + "\n")
-    print("\n".join(report.one_robot_section(section)))
+    print("\n".join(one_robot_section(section)))
     if trees:
         print("\n| transport | " + " | ".join(["this checkout", *trees]) + " |")
         print("|---|" + "---:|" * (len(trees) + 1))
@@ -242,11 +331,11 @@ def main() -> None:
             figures = " | ".join(f"{c.latency.p50_ms} (+{c.added_p50_ms})" for c in cells)
             print(f"| {t} p50 ms (added) | {figures} |")
             shifts = " | ".join(
-                report.paired_cell(section.paths[f"{t}@{tree}"].vs_this_checkout) for tree in trees
+                paired_cell(section.paths[f"{t}@{tree}"].vs_this_checkout) for tree in trees
             )
             print(f"| {t}, paired per seed: other − this | | {shifts} |")
     print("\n| target | met | measured |\n|---|---|---|")
-    for target, met, figures in report.one_robot_targets(section):
+    for target, met, figures in one_robot_targets(section):
         print(f"| {target} | {'yes' if met else '**no**'} | {figures} |")
 
 
