@@ -74,7 +74,7 @@ from geco_server.runtime.jobs import (
     set_outputs,
     set_results,
 )
-from geco_server.runtime.settings import BatchingMode
+from geco_server.runtime.settings import BatchingMode, ServerSettings
 
 log = logging.getLogger(__name__)
 
@@ -84,18 +84,22 @@ ABANDON_JOIN_S = 5.0
 YIELD_WAIT_S = 1.0
 
 
+#: The server's settings at their defaults: the one source of this module's defaults.
+_DEFAULTS = ServerSettings()
+
+
 @dataclass(frozen=True)
 class BatchLimits:
     """How the ``batch`` class uses the worker (the ``--score-*`` settings)."""
 
     #: Rows a batch step holds when no live call is recent: sized for throughput.
-    rows: int = 512
+    rows: int = _DEFAULTS.score_batch_size
     #: Rows a batch step holds while live calls are recent: a live call waits at most one.
-    rows_under_live: int = 16
+    rows_under_live: int = _DEFAULTS.score_live_rows
     #: Seconds since the last live call within which live traffic counts as recent.
-    live_window_s: float = 1.0
+    live_window_s: float = _DEFAULTS.score_live_window_s
     #: torch intra-op threads of full-size batch steps (0: the live steps' own).
-    threads: int = 0
+    threads: int = _DEFAULTS.score_threads
 
     def __post_init__(self) -> None:
         if self.rows < 1 or self.rows_under_live < 1:
@@ -113,10 +117,10 @@ class Scheduler:
         self,
         policy: GeCOPolicy,
         name: str,
-        max_batch_size: int = 32,
-        max_queue_delay_us: int = 500,
-        max_queue_size: int = 256,
-        mode: BatchingMode = "iteration",
+        max_batch_size: int = _DEFAULTS.max_batch_size,
+        max_queue_delay_us: int = _DEFAULTS.max_queue_delay_us,
+        max_queue_size: int = _DEFAULTS.max_queue_size,
+        mode: BatchingMode = _DEFAULTS.batching,
         observer: SchedulerObserver | None = None,
         batch_limits: BatchLimits | None = None,
     ) -> None:
