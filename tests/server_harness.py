@@ -179,9 +179,13 @@ class ServerProcess:
             raise ServerStartError(self, exc.why) from None
         return self
 
-    def metrics_text(self) -> str:
-        with self.client(timeout=10.0) as client:
-            response = client.get("/metrics")
+    def metrics_text(self, client: httpx.Client | None = None) -> str:
+        """``/metrics``, read over ``client`` when given (a kept-alive connection answers sooner
+        on a busy server than a new one), else over a connection of its own."""
+        if client is None:
+            with self.client(timeout=10.0) as own:
+                return self.metrics_text(own)
+        response = client.get("/metrics")
         response.raise_for_status()
         return response.text
 
@@ -191,14 +195,8 @@ class ServerProcess:
 
     def progress(self, model: str, client: httpx.Client | None = None) -> WorkerProgress:
         """How far ``model``'s worker has got: scheduler steps run and answers computed
-        (read over ``client`` when given: a kept-alive connection answers sooner on a busy
-        server than a new one)."""
-        if client is None:
-            text = self.metrics_text()
-        else:
-            response = client.get("/metrics")
-            response.raise_for_status()
-            text = response.text
+        (read over ``client`` when given, see :meth:`metrics_text`)."""
+        text = self.metrics_text(client)
         # Both histograms are exported from the start; before the first request has been
         # computed (resp. stepped) for this model, its series has no sample yet: 0.
         return WorkerProgress(

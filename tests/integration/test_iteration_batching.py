@@ -62,7 +62,7 @@ def _post(client: httpx.Client, body: dict, out: Timed) -> None:
 
 
 def long_then_short(server: ServerProcess) -> tuple[Timed, Timed]:
-    for steps in LONG_TRIES:
+    for attempt, steps in enumerate(LONG_TRIES, 1):
         long, short = Timed(), Timed()
         with server.client() as c1, server.client() as c2:
             # Warm both connections so neither pays a connect inside the measured window.
@@ -76,9 +76,9 @@ def long_then_short(server: ServerProcess) -> tuple[Timed, Timed]:
                 server.wait_computing(before, MODEL)
             except AnsweredFirst as exc:
                 thread.join(timeout=120)
-                if steps == LONG_TRIES[-1]:
+                if attempt == len(LONG_TRIES):
                     raise
-                print(f"{exc}: again with {4 * steps} steps")
+                print(f"{exc}: again with {LONG_TRIES[attempt]} steps")
                 continue
             _post(c2, json_observation(1, max_steps=1, seed=2), short)
             thread.join(timeout=120)
