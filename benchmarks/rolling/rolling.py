@@ -44,7 +44,10 @@ TRANSPORTS = ("ws", "http", "grpc", "openpi")
 #: The image's drain (GECO_SHUTDOWN_GRACE_S, 30 s) plus a margin, as `docker stop -t 40`.
 STOP_GRACE_S = 40
 READY_TIMEOUT_S = 120.0
-#: HAProxy's health checks: every 250 ms, one failure marks a replica down, one success up.
+#: HAProxy's health checks: every 250 ms, each answered within 1 s; two failures in a row mark a
+#: replica down (one slow answer from a busy but healthy replica does not: with one failure,
+#: all three were once down at once on a loaded machine and HAProxy answered 503 itself), one
+#: success up.
 CHECK_INTER_MS = 250
 
 
@@ -242,7 +245,8 @@ defaults
     retries 3
     option redispatch 1
     retry-on conn-failure empty-response response-timeout 503
-    default-server inter {inter}ms fastinter {inter}ms downinter {inter}ms fall 1 rise 1
+    timeout check 1s
+    default-server inter {inter}ms fastinter {inter}ms downinter {inter}ms fall 2 rise 1
 
 frontend fe_http
     bind 127.0.0.1:{http_port}

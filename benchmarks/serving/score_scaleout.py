@@ -53,7 +53,8 @@ READY_TIMEOUT_S = 120.0
 #: Scores equal but for float32 rounding: the batch an item is computed in depends on how the
 #: job was cut and what was in flight with it.
 FLOAT32_REL = 1e-5
-#: HAProxy checks every replica this often; one failure marks it down, one success up.
+#: HAProxy checks every replica this often (each answered within 1 s); two failures in a row mark
+#: it down, one success up.
 CHECK_INTER_MS = 250
 
 HAPROXY_CONFIG = """\
@@ -75,7 +76,8 @@ defaults
     retries 3
     option redispatch 1
     retry-on conn-failure empty-response response-timeout 503
-    default-server inter {inter}ms fastinter {inter}ms downinter {inter}ms fall 1 rise 1
+    timeout check 1s
+    default-server inter {inter}ms fastinter {inter}ms downinter {inter}ms fall 2 rise 1
 
 frontend fe_http
     bind 127.0.0.1:{port}
