@@ -36,12 +36,14 @@ from geco.config import GeCOConfig, OODConfig
 from geco.errors import ObservationError
 from geco.execution import CallExecutor, PolicyOutput, WarmStart
 from geco.model import GeCOModel
+from geco.networks.frozen import frozen_field
 from geco.networks.graphs import GraphedField
 from geco.normalization import Normalizer
 from geco.observation import ObservationPreparer
 from geco.ood import is_ood
 from geco.plan import CallKind, CallPlan, RowPlan, WarmPrior
 from geco.sampler import (
+    Field,
     GeCOOptimization,
     RowResult,
     WarmRow,
@@ -75,7 +77,10 @@ class PolicyRequest:
 
 class GeCOPolicy:
     """``cuda_graphs``: replay the GeCO step's field from CUDA graphs (``GraphedField``);
-    ``None`` means on exactly when the device is CUDA. It has no effect on the CPU."""
+    ``None`` means on exactly when the device is CUDA. It has no effect on the CPU.
+    ``freeze_field``: on the CPU, evaluate the field as one traced and frozen graph
+    (``geco.networks.frozen``; the same output bit for bit). It copies the weights, so only a
+    policy whose model is not trained further may freeze: ``from_checkpoint`` does."""
 
     def __init__(
         self,
@@ -83,6 +88,7 @@ class GeCOPolicy:
         model: GeCOModel,
         device: str | torch.device = "cpu",
         cuda_graphs: bool | None = None,
+        freeze_field: bool = False,
     ):
         self.cfg = cfg  # also sets what is derived from its objective and sampler
         self.device = torch.device(device)
@@ -91,7 +97,14 @@ class GeCOPolicy:
         self.preparer = ObservationPreparer(cfg.observation, self.normalizer, cfg.encoder)
         self.rows_evaluated = 0  # network rows evaluated by sampling, Σ NFE
         use_graphs = self.device.type == "cuda" if cuda_graphs is None else cuda_graphs
-        self.field = GraphedField(self.model.geco_field) if use_graphs else self.model.geco_field
+        self.field: Field = self.model.geco_field
+        if use_graphs:
+            self.field = GraphedField(self.model.geco_field)
+        elif freeze_field and self.device.type == "cpu" and self.variant.stationary_field:
+            x_shape = (cfg.action.horizon, cfg.action.dim)
+            cond_shape = (self.model.encoder.num_tokens, cfg.encoder.embed_dim)
+            frozen = frozen_field(self.model.geco_field, self.model, x_shape, cond_shape)
+            self.field = frozen if frozen is not None else self.field
 
     @property
     def cfg(self) -> GeCOConfig:
@@ -108,10 +121,14 @@ class GeCOPolicy:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike[str], device: str | torch.device = "cpu"
+        cls,
+        path: str | os.PathLike[str],
+        device: str | torch.device = "cpu",
+        freeze_field: bool = True,
     ) -> GeCOPolicy:
+        """A trained checkpoint, for inference (its field frozen on the CPU unless told)."""
         cfg, model = load_model(path, device)
-        return cls(cfg, model, device)
+        return cls(cfg, model, device, freeze_field=freeze_field)
 
     @property
     def default_max_steps(self) -> int:

@@ -22,6 +22,8 @@ class Variant(Protocol):
     stops_early: bool
     #: A warm call descends from a warm iterate with its own row settings (``WarmRow``).
     warm_rows: bool
+    #: Its sampler evaluates the stationary field ``f(x, s)`` (``GeCOPolicy.field``).
+    stationary_field: bool
 
     def default_max_steps(self, cfg: GeCOConfig) -> int: ...
 
@@ -42,6 +44,7 @@ class GeCODescent:
     name = "geco"
     stops_early = True
     warm_rows = True
+    stationary_field = True
 
     def default_max_steps(self, cfg: GeCOConfig) -> int:
         return cfg.sampler.max_steps
@@ -80,6 +83,7 @@ class RectifiedFlowEuler:
     name = "rf"
     stops_early = False
     warm_rows = False
+    stationary_field = False
 
     def default_max_steps(self, cfg: GeCOConfig) -> int:
         return cfg.sampler.rf_steps

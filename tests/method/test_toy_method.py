@@ -107,13 +107,15 @@ def test_no_truncation_loses_the_equilibrium(tmp_path, geco_policy):
 
 
 def test_rows_evaluated_equals_sum_of_nfe_through_the_policy(geco_policy):
+    # The eager field, whose module calls a hook sees (a frozen field is one traced graph).
+    policy = GeCOPolicy(geco_policy.cfg, geco_policy.model)
     rows = []
-    hook = geco_policy.model.network.register_forward_hook(
+    hook = policy.model.network.register_forward_hook(
         lambda module, args, output: rows.append(args[0].shape[0])
     )
     try:
-        before = geco_policy.rows_evaluated
-        outs = geco_policy.infer(
+        before = policy.rows_evaluated
+        outs = policy.infer(
             [
                 PolicyRequest({STATE_KEY: label_state(0, LABELS)}, seed=1),
                 PolicyRequest({STATE_KEY: label_state(1, LABELS)}, seed=2, max_steps=2),
@@ -124,7 +126,7 @@ def test_rows_evaluated_equals_sum_of_nfe_through_the_policy(geco_policy):
     finally:
         hook.remove()
     nfe = [o.nfe for o in outs]
-    assert sum(rows) == sum(nfe) == geco_policy.rows_evaluated - before
+    assert sum(rows) == sum(nfe) == policy.rows_evaluated - before
     assert nfe[1] <= 2 and nfe[2] == 1
     assert len(rows) == max(nfe)  # one batched evaluation per step, shrinking as rows leave
     assert rows == sorted(rows, reverse=True)
