@@ -111,9 +111,15 @@ class CallExecutor(Protocol):
         """Rows the next step evaluates."""
         ...
 
-    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+    def join(
+        self,
+        calls: Sequence[tuple[Hashable, CallPlan]],
+        batch: Batch,
+        noise: Tensor | None = None,
+    ) -> None:
         """Start ``calls`` (tag, plan) on their prepared observations (leading dimension = one
-        per call, in order)."""
+        per call, in order). ``noise`` ``[n, T, D]``: each call's initial noise, drawn from its
+        seed already (``policy.initial_noise``; off the thread that steps); else drawn here."""
         ...
 
     def step(self) -> list[tuple[Hashable, PolicyOutput]]:
@@ -157,7 +163,12 @@ class DescentExecutor:
     def running(self) -> list[Hashable]:
         return [f.tag for f in self._flights]
 
-    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+    def join(
+        self,
+        calls: Sequence[tuple[Hashable, CallPlan]],
+        batch: Batch,
+        noise: Tensor | None = None,
+    ) -> None:
         if not calls:
             return
         policy = self.policy
@@ -167,15 +178,15 @@ class DescentExecutor:
         probes: list[int] = []  # index of the call of each probe row
         probe_x0: list[Tensor] = []
         for i, (tag, plan) in enumerate(calls):
-            noise = policy.initial_noise(plan.seed)
+            drawn = policy.initial_noise(plan.seed) if noise is None else noise[i]
             warm = None
             if plan.warm is not None:
-                warm = policy.warm_start(plan.warm, plan.seed, noise)
+                warm = policy.warm_start(plan.warm, plan.seed, drawn)
             flights.append(_Flight(tag, plan, warm))
-            x0.append(noise if warm is None else warm.x0)
+            x0.append(drawn if warm is None else warm.x0)
             if plan.probe is not None:
                 probes.append(i)
-                probe_x0.append(noise)
+                probe_x0.append(drawn)
         own = [f.plan.rows[0] for f in flights]
         probe_rows = [flights[i].plan.rows[1] for i in probes]
         first = self._next_id
@@ -187,9 +198,11 @@ class DescentExecutor:
             rows_cond = torch.cat([cond, cond])
         else:
             rows_cond = torch.cat([cond, cond[probes]])
+        # Cold calls whose noise came drawn start from it as it is: no stacking row by row.
+        cold = not probes and all(f.warm is None for f in flights)
         self.optimization.join(
             ids,
-            torch.stack(x0 + probe_x0),
+            noise if noise is not None and cold else torch.stack(x0 + probe_x0),
             rows_cond,
             [r.max_steps for r in own + probe_rows],
             [r.tolerance for r in own + probe_rows],
@@ -235,6 +248,7 @@ class EulerExecutor:
         self.policy = policy
         self._calls: list[tuple[Hashable, CallPlan]] = []
         self._batches: list[Batch] = []
+        self._noise: list[Tensor | None] = []  # each call's drawn noise (None: not yet)
 
     @property
     def active_rows(self) -> int:
@@ -243,16 +257,22 @@ class EulerExecutor:
     def running(self) -> list[Hashable]:
         return [tag for tag, _ in self._calls]
 
-    def join(self, calls: Sequence[tuple[Hashable, CallPlan]], batch: Batch) -> None:
+    def join(
+        self,
+        calls: Sequence[tuple[Hashable, CallPlan]],
+        batch: Batch,
+        noise: Tensor | None = None,
+    ) -> None:
         if calls:
             self._calls += calls
             self._batches.append(batch)
+            self._noise += [None] * len(calls) if noise is None else list(noise)
 
     def step(self) -> list[tuple[Hashable, PolicyOutput]]:
         if not self._calls:
             return []
-        calls, batches = self._calls, self._batches
-        self._calls, self._batches = [], []
+        calls, batches, drawn = self._calls, self._batches, self._noise
+        self._calls, self._batches, self._noise = [], [], []
         policy = self.policy
         if len(batches) == 1:
             batch = batches[0]
@@ -263,8 +283,8 @@ class EulerExecutor:
         warm = [None if p.warm is None else policy.warm_start(p.warm, p.seed) for p in plans]
         x0 = torch.stack(
             [
-                policy.initial_noise(p.seed) if w is None else w.x0
-                for p, w in zip(plans, warm, strict=True)
+                w.x0 if w is not None else n if n is not None else policy.initial_noise(p.seed)
+                for p, w, n in zip(plans, warm, drawn, strict=True)
             ]
         )
         outputs = policy.sample_rf(

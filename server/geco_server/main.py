@@ -31,6 +31,7 @@ from geco_server.lame_duck import LameDuck
 from geco_server.lerobot.server import start_lerobot
 from geco_server.runtime.allocator import keep_large_buffers
 from geco_server.runtime.auth import load_api_keys
+from geco_server.runtime.collector import freeze_startup_heap
 from geco_server.runtime.metrics import ServerMetrics
 from geco_server.runtime.repository import RepositoryError, load_repository
 from geco_server.runtime.service import InferenceService
@@ -115,6 +116,9 @@ async def serve(settings: ServerSettings) -> None:
     # checks the TLS files before the warm-up
     grpc_server = GrpcServer(service, settings, grpc_interceptors(tracing))
     service.start()
+    # The models, their warm-up and the modules loaded: never traversed by a collection again
+    # (before any listener opens, so no client waits for this one).
+    freeze_startup_heap()
     try:
         grpc_port = await grpc_server.start()
         lerobot = await start_lerobot(service, settings)  # None unless --lerobot-port

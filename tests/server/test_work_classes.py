@@ -198,3 +198,26 @@ def test_a_cancelled_batch_job_leaves_the_queue_and_live_calls_go_on(policy: GeC
     left, nfe = asyncio.run(main())
     assert left == 0
     assert nfe == 3
+
+
+def test_a_batch_job_says_when_all_its_items_are_computing(policy: GeCOPolicy) -> None:
+    """``on_computing`` runs once, on the job's loop, when its last item joins the executor:
+    while items still compute (what lets ``/score`` prepare its next chunk meanwhile)."""
+
+    async def main() -> tuple[list[tuple[int, int, bool]], int]:
+        loop = asyncio.get_running_loop()
+        scheduler = _scheduler(policy, Steps(), window_s=0.0)  # 64 rows a step
+        try:
+            calls: list[tuple[int, int, bool]] = []  # (admitted, left, answered) at each call
+            job = _batch(policy, loop, 100)  # 100 rows of LONG steps: two admissions at least
+            job.on_computing = lambda: calls.append((job.admitted, job.left, job.future.done()))
+            outputs = await scheduler.submit_batch(job)
+            return calls, len(outputs)
+        finally:
+            scheduler.stop()
+
+    calls, answered = asyncio.run(main())
+    assert answered == 100
+    assert len(calls) == 1
+    admitted, left, done = calls[0]
+    assert admitted == 100 and left > 0 and not done

@@ -66,8 +66,9 @@ class ItemSource:
         self.count = 0
         self.pause: Callable[[], None] | None = None
 
-    def take(self) -> list[Any]:
-        """The next items (none: all are decoded); any error refuses the whole body."""
+    def take(self, max_items: int = CHUNK_ITEMS) -> list[Any]:
+        """The next items, at most ``max_items`` (none: all are decoded); any error refuses
+        the whole body."""
         chunk: list[Any] = []
         start = self.position
         pause = self.pause
@@ -78,7 +79,7 @@ class ItemSource:
             if item is _END:
                 break
             chunk.append(item)
-            if len(chunk) >= CHUNK_ITEMS or self.position - start >= CHUNK_BYTES:
+            if len(chunk) >= max_items or self.position - start >= CHUNK_BYTES:
                 break
         self.count += len(chunk)
         return chunk

@@ -26,9 +26,12 @@ How it runs (docs/architecture.md, "Live calls and batch work"):
   each within the model's limits) in the decode pool, yielding to the event loop between
   chunks; an undecodable item refuses the whole body (400) before any line is sent.
 - Each chunk becomes one batch job (``runtime/jobs.BatchJob``): its items validated, their
-  images decoded, prepared as one batch and planned — in the decode pool, while the worker
-  computes the chunks before it (at most :data:`LOOKAHEAD_JOBS` chunks of one request are
-  prepared or queued at once, so a large body never holds more than that in tensors).
+  images decoded, prepared as one batch, planned and their initial noise drawn — in the
+  decode pool, while the worker computes the chunks before it. At most
+  :data:`LOOKAHEAD_JOBS` chunks of one request are prepared or queued at once, besides those
+  computing, so a large body never holds much more than that in tensors. A request's first
+  chunks are small (:data:`FIRST_CHUNK_ITEMS`, doubling up to ``CHUNK_ITEMS``), so the worker
+  starts computing after a few items, not a full chunk.
 - The scheduler computes batch items in the ``batch`` class: ``--score-batch-size`` rows a
   step when no live call is recent, ``--score-live-rows`` while one is, and never while a live
   row is computing; live calls come first (``runtime/scheduler.py``).
@@ -41,7 +44,7 @@ import asyncio
 import json
 import math
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -57,7 +60,7 @@ from geco.plan import CallPlan
 from geco_client.summary import episode_stop_call, summarize
 from geco_server.codec.bodies import encode_json
 from geco_server.codec.images import decode_all, is_encoded
-from geco_server.codec.items import CHUNK_BYTES, NDJSON, item_source
+from geco_server.codec.items import CHUNK_BYTES, CHUNK_ITEMS, NDJSON, item_source
 from geco_server.codec.limits import refusal_delay
 from geco_server.http.body import connection_of, read_body
 from geco_server.runtime.accounting import RequestCount
@@ -73,6 +76,8 @@ DECODE_DUTY = 0.5
 CARRIED_KEYS = ("episode_index", "frame_index")
 #: Chunks of one request prepared or queued for compute at once.
 LOOKAHEAD_JOBS = 3
+#: Items of a request's first chunk; each next chunk doubles, up to ``CHUNK_ITEMS``.
+FIRST_CHUNK_ITEMS = 32
 #: Items prepared in one call: the most the preparing thread holds the GIL for in one go.
 PREPARE_SLICE = 32
 
@@ -136,6 +141,15 @@ def scoring_router(service: InferenceService) -> APIRouter:
     return router
 
 
+def chunk_sizes() -> Iterator[int]:
+    """Items of a request's decode chunks, in turn: ``FIRST_CHUNK_ITEMS``, doubling up to
+    ``CHUNK_ITEMS``, then ``CHUNK_ITEMS`` for ever."""
+    size = FIRST_CHUNK_ITEMS
+    while True:
+        yield size
+        size = min(2 * size, CHUNK_ITEMS)
+
+
 def _is_index(value: Any) -> bool:
     return isinstance(value, int | np.integer) and not isinstance(value, bool) and bool(value >= 0)
 
@@ -164,6 +178,19 @@ class _Chunk:
     wheres: dict[int, dict[str, int]] = field(default_factory=dict)  # offset → carried keys
     computed: list[int] = field(default_factory=list)  # offsets in the batch job, in order
     task: asyncio.Future[list[PolicyOutput] | None] | None = None
+
+
+class _Place:
+    """One chunk's place in a request's lookahead window, given up once (whichever comes
+    first: its items all computing, or the chunk done)."""
+
+    def __init__(self, window: asyncio.Semaphore) -> None:
+        self._window: asyncio.Semaphore | None = window
+
+    def leave(self) -> None:
+        if self._window is not None:
+            self._window.release()
+            self._window = None
 
 
 class ScoringJob:
@@ -217,10 +244,10 @@ class ScoringJob:
         source.pause = self.scheduler.yield_to_live
         decoder = self.service.codec.decoder
         try:
-            while True:
+            for chunk_items in chunk_sizes():
                 size = min(len(body), CHUNK_BYTES)
                 started = time.perf_counter()
-                items = await decoder.run(size, connection, source.take)
+                items = await decoder.run(size, connection, source.take, chunk_items)
                 if not items:
                     return
                 chunk = _Chunk(self.count, items, len(items))
@@ -244,8 +271,15 @@ class ScoringJob:
 
     async def _compute(self, chunk: _Chunk) -> list[PolicyOutput] | None:
         """Prepare the chunk in the decode pool and compute it as a batch job (None: no item
-        of it reached the model). A ``ServerError`` answers each of its items."""
-        async with self._window:
+        of it reached the model). A ``ServerError`` answers each of its items.
+
+        The chunk holds a place in the lookahead window while it is prepared or queued, and
+        gives it up as soon as all its items are computing, not when the last is answered: the
+        next chunk is then prepared while this one's slowest rows run out, and the worker's
+        batch never waits for it."""
+        await self._window.acquire()
+        window = _Place(self._window)
+        try:
             loop = asyncio.get_running_loop()
             preparer = self.scheduler.batch_preparer
             prepared = await loop.run_in_executor(preparer, self._prepare, chunk)
@@ -253,8 +287,10 @@ class ScoringJob:
                 return None
             if self.service.draining:
                 raise Unavailable("the server is shutting down; retry on another replica")
-            batch, plans = prepared
-            job = BatchJob(batch, plans, loop, loop.create_future())
+            batch, plans, noise = prepared
+            job = BatchJob(
+                batch, plans, loop, loop.create_future(), on_computing=window.leave, noise=noise
+            )
             self.service.in_flight += 1
             try:
                 while True:
@@ -269,6 +305,8 @@ class ScoringJob:
                         await asyncio.wait({earlier})
             finally:
                 self.service.in_flight -= 1
+        finally:
+            window.leave()
 
     def _pending_before(self, chunk: _Chunk) -> asyncio.Future[Any] | None:
         """The nearest earlier chunk of this request still computing, if any."""
@@ -277,7 +315,7 @@ class ScoringJob:
                 return other.task
         return None
 
-    def _prepare(self, chunk: _Chunk) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
+    def _prepare(self, chunk: _Chunk) -> tuple[dict[str, Tensor], list[CallPlan], Tensor] | None:
         """The chunk's items checked, split and planned, their observations prepared as one
         batch (the decode pool's thread). Each item that fails gets its error line."""
         requests: list[tuple[int, InferRequest]] = []
@@ -328,7 +366,7 @@ class ScoringJob:
 
     def _plan(
         self, chunk: _Chunk, requests: list[tuple[int, InferRequest]]
-    ) -> tuple[dict[str, Tensor], list[CallPlan]] | None:
+    ) -> tuple[dict[str, Tensor], list[CallPlan], Tensor] | None:
         """Prepare the requests' observations and plan each, a slice at a time (giving way to
         live calls between slices); an item the policy refuses gets its error line, as a live
         call's would (prepare first, then plan)."""
@@ -364,7 +402,10 @@ class ScoringJob:
             index = torch.tensor(rows)
             batch = {k: v.index_select(0, index) for k, v in batch.items()}
         chunk.computed = [offset for offset, _ in planned]
-        return batch, [plan for _, plan in planned]
+        plans = [plan for _, plan in planned]
+        # Each item's initial noise, drawn here rather than by the model's worker.
+        noise = torch.stack([policy.initial_noise(plan.seed) for plan in plans])
+        return batch, plans, noise
 
     def _prepares(self, chunk: _Chunk, offset: int, request: InferRequest) -> bool:
         try:

@@ -62,7 +62,8 @@ class BatchJob:
 
     ``batch``: the items' prepared observations, leading dimension one per item; ``plans``:
     their plans, in the same order. The worker thread alone advances ``admitted``, ``outputs``
-    and ``left``."""
+    and ``left``. ``on_computing``, when given, is called on ``loop`` once every item has been
+    admitted to compute (none is queued any more; the job's producer may prepare the next)."""
 
     batch: dict[str, Tensor]
     plans: list[CallPlan]
@@ -70,6 +71,10 @@ class BatchJob:
     future: asyncio.Future[list[PolicyOutput]]
     enqueued: float = field(default_factory=time.perf_counter)
     admitted: int = 0  # items joined to the batch executor so far
+    on_computing: Callable[[], None] | None = None
+    #: ``[n, T, D]``: the items' initial noise, drawn from their seeds when they were prepared
+    #: (``GeCOPolicy.initial_noise``), so the worker does not draw it (None: it does).
+    noise: Tensor | None = None
     outputs: list[PolicyOutput | None] = field(init=False)
     left: int = field(init=False)  # items not yet answered
 
@@ -107,6 +112,10 @@ class BatchJob:
         if first == 0 and count == len(self.plans):
             return self.batch
         return {k: v[first : first + count] for k, v in self.batch.items()}
+
+    def noise_of(self, first: int, count: int) -> Tensor | None:
+        """The initial noise of items ``first … first + count − 1`` (a view), if drawn."""
+        return None if self.noise is None else self.noise[first : first + count]
 
     def finish(self, index: int, output: PolicyOutput) -> bool:
         """Record item ``index``'s output; True when it was the last one left."""

@@ -400,6 +400,8 @@ class Scheduler:
             free -= sum(plan.row_count for _, plan in taken)
             if not job.waiting:
                 self._batch_queue.popleft()
+                if job.on_computing is not None:
+                    job.loop.call_soon_threadsafe(job.on_computing)
         if admitted or not self._batch_queue:
             self.observer.class_queue_depth("batch", self._batch_waiting)
         return admitted
@@ -411,7 +413,8 @@ class Scheduler:
         try:
             for job, taken, first in admitted:
                 if not job.future.cancelled():
-                    batch.join(taken, job.rows(first, len(taken)))
+                    count = len(taken)
+                    batch.join(taken, job.rows(first, count), job.noise_of(first, count))
             if batch.active_rows:
                 self._use_threads(threads)
                 rows = batch.active_rows

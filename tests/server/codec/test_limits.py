@@ -361,6 +361,37 @@ def test_scoring_bodies_decode_item_by_item_in_every_form() -> None:
             assert item[PROMPT_KEY] == prompt, name
 
 
+def test_scoring_chunks_start_small_and_double_in_every_form() -> None:
+    """``/score`` takes its first chunks small (the worker starts after a few items), then
+    doubles them up to ``CHUNK_ITEMS``; every form keeps to the size it is asked for."""
+    from geco_server.http.scoring import chunk_sizes
+
+    n = 600
+    states = np.random.default_rng(1).random((n, 39), dtype=np.float32)
+    items = [{STATE_KEY: s, PROMPT_KEY: f"task {i % 3}"} for i, s in enumerate(states)]
+    columns = {STATE_KEY: states, PROMPT_KEY: np.array([item[PROMPT_KEY] for item in items])}
+    buffer = io.BytesIO()
+    np.savez(buffer, **columns)
+    lines = "".join(json.dumps({**item, STATE_KEY: item[STATE_KEY].tolist()}) + "\n"
+                    for item in items)  # fmt: skip
+    bodies = {
+        "list": (msgpack_numpy.packb(items), "application/msgpack"),
+        "columns": (msgpack_numpy.packb(columns), "application/msgpack"),
+        "npz": (buffer.getvalue(), "application/x-npz"),
+        "ndjson": (lines.encode(), "application/x-ndjson"),
+    }
+    expected = [32, 64, 128, 256, 120]  # FIRST_CHUNK_ITEMS, doubling to CHUNK_ITEMS, the rest
+    for name, (body, content_type) in bodies.items():
+        source = scoring_items.item_source(body, content_type, limits(ARM), 64 * 2**20)
+        sizes = []
+        for size in chunk_sizes():
+            chunk = source.take(size)
+            if not chunk:
+                break
+            sizes.append(len(chunk))
+        assert sizes == expected, name
+
+
 @pytest.mark.parametrize(
     ("body", "content_type", "message"),
     [

@@ -487,3 +487,54 @@ def test_no_step_holds_more_rows_than_the_cap_with_the_contrast_probe(policy, mo
     batches = _run(main())
     assert max(batches) <= cap
     assert cap in batches  # the cap was reached: the test saw concurrent warm calls
+
+
+@pytest.mark.parametrize("variant", ["plain", "probe", "rf"])
+@pytest.mark.parametrize("warm", [False, True])
+def test_a_batch_job_s_noise_drawn_when_prepared_is_what_the_worker_would_draw(
+    policy, variant, warm
+):
+    """``/score`` draws each item's initial noise while preparing it (``BatchJob.noise``), off
+    the worker: the items compute exactly as ``infer`` does. Noise of other seeds changes a
+    cold item's actions, so the drawn noise is what the executor starts from."""
+    from geco_server.runtime.jobs import BatchJob
+
+    model = _variant(policy, variant)
+    horizon = model.cfg.action.horizon
+    observations = [
+        {STATE_KEY: label_state(i % 3, 3), "prompt": f"go to target {i % 3}"} for i in range(5)
+    ]
+    requests = [
+        PolicyRequest(obs, seed=20 + i, prev_actions=_prev(model, horizon - 1, i) if warm else None)
+        for i, obs in enumerate(observations)
+    ]
+
+    def batch_job(loop, seeds):
+        plans = [model.plan(r) for r in requests]
+        noise = torch.stack([model.initial_noise(s) for s in seeds])
+        future = loop.create_future()
+        return BatchJob(model.prepare(observations), plans, loop, future, noise=noise)
+
+    async def main():
+        loop = asyncio.get_running_loop()
+        scheduler = Scheduler(model, "toy")
+        scheduler.start()
+        try:
+            own = await scheduler.submit_batch(batch_job(loop, [r.seed for r in requests]))
+            other = await scheduler.submit_batch(batch_job(loop, [900 + r.seed for r in requests]))
+            return own, other
+        finally:
+            scheduler.stop()
+
+    own, other = _run(main())
+    direct = model.infer(requests)
+    for served, expected in zip(own, direct, strict=True):
+        assert served.actions.tobytes() == expected.actions.tobytes()
+        assert (served.nfe, served.ood_score, served.ood) == (
+            expected.nfe,
+            expected.ood_score,
+            expected.ood,
+        )
+    if not warm:  # a cold row starts from its noise (a warm one from prev_actions)
+        pairs = zip(own, other, strict=True)
+        assert any(a.actions.tobytes() != b.actions.tobytes() for a, b in pairs)
