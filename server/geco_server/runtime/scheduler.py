@@ -39,7 +39,7 @@ thread: ``live`` calls (every transport's infer, :meth:`Scheduler.submit`) and `
   ``BatchLimits.threads`` (``--score-threads``; 0: the same) for full-size batch steps;
 - batch preparation off the worker (the scoring route's decode threads) calls
   :meth:`Scheduler.yield_to_live` between items: it waits while live rows compute, and
-  otherwise hands the GIL over at each item.
+  otherwise hands the GIL over every ``YIELD_EVERY_S`` (a few items).
 
 The batch queue is bounded by ``max_queue_size`` batch jobs; batch jobs have no deadline.
 """
@@ -82,6 +82,8 @@ log = logging.getLogger(__name__)
 ABANDON_JOIN_S = 5.0
 #: Seconds batch preparation waits at most, per item, for live rows to finish computing.
 YIELD_WAIT_S = 1.0
+#: Seconds a thread preparing batch work holds the GIL between hand-offs (a few items).
+YIELD_EVERY_S = 100e-6
 
 
 #: The server's settings at their defaults: the one source of this module's defaults.
@@ -140,6 +142,7 @@ class Scheduler:
         #: Set while no live call is queued or computing (batch preparation waits on it).
         self._live_idle = threading.Event()
         self._live_idle.set()
+        self._yield_clock = threading.local()  # per preparing thread: its last hand-off
         self._last_live = -float("inf")  # time.monotonic() of the last live call seen
         self._threads_now = 0  # torch threads the worker last set (0: not yet known)
         self._preparer: ThreadPoolExecutor | None = None
@@ -219,12 +222,18 @@ class Scheduler:
     def yield_to_live(self) -> None:
         """Batch work's preparation off the worker calls this between items: it waits while
         live calls are queued or computing, and otherwise hands the GIL to whichever thread
-        wants it (the worker between torch ops, the event loop reading a robot's request), so
-        a preparing thread holds it for about one item at a time."""
+        wants it (the worker between torch ops, the event loop reading a robot's request)
+        once it has held it for ``YIELD_EVERY_S``, so a preparing thread holds it for a few
+        items at a time. (A hand-off is a system call, about 7 µs of CPU: one per item cost
+        the preparing threads as much CPU as the items themselves.)"""
         if not self._live_idle.is_set():
             self._live_idle.wait(YIELD_WAIT_S)
-        else:  # the worker's next torch op, or the loop, takes the GIL now, not at a switch
-            time.sleep(0)
+            return
+        clock = self._yield_clock
+        now = time.perf_counter()
+        if now - getattr(clock, "since", 0.0) >= YIELD_EVERY_S:
+            time.sleep(0)  # the worker's next torch op, or the loop, takes the GIL now
+            clock.since = time.perf_counter()
 
     @property
     def batch_preparer(self) -> ThreadPoolExecutor:

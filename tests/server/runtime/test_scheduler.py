@@ -538,3 +538,20 @@ def test_a_batch_job_s_noise_drawn_when_prepared_is_what_the_worker_would_draw(
     if not warm:  # a cold row starts from its noise (a warm one from prev_actions)
         pairs = zip(own, other, strict=True)
         assert any(a.actions.tobytes() != b.actions.tobytes() for a, b in pairs)
+
+
+def test_preparing_threads_hand_the_gil_over_every_yield_interval(policy, monkeypatch):
+    """Between items, batch preparation hands the GIL over (``time.sleep(0)``) once per
+    ``YIELD_EVERY_S`` it has held it, not at every item: each hand-off is a system call."""
+    from geco_server.runtime import scheduler as module
+
+    handoffs = []
+    monkeypatch.setattr(module.time, "sleep", lambda s: handoffs.append(s))
+    scheduler = Scheduler(policy, "toy")
+    started = time.perf_counter()
+    for _ in range(20_000):
+        scheduler.yield_to_live()
+    held = time.perf_counter() - started
+    assert handoffs and set(handoffs) == {0}
+    assert len(handoffs) <= held / module.YIELD_EVERY_S + 1
+    assert len(handoffs) < 20_000 // 4  # far fewer than one per item
