@@ -541,7 +541,7 @@ def test_a_batch_job_s_noise_drawn_when_prepared_is_what_the_worker_would_draw(
 
 
 def test_preparing_threads_hand_the_gil_over_every_yield_interval(policy, monkeypatch):
-    """Between items, batch preparation hands the GIL over (``time.sleep(0)``) once per
+    """Between items, batch preparation hands the GIL over (a zero-length sleep) once per
     ``YIELD_EVERY_S`` it has held it, not at every item: each hand-off is a system call."""
     from geco_server.runtime import scheduler as module
 
